@@ -1,0 +1,21 @@
+"""tactilab.robot.control: Cartesian impedance control of the Panda (thesis §3.2, §4.4-4.5).
+
+Poses are ``[x, y, z, qx, qy, qz, qw]`` (m, scalar-last unit quaternion).
+"""
+
+from .impedance import CartesianImpedanceController, ImpedanceConfig, rotation_to_quaternion
+from .interpolation import interpolate_chunk, slerp
+from .safety import SafetyConfig, SafetyGuard
+from .trajectory_buffer import TrajectoryBuffer, TrajectoryBufferStats
+
+__all__ = [
+    "CartesianImpedanceController",
+    "ImpedanceConfig",
+    "rotation_to_quaternion",
+    "interpolate_chunk",
+    "slerp",
+    "SafetyConfig",
+    "SafetyGuard",
+    "TrajectoryBuffer",
+    "TrajectoryBufferStats",
+]

@@ -1,0 +1,221 @@
+"""A scripted expert standing in for kinesthetic teaching.
+
+It knows the true in-hand match pose (a person looks at the match before
+demonstrating) with a little perception noise, and the plate. It drives the
+impedance target the way a guiding hand would: approach above the strip,
+move in slowly until it feels the contact (force on the wrist, with a human
+reaction delay), press to a chosen force, strike up the strip while keeping
+the pressure, lift off as soon as the flame appears (or the stroke ends),
+retreat to the start pose and wait for the flame to die.
+
+Every choice varies per demonstration (speed, force, timing, attack angle,
+start point), sampled from the trial seed.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .arm import rotation_to_quaternion
+from .cell import SimWorkCell, hand_rotation
+from ..control.interpolation import slerp
+
+
+@dataclass(frozen=True)
+class DemonstratorParams:
+    """Ranges of the expert's choices (uniform); lengths m, speeds m/s, forces N, times s."""
+
+    attack_tilt_deg: tuple[float, float] = (18.0, 32.0)
+    """Match tilt away from the plate normal, head trailing the stroke."""
+    pose_noise_angle_deg: float = 1.5
+    """Std of the person's estimate of the in-hand angle."""
+    pose_noise_coverage_m: float = 0.001
+    start_along_m: tuple[float, float] = (-0.042, -0.028)
+    """First contact point along the strip from the plate centre (negative: lower half)."""
+    start_across_std_m: float = 0.002
+    standoff_m: tuple[float, float] = (0.020, 0.030)
+    """Distance in front of the plate where the slow approach starts."""
+    transfer_time_s: tuple[float, float] = (1.2, 1.8)
+    approach_speed_m_per_s: tuple[float, float] = (0.020, 0.035)
+    contact_threshold_n: float = 0.4
+    reaction_delay_s: tuple[float, float] = (0.06, 0.12)
+    press_force_n: tuple[float, float] = (1.7, 2.6)
+    press_settle_s: tuple[float, float] = (0.15, 0.30)
+    stroke_length_m: tuple[float, float] = (0.060, 0.075)
+    stroke_speed_m_per_s: tuple[float, float] = (0.12, 0.22)
+    """Mean speed of the minimum-jerk stroke."""
+    lift_m: float = 0.06
+    lift_time_s: float = 0.5
+    retreat_time_s: tuple[float, float] = (1.0, 1.4)
+    wait_s: tuple[float, float] = (1.5, 2.5)
+    press_stiffness_guess_n_per_m: float = 900.0
+    """The person's feel for how far to push per newton: feed-forward of the press."""
+    force_gain_m_per_n_s: float = 0.008
+    """Integral correction of the press depth from the felt force error."""
+    force_filter_s: float = 0.02
+
+
+class Phase(str, enum.Enum):
+    TRANSFER = "transfer"
+    APPROACH = "approach"
+    PRESS = "press"
+    STROKE = "stroke"
+    LIFT = "lift"
+    RETREAT = "retreat"
+    WAIT = "wait"
+    DONE = "done"
+
+
+def min_jerk(x: float) -> float:
+    """Minimum-jerk profile 0→1 for x in [0, 1]."""
+    x = min(max(x, 0.0), 1.0)
+    return x * x * x * (10.0 + x * (-15.0 + 6.0 * x))
+
+
+class Demonstrator:
+    """Call :meth:`__call__` once per tick as the cell's driver; returns True when done."""
+
+    def __init__(self, cell: SimWorkCell, params: DemonstratorParams = DemonstratorParams(), seed: int | None = None):
+        self.params = p = params
+        rng = np.random.default_rng(np.random.SeedSequence(cell.seed if seed is None else seed, spawn_key=(7,)))
+        u = lambda lo_hi: float(rng.uniform(*lo_hi))  # noqa: E731
+        plate = cell.config.plate
+        self.normal = plate.normal
+        self.stroke_dir = plate.stroke_direction
+        angle_est = cell.true_angle_rad + math.radians(p.pose_noise_angle_deg) * rng.standard_normal()
+        coverage_est = cell.true_coverage_m + p.pose_noise_coverage_m * rng.standard_normal()
+        psi_normal_in = math.atan2(-self.normal[0], -self.normal[2])
+        tilt = math.radians(u(p.attack_tilt_deg))
+        self.rotation = hand_rotation(psi_normal_in + tilt + angle_est)
+        self.quat = rotation_to_quaternion(self.rotation)
+        self.tip_offset_world = self.rotation @ cell.config.grasp.tip_offset_in_ee(angle_est, coverage_est)
+        start = np.asarray(plate.center_m) + u(p.start_along_m) * self.stroke_dir
+        start = start + p.start_across_std_m * rng.standard_normal() * plate.lateral
+        self.contact_point = start + (cell.config.match.head_radius_m) * self.normal
+        self.standoff = u(p.standoff_m)
+        self.transfer_time = u(p.transfer_time_s)
+        self.approach_speed = u(p.approach_speed_m_per_s)
+        self.reaction_delay = u(p.reaction_delay_s)
+        self.press_force = u(p.press_force_n)
+        self.press_settle = u(p.press_settle_s)
+        self.stroke_length = u(p.stroke_length_m)
+        self.stroke_time = self.stroke_length / u(p.stroke_speed_m_per_s) * 1.875
+        # (min-jerk peak speed is 1.875× its mean; the factor converts mean speed to duration)
+        self.stroke_time /= 1.875
+        self.retreat_time = u(p.retreat_time_s)
+        self.wait_time = u(p.wait_s)
+
+        self.home_pose = cell.robot.ee_pose()
+        self.phase = Phase.TRANSFER
+        self.phase_start = 0.0
+        self.depth = 0.0
+        self.depth_integral = 0.0
+        self.force_filtered = 0.0
+        self.contact_felt_at: float | None = None
+        self.phase_log: list[tuple[str, float]] = [(Phase.TRANSFER.value, 0.0)]
+        self._lift_from = np.zeros(3)
+        self._retreat_from = np.zeros(7)
+
+    # --- helpers -------------------------------------------------------------
+    def _tcp_for_tip(self, tip: np.ndarray) -> np.ndarray:
+        return np.concatenate([tip - self.tip_offset_world, self.quat])
+
+    def _enter(self, phase: Phase, t: float) -> None:
+        self.phase = phase
+        self.phase_start = t
+        self.phase_log.append((phase.value, t))
+
+    def _felt_force(self, cell: SimWorkCell) -> float:
+        """Contact force along the plate normal as the person feels it (N), low-passed."""
+        wrench = cell.robot._wrench_estimate
+        felt = float(wrench[0] * self.normal[0] + wrench[1] * self.normal[1] + wrench[2] * self.normal[2])
+        alpha = cell.dt_s / self.params.force_filter_s
+        self.force_filtered += alpha * (felt - self.force_filtered)
+        return self.force_filtered
+
+    def _press_target(self, cell: SimWorkCell, t: float, along_m: float) -> np.ndarray:
+        p = self.params
+        ramp = min(1.0, (t - self.press_began) / 0.15)
+        wanted = self.press_force * ramp
+        error = wanted - self.force_filtered
+        self.depth_integral += p.force_gain_m_per_n_s * error * cell.dt_s
+        depth = wanted / p.press_stiffness_guess_n_per_m + self.depth_integral
+        tip = self.contact_point + along_m * self.stroke_dir - depth * self.normal
+        return self._tcp_for_tip(tip)
+
+    # --- driver ---------------------------------------------------------------
+    def __call__(self, cell: SimWorkCell) -> bool:
+        t = cell.time_s()
+        p = self.params
+        elapsed = t - self.phase_start
+        self._felt_force(cell)
+        match = cell.match
+        if self.phase is Phase.TRANSFER:
+            s = min_jerk(elapsed / self.transfer_time)
+            goal = self._tcp_for_tip(self.contact_point + self.standoff * self.normal)
+            pose = np.empty(7)
+            pose[:3] = self.home_pose[:3] + s * (goal[:3] - self.home_pose[:3])
+            pose[3:] = slerp(self.home_pose[3:], self.quat, s)
+            cell.robot.command_target(pose)
+            if elapsed >= self.transfer_time:
+                self._enter(Phase.APPROACH, t)
+        elif self.phase is Phase.APPROACH:
+            travel = self.approach_speed * elapsed
+            cell.robot.command_target(self._tcp_for_tip(self.contact_point + (self.standoff - travel) * self.normal))
+            if self.contact_felt_at is None and self.force_filtered > p.contact_threshold_n:
+                self.contact_felt_at = t
+            if self.contact_felt_at is not None and t - self.contact_felt_at >= self.reaction_delay:
+                # Re-anchor on where the tip actually touched: the person follows the surface.
+                self.contact_point = cell.tip_position + self.params.press_stiffness_guess_n_per_m * 0 * self.normal
+                self.press_began = t
+                self._enter(Phase.PRESS, t)
+            elif travel > self.standoff + 0.03:
+                self._enter(Phase.LIFT, t)
+                self._lift_from = cell.robot.ee_pose()[:3]
+        elif self.phase is Phase.PRESS:
+            cell.robot.command_target(self._press_target(cell, t, 0.0))
+            if elapsed >= self.press_settle:
+                self._enter(Phase.STROKE, t)
+        elif self.phase is Phase.STROKE:
+            along = self.stroke_length * min_jerk(elapsed / self.stroke_time)
+            cell.robot.command_target(self._press_target(cell, t, along))
+            stop_now = match.broken or (match.lit and t - match.events.ignition_t_s >= self.reaction_delay)
+            if elapsed >= self.stroke_time or stop_now:
+                self._lift_from = cell.robot._active[:3].copy()
+                self._enter(Phase.LIFT, t)
+        elif self.phase is Phase.LIFT:
+            s = min_jerk(elapsed / p.lift_time_s)
+            pose = self._tcp_for_tip(np.zeros(3))
+            pose[:3] = self._lift_from + s * p.lift_m * self.normal + 0.3 * s * p.lift_m * self.stroke_dir
+            cell.robot.command_target(pose)
+            if elapsed >= p.lift_time_s:
+                self._retreat_from = pose
+                self._enter(Phase.RETREAT, t)
+        elif self.phase is Phase.RETREAT:
+            s = min_jerk(elapsed / self.retreat_time)
+            pose = np.empty(7)
+            pose[:3] = self._retreat_from[:3] + s * (self.home_pose[:3] - self._retreat_from[:3])
+            pose[3:] = slerp(self._retreat_from[3:], self.home_pose[3:], s)
+            cell.robot.command_target(pose)
+            if elapsed >= self.retreat_time:
+                self._enter(Phase.WAIT, t)
+        elif self.phase is Phase.WAIT:
+            if elapsed >= self.wait_time:
+                self._enter(Phase.DONE, t)
+        return self.phase is Phase.DONE
+
+    @property
+    def expected_duration_s(self) -> float:
+        """Rough length of a demonstration (s), for progress bars and time limits."""
+        return self.transfer_time + self.standoff / self.approach_speed + 0.5 + self.stroke_time + 0.5 + self.retreat_time + self.wait_time
+
+
+def run_demonstration(cell: SimWorkCell, params: DemonstratorParams = DemonstratorParams()) -> Demonstrator:
+    """Run the expert on ``cell`` until it is done or the cell's time limit; returns the demonstrator."""
+    demo = Demonstrator(cell, params)
+    cell.run(cell.config.time_limit_s - cell.time_s(), driver=demo)
+    return demo

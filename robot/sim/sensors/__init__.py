@@ -1,0 +1,1 @@
+"""tactilab.robot.sim.sensors."""

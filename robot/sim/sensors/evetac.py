@@ -1,0 +1,279 @@
+"""Simulated Evetac: an event camera watching a dotted gel membrane.
+
+The membrane is bright with a grid of blurred dark dots. Each 10 ms window the
+dots are displaced by a smooth field — contact load localised around the match
+on this (mirrored) pad, vibration while the tip slides, a small inertial shake
+— and the image is warped accordingly. Events follow the ESIM/v2e model: per
+pixel the log intensity is compared with a reference; every crossing of the
+contrast threshold C emits an event (timestamps interpolated between rendered
+sub-steps, at most one per refractory period) and moves the reference by C.
+Shot-noise events fire at random pixels.
+
+What it carries, as the thesis attributes to the Evetac: contact onset and
+sliding strongly; the static match pose not at all (constant loads give a
+constant image, hence only noise events).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..sensor_scene import GraspGeometry, SensorScene
+from .gelsight import pad_pixel_grid_m
+
+EVENT_DTYPE = np.dtype([("t", "<f8"), ("x", "<u2"), ("y", "<u2"), ("p", "i1")])
+"""Raw Evetac events: time (s), pixel column, pixel row, polarity ±1."""
+
+
+@dataclass(frozen=True)
+class EvetacConfig:
+    """Parameters of the simulated Evetac (assumptions unless stated)."""
+
+    rate_hz: float = 100.0
+    """Thesis §2: events accumulated over 10 ms windows."""
+    height_px: int = 120
+    width_px: int = 160
+    view_center_z_m: float = 0.0
+    """EE z at the image centre row. Assumption: same pad geometry as the GelSight, centred on the TCP."""
+    substeps: int = 2
+    """Images rendered per window; crossing times are interpolated between them."""
+
+    # --- membrane image ----------------------------------------------------
+    dot_rows: int = 7
+    dot_cols: int = 9
+    """Evetac: a 7 x 9 dot grid."""
+    dot_radius_px: float = 4.0
+    dot_edge_blur_px: float = 1.8
+    """Gaussian blur of the dot edges (px): keeps log-intensity slopes gentle, avoiding event storms."""
+    membrane_intensity: float = 0.85
+    dot_intensity: float = 0.12
+    """Relative brightness of membrane and dot centres (0..1)."""
+    log_offset: float = 0.02
+    """Added before the log (relative intensity), as in v2e, so dark pixels are not infinitely sensitive."""
+
+    # --- event pixel -------------------------------------------------------
+    contrast_threshold: float = 0.2
+    """Log-intensity step per event (ESIM/v2e typical)."""
+    contrast_threshold_sigma: float = 0.02
+    """Pixel-to-pixel spread of the threshold (fixed pattern)."""
+    refractory_s: float = 0.5e-3
+    """Minimum time between two events of one pixel (s)."""
+    noise_rate_hz_per_px: float = 0.2
+    """Background-activity (shot noise) events per pixel per second; the sensor is binned to 160 x 120."""
+
+    # --- membrane motion ---------------------------------------------------
+    contact_spread_m: float = 6e-3
+    """Gaussian radius of the displaced region around the match imprint (m)."""
+    normal_gain_px_per_n: float = 0.9
+    """Outward dot displacement at one spread radius per N of pad normal load (px/N)."""
+    shear_gain_px_per_n: float = 1.5
+    """Dot displacement at the contact centre per N of pad shear (px/N)."""
+    vibration_gain_px_per_n_m_per_s: float = 3.0
+    """RMS vibration displacement per (tip normal force N x sliding speed m/s) (px): friction power."""
+    inertial_gain_px_per_m_per_s2: float = 0.02
+    """Membrane sag at the pad centre per m/s^2 of in-plane EE acceleration (px): a light gel."""
+    coarse_cell_px: int = 8
+    """The displacement field is smooth: computed on cells of this size, then upsampled."""
+
+
+class SimEvetac:
+    """Stateful event-sensor renderer; call :meth:`render` once per window, in time order."""
+
+    def __init__(self, config: EvetacConfig, grasp: GraspGeometry, rng: np.random.Generator) -> None:
+        self.config = config
+        self.grasp = grasp
+        self.rng = rng
+        h, w = config.height_px, config.width_px
+        self.window_s = 1.0 / config.rate_hz
+        self._m_per_px = grasp.pad_fov_height_m / h
+        self.log_image = np.log(self._make_membrane() + np.float32(config.log_offset)).astype(np.float32)
+        """Undisplaced log intensity of the membrane (float32 H x W)."""
+        self._grid_uv = cv2.merge(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)))
+        coarse = (max(w // config.coarse_cell_px, 2), max(h // config.coarse_cell_px, 2))
+        # This pad sees the match mirrored in u: its columns run along EE -x.
+        x_m, z_m = pad_pixel_grid_m(grasp, h, w, config.view_center_z_m, mirror_u=True)
+        self._coarse_x = cv2.resize(x_m, coarse, interpolation=cv2.INTER_AREA).astype(np.float64)
+        self._coarse_z = cv2.resize(z_m, coarse, interpolation=cv2.INTER_AREA).astype(np.float64)
+        # The gel is held at its rim, so it sags most in the middle under acceleration.
+        cu = np.sin(np.pi * (np.arange(coarse[0]) + 0.5) / coarse[0])
+        cv = np.sin(np.pi * (np.arange(coarse[1]) + 0.5) / coarse[1])
+        self._dome = np.outer(cv, cu)
+        threshold = rng.normal(config.contrast_threshold, config.contrast_threshold_sigma, (h, w))
+        self._threshold = np.maximum(threshold, 0.5 * config.contrast_threshold).astype(np.float32)
+        self._inv_threshold = (1.0 / self._threshold).astype(np.float32)
+        self._max_events_per_substep = max(int(self.window_s / config.substeps / config.refractory_s), 1)
+        self.reset()
+
+    def _make_membrane(self) -> np.ndarray:
+        """Bright membrane with blurred dark dots, relative intensity float32 (H, W)."""
+        cfg = self.config
+        h, w = cfg.height_px, cfg.width_px
+        ink = np.zeros((h, w), np.float32)
+        sub = 16  # 4 fixed-point bits: sub-pixel dot centres
+        for r in range(cfg.dot_rows):
+            for c in range(cfg.dot_cols):
+                cu, cv = (c + 0.5) * w / cfg.dot_cols - 0.5, (r + 0.5) * h / cfg.dot_rows - 0.5
+                cv2.circle(ink, (round(cu * sub), round(cv * sub)), round(cfg.dot_radius_px * sub), 1.0, -1,
+                           cv2.LINE_AA, 4)
+        ink = cv2.GaussianBlur(ink, (0, 0), cfg.dot_edge_blur_px)
+        return (cfg.membrane_intensity + (cfg.dot_intensity - cfg.membrane_intensity) * ink).astype(np.float32)
+
+    def reset(self, scene: SensorScene | None = None) -> None:
+        """Re-initialise the per-pixel reference: to the rest membrane, or to ``scene``'s loaded membrane."""
+        self._last_field = None if scene is None else self._load_field(scene)
+        self._last_log = self.log_image if self._last_field is None else self._warp(self._last_field)
+        self._reference = self._last_log.copy()
+
+    # ------------------------------------------------------------------ model
+    def _load_field(self, scene: SensorScene) -> np.ndarray | None:
+        """Quasi-static dot displacement (coarse, px, float64 (h, w, 2)) from contact load and acceleration."""
+        cfg, grasp = self.config, self.grasp
+        normal = max(float(scene.pad_normal_load_n), 0.0)
+        shear_u, shear_v = (float(s) for s in scene.pad_shear_n)
+        accel = scene.ee_accel_m_per_s2
+        field = None
+        if normal > 1e-4 or abs(shear_u) + abs(shear_v) > 1e-4:
+            weight, du, dv, sigma = self._contact_weight(scene)
+            # Mirrored pad: the u axis (and the u shear) flips.
+            field = np.empty(weight.shape + (2,))
+            spread = normal * cfg.normal_gain_px_per_n * np.exp(0.5) / sigma
+            field[..., 0] = weight * (spread * du - cfg.shear_gain_px_per_n * shear_u)
+            field[..., 1] = weight * (spread * dv + cfg.shear_gain_px_per_n * shear_v)
+        ax, az = float(accel[0]), float(accel[2])
+        if abs(ax) + abs(az) > 1e-6:
+            # The gel lags the hand: it sags against the acceleration.
+            sag = np.empty(self._dome.shape + (2,))
+            sag[..., 0] = self._dome * (cfg.inertial_gain_px_per_m_per_s2 * ax)
+            sag[..., 1] = self._dome * (-cfg.inertial_gain_px_per_m_per_s2 * az)
+            field = sag if field is None else field + sag
+        return field
+
+    def _contact_weight(self, scene: SensorScene) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Gaussian weight around the imprint centre, and the offsets from it in px (mirrored frame)."""
+        a = float(scene.match_angle_rad)
+        coverage = max(float(scene.match_coverage_m), 0.0)
+        inside_m = coverage / max(np.cos(a), 0.2)
+        cx, cz = -0.5 * inside_m * np.sin(a), self.grasp.pad_edge_z_m - 0.5 * coverage
+        sigma_m = self.config.contact_spread_m + 0.3 * coverage
+        dx, dz = self._coarse_x - cx, self._coarse_z - cz
+        weight = np.exp(-(dx * dx + dz * dz) / (2 * sigma_m**2))
+        # Pixel offsets: u runs along -x on this pad.
+        return weight, -dx / self._m_per_px, dz / self._m_per_px, sigma_m / self._m_per_px
+
+    def _vibration_field(self, scene: SensorScene) -> np.ndarray | None:
+        """Random stick-slip displacement for one sub-step (coarse, px), or None when not sliding."""
+        cfg = self.config
+        amplitude = cfg.vibration_gain_px_per_n_m_per_s * abs(float(scene.tip_normal_force_n)) * abs(
+            float(scene.sliding_speed_m_per_s))
+        if amplitude < 1e-4:
+            return None
+        weight, _, _, _ = self._contact_weight(scene)
+        # Random phase each sub-step: a common jolt plus a rough component, both around the contact.
+        jolt = self.rng.normal(0.0, 1.0, 2)
+        rough = self.rng.normal(0.0, 0.6, weight.shape + (2,))
+        return (amplitude / np.sqrt(2.0)) * weight[..., None] * (jolt + rough)
+
+    def _warp(self, coarse_field: np.ndarray | None) -> np.ndarray:
+        """Log image with the dots moved by the (coarse) displacement field."""
+        if coarse_field is None:
+            return self.log_image
+        cfg = self.config
+        field = cv2.resize(coarse_field.astype(np.float32), (cfg.width_px, cfg.height_px),
+                           interpolation=cv2.INTER_LINEAR)
+        # Sample at p - d(p): the dots move by +d (small, smooth fields).
+        return cv2.remap(self.log_image, cv2.subtract(self._grid_uv, field), None, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REFLECT)
+
+    # ----------------------------------------------------------------- render
+    def render(self, scene: SensorScene) -> tuple[np.ndarray, np.ndarray]:
+        """Events of the window ending at ``scene.t_s``: (frame uint8 H x W, events EVENT_DTYPE).
+
+        Frame: 127 where no event, 255 / 0 where the pixel's last event was positive / negative.
+        """
+        cfg = self.config
+        h, w = cfg.height_px, cfg.width_px
+        t_end = float(scene.t_s)
+        t_start = t_end - self.window_s
+        dt = self.window_s / cfg.substeps
+        field_now = self._load_field(scene)
+        field_before = self._last_field
+        times, pixels, polarities = [], [], []
+        for k in range(1, cfg.substeps + 1):
+            # Loads are interpolated linearly across the window; vibration is fresh each sub-step.
+            frac = k / cfg.substeps
+            field = _blend(field_before, field_now, frac)
+            vibration = self._vibration_field(scene)
+            if vibration is not None:
+                field = vibration if field is None else field + vibration
+            log_now = self._warp(field)
+            self._emit(log_now, t_start + (k - 1) * dt, dt, times, pixels, polarities)
+            self._last_log = log_now
+        self._last_field = field_now
+
+        n_noise = int(self.rng.poisson(cfg.noise_rate_hz_per_px * h * w * self.window_s))
+        if n_noise:
+            times.append(self.rng.uniform(t_start, t_end, n_noise))
+            pixels.append(self.rng.integers(0, h * w, n_noise))
+            polarities.append(self.rng.integers(0, 2, n_noise).astype(np.int8) * 2 - 1)
+        return self._assemble(times, pixels, polarities)
+
+    def _emit(self, log_now: np.ndarray, t0: float, dt: float, times: list, pixels: list, polarities: list) -> None:
+        """Threshold crossings between the reference and ``log_now``; updates the reference."""
+        steps = np.trunc((log_now - self._reference) * self._inv_threshold)
+        fired = np.flatnonzero(steps)
+        if fired.size == 0:
+            return
+        signed = steps.ravel()[fired]
+        sign = np.sign(signed)
+        count = np.minimum(np.abs(signed), self._max_events_per_substep).astype(np.int64)
+        threshold = self._threshold.ravel()[fired]
+        reference = self._reference.ravel()
+        ref_before = reference[fired].copy()
+        # Refractory clipping leaves the reference behind: the pixel keeps firing in later sub-steps.
+        reference[fired] = ref_before + sign * count * threshold
+        # ESIM: the k-th crossing happens where the linearly interpolated log intensity reaches ref + k C.
+        start = self._last_log.ravel()[fired]
+        change = log_now.ravel()[fired] - start
+        change[np.abs(change) < 1e-9] = 1e-9
+        owner = np.repeat(np.arange(fired.size), count)
+        k = np.arange(owner.size) - np.repeat(np.cumsum(count) - count, count) + 1
+        level = ref_before[owner] + (sign * threshold)[owner] * k
+        frac = np.clip((level - start[owner]) / change[owner], 0.0, 1.0)
+        times.append(t0 + dt * frac)
+        pixels.append(fired[owner])
+        polarities.append(sign[owner].astype(np.int8))
+
+    def _assemble(self, times: list, pixels: list, polarities: list) -> tuple[np.ndarray, np.ndarray]:
+        h, w = self.config.height_px, self.config.width_px
+        frame = np.full(h * w, 127, np.uint8)
+        if not times:
+            return frame.reshape(h, w), np.empty(0, EVENT_DTYPE)
+        t = np.concatenate(times)
+        pix = np.concatenate(pixels)
+        pol = np.concatenate(polarities)
+        order = np.argsort(t, kind="stable")
+        t, pix, pol = t[order], pix[order], pol[order]
+        events = np.empty(t.size, EVENT_DTYPE)
+        events["t"] = t
+        events["x"] = pix % w
+        events["y"] = pix // w
+        events["p"] = pol
+        # The frame shows each pixel's last event: first occurrence in reversed time order.
+        _, first_reversed = np.unique(pix[::-1], return_index=True)
+        last = t.size - 1 - first_reversed
+        frame[pix[last]] = np.where(pol[last] > 0, 255, 0).astype(np.uint8)
+        return frame.reshape(h, w), events
+
+
+def _blend(before: np.ndarray | None, after: np.ndarray | None, frac: float) -> np.ndarray | None:
+    """Linear interpolation between two coarse fields, None meaning zero."""
+    if before is None and after is None:
+        return None
+    if before is None:
+        return after * frac
+    if after is None:
+        return before * (1.0 - frac)
+    return before + (after - before) * frac

@@ -1,0 +1,153 @@
+"""The simulated Panda seen through the :class:`~tactilab.robot.interfaces.Robot` interface."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+
+from ..control import CartesianImpedanceController, SafetyConfig, SafetyGuard, TrajectoryBuffer
+from ..interfaces import Robot, RobotMode, RobotState
+from .arm import rotation_to_quaternion
+
+if TYPE_CHECKING:
+    from .cell import SimWorkCell
+
+JOINT_LIMIT_CHECK_TICKS = 5
+"""Joint limits are checked every 5 ms: a limit is a slow event and the check costs µs."""
+
+
+class SimRobot(Robot):
+    """Impedance-controlled arm of a :class:`SimWorkCell`; same contract as a real Panda.
+
+    Targets pass through :class:`SafetyGuard` every tick (workspace box, step
+    limits); the trajectory buffer, when it holds points, overrides the last
+    directly commanded target — that is how policy chunks reach the arm.
+    """
+
+    def __init__(self, cell: "SimWorkCell", controller: CartesianImpedanceController, safety: SafetyConfig):
+        self._cell = cell
+        self.controller = controller
+        self.guard = SafetyGuard(safety)
+        self.trajectory = TrajectoryBuffer(max_points=4000)
+        self._mode = RobotMode.IMPEDANCE
+        self._commanded = np.zeros(7)
+        self._active = np.zeros(7)
+        self._wrench_estimate = np.zeros(6)
+        self.perturbing = False
+        self.joint_limit_stop = False
+        self._following_trajectory = False
+
+    def reset_target(self) -> None:
+        """Target the current pose (used at start and when stopping)."""
+        pose = self.ee_pose()
+        self._commanded = pose.copy()
+        self._active = pose.copy()
+        self.trajectory.clear()
+        self._following_trajectory = False
+
+    def ee_pose(self) -> np.ndarray:
+        cell = self._cell
+        return np.concatenate([cell.ee_position, rotation_to_quaternion(cell.ee_rotation)])
+
+    # --- Robot interface ----------------------------------------------------
+    def state(self) -> RobotState:
+        cell = self._cell
+        return RobotState(
+            t_s=cell.time_s(),
+            q_rad=cell.q.copy(),
+            dq_rad_per_s=cell.dq.copy(),
+            ee_pose=self.ee_pose(),
+            external_wrench=self._wrench_estimate.copy(),
+            target_pose=self._active.copy(),
+            mode=self._mode,
+        )
+
+    def command_target(self, pose: np.ndarray) -> None:
+        if self._mode is RobotMode.STOPPED:
+            self.guard.counters["held_while_stopped"] += 1
+            return
+        pose = np.array(pose, dtype=float).reshape(7)
+        if not math.isfinite(pose.sum()):
+            raise ValueError("target pose must be finite")
+        if self._following_trajectory:
+            self.trajectory.clear()
+            self._following_trajectory = False
+        self._commanded = pose
+
+    def command_trajectory(self, points: np.ndarray, replace: bool = True) -> None:
+        if self._mode is RobotMode.STOPPED:
+            self.guard.counters["held_while_stopped"] += 1
+            return
+        points = np.asarray(points, dtype=float)
+        if points.ndim != 2 or points.shape[1] != 7 or not np.all(np.isfinite(points)):
+            raise ValueError("trajectory points must be a finite (N, 7) array")
+        self.trajectory.push_chunk(points, replace=replace)
+        self._following_trajectory = True
+
+    def set_mode(self, mode: RobotMode) -> None:
+        mode = RobotMode(mode)
+        if mode is self._mode:
+            return
+        if mode is RobotMode.IMPEDANCE:
+            self.guard.reset()
+            self.joint_limit_stop = False
+            self.controller.reset()
+        self._mode = mode
+        if mode in (RobotMode.STOPPED, RobotMode.IMPEDANCE):
+            self.reset_target()
+
+    @property
+    def mode(self) -> RobotMode:
+        return self._mode
+
+    def safety_report(self) -> dict:
+        return {
+            **self.guard.counters,
+            "stopped": self.guard.stopped or self.joint_limit_stop,
+            "stop_reason": self.guard.stop_reason,
+            "trajectory": self.trajectory.stats.as_dict(),
+        }
+
+    def estop(self, reason: str = "e-stop") -> None:
+        """Stop motion now: hold the current pose, drop queued trajectory points."""
+        self.set_mode(RobotMode.STOPPED)
+        if self.guard.stop_reason is None:
+            self.guard.stopped = True
+            self.guard.stop_reason = reason
+
+    # --- called by the cell every tick -------------------------------------
+    def control_torque(self, q, dq, jacobian, position, rotation) -> np.ndarray:
+        """Joint torque (7,) for this tick (gravity is compensated separately)."""
+        if self._mode is RobotMode.TEACHING:
+            return np.zeros(7)
+        if self._mode is RobotMode.IMPEDANCE:
+            if self._following_trajectory:
+                point = self.trajectory.next_target()
+                if point is not None:
+                    self._commanded = point
+            if not np.array_equal(self._commanded, self._active):
+                self._active = self.guard.filter_target(self._commanded, self._active)
+        return self.controller.torque(q, dq, jacobian, position, rotation, self._active[:3], self._active[3:])
+
+    def after_tick(self, wrench_estimate: Callable[[], np.ndarray]) -> None:
+        """Update the wrench estimate and latch a safety stop if a limit is exceeded."""
+        self._wrench_estimate = wrench_estimate()
+        if self._mode is RobotMode.STOPPED:
+            return
+        if self.guard.check_wrench(self._wrench_estimate):
+            self._stop_holding()
+            return
+        cell = self._cell
+        if cell.tick % JOINT_LIMIT_CHECK_TICKS == 0:
+            model = cell.model
+            if np.any(cell.q < model.lowerPositionLimit) or np.any(cell.q > model.upperPositionLimit):
+                self.joint_limit_stop = True
+                self.guard.stopped = True
+                self.guard.stop_reason = "joint limit reached"
+                self._stop_holding()
+
+    def _stop_holding(self) -> None:
+        self._mode = RobotMode.STOPPED
+        self.reset_target()

@@ -1,0 +1,83 @@
+"""Simulated sensors behind the :class:`~tactilab.robot.interfaces.Sensor` interface,
+rendered from the cell state at their own recording rates."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import time
+
+import numpy as np
+
+from ..interfaces import Sensor, SensorFrame
+from .sensors import SimEvetac, SimGelSight, SimRealSense
+
+if TYPE_CHECKING:
+    from .cell import SimWorkCell
+
+class SimSensor(Sensor):
+    """One rendered stream; holds only the latest frame (recording subscribes to the cell)."""
+
+    def __init__(self, name: str, rate_hz: float, frame_shape: tuple[int, ...], frame_dtype=np.uint8):
+        self.name = name
+        self.rate_hz = rate_hz
+        self.frame_shape = frame_shape
+        self.frame_dtype = np.dtype(frame_dtype)
+        self._latest: SensorFrame | None = None
+        self.frames = 0
+
+    def latest(self) -> SensorFrame | None:
+        return self._latest
+
+    def store(self, t_s: float, data: np.ndarray) -> SensorFrame:
+        self._latest = SensorFrame(t_s=t_s, index=self.frames, data=data)
+        self.frames += 1
+        return self._latest
+
+class SimSensorRig:
+    """Renders GelSight, Evetac and RealSense when each is due and publishes the frames."""
+
+    def __init__(self, cell: "SimWorkCell", seeds: list[np.random.SeedSequence]):
+        cfg = cell.config
+        self._cell = cell
+        gs_rng, et_rng, rs_rng = (np.random.default_rng(s) for s in seeds)
+        self.gelsight = SimGelSight(cfg.gelsight, cfg.grasp, gs_rng)
+        self.evetac = SimEvetac(cfg.evetac, cfg.grasp, et_rng)
+        self.realsense = SimRealSense(cfg.realsense, cfg.grasp, cfg.plate, rs_rng)
+        self.sensors: dict[str, SimSensor] = {
+            "gelsight": SimSensor("gelsight", cfg.gelsight.rate_hz, (cfg.gelsight.height_px, cfg.gelsight.width_px, 3)),
+            "evetac": SimSensor("evetac", cfg.evetac.rate_hz, (cfg.evetac.height_px, cfg.evetac.width_px)),
+            "realsense": SimSensor("realsense", cfg.realsense.rate_hz, (cfg.realsense.height_px, cfg.realsense.width_px, 3)),
+        }
+        self._period_s = {name: 1.0 / s.rate_hz for name, s in self.sensors.items()}
+        # The first frame of every stream is taken at t = 0; Evetac's window then
+        # covers the 10 ms before each frame time.
+        self._next_due_s = {name: 0.0 for name in self.sensors}
+        self._last_evetac_velocity = np.zeros(3)
+        self.ms_spent = {name: 0.0 for name in self.sensors}
+        self.after_tick(cell.time_s())
+
+    def after_tick(self, t_s: float) -> None:
+        """Render every stream whose next frame time has been reached."""
+        due = [name for name, when in self._next_due_s.items() if t_s + 1e-9 >= when]
+        if not due:
+            return
+        cell = self._cell
+        scene = cell.sensor_scene()
+
+        for name in due:
+            self._next_due_s[name] += self._period_s[name]
+            started = time.perf_counter()
+            if name == "gelsight":
+                frame = self.gelsight.render(scene)
+            elif name == "realsense":
+                frame = self.realsense.render(scene)
+            else:
+                velocity = cell.ee_linear_velocity.copy()
+                accel_world = (velocity - self._last_evetac_velocity) / self._period_s["evetac"]
+                self._last_evetac_velocity = velocity
+                scene.ee_accel_m_per_s2 = cell.ee_rotation.T @ accel_world
+                frame, events = self.evetac.render(scene)
+                cell.publish("evetac_events", t_s, events)
+            self.ms_spent[name] += (time.perf_counter() - started) * 1e3
+            cell.publish(name, t_s, self.sensors[name].store(t_s, frame))
