@@ -1,2 +1,131 @@
-def main():
-    print("ok")
+"""The ``tactilab`` command line: ``serve``, ``sim run``, ``bench``.
+
+Every ``--json`` command prints exactly one JSON object on its last stdout line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+
+def _print_json(payload: dict) -> None:
+    print(json.dumps(payload, default=float))
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from .server import create_app
+    from .settings import Settings
+
+    settings = Settings.from_env(data_dir=args.data_dir, host=args.host, port=args.port, robot_backend=args.robot_backend)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    print("tactilab: dashboard not built yet; serving the API (see /docs)", flush=True)
+    print(f"tactilab: http://{settings.host}:{settings.port}  backend={settings.robot_backend}  data={settings.data_dir}", flush=True)
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    return 0
+
+
+def cmd_sim_run(args: argparse.Namespace) -> int:
+    from ..robot.sim.cell import MatchPose, SimCellConfig
+    from ..robot.sim.snapshot import SnapshotRecorder
+    from ..robot.sim.bench import run_demo
+
+    if not 0.0 < args.coverage <= 40.0:
+        print(f"error: --coverage must be in (0, 40] mm, got {args.coverage}", file=sys.stderr)
+        return 2
+    if not -45.0 <= args.angle <= 45.0:
+        print(f"error: --angle must be in [-45, 45] degrees, got {args.angle}", file=sys.stderr)
+        return 2
+    config = SimCellConfig(render_sensors=args.snapshot is not None)
+    recorder = SnapshotRecorder(Path(args.snapshot)) if args.snapshot else None
+    cell, demo, wall = run_demo(MatchPose(args.coverage, args.angle), args.seed, config, observer=recorder.attach if recorder else None)
+    result = cell.result()
+    payload = {
+        **result.as_dict(),
+        "pose_label": {"coverage_mm": args.coverage, "angle_deg": args.angle},
+        "true_pose": {"coverage_mm": round(cell.true_coverage_m * 1e3, 3), "angle_deg": round(math.degrees(cell.true_angle_rad), 3)},
+        "seed": args.seed,
+        "slip_deg": round(math.degrees(cell.slip_angle_rad), 3),
+        "max_normal_force_n": round(cell.match.events.max_normal_force_n, 3),
+        "phases": demo.phase_log,
+        "safety": cell.robot.safety_report(),
+        "simulated_s": round(cell.time_s(), 3),
+        "wall_s": round(wall, 3),
+    }
+    if recorder is not None:
+        payload["snapshots"] = recorder.write(cell, demo)
+    if not args.json:
+        first = "-" if result.first_contact_t_s is None else f"{result.first_contact_t_s:.3f} s"
+        ignition = "-" if result.ignition_t_s is None else f"{result.ignition_t_s:.3f} s"
+        print(f"outcome: {result.outcome.value}   first contact: {first}   ignition: {ignition}   end: {result.end_t_s:.3f} s")
+        if recorder is not None:
+            print("snapshots:", ", ".join(payload["snapshots"]))
+    _print_json(payload)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from ..robot.sim import bench
+
+    if args.what == "sim":
+        result = bench.bench_sim(repeats=args.repeats)
+    elif args.what == "demonstrator":
+        def progress(done: int, total: int) -> None:
+            if not args.json or sys.stderr.isatty():
+                print(f"\r  {done}/{total} demonstrations", end="", file=sys.stderr, flush=True)
+
+        result = bench.bench_demonstrator(seeds=args.seeds, workers=args.workers, progress=progress)
+        print(file=sys.stderr)
+    else:  # argparse restricts choices; kept for clarity
+        raise AssertionError(args.what)
+    if not args.json:
+        for key, value in result.items():
+            if key != "per_pose_success":
+                print(f"{key}: {value}")
+    _print_json(result)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tactilab", description="Teach a robot a tactile skill from demonstrations.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    serve = sub.add_parser("serve", help="run the API/dashboard on the simulator (or the configured backend)")
+    serve.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
+    serve.add_argument("--data-dir", default=None, help="data folder (default ./data)")
+    serve.add_argument("--robot-backend", default=None, help="work cell backend (default sim)")
+    serve.set_defaults(func=cmd_serve)
+
+    sim = sub.add_parser("sim", help="the simulated work cell")
+    sim_sub = sim.add_subparsers(dest="sim_command", required=True)
+    run = sim_sub.add_parser("run", help="run the scripted demonstrator once and print the outcome")
+    run.add_argument("--coverage", type=float, default=14.0, help="match coverage class in mm (7, 14, 21)")
+    run.add_argument("--angle", type=float, default=0.0, help="match angle class in degrees (-20 … 30)")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--snapshot", default=None, metavar="DIR", help="write sensor PNGs at first contact and mid-strike")
+    run.add_argument("--json", action="store_true", help="only the JSON line")
+    run.set_defaults(func=cmd_sim_run)
+
+    bench = sub.add_parser("bench", help="benchmarks; --json prints one JSON object on the last line")
+    bench.add_argument("what", choices=["sim", "demonstrator"])
+    bench.add_argument("--json", action="store_true")
+    bench.add_argument("--repeats", type=int, default=3, help="sim: repeats for the median")
+    bench.add_argument("--seeds", type=int, default=10, help="demonstrator: seeds per pose")
+    bench.add_argument("--workers", type=int, default=2, help="demonstrator: worker processes")
+    bench.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

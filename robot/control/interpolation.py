@@ -7,6 +7,8 @@ orientation by spherical linear interpolation (slerp).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["slerp", "interpolate_chunk"]
@@ -32,6 +34,8 @@ def slerp(q0: np.ndarray, q1: np.ndarray, s: float | np.ndarray) -> np.ndarray:
     (the targets the policy produced are published bit for bit); ``s = 0``
     returns ``q0`` exactly, or ``-q0`` when the flip applied.
     """
+    if isinstance(s, float | int):
+        return _slerp_scalar(q0, q1, float(s))
     q0 = np.asarray(q0, dtype=float)
     q1 = np.asarray(q1, dtype=float)
     s_arr = np.asarray(s, dtype=float)
@@ -55,6 +59,28 @@ def slerp(q0: np.ndarray, q1: np.ndarray, s: float | np.ndarray) -> np.ndarray:
     out[s_col[:, 0] == 0.0] = q0
     out[s_col[:, 0] == 1.0] = q1
     return out[0] if scalar else out
+
+
+def _slerp_scalar(q0, q1, s: float) -> np.ndarray:
+    """:func:`slerp` for one scalar ``s`` on plain floats (the 1 kHz path: ~10× faster)."""
+    ax, ay, az, aw = (float(v) for v in q0)
+    bx, by, bz, bw = (float(v) for v in q1)
+    dot = ax * bx + ay * by + az * bz + aw * bw
+    if dot < 0.0:
+        ax, ay, az, aw, dot = -ax, -ay, -az, -aw, -dot
+    if s == 0.0:
+        return np.array((ax, ay, az, aw))
+    if s == 1.0:
+        return np.array((bx, by, bz, bw))
+    if dot > _NLERP_DOT:
+        wa, wb = 1.0 - s, s
+    else:
+        angle = math.acos(min(dot, 1.0))
+        sin_angle = math.sin(angle)
+        wa, wb = math.sin((1.0 - s) * angle) / sin_angle, math.sin(s * angle) / sin_angle
+    x, y, z, w = wa * ax + wb * bx, wa * ay + wb * by, wa * az + wb * bz, wa * aw + wb * bw
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    return np.array((x / norm, y / norm, z / norm, w / norm))
 
 
 def _unit_quaternions(poses: np.ndarray) -> np.ndarray:

@@ -133,8 +133,6 @@ class SimWorkCell(WorkCell):
         self.match = MatchPhysics(config.match, config.plate, match_rng)
         self.perturbations = PerturbationSchedule.of(perturbations)
         self._subscribers: list[SampleCallback] = []
-        self.rig = SimSensorRig(self, self._sensor_seeds) if config.render_sensors else None
-        self.sensors = self.rig.sensors if self.rig else {}
         self.finished = False
         self._proprio_period_ticks = config.arm.control_rate_hz / config.proprio_rate_hz
         self._next_proprio_tick = 0.0
@@ -149,6 +147,8 @@ class SimWorkCell(WorkCell):
         self.blackout = False
         self._update_kinematics()
         self.robot.reset_target()
+        self.rig = SimSensorRig(self, self._sensor_seeds) if config.render_sensors else None
+        self.sensors = self.rig.sensors if self.rig else {}
 
     # --- WorkCell interface -------------------------------------------------
     def time_s(self) -> float:

@@ -20,10 +20,10 @@ from .sensor_scene import PlateGeometry
 class MatchParams:
     """Contact and task physics. Thesis values where it gives them, else marked assumptions."""
 
-    contact_stiffness_n_per_m: float = 6000.0
+    contact_stiffness_n_per_m: float = 2000.0
     """Penalty normal stiffness of head + gel grasp + plate in series. Assumption:
     the gel pads make the held match far softer than wood on plastic."""
-    contact_damping_n_s_per_m: float = 15.0
+    contact_damping_n_s_per_m: float = 25.0
     """Normal damping, about 0.3 of critical for the arm's ~2 kg apparent mass. Assumption."""
     head_radius_m: float = 0.002
     """Match head radius (thesis §4.1: 4 mm section)."""
@@ -39,12 +39,12 @@ class MatchParams:
     """Above this the head digs in and crumbles instead of igniting. Assumption."""
     ignition_speed_min_m_per_s: float = 0.06
     """Minimum sliding speed for frictional heating to outrun conduction. Assumption."""
-    ignition_work_j: float = 0.030
+    ignition_work_j: float = 0.020
     """Friction work within the force/speed window that lights a median match. Assumption:
     about 40 mm of stroke at 2 N and 0.6 friction."""
     ignition_work_spread: float = 0.25
     """Log-normal spread of the ignition work between matches (match-to-match quality). Assumption."""
-    heat_decay_time_s: float = 0.4
+    heat_decay_time_s: float = 0.8
     """Friction heat accumulated in the head relaxes with this time constant. Assumption."""
     break_moment_n_m: float = 0.42
     """Bending moment at the grasp edge that snaps the stick. Assumption: thin cheap

@@ -53,15 +53,16 @@ class SimSensorRig:
         # The first frame of every stream is taken at t = 0; Evetac's window then
         # covers the 10 ms before each frame time.
         self._next_due_s = {name: 0.0 for name in self.sensors}
+        self._earliest_due_s = 0.0
         self._last_evetac_velocity = np.zeros(3)
         self.ms_spent = {name: 0.0 for name in self.sensors}
         self.after_tick(cell.time_s())
 
     def after_tick(self, t_s: float) -> None:
         """Render every stream whose next frame time has been reached."""
-        due = [name for name, when in self._next_due_s.items() if t_s + 1e-9 >= when]
-        if not due:
+        if t_s + 1e-9 < self._earliest_due_s:
             return
+        due = [name for name, when in self._next_due_s.items() if t_s + 1e-9 >= when]
         cell = self._cell
         scene = cell.sensor_scene()
 
@@ -81,3 +82,4 @@ class SimSensorRig:
                 cell.publish("evetac_events", t_s, events)
             self.ms_spent[name] += (time.perf_counter() - started) * 1e3
             cell.publish(name, t_s, self.sensors[name].store(t_s, frame))
+        self._earliest_due_s = min(self._next_due_s.values())

@@ -22,7 +22,10 @@ import cv2
 import numpy as np
 
 from ..sensor_scene import GraspGeometry, SensorScene
-from .gelsight import pad_pixel_grid_m
+from .gelsight import near_band_weight, pad_pixel_grid_m, pad_view_center_z_m
+
+_ROUGHNESS = 0.6
+"""Spatially random part of the sliding vibration relative to the common jolt."""
 
 EVENT_DTYPE = np.dtype([("t", "<f8"), ("x", "<u2"), ("y", "<u2"), ("p", "i1")])
 """Raw Evetac events: time (s), pixel column, pixel row, polarity ±1."""
@@ -36,8 +39,8 @@ class EvetacConfig:
     """Thesis §2: events accumulated over 10 ms windows."""
     height_px: int = 120
     width_px: int = 160
-    view_center_z_m: float = 0.0
-    """EE z at the image centre row. Assumption: same pad geometry as the GelSight, centred on the TCP."""
+    view_center_z_m: float | None = None
+    """EE z at the image centre row (m); None: bottom border at the pad edge, as the GelSight."""
     substeps: int = 2
     """Images rendered per window; crossing times are interpolated between them."""
 
@@ -65,14 +68,15 @@ class EvetacConfig:
     """Background-activity (shot noise) events per pixel per second; the sensor is binned to 160 x 120."""
 
     # --- membrane motion ---------------------------------------------------
-    contact_spread_m: float = 6e-3
-    """Gaussian radius of the displaced region around the match imprint (m)."""
+    contact_spread_m: float = 4e-3
+    """Gaussian radius of the displaced region around the match imprint band (m): ~ gel thickness."""
     normal_gain_px_per_n: float = 0.9
     """Outward dot displacement at one spread radius per N of pad normal load (px/N)."""
     shear_gain_px_per_n: float = 1.5
     """Dot displacement at the contact centre per N of pad shear (px/N)."""
-    vibration_gain_px_per_n_m_per_s: float = 3.0
-    """RMS vibration displacement per (tip normal force N x sliding speed m/s) (px): friction power."""
+    vibration_gain_px_per_n_m_per_s: float = 3.5
+    """RMS dot displacement at the match per (tip normal force N x sliding speed m/s) (px): stick-slip
+    scales with the friction power. Assumption: ~1.4 px at 2 N and 0.2 m/s."""
     inertial_gain_px_per_m_per_s2: float = 0.02
     """Membrane sag at the pad centre per m/s^2 of in-plane EE acceleration (px): a light gel."""
     coarse_cell_px: int = 8
@@ -94,7 +98,7 @@ class SimEvetac:
         self._grid_uv = cv2.merge(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)))
         coarse = (max(w // config.coarse_cell_px, 2), max(h // config.coarse_cell_px, 2))
         # This pad sees the match mirrored in u: its columns run along EE -x.
-        x_m, z_m = pad_pixel_grid_m(grasp, h, w, config.view_center_z_m, mirror_u=True)
+        x_m, z_m = pad_pixel_grid_m(grasp, h, w, pad_view_center_z_m(config.view_center_z_m, grasp), mirror_u=True)
         self._coarse_x = cv2.resize(x_m, coarse, interpolation=cv2.INTER_AREA).astype(np.float64)
         self._coarse_z = cv2.resize(z_m, coarse, interpolation=cv2.INTER_AREA).astype(np.float64)
         # The gel is held at its rim, so it sags most in the middle under acceleration.
@@ -105,6 +109,8 @@ class SimEvetac:
         self._threshold = np.maximum(threshold, 0.5 * config.contrast_threshold).astype(np.float32)
         self._inv_threshold = (1.0 / self._threshold).astype(np.float32)
         self._max_events_per_substep = max(int(self.window_s / config.substeps / config.refractory_s), 1)
+        self._frame = np.empty(h * w, np.uint8)
+        self._last_signal_t = np.empty(h * w)
         self.reset()
 
     def _make_membrane(self) -> np.ndarray:
@@ -124,8 +130,10 @@ class SimEvetac:
     def reset(self, scene: SensorScene | None = None) -> None:
         """Re-initialise the per-pixel reference: to the rest membrane, or to ``scene``'s loaded membrane."""
         self._last_field = None if scene is None else self._load_field(scene)
-        self._last_log = self.log_image if self._last_field is None else self._warp(self._last_field)
+        self._last_log_field = self._last_field
+        self._last_log = self._warp(self._last_field)
         self._reference = self._last_log.copy()
+        self._backlog = False
 
     # ------------------------------------------------------------------ model
     def _load_field(self, scene: SensorScene) -> np.ndarray | None:
@@ -152,14 +160,10 @@ class SimEvetac:
         return field
 
     def _contact_weight(self, scene: SensorScene) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """Gaussian weight around the imprint centre, and the offsets from it in px (mirrored frame)."""
-        a = float(scene.match_angle_rad)
-        coverage = max(float(scene.match_coverage_m), 0.0)
-        inside_m = coverage / max(np.cos(a), 0.2)
-        cx, cz = -0.5 * inside_m * np.sin(a), self.grasp.pad_edge_z_m - 0.5 * coverage
-        sigma_m = self.config.contact_spread_m + 0.3 * coverage
-        dx, dz = self._coarse_x - cx, self._coarse_z - cz
-        weight = np.exp(-(dx * dx + dz * dz) / (2 * sigma_m**2))
+        """Weight around the imprint band and the pixel offsets (du, dv) from it, on the coarse grid."""
+        sigma_m = self.config.contact_spread_m
+        weight, dx, dz = near_band_weight(self._coarse_x, self._coarse_z, self.grasp, float(scene.match_angle_rad),
+                                          float(scene.match_coverage_m), sigma_m)
         # Pixel offsets: u runs along -x on this pad.
         return weight, -dx / self._m_per_px, dz / self._m_per_px, sigma_m / self._m_per_px
 
@@ -171,10 +175,11 @@ class SimEvetac:
         if amplitude < 1e-4:
             return None
         weight, _, _, _ = self._contact_weight(scene)
-        # Random phase each sub-step: a common jolt plus a rough component, both around the contact.
+        # Random phase each sub-step: a common jolt plus a rough component, both around the contact,
+        # scaled so the RMS displacement magnitude at the band is ``amplitude``.
         jolt = self.rng.normal(0.0, 1.0, 2)
-        rough = self.rng.normal(0.0, 0.6, weight.shape + (2,))
-        return (amplitude / np.sqrt(2.0)) * weight[..., None] * (jolt + rough)
+        rough = self.rng.normal(0.0, _ROUGHNESS, weight.shape + (2,))
+        return (amplitude / np.sqrt(2.0 * (1.0 + _ROUGHNESS**2))) * weight[..., None] * (jolt + rough)
 
     def _warp(self, coarse_field: np.ndarray | None) -> np.ndarray:
         """Log image with the dots moved by the (coarse) displacement field."""
@@ -192,6 +197,7 @@ class SimEvetac:
         """Events of the window ending at ``scene.t_s``: (frame uint8 H x W, events EVENT_DTYPE).
 
         Frame: 127 where no event, 255 / 0 where the pixel's last event was positive / negative.
+        Events are sorted by time, all within ``(t_s - 1/rate_hz, t_s]``.
         """
         cfg = self.config
         h, w = cfg.height_px, cfg.width_px
@@ -200,72 +206,83 @@ class SimEvetac:
         dt = self.window_s / cfg.substeps
         field_now = self._load_field(scene)
         field_before = self._last_field
+        self._frame.fill(127)
+        self._last_signal_t.fill(-np.inf)
         times, pixels, polarities = [], [], []
         for k in range(1, cfg.substeps + 1):
             # Loads are interpolated linearly across the window; vibration is fresh each sub-step.
-            frac = k / cfg.substeps
-            field = _blend(field_before, field_now, frac)
+            field = _blend(field_before, field_now, k / cfg.substeps)
             vibration = self._vibration_field(scene)
+            if vibration is None and not self._backlog and _close(field, self._last_log_field):
+                continue  # the image is unchanged to well below one threshold: no events, skip the warp
             if vibration is not None:
                 field = vibration if field is None else field + vibration
             log_now = self._warp(field)
             self._emit(log_now, t_start + (k - 1) * dt, dt, times, pixels, polarities)
-            self._last_log = log_now
+            self._last_log, self._last_log_field = log_now, field
         self._last_field = field_now
 
         n_noise = int(self.rng.poisson(cfg.noise_rate_hz_per_px * h * w * self.window_s))
         if n_noise:
-            times.append(self.rng.uniform(t_start, t_end, n_noise))
-            pixels.append(self.rng.integers(0, h * w, n_noise))
-            polarities.append(self.rng.integers(0, 2, n_noise).astype(np.int8) * 2 - 1)
-        return self._assemble(times, pixels, polarities)
+            t_noise = t_end - self.rng.uniform(0.0, self.window_s, n_noise)
+            pix_noise = self.rng.integers(0, h * w, n_noise)
+            pol_noise = (self.rng.integers(0, 2, n_noise) * 2 - 1).astype(np.int8)
+            times.append(t_noise)
+            pixels.append(pix_noise)
+            polarities.append(pol_noise)
+            # A noise event shows in the frame if it is its pixel's latest event of the window.
+            order = np.argsort(t_noise)[::-1]
+            unique_pix, first = np.unique(pix_noise[order], return_index=True)
+            latest = order[first]
+            wins = t_noise[latest] > self._last_signal_t[unique_pix]
+            self._frame[unique_pix[wins]] = np.where(pol_noise[latest[wins]] > 0, 255, 0)
+        frame = self._frame.reshape(h, w).copy()
+        if not times:
+            return frame, np.empty(0, EVENT_DTYPE)
+        t = np.concatenate(times)
+        pix = np.concatenate(pixels)
+        order = np.argsort(t)
+        events = np.empty(t.size, EVENT_DTYPE)
+        events["t"] = t[order]
+        pix = pix[order]
+        events["x"] = pix % w
+        events["y"] = pix // w
+        events["p"] = np.concatenate(polarities)[order]
+        return frame, events
 
     def _emit(self, log_now: np.ndarray, t0: float, dt: float, times: list, pixels: list, polarities: list) -> None:
-        """Threshold crossings between the reference and ``log_now``; updates the reference."""
-        steps = np.trunc((log_now - self._reference) * self._inv_threshold)
-        fired = np.flatnonzero(steps)
+        """Threshold crossings between the reference and ``log_now`` in ``[t0, t0 + dt]``; updates the reference."""
+        steps = (log_now - self._reference) * self._inv_threshold
+        fired = np.flatnonzero(np.abs(steps) >= 1.0)
+        self._backlog = False
         if fired.size == 0:
             return
-        signed = steps.ravel()[fired]
+        signed = np.trunc(steps.ravel()[fired])
         sign = np.sign(signed)
-        count = np.minimum(np.abs(signed), self._max_events_per_substep).astype(np.int64)
+        count = np.abs(signed).astype(np.int64)
+        if count.max() > self._max_events_per_substep:
+            # Refractory limit: the reference stays behind and the pixel keeps firing next sub-step.
+            np.minimum(count, self._max_events_per_substep, out=count)
+            self._backlog = True
         threshold = self._threshold.ravel()[fired]
         reference = self._reference.ravel()
-        ref_before = reference[fired].copy()
-        # Refractory clipping leaves the reference behind: the pixel keeps firing in later sub-steps.
+        ref_before = reference[fired]
         reference[fired] = ref_before + sign * count * threshold
         # ESIM: the k-th crossing happens where the linearly interpolated log intensity reaches ref + k C.
         start = self._last_log.ravel()[fired]
         change = log_now.ravel()[fired] - start
         change[np.abs(change) < 1e-9] = 1e-9
+        ends = np.cumsum(count)
         owner = np.repeat(np.arange(fired.size), count)
-        k = np.arange(owner.size) - np.repeat(np.cumsum(count) - count, count) + 1
+        k = np.arange(owner.size) - (ends - count)[owner] + 1
         level = ref_before[owner] + (sign * threshold)[owner] * k
-        frac = np.clip((level - start[owner]) / change[owner], 0.0, 1.0)
-        times.append(t0 + dt * frac)
+        t = t0 + dt * np.clip((level - start[owner]) / change[owner], 1e-6, 1.0)
+        times.append(t)
         pixels.append(fired[owner])
         polarities.append(sign[owner].astype(np.int8))
-
-    def _assemble(self, times: list, pixels: list, polarities: list) -> tuple[np.ndarray, np.ndarray]:
-        h, w = self.config.height_px, self.config.width_px
-        frame = np.full(h * w, 127, np.uint8)
-        if not times:
-            return frame.reshape(h, w), np.empty(0, EVENT_DTYPE)
-        t = np.concatenate(times)
-        pix = np.concatenate(pixels)
-        pol = np.concatenate(polarities)
-        order = np.argsort(t, kind="stable")
-        t, pix, pol = t[order], pix[order], pol[order]
-        events = np.empty(t.size, EVENT_DTYPE)
-        events["t"] = t
-        events["x"] = pix % w
-        events["y"] = pix // w
-        events["p"] = pol
-        # The frame shows each pixel's last event: first occurrence in reversed time order.
-        _, first_reversed = np.unique(pix[::-1], return_index=True)
-        last = t.size - 1 - first_reversed
-        frame[pix[last]] = np.where(pol[last] > 0, 255, 0).astype(np.uint8)
-        return frame.reshape(h, w), events
+        # Every pixel fires once per sub-step group, all with one polarity: later sub-steps overwrite.
+        self._frame[fired] = np.where(sign > 0, 255, 0)
+        self._last_signal_t[fired] = t[ends - 1]
 
 
 def _blend(before: np.ndarray | None, after: np.ndarray | None, frac: float) -> np.ndarray | None:
@@ -277,3 +294,14 @@ def _blend(before: np.ndarray | None, after: np.ndarray | None, frac: float) -> 
     if after is None:
         return before * (1.0 - frac)
     return before + (after - before) * frac
+
+
+def _close(a: np.ndarray | None, b: np.ndarray | None, tol_px: float = 0.02) -> bool:
+    """Whether two coarse fields differ by less than ``tol_px`` everywhere (None meaning zero)."""
+    if a is None and b is None:
+        return True
+    if a is None:
+        return float(np.abs(b).max()) < tol_px
+    if b is None:
+        return float(np.abs(a).max()) < tol_px
+    return float(np.abs(a - b).max()) < tol_px

@@ -40,6 +40,31 @@ def pad_pixel_grid_m(
     return grid_x.astype(np.float32), grid_z.astype(np.float32)
 
 
+def near_band_weight(
+    x_m: np.ndarray, z_m: np.ndarray, grasp: GraspGeometry, angle_rad: float, coverage_m: float, spread_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gaussian weight of the distance from the in-grasp part of the match, and the offset to it (m).
+
+    The gel spreads a load from the imprint over about its own thickness, so load-driven
+    displacements are localised around the band from the match butt to the pad edge.
+    Returns (weight, dx, dz) on the given EE-frame points (float64).
+    """
+    direction = np.array([np.sin(angle_rad), np.cos(angle_rad)])
+    inside_m = max(coverage_m, 0.0) / max(np.cos(angle_rad), 0.2)
+    # Relative to the exit point (0, pad_edge_z); closest point on the segment from the butt
+    # (along = -inside) to the exit point (along = 0).
+    rel_x, rel_z = x_m, z_m - grasp.pad_edge_z_m
+    along = np.clip(rel_x * direction[0] + rel_z * direction[1], -inside_m, 0.0)
+    dx, dz = rel_x - along * direction[0], rel_z - along * direction[1]
+    weight = np.exp(-(dx * dx + dz * dz) / (2.0 * spread_m**2))
+    return weight, dx, dz
+
+
+def pad_view_center_z_m(configured: float | None, grasp: GraspGeometry) -> float:
+    """EE z of a pad image's centre row (m): as configured, else the bottom border at the pad edge."""
+    return grasp.pad_edge_z_m - grasp.pad_fov_height_m / 2 if configured is None else configured
+
+
 def noise_bank(rng: np.random.Generator, n_values: int, sigma: float, frames: int = 4) -> np.ndarray:
     """Pre-drawn Gaussian noise (float32) of ``frames`` images; slice a random window per frame."""
     return rng.normal(0.0, sigma, size=n_values * frames).astype(np.float32)
@@ -53,8 +78,9 @@ class GelSightConfig:
     """Thesis §2: GelSight Mini recorded at 18 Hz."""
     height_px: int = 120
     width_px: int = 160
-    view_center_z_m: float = 0.0
-    """EE z at the image centre row. Assumption: the pad camera is centred on the TCP."""
+    view_center_z_m: float | None = None
+    """EE z at the image centre row (m). None: the bottom border is the pad edge, where the match
+    leaves the gel — the gel fills the view as in a real GelSight Mini. Assumption."""
 
     # --- imprint -----------------------------------------------------------
     depth_at_ref_force_m: float = 0.45e-3
@@ -68,8 +94,8 @@ class GelSightConfig:
     crown_fraction: float = 0.35
     """Depth lost from the match centreline to its side (fraction): the match's rounded corners
     press less at the sides, which shades the inside of the band too."""
-    pad_edge_softness_m: float = 0.8e-3
-    """The gel rolls off over this distance at the pad edge where the match leaves the grasp (m)."""
+    pad_edge_softness_m: float = 0.3e-3
+    """The gel rolls off over this distance inside the pad edge where the match leaves the grasp (m)."""
 
     # --- lighting ----------------------------------------------------------
     light_elevation_deg: float = 30.0
@@ -90,14 +116,17 @@ class GelSightConfig:
     # --- markers -----------------------------------------------------------
     marker_rows: int = 7
     marker_cols: int = 9
+    """Marker grid (rows x columns), about the GelSight Mini's printed pattern at this resolution."""
     marker_radius_px: float = 2.3
+    """Marker dot radius (px, ~0.6 mm). Assumption."""
     marker_blur_px: float = 0.9
-    marker_darkness: float = 0.6
+    """Gaussian blur of the dot edges (px): the dots sit under the gel coating, slightly out of focus."""
+    marker_darkness: float = 0.5
     """Fraction of the light a marker absorbs at its centre."""
-    shear_gain_px_per_n: float = 1.0
-    """Marker shift at the contact centre per N of pad shear (px/N). Assumption: a few px at several N."""
-    shear_spread_m: float = 5e-3
-    """Gaussian radius of the marker-shift field beyond the imprint (m): the gel spreads shear."""
+    shear_gain_px_per_n: float = 0.6
+    """Marker shift at the imprint per N of pad shear (px/N). Assumption: a few px at several N."""
+    shear_spread_m: float = 3e-3
+    """Gaussian radius of the marker-shift field around the imprint band (m): ~ gel thickness."""
 
     # --- noise -------------------------------------------------------------
     noise_sigma_dn: float = 1.5
@@ -117,10 +146,11 @@ class SimGelSight:
         self.rng = rng
         h, w = config.height_px, config.width_px
         self._m_per_px = grasp.pad_fov_height_m / h
-        self._x_m, self._z_m = pad_pixel_grid_m(grasp, h, w, config.view_center_z_m)
+        self.view_center_z_m = pad_view_center_z_m(config.view_center_z_m, grasp)
+        self._x_m, self._z_m = pad_pixel_grid_m(grasp, h, w, self.view_center_z_m)
         self._z_rel_m = (self._z_m - grasp.pad_edge_z_m).astype(np.float32)
-        # The match touches the gel only inside the pad: a fixed roll-off at the pad edge.
-        self._inside_pad = _smooth_step(-self._z_rel_m / np.float32(config.pad_edge_softness_m))
+        # The match touches the gel only inside the pad: a fixed roll-off just inside the pad edge.
+        self._inside_pad = _smooth_step(-self._z_rel_m / np.float32(config.pad_edge_softness_m) - np.float32(0.5))
 
         elev = np.deg2rad(config.light_elevation_deg)
         az = np.deg2rad(np.asarray(config.light_azimuth_deg))
@@ -134,9 +164,9 @@ class SimGelSight:
         """Flat gel with markers and no match (float32 H x W x 3, DN): the reference frame."""
         self._grid_uv = cv2.merge(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)))
         # The marker-shift field is smooth: compute it on a coarse grid and upsample.
-        coarse = (w // 8, h // 8)
-        self._coarse_x = cv2.resize(self._x_m, coarse, interpolation=cv2.INTER_AREA)
-        self._coarse_z = cv2.resize(self._z_m, coarse, interpolation=cv2.INTER_AREA)
+        coarse = (w // 4, h // 4)
+        self._coarse_x = cv2.resize(self._x_m, coarse, interpolation=cv2.INTER_AREA).astype(np.float64)
+        self._coarse_z = cv2.resize(self._z_m, coarse, interpolation=cv2.INTER_AREA).astype(np.float64)
         self._noise = noise_bank(rng, h * w * 3, config.noise_sigma_dn)
 
     # ------------------------------------------------------------------ setup
@@ -176,13 +206,14 @@ class SimGelSight:
         xs = np.array([0.0, -inside_m * np.sin(a)])
         zs = np.array([grasp.pad_edge_z_m + 0.5 * cfg.pad_edge_softness_m, grasp.pad_edge_z_m - inside_m * np.cos(a)])
         cols = (xs / self._m_per_px + cfg.width_px / 2 - 0.5)
-        rows = ((zs - cfg.view_center_z_m) / self._m_per_px + cfg.height_px / 2 - 0.5)
+        rows = ((zs - self.view_center_z_m) / self._m_per_px + cfg.height_px / 2 - 0.5)
         margin = reach / self._m_per_px + 3  # +3 px: Sobel support and smooth-step tails
         r0, r1 = int(max(rows.min() - margin, 0)), int(min(rows.max() + margin + 1, cfg.height_px))
         c0, c1 = int(max(cols.min() - margin, 0)), int(min(cols.max() + margin + 1, cfg.width_px))
         return slice(r0, max(r0, r1)), slice(c0, max(c0, c1))
 
     def _depth_in(self, scene: SensorScene, rows: slice, cols: slice) -> np.ndarray:
+        """Indentation depth (px units, float32) inside the pixel window ``rows, cols``."""
         cfg, grasp = self.config, self.grasp
         a = float(scene.match_angle_rad)
         sa, ca = np.float32(np.sin(a)), np.float32(np.cos(a))
@@ -215,14 +246,9 @@ class SimGelSight:
         shear = np.asarray(scene.pad_shear_n, dtype=np.float64)
         if float(np.hypot(shear[0], shear[1])) < 1e-3:
             return None
-        cfg, grasp = self.config, self.grasp
-        a = float(scene.match_angle_rad)
-        coverage = max(float(scene.match_coverage_m), 0.0)
-        inside_m = coverage / max(np.cos(a), 0.2)
-        # The gel spreads the shear over the imprint and beyond: Gaussian around the imprint centre.
-        cx, cz = -0.5 * inside_m * np.sin(a), grasp.pad_edge_z_m - 0.5 * coverage
-        sigma = cfg.shear_spread_m + 0.3 * coverage
-        weight = np.exp(-((self._coarse_x - cx) ** 2 + (self._coarse_z - cz) ** 2) / (2 * sigma**2))
+        cfg = self.config
+        weight, _, _ = near_band_weight(self._coarse_x, self._coarse_z, self.grasp, float(scene.match_angle_rad),
+                                        float(scene.match_coverage_m), cfg.shear_spread_m)
         coarse = cv2.merge([(weight * (cfg.shear_gain_px_per_n * shear[k])).astype(np.float32) for k in (0, 1)])
         return cv2.resize(coarse, (cfg.width_px, cfg.height_px), interpolation=cv2.INTER_LINEAR)
 

@@ -1,0 +1,38 @@
+"""Settings of the tactilab server, from command-line flags over environment variables over defaults."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Where data lives and what the server binds to.
+
+    Environment variables: ``TACTILAB_DATA_DIR``, ``TACTILAB_HOST``,
+    ``TACTILAB_PORT``, ``TACTILAB_ROBOT_BACKEND``.
+    """
+
+    data_dir: Path = Path("data")
+    host: str = "127.0.0.1"
+    """Loopback by default: the robot is not exposed to the network unless asked."""
+    port: int = 8000
+    robot_backend: str = "sim"
+
+    @classmethod
+    def from_env(cls, **overrides) -> "Settings":
+        env = {
+            "data_dir": os.environ.get("TACTILAB_DATA_DIR"),
+            "host": os.environ.get("TACTILAB_HOST"),
+            "port": os.environ.get("TACTILAB_PORT"),
+            "robot_backend": os.environ.get("TACTILAB_ROBOT_BACKEND"),
+        }
+        values = {k: v for k, v in env.items() if v is not None}
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        if "data_dir" in values:
+            values["data_dir"] = Path(values["data_dir"])
+        if "port" in values:
+            values["port"] = int(values["port"])
+        return cls(**values)
