@@ -136,15 +136,15 @@ class SimEvetac:
         self._backlog = False
 
     # ------------------------------------------------------------------ model
-    def _load_field(self, scene: SensorScene) -> np.ndarray | None:
+    def _load_field(self, scene: SensorScene, contact: tuple | None = None) -> np.ndarray | None:
         """Quasi-static dot displacement (coarse, px, float64 (h, w, 2)) from contact load and acceleration."""
-        cfg, grasp = self.config, self.grasp
+        cfg = self.config
         normal = max(float(scene.pad_normal_load_n), 0.0)
         shear_u, shear_v = (float(s) for s in scene.pad_shear_n)
         accel = scene.ee_accel_m_per_s2
         field = None
         if normal > 1e-4 or abs(shear_u) + abs(shear_v) > 1e-4:
-            weight, du, dv, sigma = self._contact_weight(scene)
+            weight, du, dv, sigma = contact or self._contact_weight(scene)
             # Mirrored pad: the u axis (and the u shear) flips.
             field = np.empty(weight.shape + (2,))
             spread = normal * cfg.normal_gain_px_per_n * np.exp(0.5) / sigma
@@ -167,14 +167,14 @@ class SimEvetac:
         # Pixel offsets: u runs along -x on this pad.
         return weight, -dx / self._m_per_px, dz / self._m_per_px, sigma_m / self._m_per_px
 
-    def _vibration_field(self, scene: SensorScene) -> np.ndarray | None:
+    def _vibration_field(self, scene: SensorScene, contact: tuple | None = None) -> np.ndarray | None:
         """Random stick-slip displacement for one sub-step (coarse, px), or None when not sliding."""
         cfg = self.config
         amplitude = cfg.vibration_gain_px_per_n_m_per_s * abs(float(scene.tip_normal_force_n)) * abs(
             float(scene.sliding_speed_m_per_s))
         if amplitude < 1e-4:
             return None
-        weight, _, _, _ = self._contact_weight(scene)
+        weight = (contact or self._contact_weight(scene))[0]
         # Random phase each sub-step: a common jolt plus a rough component, both around the contact,
         # scaled so the RMS displacement magnitude at the band is ``amplitude``.
         jolt = self.rng.normal(0.0, 1.0, 2)
@@ -204,7 +204,10 @@ class SimEvetac:
         t_end = float(scene.t_s)
         t_start = t_end - self.window_s
         dt = self.window_s / cfg.substeps
-        field_now = self._load_field(scene)
+        sliding = float(scene.sliding_speed_m_per_s) != 0.0 and float(scene.tip_normal_force_n) != 0.0
+        loaded = float(scene.pad_normal_load_n) > 0.0 or bool(np.any(np.asarray(scene.pad_shear_n) != 0.0))
+        contact = self._contact_weight(scene) if sliding or loaded else None  # shared by load and vibration
+        field_now = self._load_field(scene, contact)
         field_before = self._last_field
         self._frame.fill(127)
         self._last_signal_t.fill(-np.inf)
@@ -212,7 +215,7 @@ class SimEvetac:
         for k in range(1, cfg.substeps + 1):
             # Loads are interpolated linearly across the window; vibration is fresh each sub-step.
             field = _blend(field_before, field_now, k / cfg.substeps)
-            vibration = self._vibration_field(scene)
+            vibration = self._vibration_field(scene, contact)
             if vibration is None and not self._backlog and _close(field, self._last_log_field):
                 continue  # the image is unchanged to well below one threshold: no events, skip the warp
             if vibration is not None:

@@ -1,6 +1,7 @@
 """Simulated wrist RealSense: a flat-shaded pinhole rendering of the cell near the hand.
 
-The camera sits on the wrist above the hand (EE -x side) and looks along EE +z
+The camera sits on the wrist above the hand (EE +x, world up for the cell's
+hand orientations, slightly towards the Evetac finger) and looks along EE +z
 towards the fingertips, so the two fingers are fixed in the image, the match
 sticks out between them, and the plate with its striker strip comes into view
 as the hand approaches. Objects are projected with a pinhole model and filled
@@ -35,8 +36,9 @@ class RealSenseConfig:
     focal_length_px: float = 190.0
     """Pinhole focal length (px) for 320 x 240: ~80° horizontal field like a D405 stream, downscaled."""
     camera_position_in_ee_m: tuple[float, float, float] = (0.08, -0.02, -0.07)
-    """Camera centre in the EE frame (m). Assumption: on the wrist above the hand (EE -x) and beside
-    the Evetac finger (EE -y), so no in-hand angle in [-25°, 35°] points the match into the lens."""
+    """Camera centre in the EE frame (m). Assumption: on the wrist above the hand (EE +x, up in
+    ``robot.sim.cell.hand_rotation``) and 2 cm towards the Evetac finger (EE -y), so that no
+    in-hand angle in [-25°, 35°] points the match into the lens."""
     camera_target_in_ee_m: tuple[float, float, float] = (0.0, 0.0, 0.06)
     image_down_in_ee: tuple[float, float, float] = (-1.0, 0.0, 0.0)
     """EE direction that appears downwards in the image: EE -x, the hand below the camera."""
@@ -82,7 +84,9 @@ class RealSenseConfig:
     plate_rim_rgb: tuple[int, int, int] = (150, 150, 146)
     strip_rgb: tuple[int, int, int] = (62, 48, 42)
     gelsight_finger_rgb: tuple[int, int, int] = (40, 40, 44)
+    """Black GelSight Mini housing, on the EE +y finger (assumption; the pad images do not depend on it)."""
     evetac_finger_rgb: tuple[int, int, int] = (168, 170, 168)
+    """Light grey 3-D-printed Evetac housing, on the EE -y finger."""
     finger_front_shade: float = 1.25
     """Brightness of the camera-facing finger face relative to the body (flat shading)."""
     wood_rgb: tuple[int, int, int] = (224, 188, 132)

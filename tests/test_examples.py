@@ -1,0 +1,24 @@
+"""Every example in examples/ runs and prints what its docstring promises."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_sim_demo_example_lights_the_match_and_writes_snapshots(tmp_path):
+    out = tmp_path / "snaps"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples/sim_demo.py"), "--out", str(out)],
+        capture_output=True, text=True, timeout=120, check=True,
+    )
+    assert "outcome: lit" in proc.stdout
+    written = sorted(p.name for p in out.glob("*.png"))
+    assert "mid_strike_all.png" in written and "first_contact_gelsight.png" in written
+    gelsight = cv2.imread(str(out / "mid_strike_gelsight.png"))
+    assert gelsight is not None and gelsight.shape == (120, 160, 3)
