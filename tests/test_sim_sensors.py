@@ -98,7 +98,8 @@ def test_gelsight_recovers_in_hand_pose():
         features.append(imprint_features(sensor.render(make_scene(angle, coverage)), sensor.background))
     features = np.array(features)
     angle_design = np.column_stack([np.ones(40), features[:, 0]])
-    coverage_design = np.column_stack([np.ones(40), features[:, 1], features[:, 2], np.abs(np.sin(np.radians(features[:, 0])))])
+    tilt = np.abs(np.sin(np.radians(features[:, 0])))  # the butt's slant shifts the top row
+    coverage_design = np.column_stack([np.ones(40), features[:, 1], features[:, 2], tilt])
     train, test = slice(0, 30), slice(30, 40)
     angle_fit = np.linalg.lstsq(angle_design[train], angles[train], rcond=None)[0]
     coverage_fit = np.linalg.lstsq(coverage_design[train], coverages[train], rcond=None)[0]
@@ -231,7 +232,8 @@ def test_realsense_shows_match_and_fingers():
     # The match is visible for every thesis pose, including the most foreshortened ones.
     for angle in (-20.0, 30.0):
         for coverage in (7.0, 21.0):
-            assert colour_mask(centre_crop(small_realsense().render(make_scene(angle, coverage))), cfg.wood_rgb).sum() > 60
+            image = small_realsense().render(make_scene(angle, coverage))
+            assert colour_mask(centre_crop(image), cfg.wood_rgb).sum() > 60
     # Turning the match moves it in the image.
     turned = centre_crop(small_realsense(1).render(make_scene(15.0, 14.0)))
     changed = np.abs(turned.astype(np.int16) - crop.astype(np.int16)).max(axis=2) > 40

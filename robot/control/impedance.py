@@ -112,16 +112,18 @@ class CartesianImpedanceController:
         self._eta = float(config.error_smoothing_eta)
         self._use_wrench = bool(config.use_external_wrench_feedforward)
         self.nullspace_target_q = np.array(nullspace_target_q, dtype=float).reshape(7)
-        self._error = np.zeros(6)
+        self._k_list = self._k.tolist()
+        self._d_list = self._d.tolist()
+        self._error_list = [0.0] * 6
 
     def reset(self) -> None:
         """Clear the error low-pass; call when (re)starting to control."""
-        self._error = np.zeros(6)
+        self._error_list = [0.0] * 6
 
     @property
     def last_error(self) -> np.ndarray:
         """Filtered 6-d error of the last tick (m ×3, quaternion-vector ×3), a copy."""
-        return self._error.copy()
+        return np.array(self._error_list)
 
     def raw_error(
         self,
@@ -136,6 +138,10 @@ class CartesianImpedanceController:
         of the error quaternion (sin(angle/2)·axis, dimensionless, ≈ angle/2
         for small angles, as in the thesis and libfranka's example).
         """
+        return np.array(self._raw_error_floats(position, rotation, target_position, target_quaternion))
+
+    @staticmethod
+    def _raw_error_floats(position, rotation, target_position, target_quaternion) -> tuple[float, ...]:
         px, py, pz = position.tolist()
         tx, ty, tz = target_position.tolist()
         x, y, z, w = rotation_to_quaternion(rotation)
@@ -154,15 +160,13 @@ class CartesianImpedanceController:
         ey = w * dy - y * dw - z * dx + x * dz
         ez = w * dz - z * dw - x * dy + y * dx
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation.tolist()
-        return np.array(
-            (
-                tx - px,
-                ty - py,
-                tz - pz,
-                r00 * ex + r01 * ey + r02 * ez,
-                r10 * ex + r11 * ey + r12 * ez,
-                r20 * ex + r21 * ey + r22 * ez,
-            )
+        return (
+            tx - px,
+            ty - py,
+            tz - pz,
+            r00 * ex + r01 * ey + r02 * ez,
+            r10 * ex + r11 * ey + r12 * ez,
+            r20 * ex + r21 * ey + r22 * ez,
         )
 
     def nullspace_torque(
@@ -206,18 +210,21 @@ class CartesianImpedanceController:
         The error is low-passed per call (eq. 4.12) before the spring acts;
         damping uses the unfiltered TCP velocity ``J dq``.
         """
-        raw = self.raw_error(position, rotation, target_position, target_quaternion)
+        raw = self._raw_error_floats(position, rotation, target_position, target_quaternion)
         # The filter starts from zero error after reset(): the thesis filter
         # has no special first step, and ramping in from zero means a target
         # that is off by a few cm when control is switched on does not hit
         # the arm with the full K·Δx step in the first millisecond.
-        error = self._error
-        error += self._eta * (raw - error)
-        wrench = self._k * error - self._d * (jacobian @ dq)
+        # The 6-vectors are handled as floats: cheaper than numpy calls at 1 kHz.
+        eta = self._eta
+        error = [e + eta * (r - e) for e, r in zip(self._error_list, raw)]
+        self._error_list = error
+        velocity = (jacobian @ dq).tolist()
+        wrench = [k * e - d * v for k, e, d, v in zip(self._k_list, error, self._d_list, velocity)]
         if external_wrench is not None and self._use_wrench:
-            wrench = wrench + external_wrench
+            wrench = [w + f for w, f in zip(wrench, np.asarray(external_wrench, dtype=float).tolist())]
         tau_ref = self._kn * (self.nullspace_target_q - q) - self._dn * dq
         # One J^T product for task and nullspace parts together:
         # J^T w + (tau_ref - J^T (J J^T)^-1 J tau_ref) = J^T (w - y) + tau_ref.
         y = _solve(jacobian @ jacobian.T, jacobian @ tau_ref)
-        return jacobian.T @ (wrench - y) + tau_ref
+        return jacobian.T @ (np.array(wrench) - y) + tau_ref

@@ -22,9 +22,11 @@ class MatchParams:
 
     contact_stiffness_n_per_m: float = 2000.0
     """Penalty normal stiffness of head + gel grasp + plate in series. Assumption:
-    the gel pads make the held match far softer than wood on plastic."""
+    the match pivots in the soft gel pads, so the held tip is far softer than
+    wood on plastic; with the 1200 N/m controller in series ~750 N/m at the tip."""
     contact_damping_n_s_per_m: float = 25.0
-    """Normal damping, about 0.3 of critical for the arm's ~2 kg apparent mass. Assumption."""
+    """Normal damping (gel losses). Assumption: ~0.1 of critical for the arm's
+    5–10 kg apparent mass at the tip, enough to stop contact chatter at 1 kHz."""
     head_radius_m: float = 0.002
     """Match head radius (thesis §4.1: 4 mm section)."""
     friction_strip: float = 0.6
@@ -41,7 +43,7 @@ class MatchParams:
     """Minimum sliding speed for frictional heating to outrun conduction. Assumption."""
     ignition_work_j: float = 0.020
     """Friction work within the force/speed window that lights a median match. Assumption:
-    about 40 mm of stroke at 2 N and 0.6 friction."""
+    about 17 mm of good stroke at 2 N and 0.6 friction (strips are ~20 mm of a 60–75 mm stroke)."""
     ignition_work_spread: float = 0.25
     """Log-normal spread of the ignition work between matches (match-to-match quality). Assumption."""
     heat_decay_time_s: float = 0.8

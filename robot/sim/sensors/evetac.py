@@ -2,8 +2,8 @@
 
 The membrane is bright with a grid of blurred dark dots. Each 10 ms window the
 dots are displaced by a smooth field — contact load localised around the match
-on this (mirrored) pad, vibration while the tip slides, a small inertial shake
-— and the image is warped accordingly. Events follow the ESIM/v2e model: per
+on this (mirrored) pad, vibration while the tip slides or the tip force changes,
+a small inertial shake — and the image is warped accordingly. Events follow the ESIM/v2e model: per
 pixel the log intensity is compared with a reference; every crossing of the
 contrast threshold C emits an event (timestamps interpolated between rendered
 sub-steps, at most one per refractory period) and moves the reference by C.
@@ -49,6 +49,7 @@ class EvetacConfig:
     dot_cols: int = 9
     """Evetac: a 7 x 9 dot grid."""
     dot_radius_px: float = 4.0
+    """Dot radius (px, ~1 mm). Assumption, from the look of Evetac frames."""
     dot_edge_blur_px: float = 1.8
     """Gaussian blur of the dot edges (px): keeps log-intensity slopes gentle, avoiding event storms."""
     membrane_intensity: float = 0.85
@@ -63,7 +64,8 @@ class EvetacConfig:
     contrast_threshold_sigma: float = 0.02
     """Pixel-to-pixel spread of the threshold (fixed pattern)."""
     refractory_s: float = 0.5e-3
-    """Minimum time between two events of one pixel (s)."""
+    """Minimum time between two events of one pixel (s), applied as a cap on the events per pixel
+    and sub-step; the reference then lags and the pixel keeps firing in the next sub-step."""
     noise_rate_hz_per_px: float = 0.2
     """Background-activity (shot noise) events per pixel per second; the sensor is binned to 160 x 120."""
 
@@ -71,12 +73,21 @@ class EvetacConfig:
     contact_spread_m: float = 4e-3
     """Gaussian radius of the displaced region around the match imprint band (m): ~ gel thickness."""
     normal_gain_px_per_n: float = 0.9
-    """Outward dot displacement at one spread radius per N of pad normal load (px/N)."""
+    """Outward dot displacement one spread radius from the match per N of pad normal load (px/N):
+    the pressed gel bulges sideways. Assumption: ~2 px at 2 N, a clear onset."""
     shear_gain_px_per_n: float = 1.5
-    """Dot displacement at the contact centre per N of pad shear (px/N)."""
+    """Dot displacement at the match per N of pad shear (px/N). Assumption: the Evetac gel is
+    softer than the GelSight's, so the same shear moves it more."""
     vibration_gain_px_per_n_m_per_s: float = 3.5
     """RMS dot displacement at the match per (tip normal force N x sliding speed m/s) (px): stick-slip
     scales with the friction power. Assumption: ~1.4 px at 2 N and 0.2 m/s."""
+    transient_gain_px_per_n_per_s: float = 0.05
+    """RMS dot vibration per N/s of change of the tip normal force (px): an impact or a change of
+    pressure rings the match and the gel, so even a gentle contact onset is a burst of events.
+    Assumption: ~0.5 px at 10 N/s (1 N in 0.1 s)."""
+    vibration_max_px: float = 1.5
+    """Cap on the RMS vibration (px): the gel's motion saturates, and the event model needs motion of
+    about a pixel per sub-step at most."""
     inertial_gain_px_per_m_per_s2: float = 0.02
     """Membrane sag at the pad centre per m/s^2 of in-plane EE acceleration (px): a light gel."""
     coarse_cell_px: int = 8
@@ -130,6 +141,7 @@ class SimEvetac:
     def reset(self, scene: SensorScene | None = None) -> None:
         """Re-initialise the per-pixel reference: to the rest membrane, or to ``scene``'s loaded membrane."""
         self._last_field = None if scene is None else self._load_field(scene)
+        self._last_tip_force_n = 0.0 if scene is None else float(scene.tip_normal_force_n)
         self._last_log_field = self._last_field
         self._last_log = self._warp(self._last_field)
         self._reference = self._last_log.copy()
@@ -167,19 +179,25 @@ class SimEvetac:
         # Pixel offsets: u runs along -x on this pad.
         return weight, -dx / self._m_per_px, dz / self._m_per_px, sigma_m / self._m_per_px
 
-    def _vibration_field(self, scene: SensorScene, contact: tuple | None = None) -> np.ndarray | None:
-        """Random stick-slip displacement for one sub-step (coarse, px), or None when not sliding."""
+    def _vibration_amplitude_px(self, scene: SensorScene) -> float:
+        """RMS vibration at the match this window (px): stick-slip while sliding plus force transients."""
         cfg = self.config
-        amplitude = cfg.vibration_gain_px_per_n_m_per_s * abs(float(scene.tip_normal_force_n)) * abs(
-            float(scene.sliding_speed_m_per_s))
+        tip_force = float(scene.tip_normal_force_n)
+        sliding = cfg.vibration_gain_px_per_n_m_per_s * abs(tip_force) * abs(float(scene.sliding_speed_m_per_s))
+        transient = cfg.transient_gain_px_per_n_per_s * abs(tip_force - self._last_tip_force_n) / self.window_s
+        return min(sliding + transient, cfg.vibration_max_px)
+
+    def _vibration_field(self, scene: SensorScene, amplitude: float, contact: tuple | None) -> np.ndarray | None:
+        """Random displacement of one sub-step (coarse, px) with RMS ``amplitude`` at the match, or None."""
         if amplitude < 1e-4:
             return None
         weight = (contact or self._contact_weight(scene))[0]
-        # Random phase each sub-step: a common jolt plus a rough component, both around the contact,
-        # scaled so the RMS displacement magnitude at the band is ``amplitude``.
-        jolt = self.rng.normal(0.0, 1.0, 2)
+        # Random phase each sub-step: a common jolt of fixed size in a random direction plus a rough
+        # component, both around the contact, scaled so the RMS magnitude at the band is ``amplitude``.
+        phase = self.rng.uniform(0.0, 2.0 * np.pi)
+        jolt = np.array([np.cos(phase), np.sin(phase)])
         rough = self.rng.normal(0.0, _ROUGHNESS, weight.shape + (2,))
-        return (amplitude / np.sqrt(2.0 * (1.0 + _ROUGHNESS**2))) * weight[..., None] * (jolt + rough)
+        return (amplitude / np.sqrt(1.0 + 2.0 * _ROUGHNESS**2)) * weight[..., None] * (jolt + rough)
 
     def _warp(self, coarse_field: np.ndarray | None) -> np.ndarray:
         """Log image with the dots moved by the (coarse) displacement field."""
@@ -204,9 +222,10 @@ class SimEvetac:
         t_end = float(scene.t_s)
         t_start = t_end - self.window_s
         dt = self.window_s / cfg.substeps
-        sliding = float(scene.sliding_speed_m_per_s) != 0.0 and float(scene.tip_normal_force_n) != 0.0
+        amplitude = self._vibration_amplitude_px(scene)
+        self._last_tip_force_n = float(scene.tip_normal_force_n)
         loaded = float(scene.pad_normal_load_n) > 0.0 or bool(np.any(np.asarray(scene.pad_shear_n) != 0.0))
-        contact = self._contact_weight(scene) if sliding or loaded else None  # shared by load and vibration
+        contact = self._contact_weight(scene) if amplitude >= 1e-4 or loaded else None  # shared below
         field_now = self._load_field(scene, contact)
         field_before = self._last_field
         self._frame.fill(127)
@@ -215,7 +234,7 @@ class SimEvetac:
         for k in range(1, cfg.substeps + 1):
             # Loads are interpolated linearly across the window; vibration is fresh each sub-step.
             field = _blend(field_before, field_now, k / cfg.substeps)
-            vibration = self._vibration_field(scene, contact)
+            vibration = self._vibration_field(scene, amplitude, contact)
             if vibration is None and not self._backlog and _close(field, self._last_log_field):
                 continue  # the image is unchanged to well below one threshold: no events, skip the warp
             if vibration is not None:

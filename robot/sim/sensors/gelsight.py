@@ -65,9 +65,14 @@ def pad_view_center_z_m(configured: float | None, grasp: GraspGeometry) -> float
     return grasp.pad_edge_z_m - grasp.pad_fov_height_m / 2 if configured is None else configured
 
 
-def noise_bank(rng: np.random.Generator, n_values: int, sigma: float, frames: int = 4) -> np.ndarray:
-    """Pre-drawn Gaussian noise (float32) of ``frames`` images; slice a random window per frame."""
-    return rng.normal(0.0, sigma, size=n_values * frames).astype(np.float32)
+def noise_bank(rng: np.random.Generator, n_values: int, sigma: float, frames: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Pre-drawn Gaussian noise (DN) of ``frames`` images as (positive, negative) parts, rounded uint8.
+
+    A frame adds one random window of the first and subtracts the same window of the second with
+    saturating cv2.add / cv2.subtract: signed noise on uint8 images at the cost of two copies.
+    """
+    noise = np.round(rng.normal(0.0, sigma, size=n_values * frames))
+    return np.clip(noise, 0, 255).astype(np.uint8), np.clip(-noise, 0, 255).astype(np.uint8)
 
 
 @dataclass(frozen=True)
@@ -167,7 +172,7 @@ class SimGelSight:
         coarse = (w // 4, h // 4)
         self._coarse_x = cv2.resize(self._x_m, coarse, interpolation=cv2.INTER_AREA).astype(np.float64)
         self._coarse_z = cv2.resize(self._z_m, coarse, interpolation=cv2.INTER_AREA).astype(np.float64)
-        self._noise = noise_bank(rng, h * w * 3, config.noise_sigma_dn)
+        self._noise_up, self._noise_down = noise_bank(rng, h * w * 3, config.noise_sigma_dn)
 
     # ------------------------------------------------------------------ setup
     def _make_background_planes(self) -> list[np.ndarray]:
@@ -179,7 +184,8 @@ class SimGelSight:
         planes = []
         for c in range(3):
             towards_light = gu * self._light_uv[c, 0] + gv * self._light_uv[c, 1]
-            planes.append(((cfg.background_rgb[c] + cfg.background_tint_dn * towards_light) * vignette).astype(np.float32))
+            plane = (cfg.background_rgb[c] + cfg.background_tint_dn * towards_light) * vignette
+            planes.append(plane.astype(np.float32))
         return planes
 
     def _make_marker_map(self) -> np.ndarray:
@@ -256,16 +262,22 @@ class SimGelSight:
         """GelSight RGB frame (uint8, H x W x 3) of the scene."""
         cfg = self.config
         h, w = cfg.height_px, cfg.width_px
-        shift = self.marker_shift_px(scene)
-        if shift is None:
-            markers, planes = self._marker_map, [p.copy() for p in self._bg_marked_planes]
-        else:
-            # Sample the undisplaced marker layer at p - d(p): the dots move by +d.
-            markers = cv2.remap(self._marker_map, cv2.subtract(self._grid_uv, shift), None, cv2.INTER_LINEAR,
-                                borderMode=cv2.BORDER_REFLECT)
-            planes = [p * markers for p in self._bg_planes]
-
         rows, cols = self._imprint_roi(scene)
+        planes = [p.copy() for p in self._bg_marked_planes]
+        markers = self._marker_map
+        shift = self.marker_shift_px(scene)
+        if shift is not None:
+            # Markers move only near the imprint: redo the marker layer in the imprint window grown by
+            # three shift radii, sampling the undisplaced layer at p - d(p) so the dots move by +d.
+            grow = int(2.5 * cfg.shear_spread_m / self._m_per_px)
+            mr = slice(max(rows.start - grow, 0), min(rows.stop + grow, h))
+            mc = slice(max(cols.start - grow, 0), min(cols.stop + grow, w))
+            markers = self._marker_map.copy()
+            markers[mr, mc] = cv2.remap(self._marker_map, cv2.subtract(self._grid_uv[mr, mc], shift[mr, mc]), None,
+                                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            for plane, bg in zip(planes, self._bg_planes):
+                np.multiply(bg[mr, mc], markers[mr, mc], out=plane[mr, mc])
+
         if rows.stop > rows.start and cols.stop > cols.start:
             depth = self._depth_in(scene, rows, cols)
             # Surface height is -depth; its gradients give the normals n = (-gu, -gv, 1)/|.|.
@@ -283,12 +295,18 @@ class SimGelSight:
                 channel *= inv_norm
                 channel += common
                 channel *= marks
-                planes[c][rows, cols] += channel
+                window = planes[c][rows, cols]
+                window += channel
+                np.maximum(window, 0.0, out=window)  # only shading can go negative: clip it here
         image = cv2.merge(planes)
-        offset = int(self.rng.integers(0, self._noise.size - h * w * 3))
-        image += self._noise[offset:offset + h * w * 3].reshape(h, w, 3)
-        np.clip(image, 0.0, 255.0, out=image)
-        return image.astype(np.uint8)
+        # To uint8 (saturating; values are non-negative by now), then signed noise as two saturating
+        # uint8 slices of a pre-drawn bank: far cheaper than float noise and clipping.
+        image = cv2.convertScaleAbs(image)
+        n = h * w * 3
+        offset = int(self.rng.integers(0, self._noise_up.size - n))
+        cv2.add(image, self._noise_up[offset:offset + n].reshape(h, w, 3), dst=image)
+        cv2.subtract(image, self._noise_down[offset:offset + n].reshape(h, w, 3), dst=image)
+        return image
 
 
 def _smooth_step(x: np.ndarray) -> np.ndarray:

@@ -14,12 +14,14 @@ and flat-shaded, with no depth cue beyond perspective.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from ..sensor_scene import GraspGeometry, PlateGeometry, SensorScene
+from .gelsight import noise_bank
 
 _SUB = 16  # fixed-point factor of cv2 drawing (shift = 4 bits): sub-pixel vertices
 _SHIFT = 4
@@ -40,10 +42,10 @@ class RealSenseConfig:
     ``robot.sim.cell.hand_rotation``) and 2 cm towards the Evetac finger (EE -y), so that no
     in-hand angle in [-25°, 35°] points the match into the lens."""
     camera_target_in_ee_m: tuple[float, float, float] = (0.0, 0.0, 0.06)
-    image_down_in_ee: tuple[float, float, float] = (-1.0, 0.0, 0.0)
-    """EE direction that appears downwards in the image: EE -x, the hand below the camera."""
     """EE point on the optical axis (m): between the fingertips and the free match, so both sit in
     the centre crop the policy uses."""
+    image_down_in_ee: tuple[float, float, float] = (-1.0, 0.0, 0.0)
+    """EE direction that appears downwards in the image: EE -x, the hand below the camera."""
     near_clip_m: float = 0.01
     """Geometry closer than this to the camera plane is clipped (m)."""
 
@@ -66,18 +68,20 @@ class RealSenseConfig:
     # --- match and flame ---------------------------------------------------
     head_length_m: float = 0.006
     head_width_m: float = 0.0055
-    """Thesis §4.1 safety matches: a slightly thicker red/brown head at the tip."""
+    """Safety-match head (m): a slightly thicker red/brown tip. Assumption."""
     flame_length_m: float = 0.022
     flame_width_m: float = 0.009
+    """Steady flame size (m): a match flame is ~2 cm tall, ~1 cm wide."""
     flame_flare_boost: float = 0.7
     """The head flares at ignition: extra relative size decaying over ``flame_flare_s``."""
     flame_flare_s: float = 0.4
+    """Decay time of the ignition flare (s)."""
     flame_fade_s: float = 6.0
     """Time constant (s) of the flame dying down after the flare."""
     flame_flicker: float = 0.18
     """Relative random size change frame to frame."""
 
-    # --- colours (RGB) -----------------------------------------------------
+    # --- colours (RGB, flat-shaded; chosen to resemble the real cell) ----------
     backdrop_rgb: tuple[int, int, int] = (176, 178, 182)
     table_rgb: tuple[int, int, int] = (128, 104, 82)
     plate_rgb: tuple[int, int, int] = (214, 214, 206)
@@ -116,21 +120,20 @@ class SimRealSense:
         y_cam /= np.linalg.norm(y_cam)
         self._rot_ee_cam = np.stack([np.cross(y_cam, z_cam), y_cam, z_cam], axis=1)
         self._eye_ee = eye
+        self._rot_ee_cam_rows = tuple(tuple(float(v) for v in row) for row in self._rot_ee_cam)
+        self._eye_tuple = tuple(float(v) for v in eye)
         # Plate disc and strip in the world, fixed: transformed per frame.
         centre = np.asarray(plate.center_m, float)
         u_axis, v_axis = plate.strip_direction, plate.lateral
         angles = np.linspace(0.0, 2 * np.pi, 48, endpoint=False)
-        self._plate_world = centre + plate.radius_m * (np.outer(np.cos(angles), u_axis) + np.outer(np.sin(angles), v_axis))
+        rim = np.outer(np.cos(angles), u_axis) + np.outer(np.sin(angles), v_axis)
+        self._plate_world = centre + plate.radius_m * rim
         half_l, half_w = plate.strip_length_m / 2, plate.strip_width_m / 2
         lift = 0.0005 * plate.normal  # the strip lies on the plate surface
         self._strip_world = centre + lift + np.array(
             [s * half_l * u_axis + t * half_w * v_axis for s, t in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
         self._fingers = self._finger_polygons()
-        n = h * w * 3
-        noise = rng.normal(0.0, config.noise_sigma_dn, n * 4)
-        # Signed noise as two saturating uint8 banks (cv2.add / cv2.subtract clip at 0 and 255).
-        self._noise_up = np.clip(noise, 0, 255).round().astype(np.uint8)
-        self._noise_down = np.clip(-noise, 0, 255).round().astype(np.uint8)
+        self._noise_up, self._noise_down = noise_bank(rng, h * w * 3, config.noise_sigma_dn)
         self._frame = np.empty((h, w, 3), np.uint8)
         self._table_image = np.empty((h, w, 3), np.uint8)
         self._table_image[:] = config.table_rgb
@@ -231,66 +234,83 @@ class SimRealSense:
         if table is not None:
             cv2.fillPoly(img, [np.round(table[:, :2] * _SUB).astype(np.int32)], cfg.table_rgb, cv2.LINE_AA, _SHIFT)
 
-    def _draw_match(self, img: np.ndarray, scene: SensorScene) -> tuple[np.ndarray, np.ndarray]:
+    def _project_point(self, p: tuple[float, float, float]) -> tuple[float, float, float]:
+        """(u, v, depth) of one EE-frame point; plain floats, cheaper than numpy for a handful of points."""
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._rot_ee_cam_rows
+        dx, dy, dz = p[0] - self._eye_tuple[0], p[1] - self._eye_tuple[1], p[2] - self._eye_tuple[2]
+        xc = r00 * dx + r10 * dy + r20 * dz
+        yc = r01 * dx + r11 * dy + r21 * dz
+        zc = max(r02 * dx + r12 * dy + r22 * dz, 1e-6)
+        f = self.config.focal_length_px
+        return self._cx + f * xc / zc, self._cy + f * yc / zc, zc
+
+    def _draw_match(self, img: np.ndarray, scene: SensorScene) -> tuple[tuple, tuple]:
         """The stick from the butt to the tip (a stub when broken) and its head; returns tip, head start (EE)."""
         cfg, grasp = self.config, self.grasp
-        a, coverage = float(scene.match_angle_rad), float(scene.match_coverage_m)
-        direction = np.array([np.sin(a), 0.0, np.cos(a)])
-        butt = grasp.butt_offset_in_ee(a, coverage)
-        exit_point = np.array([0.0, 0.0, grasp.pad_edge_z_m])
+        a, coverage = float(scene.match_angle_rad), max(float(scene.match_coverage_m), 0.0)
+        sa, ca = math.sin(a), math.cos(a)
+        inside = coverage / max(ca, 0.2)
+        edge = grasp.pad_edge_z_m
+        free = max(float(scene.broken_free_length_m), 0.0) if scene.broken else grasp.match_length_m - inside
+
+        def point(s: float) -> tuple[float, float, float]:  # along the match from the pad-edge exit
+            return (s * sa, 0.0, edge + s * ca)
+
+        butt, tip = point(-inside), point(free)
+        head_start = point(free - cfg.head_length_m)
         if scene.broken:
-            tip = exit_point + max(float(scene.broken_free_length_m), 0.0) * direction
+            self._draw_stick(img, butt, tip, grasp.match_width_m, cfg.wood_rgb)
         else:
-            tip = grasp.tip_offset_in_ee(a, coverage)
-        head_start = tip - cfg.head_length_m * direction
-        self._draw_stick(img, butt, head_start if not scene.broken else tip, grasp.match_width_m, cfg.wood_rgb)
-        if not scene.broken:
+            self._draw_stick(img, butt, head_start, grasp.match_width_m, cfg.wood_rgb)
             self._draw_stick(img, head_start, tip, cfg.head_width_m, cfg.head_rgb, rounded=True)
         return tip, head_start
 
-    def _draw_stick(self, img: np.ndarray, start: np.ndarray, end: np.ndarray, width_m: float,
+    def _draw_stick(self, img: np.ndarray, start: tuple, end: tuple, width_m: float,
                     colour: tuple[int, int, int], rounded: bool = False) -> None:
         """A straight bar of constant 3-D width, drawn as a perspective quad."""
-        px, depth = self.project_ee(np.stack([start, end]))
-        if depth.min() < self.config.near_clip_m:
+        u0, v0, d0 = self._project_point(start)
+        u1, v1, d1 = self._project_point(end)
+        if min(d0, d1) < self.config.near_clip_m:
             return
-        along = px[1] - px[0]
-        norm = float(np.hypot(along[0], along[1]))
-        across = np.array([-along[1], along[0]]) / norm if norm > 1e-6 else np.array([1.0, 0.0])
-        half = 0.5 * width_m * self.config.focal_length_px / depth  # px half-width at each end
-        quad = np.array([px[0] + half[0] * across, px[1] + half[1] * across,
-                         px[1] - half[1] * across, px[0] - half[0] * across])
-        cv2.fillPoly(img, [np.round(quad * _SUB).astype(np.int32)], colour, cv2.LINE_AA, _SHIFT)
+        norm = math.hypot(u1 - u0, v1 - v0)
+        nu, nv = ((v0 - v1) / norm, (u1 - u0) / norm) if norm > 1e-6 else (1.0, 0.0)
+        f = self.config.focal_length_px
+        h0, h1 = 0.5 * width_m * f / d0 * _SUB, 0.5 * width_m * f / d1 * _SUB  # half-widths, fixed point
+        u0, v0, u1, v1 = u0 * _SUB, v0 * _SUB, u1 * _SUB, v1 * _SUB
+        quad = np.array([[u0 + h0 * nu, v0 + h0 * nv], [u1 + h1 * nu, v1 + h1 * nv],
+                         [u1 - h1 * nu, v1 - h1 * nv], [u0 - h0 * nu, v0 - h0 * nv]]).round().astype(np.int32)
+        cv2.fillPoly(img, [quad], colour, cv2.LINE_AA, _SHIFT)
         if rounded:
-            centre = np.round(px[1] * _SUB).astype(int)
-            cv2.circle(img, (int(centre[0]), int(centre[1])), int(round(half[1] * _SUB)), colour, -1,
-                       cv2.LINE_AA, _SHIFT)
+            cv2.circle(img, (round(u1), round(v1)), round(h1), colour, -1, cv2.LINE_AA, _SHIFT)
 
-    def _draw_flame(self, img: np.ndarray, scene: SensorScene, tip_ee: np.ndarray, head_ee: np.ndarray) -> None:
+    def _draw_flame(self, img: np.ndarray, scene: SensorScene, tip_ee: tuple, head_ee: tuple) -> None:
         """Flickering orange/yellow blob around the head, rising along world up, fading with age."""
         cfg = self.config
         age = max(float(scene.flame_age_s), 0.0)
-        scale = (1.0 + cfg.flame_flare_boost * np.exp(-age / cfg.flame_flare_s)) * np.exp(-age / cfg.flame_fade_s)
+        scale = (1.0 + cfg.flame_flare_boost * math.exp(-age / cfg.flame_flare_s)) * math.exp(-age / cfg.flame_fade_s)
         scale *= 1.0 + cfg.flame_flicker * float(self.rng.uniform(-1.0, 1.0))
         if scale < 0.05:
             return
-        # World up expressed in the EE frame: the flame rises from the head whatever the hand's pose.
-        up_ee = np.asarray(scene.ee_rotation, float).T @ np.array([0.0, 0.0, 1.0])
+        # World up in the EE frame (the third row of R_we): the flame rises whatever the hand's pose;
+        # it sways a little in the EE x-z plane.
+        ux, uy, uz = (float(v) for v in np.asarray(scene.ee_rotation)[2])
         sway = float(self.rng.normal(0.0, 0.15))
-        up_ee = up_ee + sway * np.cross(up_ee, np.array([0.0, 1.0, 0.0]))
-        base = 0.5 * (tip_ee + head_ee)
-        length = cfg.flame_length_m * scale
-        top = base + length * up_ee / np.linalg.norm(up_ee)
-        px, depth = self.project_ee(np.stack([base, top]))
-        if depth.min() < cfg.near_clip_m:
+        ux, uz = ux - sway * uz, uz + sway * ux
+        norm = math.sqrt(ux * ux + uy * uy + uz * uz)
+        length = cfg.flame_length_m * scale / norm
+        base = tuple(0.5 * (t + h) for t, h in zip(tip_ee, head_ee))
+        top = (base[0] + length * ux, base[1] + length * uy, base[2] + length * uz)
+        u0, v0, d0 = self._project_point(base)
+        u1, v1, d1 = self._project_point(top)
+        if min(d0, d1) < cfg.near_clip_m:
             return
+        angle = math.degrees(math.atan2(v1 - v0, u1 - u0))
+        reach = math.hypot(u1 - u0, v1 - v0)
         for colour, size in ((cfg.flame_outer_rgb, 1.0), (cfg.flame_inner_rgb, 0.55)):
-            centre = px[0] + (px[1] - px[0]) * 0.45 * size
-            axis_len = 0.55 * size * float(np.hypot(*(px[1] - px[0]))) + 1.0
-            axis_w = 0.5 * size * cfg.flame_width_m * scale * cfg.focal_length_px / float(depth[0]) + 1.0
-            angle = float(np.degrees(np.arctan2(px[1, 1] - px[0, 1], px[1, 0] - px[0, 0])))
-            c = np.round(centre * _SUB).astype(int)
-            cv2.ellipse(img, (int(c[0]), int(c[1])), (int(axis_len * _SUB), int(axis_w * _SUB)), angle, 0, 360,
+            centre = (round((u0 + (u1 - u0) * 0.45 * size) * _SUB), round((v0 + (v1 - v0) * 0.45 * size) * _SUB))
+            axis_len = 0.55 * size * reach + 1.0
+            axis_w = 0.5 * size * cfg.flame_width_m * scale * cfg.focal_length_px / d0 + 1.0
+            cv2.ellipse(img, centre, (round(axis_len * _SUB), round(axis_w * _SUB)), angle, 0, 360,
                         colour, -1, cv2.LINE_AA, _SHIFT)
 
 
