@@ -6,14 +6,12 @@ the one full demonstration with sensors is recorded once per module and shared.
 
 from __future__ import annotations
 
-import hashlib
 import math
-from collections import defaultdict
 
 import numpy as np
 import pytest
 
-from conftest import DEMO_POSE, DEMO_SEED
+from conftest import DEMO_POSE, DEMO_SEED, record_streams
 from tactilab.robot.control.interpolation import slerp
 from tactilab.robot.interfaces import RobotMode, RobotState, WorkCell
 from tactilab.robot.registry import build_workcell
@@ -25,29 +23,9 @@ from tactilab.robot.sim.outcome import Outcome, classify
 from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind, Phase
 
 SENSORS = ("gelsight", "evetac", "realsense")
-NOISE_EVENTS_PER_WINDOW = SimCellConfig().evetac.noise_rate_hz_per_px * 120 * 160 * 0.01
+_EVETAC = SimCellConfig().evetac
+NOISE_EVENTS_PER_WINDOW = _EVETAC.noise_rate_hz_per_px * _EVETAC.height_px * _EVETAC.width_px / _EVETAC.rate_hz
 """Expected background-noise events per 10 ms Evetac window (38.4 with the defaults)."""
-
-
-def _digest(data: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(data).tobytes()).hexdigest()
-
-
-def record_streams(cell: SimWorkCell, demo: Demonstrator | None = None) -> dict[str, list]:
-    """Subscribe and keep, per sample, (t, index/count, shape, dtype, sha256 of the bytes, demo phase)."""
-    log: dict[str, list] = defaultdict(list)
-
-    def on_sample(stream: str, t_s: float, payload: object) -> None:
-        phase = demo.phase if demo is not None else None
-        if stream == "proprio":
-            log[stream].append((t_s, payload))
-        elif stream == "evetac_events":
-            log[stream].append((t_s, len(payload), payload.dtype.names, _digest(payload), phase))
-        else:
-            log[stream].append((t_s, payload.index, payload.data.shape, payload.data.dtype, _digest(payload.data), phase))
-
-    cell.subscribe(on_sample)
-    return log
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +42,8 @@ def test_same_seed_gives_same_outcome_times_and_bit_identical_frames(recorded_de
     and rendering the sensors or not never changes the physics."""
     cell, demo, log = recorded_demo
     logs: list[dict] = []
-    again, demo_again, _ = run_demo(DEMO_POSE, DEMO_SEED, SimCellConfig(), lambda c, d: logs.append(record_streams(c, d)))
+    again, demo_again, _ = run_demo(DEMO_POSE, DEMO_SEED, SimCellConfig(),
+                                    lambda c, d: logs.append(record_streams(c, d)))
     log_again = logs[0]
     assert again.result().as_dict() == cell.result().as_dict()
     assert demo_again.phase_log == demo.phase_log
@@ -141,7 +120,8 @@ def test_evetac_bursts_at_first_contact(recorded_demo):
     cell, _, log = recorded_demo
     contact = cell.result().first_contact_t_s
     windows = log["evetac_events"]
-    free = [n for t, n, _, _, phase in windows if phase in (DemoPhase.TRANSFER, DemoPhase.APPROACH) and t < contact - 0.02]
+    free_phases = (DemoPhase.TRANSFER, DemoPhase.APPROACH)
+    free = [n for t, n, _, _, phase in windows if phase in free_phases and t < contact - 0.02]
     onset = [n for t, n, *_ in windows if t >= contact][:3]
     assert len(free) > 100
     assert np.mean(onset) >= 5.0 * np.mean(free), f"onset windows {onset} vs free-motion mean {np.mean(free):.1f}"
@@ -153,7 +133,7 @@ def test_evetac_standing_still_gives_only_noise():
     log = record_streams(cell)
     cell.run(0.5)
     counts = [n for _, n, *_ in log["evetac_events"]]
-    assert len(counts) == 50
+    assert len(counts) == 51  # windows ending at t = 0, 0.01, …, 0.5 s
     assert np.mean(counts) <= 1.25 * NOISE_EVENTS_PER_WINDOW
     assert max(counts) <= 2.0 * NOISE_EVENTS_PER_WINDOW
 
@@ -162,7 +142,8 @@ def test_evetac_standing_still_gives_only_noise():
 def test_visual_perturbation_blacks_out_realsense_in_its_window():
     """RealSense frames inside the blackout window are entirely black; before and after they are not."""
     start, duration = 0.2, 0.2
-    cell = SimWorkCell(SimCellConfig(), DEMO_POSE, 0, [Perturbation(PerturbationKind.VISUAL, duration_s=duration, at_s=start)])
+    blackout = Perturbation(PerturbationKind.VISUAL, duration_s=duration, at_s=start)
+    cell = SimWorkCell(SimCellConfig(), DEMO_POSE, 0, [blackout])
     frames = []
     cell.subscribe(lambda s, t, p: frames.append(p) if s == "realsense" else None)
     cell.run(0.6)
@@ -205,19 +186,17 @@ def test_phase_perturbation_after_contact_is_skipped_and_logged(fast_config):
     assert cell.result().first_contact_t_s < 5.0
     late, visual, tactile = cell.perturbations.log()
     assert late["skipped"] and late["start_t_s"] is None and late["end_t_s"] is None
-    assert not visual["skipped"] and visual["start_t_s"] == pytest.approx(0.5) and visual["end_t_s"] == pytest.approx(0.8)
+    assert not visual["skipped"]
+    assert visual["start_t_s"] == pytest.approx(0.5) and visual["end_t_s"] == pytest.approx(0.8)
     assert tactile["start_t_s"] == pytest.approx(6.5) and tactile["end_t_s"] == pytest.approx(6.6)
     assert {e["kind"] for e in (late, visual, tactile)} == {"force", "visual", "tactile"}
 
 
-def test_perturbation_rejects_ambiguous_start():
+@pytest.mark.parametrize("kwargs", [dict(at_s=1.0, phase=Phase.APPROACH), {}, dict(at_s=1.0, duration_s=0.0)])
+def test_perturbation_rejects_ambiguous_start(kwargs):
     """A perturbation starts at a time or in a phase, exactly one of the two, and lasts > 0 s."""
     with pytest.raises(ValueError):
-        Perturbation(PerturbationKind.VISUAL, duration_s=0.1, at_s=1.0, phase=Phase.APPROACH)
-    with pytest.raises(ValueError):
-        Perturbation(PerturbationKind.VISUAL, duration_s=0.1)
-    with pytest.raises(ValueError):
-        Perturbation(PerturbationKind.VISUAL, duration_s=0.0, at_s=1.0)
+        Perturbation(PerturbationKind.VISUAL, **{"duration_s": 0.1, **kwargs})
 
 
 # ------------------------------------------------------------------ safety through the cell
@@ -253,7 +232,8 @@ def test_large_jump_is_step_limited(fast_config):
 
 
 def test_estop_holds_the_pose_against_new_targets(fast_config):
-    """After estop the mode is STOPPED and a far target commanded every tick moves the TCP < 1 mm in 0.5 s."""
+    """After estop the mode is STOPPED, a far target commanded every tick moves the TCP < 1 mm in 0.5 s,
+    every ignored target is counted, and the trial counts as a safety stop."""
     cell = SimWorkCell(fast_config, DEMO_POSE, 0)
     cell.run(0.1)
     cell.robot.estop()
@@ -274,7 +254,8 @@ def test_estop_holds_the_pose_against_new_targets(fast_config):
 
 def test_huge_external_force_triggers_safety_stop(fast_config):
     """A 60 N push exceeds the contact-force limit: the robot stops with a reason and the trial is a safety stop."""
-    cell = SimWorkCell(fast_config, DEMO_POSE, 0, [Perturbation(PerturbationKind.FORCE, duration_s=0.3, magnitude=60.0, at_s=0.2)])
+    shove = Perturbation(PerturbationKind.FORCE, duration_s=0.3, magnitude=60.0, at_s=0.2)
+    cell = SimWorkCell(fast_config, DEMO_POSE, 0, [shove])
     modes = []
     cell.subscribe(lambda s, t, p: modes.append((t, p.mode)) if s == "proprio" else None)
     cell.run(1.0)
@@ -288,26 +269,22 @@ def test_huge_external_force_triggers_safety_stop(fast_config):
 
 
 # ------------------------------------------------------------------ outcome classification
-def events(**kwargs) -> MatchEvents:
-    return MatchEvents(**kwargs)
-
-
 STRUCK = dict(first_contact_t_s=1.0, first_strip_contact_t_s=1.1, strip_slide_m=0.05)
 
 
 @pytest.mark.parametrize("ev, finished, safety, expected", [
-    (events(**STRUCK, ignition_t_s=1.5), True, None, Outcome.LIT),
-    (events(**STRUCK, ignition_t_s=1.5, break_t_s=1.8), True, None, Outcome.LIT),  # lit first, broke later
-    (events(**STRUCK, ignition_t_s=1.5), True, "contact force", Outcome.LIT),  # lit before the stop
-    (events(**STRUCK, break_t_s=1.4), True, None, Outcome.BROKEN),
-    (events(**STRUCK, break_t_s=1.4), True, "contact force", Outcome.SAFETY_STOP),
-    (events(), True, None, Outcome.NO_CONTACT),
-    (events(), False, None, Outcome.NO_CONTACT),
-    (events(**STRUCK), False, None, Outcome.TIMEOUT),
-    (events(first_contact_t_s=1.0), True, None, Outcome.MISSED_STRIP),
-    (events(first_contact_t_s=1.0, first_strip_contact_t_s=1.1, strip_slide_m=0.002), True, None, Outcome.MISSED_STRIP),
-    (events(**STRUCK), True, None, Outcome.WEAK_STRIKE),
-    (events(), False, "e-stop", Outcome.SAFETY_STOP),
+    (MatchEvents(**STRUCK, ignition_t_s=1.5), True, None, Outcome.LIT),
+    (MatchEvents(**STRUCK, ignition_t_s=1.5, break_t_s=1.8), True, None, Outcome.LIT),  # lit first, broke later
+    (MatchEvents(**STRUCK, ignition_t_s=1.5), True, "contact force", Outcome.LIT),  # lit before the stop
+    (MatchEvents(**STRUCK, break_t_s=1.4), True, None, Outcome.BROKEN),
+    (MatchEvents(**STRUCK, break_t_s=1.4), True, "contact force", Outcome.SAFETY_STOP),
+    (MatchEvents(), True, None, Outcome.NO_CONTACT),
+    (MatchEvents(), False, None, Outcome.NO_CONTACT),
+    (MatchEvents(**STRUCK), False, None, Outcome.TIMEOUT),
+    (MatchEvents(first_contact_t_s=1.0), True, None, Outcome.MISSED_STRIP),
+    (MatchEvents(**{**STRUCK, "strip_slide_m": 0.002}), True, None, Outcome.MISSED_STRIP),  # barely on the strip
+    (MatchEvents(**STRUCK), True, None, Outcome.WEAK_STRIKE),
+    (MatchEvents(), False, "e-stop", Outcome.SAFETY_STOP),
 ])
 def test_classify(ev, finished, safety, expected):
     """Each outcome and the precedence rules (safety/break end a trial unless the match lit first)."""
@@ -332,7 +309,8 @@ def test_pressing_the_tip_into_the_plate_breaks_the_match(fast_config):
         t = c.time_s()
         if t < 1.5:  # to 2 cm in front of the plate
             s, goal = min_jerk(t / 1.5), tcp_for_tip(-0.02)
-            c.robot.command_target(np.concatenate([home[:3] + s * (goal[:3] - home[:3]), slerp(home[3:], goal[3:], s)]))
+            position = home[:3] + s * (goal[:3] - home[:3])
+            c.robot.command_target(np.concatenate([position, slerp(home[3:], goal[3:], s)]))
         else:  # then 2 cm into it, and hold
             c.robot.command_target(tcp_for_tip(-0.02 + 0.04 * min_jerk((t - 1.5) / 0.5)))
         return t >= 3.0

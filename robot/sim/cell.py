@@ -152,7 +152,8 @@ class SimWorkCell(WorkCell):
 
     # --- WorkCell interface -------------------------------------------------
     def time_s(self) -> float:
-        return self.tick * self.dt_s
+        # Divide rather than multiply by dt: 7520 / 1000 is exactly 7.52, 7520 * 0.001 is not.
+        return self.tick / self.config.arm.control_rate_hz
 
     def subscribe(self, callback: SampleCallback) -> Callable[[], None]:
         self._subscribers.append(callback)

@@ -47,7 +47,7 @@ class DemonstratorParams:
     press_settle_s: tuple[float, float] = (0.25, 0.40)
     stroke_length_m: tuple[float, float] = (0.060, 0.075)
     stroke_speed_m_per_s: tuple[float, float] = (0.08, 0.13)
-    """Mean speed of the minimum-jerk stroke."""
+    """Mean speed of the minimum-jerk stroke (its peak is 1.875× the mean)."""
     lift_m: float = 0.06
     lift_time_s: float = 0.5
     retreat_time_s: tuple[float, float] = (1.0, 1.4)
@@ -103,9 +103,7 @@ class Demonstrator:
         self.press_force = u(p.press_force_n)
         self.press_settle = u(p.press_settle_s)
         self.stroke_length = u(p.stroke_length_m)
-        self.stroke_time = self.stroke_length / u(p.stroke_speed_m_per_s) * 1.875
-        # (min-jerk peak speed is 1.875× its mean; the factor converts mean speed to duration)
-        self.stroke_time /= 1.875
+        self.stroke_time = self.stroke_length / u(p.stroke_speed_m_per_s)
         self.retreat_time = u(p.retreat_time_s)
         self.wait_time = u(p.wait_s)
 
@@ -131,7 +129,7 @@ class Demonstrator:
 
     def _felt_force(self, cell: SimWorkCell) -> float:
         """Contact force along the plate normal as the person feels it (N), low-passed."""
-        wrench = cell.robot._wrench_estimate
+        wrench = cell.robot.wrench_estimate
         felt = float(wrench[0] * self.normal[0] + wrench[1] * self.normal[1] + wrench[2] * self.normal[2])
         alpha = cell.dt_s / self.params.force_filter_s
         self.force_filtered += alpha * (felt - self.force_filtered)
@@ -165,12 +163,17 @@ class Demonstrator:
                 self._enter(Phase.APPROACH, t)
         elif self.phase is Phase.APPROACH:
             travel = self.approach_speed * elapsed
-            cell.robot.command_target(self._tcp_for_tip(self.contact_point + (self.standoff - travel) * self.normal))
+            tip_target = self.contact_point + (self.standoff - travel) * self.normal
+            cell.robot.command_target(self._tcp_for_tip(tip_target))
             if self.contact_felt_at is None and self.force_filtered > p.contact_threshold_n:
                 self.contact_felt_at = t
             if self.contact_felt_at is not None and t - self.contact_felt_at >= self.reaction_delay:
                 # Re-anchor on where the tip actually touched: the person follows the surface.
-                self.contact_point = cell.tip_position + self.params.press_stiffness_guess_n_per_m * 0 * self.normal
+                # Re-anchor on where the tip actually touched (the person follows the
+                # surface), starting the press depth where the approach target already
+                # is so that the hand does not jump.
+                self.contact_point = cell.tip_position.copy()
+                self.depth_integral = float(np.dot(self.contact_point - tip_target, self.normal))
                 self.press_began = t
                 self._enter(Phase.PRESS, t)
             elif travel > self.standoff + 0.03:
@@ -185,7 +188,7 @@ class Demonstrator:
             cell.robot.command_target(self._press_target(cell, t, along))
             stop_now = match.broken or (match.lit and t - match.events.ignition_t_s >= self.reaction_delay)
             if elapsed >= self.stroke_time or stop_now:
-                self._lift_from = cell.robot._active[:3].copy()
+                self._lift_from = cell.robot.active_target[:3]
                 self._enter(Phase.LIFT, t)
         elif self.phase is Phase.LIFT:
             s = min_jerk(elapsed / p.lift_time_s)

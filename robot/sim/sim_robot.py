@@ -51,6 +51,16 @@ class SimRobot(Robot):
         cell = self._cell
         return np.concatenate([cell.ee_position, rotation_to_quaternion(cell.ee_rotation)])
 
+    @property
+    def wrench_estimate(self) -> np.ndarray:
+        """Latest estimated external wrench at the TCP (6,), N and N·m (not a copy)."""
+        return self._wrench_estimate
+
+    @property
+    def active_target(self) -> np.ndarray:
+        """The target the controller tracks this tick, after safety filtering (7,), a copy."""
+        return self._active.copy()
+
     # --- Robot interface ----------------------------------------------------
     def state(self) -> RobotState:
         cell = self._cell

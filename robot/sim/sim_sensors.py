@@ -56,10 +56,19 @@ class SimSensorRig:
         self._earliest_due_s = 0.0
         self._last_evetac_velocity = np.zeros(3)
         self.ms_spent = {name: 0.0 for name in self.sensors}
+        # The t = 0 frames are rendered now (so latest() works on a fresh cell) but
+        # published on the first tick, once the caller has had a chance to subscribe.
+        self._held: list[tuple[str, float, object]] | None = []
         self.after_tick(cell.time_s())
 
     def after_tick(self, t_s: float) -> None:
         """Render every stream whose next frame time has been reached."""
+        if self._held and t_s > 0.0:
+            held, self._held = self._held, None
+            for stream, when, payload in held:
+                self._cell.publish(stream, when, payload)
+        elif self._held is not None and t_s > 0.0:
+            self._held = None
         if t_s + 1e-9 < self._earliest_due_s:
             return
         due = [name for name, when in self._next_due_s.items() if t_s + 1e-9 >= when]
@@ -79,7 +88,13 @@ class SimSensorRig:
                 self._last_evetac_velocity = velocity
                 scene.ee_accel_m_per_s2 = cell.ee_rotation.T @ accel_world
                 frame, events = self.evetac.render(scene)
-                cell.publish("evetac_events", t_s, events)
+                self._publish("evetac_events", t_s, events)
             self.ms_spent[name] += (time.perf_counter() - started) * 1e3
-            cell.publish(name, t_s, self.sensors[name].store(t_s, frame))
+            self._publish(name, t_s, self.sensors[name].store(t_s, frame))
         self._earliest_due_s = min(self._next_due_s.values())
+
+    def _publish(self, stream: str, t_s: float, payload: object) -> None:
+        if self._held is not None:
+            self._held.append((stream, t_s, payload))
+        else:
+            self._cell.publish(stream, t_s, payload)
