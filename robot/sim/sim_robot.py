@@ -35,6 +35,8 @@ class SimRobot(Robot):
         self._commanded = np.zeros(7)
         self._active = np.zeros(7)
         self._wrench_estimate = np.zeros(6)
+        self._filtered_from: np.ndarray | None = None
+        """The commanded target the active target was last filtered from (identity check)."""
         self.perturbing = False
         self.joint_limit_stop = False
         self._following_trajectory = False
@@ -44,6 +46,7 @@ class SimRobot(Robot):
         pose = self.ee_pose()
         self._commanded = pose.copy()
         self._active = pose.copy()
+        self._filtered_from = None
         self.trajectory.clear()
         self._following_trajectory = False
 
@@ -85,6 +88,7 @@ class SimRobot(Robot):
             self.trajectory.clear()
             self._following_trajectory = False
         self._commanded = pose
+        self._filtered_from = None
 
     def command_trajectory(self, points: np.ndarray, replace: bool = True) -> None:
         if self._mode is RobotMode.STOPPED:
@@ -135,10 +139,15 @@ class SimRobot(Robot):
         if self._mode is RobotMode.IMPEDANCE:
             if self._following_trajectory:
                 point = self.trajectory.next_target()
-                if point is not None:
+                if point is not None and point is not self._commanded:
                     self._commanded = point
-            if not np.array_equal(self._commanded, self._active):
+                    self._filtered_from = None
+            if self._commanded is not self._filtered_from:
+                counters_before = sum(self.guard.counters.values())
                 self._active = self.guard.filter_target(self._commanded, self._active)
+                # Filter again next tick only while a clamp is still walking the target in.
+                clamped = sum(self.guard.counters.values()) != counters_before
+                self._filtered_from = None if clamped else self._commanded
         return self.controller.torque(q, dq, jacobian, position, rotation, self._active[:3], self._active[3:])
 
     def after_tick(self, wrench_estimate: Callable[[], np.ndarray]) -> None:
