@@ -29,7 +29,7 @@ from ..control.interpolation import slerp
 class DemonstratorParams:
     """Ranges of the expert's choices (uniform); lengths m, speeds m/s, forces N, times s."""
 
-    attack_tilt_deg: tuple[float, float] = (25.0, 35.0)
+    attack_tilt_deg: tuple[float, float] = (24.0, 36.0)
     """Match tilt away from the plate normal, head trailing the stroke."""
     pose_noise_angle_deg: float = 1.5
     """Std of the person's estimate of the in-hand angle."""
@@ -43,10 +43,10 @@ class DemonstratorParams:
     approach_speed_m_per_s: tuple[float, float] = (0.008, 0.015)
     contact_threshold_n: float = 0.4
     reaction_delay_s: tuple[float, float] = (0.06, 0.12)
-    press_force_n: tuple[float, float] = (1.7, 2.6)
+    press_force_n: tuple[float, float] = (1.6, 2.8)
     press_settle_s: tuple[float, float] = (0.25, 0.40)
     stroke_length_m: tuple[float, float] = (0.060, 0.075)
-    stroke_speed_m_per_s: tuple[float, float] = (0.08, 0.13)
+    stroke_speed_m_per_s: tuple[float, float] = (0.075, 0.14)
     """Mean speed of the minimum-jerk stroke (its peak is 1.875× the mean)."""
     lift_m: float = 0.06
     lift_time_s: float = 0.5

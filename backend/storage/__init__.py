@@ -1,0 +1,1 @@
+"""tactilab.backend.storage: episode store (zarr) and metadata database (SQLAlchemy)."""
