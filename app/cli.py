@@ -11,6 +11,8 @@ import math
 import sys
 from pathlib import Path
 
+from .cli_data import add_data_commands
+
 
 def _print_json(payload: dict) -> None:
     print(json.dumps(payload, default=float))
@@ -112,11 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="only the JSON line")
     run.set_defaults(func=cmd_sim_run)
 
+    add_data_commands(sub)
+
     bench = sub.add_parser("bench", help="benchmarks; --json prints one JSON object on the last line")
     bench.add_argument("what", choices=["sim", "demonstrator"])
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--repeats", type=int, default=3, help="sim: repeats for the median")
-    bench.add_argument("--seeds", type=int, default=10, help="demonstrator: seeds per pose")
+    bench.add_argument("--seeds", type=int, default=20, help="demonstrator: seeds per pose")
     bench.add_argument("--workers", type=int, default=2, help="demonstrator: worker processes")
     bench.set_defaults(func=cmd_bench)
     return parser

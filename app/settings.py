@@ -12,7 +12,7 @@ class Settings:
     """Where data lives and what the server binds to.
 
     Environment variables: ``TACTILAB_DATA_DIR``, ``TACTILAB_HOST``,
-    ``TACTILAB_PORT``, ``TACTILAB_ROBOT_BACKEND``.
+    ``TACTILAB_PORT``, ``TACTILAB_ROBOT_BACKEND``, ``TACTILAB_DATABASE_URL``.
     """
 
     data_dir: Path = Path("data")
@@ -20,6 +20,14 @@ class Settings:
     """Loopback by default: the robot is not exposed to the network unless asked."""
     port: int = 8000
     robot_backend: str = "sim"
+    database_url: str | None = None
+    """SQLAlchemy URL; None means SQLite at ``<data_dir>/tactilab.db``."""
+
+    @property
+    def resolved_database_url(self) -> str:
+        from ..backend.storage.db import default_database_url
+
+        return self.database_url or default_database_url(self.data_dir)
 
     @classmethod
     def from_env(cls, **overrides) -> "Settings":
@@ -28,6 +36,7 @@ class Settings:
             "host": os.environ.get("TACTILAB_HOST"),
             "port": os.environ.get("TACTILAB_PORT"),
             "robot_backend": os.environ.get("TACTILAB_ROBOT_BACKEND"),
+            "database_url": os.environ.get("TACTILAB_DATABASE_URL"),
         }
         values = {k: v for k, v in env.items() if v is not None}
         values.update({k: v for k, v in overrides.items() if v is not None})

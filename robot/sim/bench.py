@@ -80,7 +80,7 @@ def _demo_outcome(args: tuple[float, float, int]) -> tuple[float, float, int, st
 
 
 def bench_demonstrator(
-    seeds: int = 10, workers: int = 2, progress: Callable[[int, int], None] | None = None
+    seeds: int = 20, workers: int = 2, progress: Callable[[int, int], None] | None = None
 ) -> dict:
     """Demonstrator success over the 18 thesis poses × ``seeds`` seeds, with grasp error.
 
