@@ -83,6 +83,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         result = bench.bench_demonstrator(seeds=args.seeds, workers=args.workers, progress=progress)
         print(file=sys.stderr)
+    elif args.what == "dataset":
+        from ..backend.bench_recording import bench_recording
+        from ..policy.data.bench import bench_loader
+
+        loader = bench_loader(batch_size=64)
+        recording = bench_recording(repeats=args.repeats)
+        result = {
+            "samples_per_s": round(loader["samples_per_s"], 1),
+            "batch_size": loader["batch_size"],
+            "sensors": loader["sensors"],
+            **recording,
+        }
     else:  # argparse restricts choices; kept for clarity
         raise AssertionError(args.what)
     if not args.json:
@@ -117,9 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_data_commands(sub)
 
     bench = sub.add_parser("bench", help="benchmarks; --json prints one JSON object on the last line")
-    bench.add_argument("what", choices=["sim", "demonstrator"])
+    bench.add_argument("what", choices=["sim", "demonstrator", "dataset"])
     bench.add_argument("--json", action="store_true")
-    bench.add_argument("--repeats", type=int, default=3, help="sim: repeats for the median")
+    bench.add_argument("--repeats", type=int, default=3, help="sim/dataset: repeats for the median")
     bench.add_argument("--seeds", type=int, default=20, help="demonstrator: seeds per pose")
     bench.add_argument("--workers", type=int, default=2, help="demonstrator: worker processes")
     bench.set_defaults(func=cmd_bench)

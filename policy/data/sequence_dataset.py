@@ -1,0 +1,311 @@
+"""Observation-action sequences for Diffusion Policy training (thesis eq. 4.4), as a torch Dataset.
+
+Each episode is downsampled to ``f_ds_hz`` (:mod:`.downsample`), giving L steps. Sample
+``(episode, t)`` for every step t holds
+
+- an observation history of T_o steps ``t-T_o+1 … t``: ``obs.<modality>`` (T_o, C, H, W)
+  float32 images normalised per channel (eq. 4.6) and ``obs.ee_pose`` (T_o, 7);
+- an action sequence of T_p steps starting at the first observation step,
+  ``t-T_o+1 … t-T_o+T_p``: ``action`` (T_p, 7) EE poses [x, y, z (m), qx, qy, qz, qw];
+
+low-dim values min-max normalised to [-1, 1] (eq. 4.5). Steps outside the episode repeat
+the first / last step (padding by repetition). ``episode_index`` and ``step`` (t) come
+along.
+
+On construction every episode is read once — the selected streams only, and image frames
+only at the downsampled ticks — preprocessed to the policy shapes (:mod:`.preprocess`) and
+kept as uint8 tensors. ``__getitems__`` fetches, augments (train mode) and normalises a
+whole batch in one vectorised call; use :func:`make_loader` (or pass
+``collate_fn=collate_batch``) to get those batches from a ``DataLoader``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, get_worker_info
+
+from .augment import DEFAULT_AUGMENT, AugmentParams, ImageAugmenter
+from .downsample import DEFAULT_F_DS_HZ, align_episode, check_f_ds
+from .normalize import ImageNormalizer, LowDimNormalizer, Normalizers
+from .preprocess import DEFAULT_IMAGE_SPECS, ImageSpec, preprocess_frames
+
+SENSORS = ("realsense", "gelsight", "evetac")
+"""Image modalities a policy may observe (SPEC §2 sensor combinations are subsets)."""
+ACTION_FIELDS = ("ee_pose", "target_pose")
+
+
+@dataclass(frozen=True)
+class SequenceConfig:
+    """What a sample holds. Horizons in downsampled steps; ``f_ds_hz`` in Hz.
+
+    ``sensors``: non-empty subset of :data:`SENSORS`. ``action_field``: proprio field used
+    as action (``"ee_pose"``, thesis; ``"target_pose"``: the impedance target).
+    ``canonical_quaternions``: put every quaternion in the hemisphere of one reference
+    quaternion (q and −q are one rotation; sign jumps would corrupt min-max statistics
+    and action sequences); the reference is saved in ``Normalizers.quat_reference`` so the
+    policy runtime applies the same rule to live observations.
+    ``image_stats``: modality → fixed per-channel (mean, std) in [0, 1] units used instead
+    of fitted ones (eq. 4.6 allows configured values; e.g. Evetac, mostly flat grey, gets
+    very small fitted stds).
+    ``rates_hz``: nominal stream rates overriding the recording rates of SPEC §2.
+    """
+
+    sensors: tuple[str, ...] = SENSORS
+    f_ds_hz: float = DEFAULT_F_DS_HZ
+    obs_horizon: int = 2
+    pred_horizon: int = 10
+    action_field: str = "ee_pose"
+    canonical_quaternions: bool = True
+    image_stats: Mapping[str, tuple[Sequence[float], Sequence[float]]] | None = None
+    image_specs: Mapping[str, ImageSpec] = field(default_factory=lambda: dict(DEFAULT_IMAGE_SPECS))
+    augment: Mapping[str, AugmentParams] = field(default_factory=lambda: dict(DEFAULT_AUGMENT))
+    rates_hz: Mapping[str, float] | None = None
+
+    def __post_init__(self):
+        sensors = (self.sensors,) if isinstance(self.sensors, str) else tuple(self.sensors)
+        if not sensors:
+            raise ValueError(f"sensors: the combination is empty; choose a non-empty subset of {SENSORS}")
+        unknown = [s for s in sensors if s not in SENSORS]
+        if unknown:
+            raise ValueError(f"sensors: unknown sensor {unknown[0]!r}; choose from {SENSORS}")
+        if len(set(sensors)) != len(sensors):
+            raise ValueError(f"sensors: duplicate entries in {sensors}")
+        object.__setattr__(self, "sensors", sensors)
+        if int(self.obs_horizon) != self.obs_horizon or self.obs_horizon < 1:
+            raise ValueError(f"obs_horizon (T_o) must be an integer >= 1, got {self.obs_horizon!r}")
+        if int(self.pred_horizon) != self.pred_horizon or self.pred_horizon < self.obs_horizon:
+            raise ValueError(
+                f"pred_horizon (T_p) must be an integer >= obs_horizon (T_o)={self.obs_horizon}, "
+                f"got {self.pred_horizon!r}"
+            )
+        if self.action_field not in ACTION_FIELDS:
+            raise ValueError(f"action_field must be one of {ACTION_FIELDS}, got {self.action_field!r}")
+        for s in sensors:
+            if s not in self.image_specs:
+                raise ValueError(f"image_specs: no ImageSpec for sensor {s!r}")
+        check_f_ds(self.f_ds_hz, ("proprio", *sensors), self.rates_hz)
+
+    @property
+    def streams(self) -> tuple[str, ...]:
+        return ("proprio", *self.sensors)
+
+
+def canonicalize_quaternions(pose: np.ndarray, reference) -> np.ndarray:
+    """(N, 7) poses [x, y, z, qx, qy, qz, qw] with each quaternion flipped to ``q · reference ≥ 0``.
+
+    Stateless per sample, so live observations can be treated alike; unambiguous while
+    orientations stay within 180° of rotation from the reference (this task: tens of degrees).
+    """
+    pose = np.array(pose, dtype=np.float64, copy=True)
+    ref = np.asarray(reference, dtype=np.float64).reshape(4)
+    q = pose[..., 3:7]
+    pose[..., 3:7] = np.where((q @ ref)[..., None] < 0, -q, q)
+    return pose
+
+
+def _edge_index(length: int, start: int, count: int) -> np.ndarray:
+    """(length, count) indices ``t + start + k`` clipped to [0, length-1] (padding by repetition)."""
+    t = np.arange(length)[:, None] + start + np.arange(count)[None, :]
+    return np.clip(t, 0, length - 1)
+
+
+class SequenceDataset(Dataset):
+    """Eq. 4.4 samples of a list of episodes (``EpisodeSource``), kept in memory.
+
+    ``normalizers``: fitted statistics to use (pass the train dataset's ones to a test
+    dataset); None fits them on this dataset — build it from the train split only.
+    ``train``: augment images (switch with :meth:`train_mode` / :meth:`eval_mode`).
+    ``seed``: seed of the augmentation generator (workers use their own seed, see
+    :meth:`generator`). ``episode_ids``: labels returned as ``episode_index`` (default
+    0 … len(episodes)-1).
+    """
+
+    def __init__(
+        self,
+        episodes: Sequence,
+        config: SequenceConfig | None = None,
+        normalizers: Normalizers | None = None,
+        train: bool = True,
+        seed: int = 0,
+        episode_ids: Sequence[int] | None = None,
+    ):
+        self.config = cfg = config or SequenceConfig()
+        self.train = bool(train)
+        self.seed = int(seed)
+        ids = list(range(len(episodes))) if episode_ids is None else [int(i) for i in episode_ids]
+        if len(ids) != len(episodes):
+            raise ValueError("episode_ids must have one id per episode")
+        if not episodes:
+            raise ValueError("episodes: no episodes given")
+        frames = {m: [] for m in cfg.sensors}
+        obs_low, act_low, obs_rows, act_rows, ep_col, step_col = [], [], [], [], [], []
+        self.tick_times_s: list[np.ndarray] = []
+        offset = 0
+        for src, eid in zip(episodes, ids):
+            present = set(src.streams())
+            missing = [s for s in cfg.streams if s not in present]
+            if missing:
+                raise ValueError(f"episode {eid}: stream {missing[0]!r} missing (has {sorted(present)})")
+            al = align_episode(src, cfg.streams, cfg.f_ds_hz, cfg.rates_hz)
+            L = len(al)
+            if L == 0:
+                raise ValueError(f"episode {eid}: no tick at {cfg.f_ds_hz:g} Hz where every stream has a sample")
+            self.tick_times_s.append(al.tick_times_s)
+            ee = self._read_at(src, "proprio", "ee_pose", al.indices["proprio"])
+            act = ee if cfg.action_field == "ee_pose" else self._read_at(
+                src, "proprio", cfg.action_field, al.indices["proprio"]
+            )
+            obs_low.append(ee)
+            act_low.append(act)
+            for m in cfg.sensors:
+                raw = self._read_at(src, m, "frames", al.indices[m])
+                frames[m].append(torch.from_numpy(preprocess_frames(raw, cfg.image_specs[m])))
+            obs_rows.append(offset + _edge_index(L, 1 - cfg.obs_horizon, cfg.obs_horizon))
+            act_rows.append(offset + _edge_index(L, 1 - cfg.obs_horizon, cfg.pred_horizon))
+            ep_col.append(np.full(L, eid))
+            step_col.append(np.arange(L))
+            offset += L
+        self.frames: dict[str, torch.Tensor] = {m: torch.cat(v).contiguous() for m, v in frames.items()}
+        self.raw_obs_ee_pose = np.concatenate(obs_low)
+        self.raw_action = np.concatenate(act_low)
+        quat_ref = None
+        if cfg.canonical_quaternions:
+            quat_ref = normalizers.quat_reference if normalizers is not None else None
+            if quat_ref is None:  # the first observed orientation of the (train) data
+                q0 = self.raw_obs_ee_pose[0, 3:7]
+                quat_ref = (q0 / max(np.linalg.norm(q0), 1e-12)).tolist()
+            self.raw_obs_ee_pose = canonicalize_quaternions(self.raw_obs_ee_pose, quat_ref)
+            self.raw_action = canonicalize_quaternions(self.raw_action, quat_ref)
+        if normalizers is None:
+            stats = dict(cfg.image_stats or {})
+            normalizers = Normalizers(
+                lowdim={
+                    "obs.ee_pose": LowDimNormalizer.fit(self.raw_obs_ee_pose),
+                    "action": LowDimNormalizer.fit(self.raw_action),
+                },
+                images={
+                    m: ImageNormalizer(*stats[m]) if m in stats else ImageNormalizer.fit(self.frames[m])
+                    for m in cfg.sensors
+                },
+                quat_reference=quat_ref,
+            )
+        self.normalizers = normalizers
+        self._check_normalizers()
+        lowdim = normalizers.lowdim
+        self._obs_ee = torch.from_numpy(lowdim["obs.ee_pose"].normalize(self.raw_obs_ee_pose).astype(np.float32))
+        self._act = torch.from_numpy(lowdim["action"].normalize(self.raw_action).astype(np.float32))
+        self._obs_rows = torch.from_numpy(np.concatenate(obs_rows)).long()
+        self._act_rows = torch.from_numpy(np.concatenate(act_rows)).long()
+        self._episode = torch.from_numpy(np.concatenate(ep_col)).long()
+        self._step = torch.from_numpy(np.concatenate(step_col)).long()
+        self.episode_lengths = [len(t) for t in self.tick_times_s]
+        no_aug = AugmentParams(crop_scale=(1.0, 1.0))
+        self.augmenters = {m: ImageAugmenter(cfg.augment.get(m, no_aug)) for m in cfg.sensors}
+        self._gen: torch.Generator | None = None
+        self._gen_key = None
+
+    @staticmethod
+    def _read_at(src, stream: str, field: str, idx: np.ndarray) -> np.ndarray:
+        """Samples at (possibly repeated) tick indices: read each distinct sample once, sorted."""
+        uniq, inverse = np.unique(idx, return_inverse=True)
+        return np.asarray(src.read(stream, field, uniq))[inverse]
+
+    def _check_normalizers(self) -> None:
+        n = self.normalizers
+        for key in ("obs.ee_pose", "action"):
+            if key not in n.lowdim:
+                raise ValueError(f"normalizers: no low-dim normaliser for {key!r}")
+        for m in self.config.sensors:
+            if m not in n.images:
+                raise ValueError(f"normalizers: no image normaliser for {m!r}")
+            if n.images[m].channels != self.frames[m].shape[1]:
+                raise ValueError(f"normalizers: {m} normaliser has {n.images[m].channels} channels")
+
+    # --- train / eval -------------------------------------------------------------
+    def train_mode(self, on: bool = True) -> "SequenceDataset":
+        """Augment (True) or not (False, evaluation)."""
+        self.train = bool(on)
+        return self
+
+    def eval_mode(self) -> "SequenceDataset":
+        return self.train_mode(False)
+
+    def generator(self) -> torch.Generator:
+        """The augmentation generator of this process.
+
+        Main process: seeded with ``seed``. DataLoader worker: seeded with the worker's seed
+        (``get_worker_info().seed`` = ``torch.initial_seed()`` there, derived from the
+        loader's generator), so workers draw different, reproducible augmentations.
+        """
+        info = get_worker_info()
+        key = None if info is None else (info.id, info.seed)
+        if self._gen is None or key != self._gen_key:
+            self._gen = torch.Generator().manual_seed(self.seed if info is None else int(info.seed))
+            self._gen_key = key
+        return self._gen
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_gen"], state["_gen_key"] = None, None
+        return state
+
+    # --- samples ------------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self._episode.shape[0])
+
+    def __getitems__(self, indices) -> dict[str, torch.Tensor]:
+        """A batch (dict of tensors with a leading batch dimension) for a list of sample indices."""
+        idx = torch.as_tensor(indices, dtype=torch.long).reshape(-1)
+        if idx.numel() and (int(idx.min()) < -len(self) or int(idx.max()) >= len(self)):
+            raise IndexError(f"sample index out of range for a dataset of {len(self)}")
+        idx = idx % max(1, len(self))
+        obs_rows = self._obs_rows[idx]
+        gen = self.generator() if self.train else None
+        batch: dict[str, torch.Tensor] = {}
+        for m in self.config.sensors:
+            aug = self.augmenters[m]
+            aug.enabled = self.train
+            batch[f"obs.{m}"] = aug.fetch(self.frames[m], obs_rows, gen, self.normalizers.images[m])
+        batch["obs.ee_pose"] = self._obs_ee[obs_rows]
+        batch["action"] = self._act[self._act_rows[idx]]
+        batch["episode_index"] = self._episode[idx]
+        batch["step"] = self._step[idx]
+        return batch
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {k: v[0] for k, v in self.__getitems__([int(i)]).items()}
+
+
+def collate_batch(data):
+    """``collate_fn`` for :class:`SequenceDataset`: passes a ``__getitems__`` batch through,
+    stacks a list of single samples (e.g. from a custom sampler without ``__getitems__``)."""
+    if isinstance(data, Mapping):
+        return data
+    return {k: torch.stack([d[k] for d in data]) for k in data[0]}
+
+
+def make_loader(
+    dataset: SequenceDataset,
+    batch_size: int = 64,
+    shuffle: bool = True,
+    num_workers: int = 0,
+    seed: int = 0,
+    drop_last: bool = False,
+    **kwargs,
+) -> DataLoader:
+    """A ``DataLoader`` that fetches whole batches through ``__getitems__`` (seeded shuffling)."""
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        num_workers=num_workers,
+        collate_fn=collate_batch,
+        generator=torch.Generator().manual_seed(int(seed)),
+        drop_last=drop_last,
+        persistent_workers=kwargs.pop("persistent_workers", num_workers > 0),
+        **kwargs,
+    )
