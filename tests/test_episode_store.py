@@ -374,3 +374,17 @@ def test_discard_removes_the_episode(tmp_path):
     assert not list(path.parent.iterdir())  # no temporary folders left either
     with pytest.raises(EpisodeError):
         writer.append("proprio", 5.0, robot_state(0))
+
+
+def test_recover_refuses_a_live_recording(tmp_path):
+    path = tmp_path / "live.zarr"
+    writer = EpisodeWriter(path, small_specs(), {})
+    for sample in synthetic_samples(duration_s=1.2):
+        writer.append(*sample)
+    writer.flush()
+    with pytest.raises(EpisodeError, match="still being recorded"):
+        recover_episode(path)
+    assert EpisodeReader(path).status == "recording"
+    writer.close()
+    assert recover_episode(path) == EpisodeReader(path).frame_counts  # complete: nothing to do
+    assert EpisodeReader(path).status == "complete"

@@ -80,6 +80,7 @@ import math
 import os
 import queue
 import shutil
+import socket
 import sys
 import threading
 import uuid
@@ -106,7 +107,7 @@ STATUS_INCOMPLETE = "incomplete"
 STATUS_DISCARDED = "discarded"
 STATUSES = (STATUS_RECORDING, STATUS_COMPLETE, STATUS_INCOMPLETE, STATUS_DISCARDED)
 
-RESERVED_ATTRS = ("format", "format_version", "status", "streams", "frame_counts", "rates_hz")
+RESERVED_ATTRS = ("format", "format_version", "status", "streams", "frame_counts", "rates_hz", "t_last", "writer", "recovered")
 """Root attribute names owned by the store; user attrs may not use them."""
 
 ZSTD_LEVEL = 1
@@ -162,16 +163,10 @@ def _open_root(path: Path, mode: str):
 
 def _valid_prefix(t: np.ndarray) -> int:
     """Length of the longest prefix of ``t`` that is finite and non-decreasing."""
-    if t.size == 0:
-        return 0
     bad = ~np.isfinite(t)
     bad[1:] |= t[1:] < t[:-1]
     hits = np.flatnonzero(bad)
-    if hits.size == 0:
-        return int(t.size)
-    first = int(hits[0])
-    # A NaN right after a valid sample makes t[i+1] < t[i] False; the isfinite test catches it.
-    return first
+    return int(hits[0]) if hits.size else int(t.size)
 
 
 def _dir_bytes(path: Path) -> int:
@@ -183,6 +178,33 @@ def _dir_bytes(path: Path) -> int:
             except FileNotFoundError:
                 pass  # replaced or deleted meanwhile
     return total
+
+
+_LIVE_WRITERS: set[str] = set()
+"""Episodes this process is recording now (their writer thread runs)."""
+_LIVE_LOCK = threading.Lock()
+
+
+def _key(path: Path) -> str:
+    return os.path.realpath(path)
+
+
+def _writer_alive(path: Path, attrs: dict) -> bool:
+    """Whether the process that records the episode may still be running (never recover those)."""
+    with _LIVE_LOCK:
+        if _key(path) in _LIVE_WRITERS:
+            return True
+    writer = attrs.get("writer") or {}
+    pid, host = writer.get("pid"), writer.get("host")
+    if not isinstance(pid, int) or host != socket.gethostname() or pid == os.getpid():
+        return False  # this process has no writer for it (or we cannot tell: another host)
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 # --------------------------------------------------------------------- writer
@@ -290,6 +312,8 @@ class EpisodeWriter:
         self.status = STATUS_RECORDING
         self._thread = threading.Thread(target=self._run, name=f"episode-writer:{path.name}", daemon=True)
         self._thread.start()
+        with _LIVE_LOCK:
+            _LIVE_WRITERS.add(_key(path))
 
     # ------------------------------------------------------------- creation
     def _create(self, path: Path, attrs: dict) -> None:
@@ -302,6 +326,7 @@ class EpisodeWriter:
                 "status": STATUS_RECORDING,
                 "streams": {name: _spec_to_json(spec) for name, spec in self.specs.items()},
                 "rates_hz": {name: spec.rate_hz for name, spec in self.specs.items()},
+                "writer": {"pid": os.getpid(), "host": socket.gethostname()},
             }
             root = zarr.open_group(store=LocalStore(tmp), mode="w", zarr_format=3, attributes=root_attrs)
             for name, spec in self.specs.items():
@@ -385,6 +410,9 @@ class EpisodeWriter:
                 else:
                     if not isinstance(payload, Mapping):
                         raise TypeError(f"stream {stream!r}: expected a mapping, got {type(payload).__name__}")
+                    missing = [f for f in buf.fields if f not in payload]
+                    if missing:
+                        raise ValueError(f"stream {stream!r}: sample lacks fields {missing}")
                     item = {f: np.array(payload[f]) for f in buf.fields} if self._copy else payload
                 if buf.k == 0:
                     buf.t_first = t_s
@@ -431,9 +459,9 @@ class EpisodeWriter:
             buf.t_first = float(t_s)
         if events.size:
             t = events["t"]
-            first, last = float(t[0]), float(t[-1])
+            first, last = float(t.min()), float(t.max())  # NaN propagates and fails the test below
             if not buf.t_last <= first <= last < math.inf:
-                raise ValueError(f"stream {stream!r}: event times are not finite and non-decreasing")
+                raise ValueError(f"stream {stream!r}: event times are not finite or go back (last {buf.t_last!r})")
             buf.items.append(events.copy() if self._copy else events)
             buf.k += events.size
             buf.n_appended += events.size
@@ -528,6 +556,8 @@ class EpisodeWriter:
         if self._thread.is_alive():
             self._queue.put(("stop",))
             self._thread.join()
+        with _LIVE_LOCK:
+            _LIVE_WRITERS.discard(_key(self.path))
 
     # ------------------------------------------------------------- writer thread
     def _run(self) -> None:
@@ -595,6 +625,9 @@ def _columns(spec: StreamSpec, kind: str, items: list, times: list[float]) -> di
     dtypes = {name: np.dtype(f.dtype) for name, f in spec.fields.items()}
     if kind == "batch":
         events = items[0] if len(items) == 1 else np.concatenate(items)
+        t = events["t"]
+        if t.size > 1 and np.any(t[1:] < t[:-1]):  # batches are checked in order; sort within them
+            events = events[np.argsort(t, kind="stable")]
         columns = {"t": np.ascontiguousarray(events["t"], np.float64)}
         for name in spec.fields:
             columns[name] = np.ascontiguousarray(events[name], dtypes[name])
@@ -852,19 +885,24 @@ class EpisodeReader:
 
 
 # --------------------------------------------------------------------- recovery
-def recover_episode(path: Path) -> dict[str, int]:
+def recover_episode(path: Path, *, force: bool = False) -> dict[str, int]:
     """Mark an episode whose recording died (status ``recording``) as ``incomplete``.
 
     Truncates every stream to its readable length (committed, with finite,
     non-decreasing ``t``), removes temporary files, and writes the corrected
     ``frame_counts`` and ``status="incomplete"`` last. Returns the frame counts;
     for an episode that is not ``recording`` it changes nothing (idempotent).
+    Refuses (``EpisodeError``) while the recording process is still alive (a
+    writer of this process, or its pid on this host), unless ``force``.
     """
     path = Path(path)
     reader = EpisodeReader(path)
     counts = reader.frame_counts
     if reader.status != STATUS_RECORDING:
         return counts
+    if not force and _writer_alive(path, reader._root_attrs):
+        writer = reader._root_attrs.get("writer")
+        raise EpisodeError(f"episode {path} is still being recorded (writer {writer}); not recovering it")
     try:
         root = _open_root(path, "r+")
         t_last = {}

@@ -198,6 +198,10 @@ class SimWorkCell(WorkCell):
     # --- the 1 kHz tick -----------------------------------------------------
     def step(self) -> None:
         """Advance the cell by one control tick (1 ms)."""
+        if self.tick == 0 and self._subscribers and self._next_proprio_tick == 0.0:
+            # The t = 0 sample, published once someone has had the chance to subscribe.
+            self._next_proprio_tick = self._proprio_period_ticks
+            self.publish("proprio", 0.0, self.robot.state())
         t = self.time_s()
         robot = self.robot
         self._apply_perturbations(t)
