@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
+import time
 
 from .settings import Settings
 
@@ -34,6 +34,7 @@ def cmd_demo_collect(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     settings, sessions = _sessions(args)
+    started = time.perf_counter()
     bar = tqdm(total=None, unit="demo", desc=f"collect {args.dataset}", file=sys.stderr, disable=args.json and not sys.stderr.isatty())
 
     def progress(done: int, total: int, outcome) -> None:
@@ -51,7 +52,7 @@ def cmd_demo_collect(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     bar.close()
-    summary["wall_s"] = round(bar.format_dict["elapsed"], 1)
+    summary["wall_s"] = round(time.perf_counter() - started, 1)
     if not args.json:
         print(f"recorded {summary['recorded']} demos ({summary['already_present']} were already there) in {summary['wall_s']} s")
     print(json.dumps(summary))

@@ -22,3 +22,13 @@ def test_sim_demo_example_lights_the_match_and_writes_snapshots(tmp_path):
     assert "mid_strike_all.png" in written and "first_contact_gelsight.png" in written
     gelsight = cv2.imread(str(out / "mid_strike_gelsight.png"))
     assert gelsight is not None and gelsight.shape == (120, 160, 3)
+
+
+def test_record_and_sample_example_prints_batch_shapes(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples/record_and_sample.py"), "--data-dir", str(tmp_path / "d")],
+        capture_output=True, text=True, timeout=240, check=True,
+    )
+    assert "recorded 3 demos" in proc.stdout
+    assert "obs.realsense" in proc.stdout and "(8, 2, 3, 120, 120)" in proc.stdout
+    assert "action" in proc.stdout and "(8, 10, 7)" in proc.stdout
