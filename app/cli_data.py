@@ -156,3 +156,7 @@ def add_data_commands(sub) -> None:
     stats.add_argument("name")
     _common(stats)
     stats.set_defaults(func=cmd_dataset_stats)
+
+    from .cli_export import add_export_commands
+
+    add_export_commands(dataset_sub)

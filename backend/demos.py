@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import os
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
@@ -133,12 +134,29 @@ def dataset_stats(sessions: sessionmaker, dataset: str) -> dict:
     }
 
 
+def _process_alive(pid: int | None) -> bool:
+    if pid is None:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
 def recover_interrupted(sessions: sessionmaker, data_dir: Path) -> list[int]:
     """Demos left ``recording`` by a dead process: mark them ``incomplete`` (or ``complete``
-    if their episode was in fact closed) with corrected frame counts. Returns their ids."""
+    if their episode was in fact closed) with corrected frame counts. Returns their ids.
+
+    A recording whose process is still alive (another CLI, the dashboard) is left alone.
+    """
     recovered = []
     with sessions() as session, session.begin():
         for row in session.scalars(select(DemoRow).where(DemoRow.status == DemoStatus.RECORDING.value)):
+            if _process_alive(row.recorder_pid):
+                continue
             path = Path(data_dir) / row.episode_path
             try:
                 reader = EpisodeReader(path)

@@ -7,6 +7,7 @@ the database, streams into a crash-safe episode under the data folder.
 
 from __future__ import annotations
 
+import os
 import shutil
 import threading
 from dataclasses import dataclass
@@ -55,6 +56,7 @@ def create_demo_row(sessions: sessionmaker, request: DemoRequest, robot_backend:
             seed=request.seed,
             operator_note=request.note,
             plan_key=request.plan_key,
+            recorder_pid=os.getpid(),
             episode_path="",
             status=DemoStatus.RECORDING.value,
         )

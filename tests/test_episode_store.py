@@ -318,7 +318,9 @@ def test_writer_thread_failure_surfaces(tmp_path):
     path = tmp_path / "fail.zarr"
     writer = EpisodeWriter(path, small_specs(), {})
     bad = robot_state(0)
-    bad = RobotState(bad.t_s, np.zeros(6), bad.dq_rad_per_s, bad.ee_pose, bad.external_wrench, bad.target_pose, bad.mode)
+    bad = RobotState(
+        bad.t_s, np.zeros(6), bad.dq_rad_per_s, bad.ee_pose, bad.external_wrench, bad.target_pose, bad.mode
+    )
     for i in range(10):
         writer.append("proprio", (i + 1) / 600.0, robot_state(i) if i != 4 else bad)
     with pytest.raises(EpisodeWriteError, match="proprio"):

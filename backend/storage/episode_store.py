@@ -75,6 +75,7 @@ calls fsync: the data survives a killed process, not necessarily a power cut.
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
@@ -91,9 +92,13 @@ import numcodecs
 import numpy as np
 import zarr
 from zarr.codecs import BytesCodec, ZstdCodec
-from zarr.core.chunk_grids import RegularChunkGrid
-from zarr.core.chunk_key_encodings import DefaultChunkKeyEncoding
 from zarr.storage import LocalStore
+
+try:  # only to recognise the layout _ChunkWriter writes; without them zarr's own write path is used
+    from zarr.core.chunk_grids import RegularChunkGrid
+    from zarr.core.chunk_key_encodings import DefaultChunkKeyEncoding
+except ImportError:  # pragma: no cover - a zarr 3 that moved them
+    RegularChunkGrid = DefaultChunkKeyEncoding = None
 
 from ...robot.interfaces import RobotState, SensorFrame
 from .episode_format import FieldSpec, StreamSpec
@@ -107,7 +112,9 @@ STATUS_INCOMPLETE = "incomplete"
 STATUS_DISCARDED = "discarded"
 STATUSES = (STATUS_RECORDING, STATUS_COMPLETE, STATUS_INCOMPLETE, STATUS_DISCARDED)
 
-RESERVED_ATTRS = ("format", "format_version", "status", "streams", "frame_counts", "rates_hz", "t_last", "writer", "recovered")
+RESERVED_ATTRS = (
+    "format", "format_version", "status", "streams", "frame_counts", "rates_hz", "t_last", "writer", "recovered",
+)
 """Root attribute names owned by the store; user attrs may not use them."""
 
 ZSTD_LEVEL = 1
@@ -121,6 +128,9 @@ PROPRIO_ATTRIBUTES = {
     "target_pose": "target_pose",
 }
 """Which :class:`RobotState` attribute fills each proprio field."""
+
+_MAX_BLOCK_BYTES = 256 * 1024 * 1024
+"""Largest in-memory frame block of one stream (a chunk of more is handed over in parts)."""
 
 _INITIAL_CAPACITY_S = 30.0
 _GROW_CHUNKS = 8
@@ -231,6 +241,25 @@ class _StreamBuffer:
         self.boundary = spec.chunk_samples  # queued + pending samples at which the current chunk is full
         self.single = self.fields[0] if len(self.fields) == 1 else None
         self.batch_dtype: np.dtype | None = None
+        # Frames are copied into a reused block (one chunk): the sensor's array is freed at
+        # once and the writer encodes the block as it is, with no allocation on either side.
+        self.block: np.ndarray | None = None
+        self.free: collections.deque = collections.deque()  # blocks the writer is done with
+        self.cap = spec.chunk_samples
+        if self.single is not None:
+            frame_bytes = max(1, int(np.prod(self.shapes[self.single], dtype=np.int64)) * self.dtypes[self.single].itemsize)
+            self.cap = max(1, min(spec.chunk_samples, _MAX_BLOCK_BYTES // frame_bytes))
+
+    def take_block(self) -> np.ndarray:
+        try:
+            return self.free.popleft()
+        except IndexError:
+            return np.empty((self.cap, *self.shapes[self.single]), self.dtypes[self.single])
+
+    def give_back(self, block: np.ndarray) -> None:
+        """Called by the writer thread once a block is on disk."""
+        if len(self.free) < 2:
+            self.free.append(block)
 
 
 class EpisodeWriter:
@@ -333,7 +362,8 @@ class EpisodeWriter:
                 group = root.create_group(name, attributes={"committed_length": 0, "t_last": None})
                 fields = {"t": FieldSpec((), "float64"), **spec.fields}
                 chunk = spec.chunk_samples
-                rows = chunk * (math.ceil(_INITIAL_CAPACITY_S * spec.rate_hz / chunk) if spec.rate_hz > 0 else _GROW_CHUNKS)
+                ahead = math.ceil(_INITIAL_CAPACITY_S * spec.rate_hz / chunk) if spec.rate_hz > 0 else _GROW_CHUNKS
+                rows = chunk * ahead
                 for fname, fspec in fields.items():
                     dtype = np.dtype(fspec.dtype)
                     group.create_array(
@@ -405,8 +435,11 @@ class EpisodeWriter:
                             f"stream {stream!r}: frame of shape {item.shape} {item.dtype}, the episode expects "
                             f"{buf.shapes[name]} {buf.dtypes[name]}"
                         )
-                    if self._copy:
-                        item = item.copy()
+                    block = buf.block
+                    if block is None:
+                        block = buf.block = buf.take_block()
+                    block[buf.k] = item
+                    item = None
                 else:
                     if not isinstance(payload, Mapping):
                         raise TypeError(f"stream {stream!r}: expected a mapping, got {type(payload).__name__}")
@@ -416,12 +449,13 @@ class EpisodeWriter:
                     item = {f: np.array(payload[f]) for f in buf.fields} if self._copy else payload
                 if buf.k == 0:
                     buf.t_first = t_s
-                buf.items.append(item)
+                if item is not None:
+                    buf.items.append(item)
                 buf.times.append(t_s)
                 buf.k += 1
                 buf.n_appended += 1
                 buf.t_last = t_s
-            if buf.n_queued + buf.k >= buf.boundary or t_s - buf.t_first >= self.flush_every_s:
+            if buf.n_queued + buf.k >= buf.boundary or t_s - buf.t_first >= self.flush_every_s or buf.k >= buf.cap:
                 self._hand_over(stream, buf)
 
     @staticmethod
@@ -473,7 +507,11 @@ class EpisodeWriter:
         buf.t_first = math.nan
         if n == 0:
             return
-        data = (buf.kind, buf.items, buf.times)
+        if buf.kind == "frame":
+            data = ("frame", buf.block, buf.times)
+            buf.block = None
+        else:
+            data = (buf.kind, buf.items, buf.times)
         buf.items, buf.times = [], []
         buf.k = 0
         start = buf.n_queued
@@ -618,6 +656,8 @@ class EpisodeWriter:
         _write_group_attrs(self.path / stream, {"committed_length": stop, "t_last": t_last})  # (c) publish
         self._committed[stream] = stop
         self._t_last[stream] = t_last
+        if data[0] == "frame":
+            self._buffers[stream].give_back(data[1])
 
 
 def _columns(spec: StreamSpec, kind: str, items: list, times: list[float]) -> dict[str, np.ndarray]:
@@ -639,7 +679,7 @@ def _columns(spec: StreamSpec, kind: str, items: list, times: list[float]) -> di
             columns[name] = np.asarray(np.stack([getattr(s, attr) for s in items]), dtypes[name])
     elif kind == "frame":
         (name,) = spec.fields
-        columns[name] = np.stack(items)
+        columns[name] = items[: len(times)]  # the caller's block
     else:
         for name in spec.fields:
             try:
@@ -699,6 +739,8 @@ class _ChunkWriter:
     @staticmethod
     def supports(array, chunk: int, row_shape: tuple[int, ...], dtype: np.dtype) -> bool:
         m = array.metadata
+        if RegularChunkGrid is None or DefaultChunkKeyEncoding is None:
+            return False
         try:
             codecs = m.codecs
             return (

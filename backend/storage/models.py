@@ -58,6 +58,8 @@ class DemoRow(Base):
     plan_key: Mapped[str | None] = mapped_column(String(64), nullable=True, index=True)
     """Slot of a collection plan this demo fills (``thesis:017``). At most one
     complete demo per slot and dataset (enforced by the collector), so resuming never duplicates."""
+    recorder_pid: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    """Process that writes the episode while ``recording``; crash recovery leaves a live one alone."""
     events: Mapped[dict] = mapped_column(JSON, default=dict)
     """First contact / ignition / break times (s)."""
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

@@ -1,0 +1,101 @@
+"""``tactilab dataset export-lerobot NAME OUT``: a recorded dataset in LeRobot's v3.0 layout.
+
+Wire into the main parser with :func:`add_export_commands` on the ``dataset`` subparsers
+(the object whose ``add_parser("stats", …)`` registers ``tactilab dataset stats``). Until
+then ``python -m tactilab.app.cli_export export-lerobot NAME OUT …`` runs the same command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .cli_data import _common, _sessions
+
+
+def cmd_dataset_export_lerobot(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from ..backend.export.lerobot import ExportError, export_lerobot
+
+    settings, sessions = _sessions(args)
+    bars: list = []  # the bar appears with the first episode, not for a refused export
+
+    def progress(done: int, total: int, info: dict | None) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, unit="episode", desc=f"export {args.name}", file=sys.stderr, disable=args.json and not sys.stderr.isatty()))
+        bar = bars[0]
+        bar.n = done
+        if info is not None:
+            bar.set_postfix_str(f"demo {info['demo_id']}: {info['frames']} frames")
+        bar.refresh()
+
+    try:
+        summary = export_lerobot(
+            settings.data_dir,
+            sessions,
+            args.name,
+            args.out,
+            fps=args.fps,
+            include_incomplete=args.include_incomplete,
+            progress=progress,
+            action=args.action.replace("-", "_"),
+            image_files=not args.no_image_files,
+        )
+    except ExportError as exc:
+        for bar in bars:
+            bar.close()
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for bar in bars:
+        bar.close()
+    if not args.json:
+        skipped = f", skipped {len(summary['skipped'])} incomplete demo(s)" if summary["skipped"] else ""
+        print(
+            f"exported {summary['episodes']} episodes, {summary['frames']} frames at {summary['fps']} fps "
+            f"to {summary['out_dir']} ({summary['mb']} MB, {summary['wall_s']} s){skipped}"
+        )
+    print(json.dumps(summary))
+    return 0
+
+
+def add_export_commands(dataset_sub) -> None:
+    """Register ``export-lerobot`` on the ``tactilab dataset`` subparsers."""
+    export = dataset_sub.add_parser(
+        "export-lerobot",
+        help="write a dataset in LeRobot's v3.0 layout (parquet at f_ds, PNG images, meta/)",
+        description="Write the dataset's complete demos in LeRobot's dataset v3.0 layout: one parquet row per "
+        "frame at --fps (aligned like the training sampler), images as PNG (embedded in the parquet and as "
+        "files), meta/info.json, meta/stats.json, meta/tasks.parquet and the episodes index. OUT must not "
+        "exist or be empty.",
+    )
+    export.add_argument("name", help="dataset name")
+    export.add_argument("out", help="output folder (must not exist, or be empty)")
+    export.add_argument("--fps", type=float, default=10.0, help="frames per second f_ds, a whole number below 18 (default 10)")
+    export.add_argument("--include-incomplete", action="store_true", help="also export demos marked incomplete")
+    export.add_argument(
+        "--action",
+        choices=["next-ee-pose", "target-pose"],
+        default="next-ee-pose",
+        help="action of frame t: the TCP pose of frame t+1 (default) or the impedance target at t",
+    )
+    export.add_argument("--no-image-files", action="store_true", help="do not also write the PNGs under OUT/images (the parquet embeds them)")
+    _common(export)
+    export.set_defaults(func=cmd_dataset_export_lerobot)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """A stand-alone parser (``python -m tactilab.app.cli_export``) holding just this command."""
+    parser = argparse.ArgumentParser(prog="tactilab dataset", description="Export datasets of demonstrations.")
+    add_export_commands(parser.add_subparsers(dest="dataset_command", required=True))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
