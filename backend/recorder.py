@@ -144,23 +144,20 @@ class Recorder:
 
     def stop(self) -> DemoSummary:
         """End the recording now; the demo is kept (complete up to this moment)."""
-        with self._lock:
-            state = self._active
-        if state is None:
-            raise NoRecording("no recording is running")
-        state["stop"].set()
-        state["thread"].join()
-        return self._finish(state)
+        return self._end(discard=False)
 
     def discard(self) -> DemoSummary:
         """End the recording and delete its episode; the row stays, marked ``discarded``."""
+        return self._end(discard=True)
+
+    def _end(self, discard: bool) -> DemoSummary:
         with self._lock:
             state = self._active
         if state is None:
             raise NoRecording("no recording is running")
         state["stop"].set()
         state["thread"].join()
-        state["discard"] = True
+        state["discard"] = discard
         return self._finish(state)
 
     def _finish(self, state: dict) -> DemoSummary:
