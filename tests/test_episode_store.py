@@ -145,7 +145,9 @@ def test_round_trip_synthetic(tmp_path, monkeypatch, flush_every_s, zarr_path):
     assert not list(path.rglob("*.partial"))
 
 
-def test_read_selections(tmp_path):
+@pytest.mark.parametrize("run_bytes", [64 * 1024 * 1024, 1])  # 1: every chunk read on its own
+def test_read_selections(tmp_path, monkeypatch, run_bytes):
+    monkeypatch.setattr(episode_store, "_READ_RUN_BYTES", run_bytes)
     samples = synthetic_samples(duration_s=2.2)
     path = tmp_path / "sel.zarr"
     with EpisodeWriter(path, small_specs(), {}) as writer:
@@ -157,7 +159,8 @@ def test_read_selections(tmp_path):
     n = len(frames)
     for sl in (slice(5, 40, 3), slice(None, None, -2), slice(-10, None), slice(28, 32), slice(50, 40)):
         np.testing.assert_array_equal(reader.read("realsense", "frames", sl), frames[sl])
-    for idx in (np.array([0, 1, 29, 30, 31, n - 1]), np.arange(10, 20), np.array([5], np.int32)):
+    spread = np.array([0, 1, 29, 30, 31, 45, 59, 60, n - 1])
+    for idx in (np.array([0, 1, 29, 30, 31, n - 1]), spread, np.arange(10, 20), np.array([5], np.int32)):
         np.testing.assert_array_equal(reader.read("realsense", "frames", idx), frames[idx])
     unsorted = np.array([45, 3, 3, 30, 0])
     np.testing.assert_array_equal(reader.read("realsense", "frames", unsorted), frames[unsorted])
@@ -314,22 +317,48 @@ def test_wrong_frame_shape_raises_at_once(tmp_path):
     writer.close()
 
 
-def test_writer_thread_failure_surfaces(tmp_path):
+def test_writer_thread_failure_surfaces(tmp_path, monkeypatch):
     path = tmp_path / "fail.zarr"
     writer = EpisodeWriter(path, small_specs(), {})
-    bad = robot_state(0)
+    original_put = episode_store._ChunkWriter._put
+
+    def disk_full(self, ci, block):
+        if "proprio" in str(self._dir):
+            raise OSError(28, "No space left on device")
+        original_put(self, ci, block)
+
+    monkeypatch.setattr(episode_store._ChunkWriter, "_put", disk_full)
+    for i in range(10):
+        writer.append("proprio", (i + 1) / 600.0, robot_state(i))
+    for k in range(3):
+        writer.append("gelsight", k / 18.0, SensorFrame(k / 18.0, k, frame_data("gelsight", k)))
+    with pytest.raises(EpisodeWriteError, match="proprio.*No space left"):
+        writer.flush()  # the write on the writer thread fails; the caller hears of it here
+    with pytest.raises(EpisodeWriteError, match="proprio"):
+        writer.append("gelsight", 0.5, SensorFrame(0.5, 3, frame_data("gelsight", 3)))
+    with pytest.raises(EpisodeWriteError, match="proprio"):
+        writer.close()
+    reader = EpisodeReader(path)
+    assert reader.status == "incomplete"  # close recovered what was on disk
+    assert reader.frame_counts["proprio"] == 0
+
+
+def test_wrong_robot_state_shape_surfaces_on_next_call(tmp_path):
+    """RobotStates are stacked on the writer thread: a bad one fails there, and the next call says so."""
+    path = tmp_path / "rs.zarr"
+    writer = EpisodeWriter(path, small_specs(), {})
+    bad = robot_state(4)
     bad = RobotState(
         bad.t_s, np.zeros(6), bad.dq_rad_per_s, bad.ee_pose, bad.external_wrench, bad.target_pose, bad.mode
     )
-    for i in range(10):
+    for i in range(600):  # one chunk: handed to the writer thread at the chunk boundary
         writer.append("proprio", (i + 1) / 600.0, robot_state(i) if i != 4 else bad)
+    writer._queue.join()  # wait until the writer thread has tried it
     with pytest.raises(EpisodeWriteError, match="proprio"):
-        writer.flush()  # the stack of q on the writer thread fails
-    with pytest.raises(EpisodeWriteError, match="proprio"):
-        writer.append("proprio", 0.1, robot_state(11))
+        writer.append("proprio", 1.5, robot_state(600))
     with pytest.raises(EpisodeWriteError, match="proprio"):
         writer.close()
-    assert EpisodeReader(path).status == "incomplete"  # close recovered what was on disk
+    assert EpisodeReader(path).frame_counts["proprio"] == 0
 
 
 def test_disk_failure_surfaces_on_next_call(tmp_path):

@@ -54,7 +54,10 @@ Crash safety (SIGKILL at any instant)
        stream group's ``zarr.json``, written atomically.
    After a kill, arrays may be longer than the committed length. Their rows
    past it are unwritten (fill: NaN for ``t``) or belong to a flush that was
-   never committed, and readers ignore them.
+   never committed, and readers ignore them. A flush that ends inside a chunk
+   writes that chunk padded with the fill value. The next flush rewrites the
+   whole chunk from the copy the writer keeps in memory, so the committed rows
+   of a replaced chunk never change.
 4. **Readers trust only committed data.** The readable length of a stream is
    ``min(committed_length, shape[0] of every field)``. For an episode not
    closed as ``complete``, it is cut further where ``t`` stops being finite
@@ -64,7 +67,9 @@ Crash safety (SIGKILL at any instant)
    process died) into ``incomplete``. It truncates every array to its readable
    length, rewrites the committed lengths and removes ``*.partial`` files.
    Only then does it write ``status`` and the corrected ``frame_counts``. It
-   can therefore be re-run after a crash of its own, and it is idempotent.
+   can therefore be re-run after a crash of its own, and it is idempotent. It
+   refuses an episode whose writer may still be alive: a writer in this
+   process, or the pid recorded in the attrs still running on this host.
 
 A SIGKILL therefore loses only what had not reached the disk. That is under
 ``flush_every_s`` (1 s) of each stream that was still buffered, plus the
@@ -75,7 +80,6 @@ calls fsync: the data survives a killed process, not necessarily a power cut.
 
 from __future__ import annotations
 
-import collections
 import json
 import math
 import os
@@ -118,7 +122,8 @@ RESERVED_ATTRS = (
 """Root attribute names owned by the store; user attrs may not use them."""
 
 ZSTD_LEVEL = 1
-"""Fastest standard zstd level: the sensors' frames dominate and barely gain from more."""
+"""Fastest standard zstd level. The simulated RealSense frames are noisy and compress about
+1.5x at any level, and level 3 costs twice the CPU for 15 % fewer bytes."""
 
 PROPRIO_ATTRIBUTES = {
     "q": "q_rad",
@@ -128,9 +133,6 @@ PROPRIO_ATTRIBUTES = {
     "target_pose": "target_pose",
 }
 """Which :class:`RobotState` attribute fills each proprio field."""
-
-_MAX_BLOCK_BYTES = 256 * 1024 * 1024
-"""Largest in-memory frame block of one stream (a chunk of more is handed over in parts)."""
 
 _INITIAL_CAPACITY_S = 30.0
 _GROW_CHUNKS = 8
@@ -221,8 +223,8 @@ def _writer_alive(path: Path, attrs: dict) -> bool:
 class _StreamBuffer:
     """Samples of one stream not yet handed to the writer thread (caller side).
 
-    Holds references to the payloads (no copy on the caller's thread): the
-    writer thread stacks them into chunk-sized arrays.
+    Keeps references to the payloads (the caller's thread copies nothing);
+    the writer thread stacks them into one array per field.
     """
 
     def __init__(self, spec: StreamSpec):
@@ -231,35 +233,18 @@ class _StreamBuffer:
         self.dtypes = {f: np.dtype(s.dtype) for f, s in spec.fields.items()}
         self.shapes = {f: tuple(s.shape) for f, s in spec.fields.items()}
         self.kind: str | None = None  # "robot", "frame", "mapping" or "batch", fixed by the first payload
-        self.items: list = []  # pending payloads (RobotState, frame arrays, mappings or event batches)
-        self.times: list[float] = []  # their time stamps (not for batches)
+        self.items: list = []  # pending RobotStates, frame arrays, mappings or event batches
+        self.times: list[float] = []  # time stamps of the pending single samples
         self.k = 0  # pending samples
-        self.t_first = math.nan  # time stamp of the first pending sample
+        self.t_first = math.nan  # time stamp of the first pending sample (or batch)
         self.t_last = -math.inf
         self.n_appended = 0
         self.n_queued = 0
         self.boundary = spec.chunk_samples  # queued + pending samples at which the current chunk is full
         self.single = self.fields[0] if len(self.fields) == 1 else None
         self.batch_dtype: np.dtype | None = None
-        # Frames are copied into a reused block (one chunk): the sensor's array is freed at
-        # once and the writer encodes the block as it is, with no allocation on either side.
-        self.block: np.ndarray | None = None
-        self.free: collections.deque = collections.deque()  # blocks the writer is done with
-        self.cap = spec.chunk_samples
-        if self.single is not None:
-            frame_bytes = max(1, int(np.prod(self.shapes[self.single], dtype=np.int64)) * self.dtypes[self.single].itemsize)
-            self.cap = max(1, min(spec.chunk_samples, _MAX_BLOCK_BYTES // frame_bytes))
-
-    def take_block(self) -> np.ndarray:
-        try:
-            return self.free.popleft()
-        except IndexError:
-            return np.empty((self.cap, *self.shapes[self.single]), self.dtypes[self.single])
-
-    def give_back(self, block: np.ndarray) -> None:
-        """Called by the writer thread once a block is on disk."""
-        if len(self.free) < 2:
-            self.free.append(block)
+        self.frame_shape = self.shapes[self.single] if self.single else None
+        self.frame_dtype = self.dtypes[self.single] if self.single else None
 
 
 class EpisodeWriter:
@@ -270,6 +255,11 @@ class EpisodeWriter:
     Payloads: :class:`RobotState` (proprio), :class:`SensorFrame` (a stream with
     one field), a structured array with ``t`` and the stream's fields (event
     batches), or a mapping field -> value (one sample of any stream).
+
+    ``path`` must not exist (``overwrite=True`` replaces it). ``copy_payloads``
+    copies every payload on append, for drivers that reuse their arrays.
+    ``max_queued_flushes`` bounds the writer's backlog: if the disk cannot keep
+    up, ``append`` blocks rather than growing memory without limit.
     """
 
     def __init__(
@@ -397,10 +387,12 @@ class EpisodeWriter:
     def append(self, stream: str, t_s: float, payload: object) -> None:
         """Buffer one sample (or one event batch) of ``stream``; the cell's subscribe callback.
 
-        Cheap (no copy, no disk): the payload is kept by reference until the
-        writer thread has written it, so its arrays must not be modified after
-        publishing (true of the simulator; pass ``copy_payloads=True`` for
-        drivers that reuse their buffers).
+        Cheap and never touches the disk: the payload is kept by reference
+        until the writer thread has written it, so its arrays must not be
+        modified after publishing. That holds for the simulator; pass
+        ``copy_payloads=True`` for drivers that reuse their buffers. Frame shape
+        and time order are checked here. RobotState and mapping shapes are
+        checked on the writer thread: a mismatch surfaces on the next call.
         """
         if self._error is not None:
             raise self._error
@@ -410,9 +402,7 @@ class EpisodeWriter:
         if buf is None:
             return  # a stream this episode does not record
         with self._lock:
-            kind = buf.kind
-            if kind is None:
-                kind = self._first_payload(buf, stream, payload)
+            kind = buf.kind or self._first_payload(buf, stream, payload)
             if kind == "batch":
                 self._append_batch(buf, stream, t_s, payload)
             else:
@@ -429,17 +419,13 @@ class EpisodeWriter:
                     if not isinstance(payload, SensorFrame):
                         raise TypeError(f"stream {stream!r}: expected a SensorFrame, got {type(payload).__name__}")
                     item = payload.data
-                    name = buf.single
-                    if item.shape != buf.shapes[name] or item.dtype != buf.dtypes[name]:
+                    if item.shape != buf.frame_shape or item.dtype != buf.frame_dtype:
                         raise ValueError(
                             f"stream {stream!r}: frame of shape {item.shape} {item.dtype}, the episode expects "
-                            f"{buf.shapes[name]} {buf.dtypes[name]}"
+                            f"{buf.frame_shape} {buf.frame_dtype}"
                         )
-                    block = buf.block
-                    if block is None:
-                        block = buf.block = buf.take_block()
-                    block[buf.k] = item
-                    item = None
+                    if self._copy:
+                        item = item.copy()
                 else:
                     if not isinstance(payload, Mapping):
                         raise TypeError(f"stream {stream!r}: expected a mapping, got {type(payload).__name__}")
@@ -449,13 +435,12 @@ class EpisodeWriter:
                     item = {f: np.array(payload[f]) for f in buf.fields} if self._copy else payload
                 if buf.k == 0:
                     buf.t_first = t_s
-                if item is not None:
-                    buf.items.append(item)
+                buf.items.append(item)
                 buf.times.append(t_s)
                 buf.k += 1
                 buf.n_appended += 1
                 buf.t_last = t_s
-            if buf.n_queued + buf.k >= buf.boundary or t_s - buf.t_first >= self.flush_every_s or buf.k >= buf.cap:
+            if buf.n_queued + buf.k >= buf.boundary or t_s - buf.t_first >= self.flush_every_s:
                 self._hand_over(stream, buf)
 
     @staticmethod
@@ -489,11 +474,13 @@ class EpisodeWriter:
     def _append_batch(self, buf: _StreamBuffer, stream: str, t_s: float, events: np.ndarray) -> None:
         if not isinstance(events, np.ndarray) or events.dtype != buf.batch_dtype or events.ndim != 1:
             raise ValueError(f"stream {stream!r}: expected a 1-D event batch of dtype {buf.batch_dtype}")
-        if buf.k == 0:
+        if buf.k == 0 and not buf.items:
             buf.t_first = float(t_s)
         if events.size:
             t = events["t"]
-            first, last = float(t.min()), float(t.max())  # NaN propagates and fails the test below
+            # First and last only (cheap): the writer thread sorts within a flush if needed and
+            # refuses times that go back across flushes.
+            first, last = float(t[0]), float(t[-1])
             if not buf.t_last <= first <= last < math.inf:
                 raise ValueError(f"stream {stream!r}: event times are not finite or go back (last {buf.t_last!r})")
             buf.items.append(events.copy() if self._copy else events)
@@ -506,12 +493,9 @@ class EpisodeWriter:
         n = buf.k
         buf.t_first = math.nan
         if n == 0:
+            buf.items = []
             return
-        if buf.kind == "frame":
-            data = ("frame", buf.block, buf.times)
-            buf.block = None
-        else:
-            data = (buf.kind, buf.items, buf.times)
+        data = (buf.kind, buf.items, buf.times)
         buf.items, buf.times = [], []
         buf.k = 0
         start = buf.n_queued
@@ -601,23 +585,25 @@ class EpisodeWriter:
     def _run(self) -> None:
         while True:
             job = self._queue.get()
-            kind = job[0]
-            if kind == "stop":
-                return
-            if kind == "barrier":
-                job[1].set()
-                continue
-            if self._error is not None:
-                continue  # failed: drop the data, keep answering barriers
-            _, stream, start, n, data = job
             try:
-                self._write(stream, start, n, data)
-            except BaseException as exc:  # noqa: BLE001 - surfaced on the caller's next call
-                error = EpisodeWriteError(
-                    f"episode writer failed on stream {stream!r} of {self.path}: {type(exc).__name__}: {exc}"
-                )
-                error.__cause__ = exc
-                self._error = error
+                if job[0] == "stop":
+                    return
+                if job[0] == "barrier":
+                    job[1].set()
+                elif self._error is None:  # after a failure the data is dropped, barriers still answered
+                    self._run_write(*job[1:])
+            finally:
+                self._queue.task_done()
+
+    def _run_write(self, stream: str, start: int, n: int, data: tuple) -> None:
+        try:
+            self._write(stream, start, n, data)
+        except BaseException as exc:  # noqa: BLE001 - surfaced on the caller's next call
+            error = EpisodeWriteError(
+                f"episode writer failed on stream {stream!r} of {self.path}: {type(exc).__name__}: {exc}"
+            )
+            error.__cause__ = exc
+            self._error = error
 
     def _set_rows(self, stream: str, rows: int) -> None:
         """Set the length (shape[0]) of every array of ``stream``."""
@@ -636,11 +622,18 @@ class EpisodeWriter:
 
     def _write(self, stream: str, start: int, n: int, data: tuple) -> None:
         spec = self.specs[stream]
-        columns = _columns(spec, *data)
+        try:
+            columns = _columns(spec, *data)
+        except ValueError as exc:  # e.g. samples of different shapes
+            raise ValueError(f"cannot stack the samples: {exc}") from exc
         for name, column in columns.items():
             expected = (n, *(spec.fields[name].shape if name != "t" else ()))
             if column.shape != expected:
                 raise ValueError(f"field {name!r}: got samples of shape {column.shape[1:]}, expected {expected[1:]}")
+        t = columns["t"]
+        last = self._t_last[stream]
+        if last is not None and t[0] < last:
+            raise ValueError(f"time stamps go back across flushes ({t[0]!r} after {last!r})")
         stop = start + n
         arrays = self._arrays[stream]
         if self._rows[stream] < stop:  # (a) grow, a few chunks ahead (fewer metadata writes)
@@ -656,17 +649,15 @@ class EpisodeWriter:
         _write_group_attrs(self.path / stream, {"committed_length": stop, "t_last": t_last})  # (c) publish
         self._committed[stream] = stop
         self._t_last[stream] = t_last
-        if data[0] == "frame":
-            self._buffers[stream].give_back(data[1])
 
 
 def _columns(spec: StreamSpec, kind: str, items: list, times: list[float]) -> dict[str, np.ndarray]:
-    """Stack the pending payloads of one flush into one array per field (writer thread)."""
+    """Stack the pending payloads of one flush into one array per field, ``t`` included (writer thread)."""
     dtypes = {name: np.dtype(f.dtype) for name, f in spec.fields.items()}
     if kind == "batch":
         events = items[0] if len(items) == 1 else np.concatenate(items)
         t = events["t"]
-        if t.size > 1 and np.any(t[1:] < t[:-1]):  # batches are checked in order; sort within them
+        if t.size > 1 and np.any(t[1:] < t[:-1]):  # the caller checks each batch's ends only
             events = events[np.argsort(t, kind="stable")]
         columns = {"t": np.ascontiguousarray(events["t"], np.float64)}
         for name in spec.fields:
@@ -676,16 +667,13 @@ def _columns(spec: StreamSpec, kind: str, items: list, times: list[float]) -> di
     if kind == "robot":
         for name in spec.fields:
             attr = PROPRIO_ATTRIBUTES[name]
-            columns[name] = np.asarray(np.stack([getattr(s, attr) for s in items]), dtypes[name])
+            columns[name] = np.array([getattr(s, attr) for s in items], dtypes[name])
     elif kind == "frame":
         (name,) = spec.fields
-        columns[name] = items[: len(times)]  # the caller's block
+        columns[name] = np.stack(items)
     else:
         for name in spec.fields:
-            try:
-                columns[name] = np.asarray(np.stack([np.asarray(m[name]) for m in items]), dtypes[name])
-            except KeyError:
-                raise ValueError(f"a sample lacks field {name!r}") from None
+            columns[name] = np.array([m[name] for m in items], dtypes[name])
     return columns
 
 
@@ -911,9 +899,7 @@ class EpisodeReader:
                 if selection.stop <= selection.start:
                     return np.empty((0, *array.shape[1:]), array.dtype)
                 return array[selection]
-            if selection.size and selection[-1] - selection[0] + 1 == selection.size:
-                return array[int(selection[0]) : int(selection[-1]) + 1]  # contiguous: a plain slice
-            return array.get_orthogonal_selection((selection,))
+            return _read_sorted(array, selection)
         except Exception as exc:  # noqa: BLE001
             raise EpisodeError(
                 f"episode {self.path}: cannot read {stream}/{field}: {type(exc).__name__}: {exc}"
@@ -924,6 +910,38 @@ class EpisodeReader:
             return self.specs[stream]
         except KeyError:
             raise KeyError(f"episode {self.path} has no stream {stream!r} (streams: {list(self.specs)})") from None
+
+
+_READ_RUN_BYTES = 64 * 1024 * 1024
+"""Most bytes :func:`_read_sorted` decodes in one zarr call."""
+
+
+def _read_sorted(array, idx: np.ndarray) -> np.ndarray:
+    """Rows ``idx`` (sorted, unique) of ``array``, decoding each touched chunk once.
+
+    zarr's orthogonal selection decodes the same chunks but is several times
+    slower. Here each run of consecutive touched chunks is one plain slice
+    (zarr decodes its chunks concurrently), and the rows are picked in numpy.
+    """
+    if idx.size and idx[-1] - idx[0] + 1 == idx.size:
+        return array[int(idx[0]) : int(idx[-1]) + 1]  # contiguous: one slice
+    chunk = array.chunks[0]
+    row_bytes = max(1, array.dtype.itemsize * int(np.prod(array.shape[1:], dtype=np.int64)))
+    max_chunks = max(1, _READ_RUN_BYTES // (row_bytes * chunk))
+    out = np.empty((idx.size, *array.shape[1:]), array.dtype)
+    cid = idx // chunk
+    # Split where the next touched chunk is not adjacent, or the run grows too long.
+    starts = [0]
+    first_chunk = cid[0]
+    for i in np.flatnonzero(np.diff(cid)) + 1:
+        if cid[i] != cid[i - 1] + 1 or cid[i] - first_chunk >= max_chunks:
+            starts.append(int(i))
+            first_chunk = cid[i]
+    starts.append(idx.size)
+    for a, b in zip(starts[:-1], starts[1:]):
+        lo, hi = int(idx[a]), int(idx[b - 1]) + 1
+        out[a:b] = array[lo:hi][idx[a:b] - lo]
+    return out
 
 
 # --------------------------------------------------------------------- recovery
