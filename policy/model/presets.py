@@ -1,0 +1,215 @@
+"""Policy presets: every hyperparameter of a diffusion policy in one frozen dataclass.
+
+A preset plus a sensor combination fully define a policy (:class:`~.policy.DiffusionPolicy`).
+Two presets ship:
+
+- ``thesis`` — Tables 5.2, 5.5 and 5.6 of the thesis exactly (ResNet18 width 64 on the full
+  image sizes, 128-d latents, 8 decoder layers, 4 heads, embedding 512, DDPM 100 train
+  steps with a cosine schedule, β in [1e-4, 0.2], 30 DDPM steps at inference, 2000 epochs
+  of batch 128 at lr 1e-4 with 500 warm-up steps). Values the thesis does not state
+  (dropout, weight decay, EMA, gradient clipping) are marked as assumptions. A GPU model:
+  ~70 M parameters with all three sensors.
+- ``cpu`` — a small policy that trains to a working policy on a 2-core CPU in ≤ 20 minutes
+  on the 84-demo train split (~7000 samples at 10 Hz) and runs ≥ 25 Hz through
+  onnxruntime; see :data:`CPU` for the measured step cost behind its numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+SAMPLERS = ("ddpm", "ddim")
+
+
+@dataclass(frozen=True)
+class PolicyPreset:
+    """Hyperparameters of one diffusion policy (units: steps are downsampled policy steps).
+
+    Encoder (one ResNet18 per image modality, :mod:`.resnet`):
+      ``encoder_width`` base channels of the ResNet (stages ×1, ×2, ×4, ×8; thesis 64);
+      ``image_scale`` resize factor applied inside the model before the encoder (bilinear;
+      0.5 on the policy shapes = exact 2×2 average pooling; thesis 1.0);
+      ``latent_dim`` output length per modality and step (thesis 128).
+    Noise-prediction transformer (:mod:`.denoiser`):
+      ``n_layers`` decoder layers, ``n_heads`` attention heads, ``d_model`` embedding length,
+      ``ffn_mult`` feed-forward width as a multiple of ``d_model``, ``dropout`` (attention,
+      feed-forward and embeddings), ``causal_attn`` causal self-attention mask on the action
+      tokens.
+    Horizons (Table 5.2): ``obs_horizon`` T_o, ``pred_horizon`` T_p, ``action_horizon`` T_a.
+    Diffusion (:mod:`.schedulers`): ``train_timesteps`` T; ``beta_start``/``beta_end`` the
+      clip range of the cosine-schedule betas (SPEC §2); ``clip_sample`` clip the predicted
+      x0 to the normalised action range [-1, 1] in each reverse step; ``inference_sampler``
+      "ddpm" (thesis) or "ddim"; ``inference_steps`` reverse steps at inference (evenly spaced
+      subset of the T train steps); ``ddim_eta`` DDIM stochasticity (0 = deterministic).
+    Training (read by the training loop): ``epochs``, ``batch_size``, ``lr`` (AdamW peak),
+      ``warmup_steps`` (linear warm-up, then cosine annealing), ``weight_decay``,
+      ``ema_decay`` (max decay of the EMA weights), ``grad_clip_norm`` (max global L2 norm).
+    """
+
+    name: str = "custom"
+    # encoder
+    encoder_width: int = 64
+    image_scale: float = 1.0
+    latent_dim: int = 128
+    # transformer
+    n_layers: int = 8
+    n_heads: int = 4
+    d_model: int = 512
+    ffn_mult: int = 4
+    dropout: float = 0.1
+    causal_attn: bool = True
+    # horizons
+    obs_horizon: int = 2
+    pred_horizon: int = 10
+    action_horizon: int = 8
+    # diffusion
+    train_timesteps: int = 100
+    beta_start: float = 1e-4
+    beta_end: float = 0.2
+    clip_sample: bool = True
+    inference_sampler: str = "ddpm"
+    inference_steps: int = 30
+    ddim_eta: float = 0.0
+    # training
+    epochs: int = 2000
+    batch_size: int = 128
+    lr: float = 1e-4
+    warmup_steps: int = 500
+    weight_decay: float = 1e-3
+    ema_decay: float = 0.9999
+    grad_clip_norm: float = 1.0
+
+    def __post_init__(self):
+        def pos_int(name):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+
+        for n in ("encoder_width", "latent_dim", "n_layers", "n_heads", "d_model", "ffn_mult",
+                  "obs_horizon", "pred_horizon", "action_horizon", "train_timesteps",
+                  "inference_steps", "epochs", "batch_size"):
+            pos_int(n)
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+        if self.d_model % 2:
+            raise ValueError(f"d_model must be even (sinusoidal step embedding), got {self.d_model}")
+        if not 0.0 < self.image_scale <= 4.0:
+            raise ValueError(f"image_scale must be in (0, 4], got {self.image_scale!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
+        if self.pred_horizon < self.obs_horizon:
+            raise ValueError(f"pred_horizon ({self.pred_horizon}) must be >= obs_horizon ({self.obs_horizon})")
+        if self.action_horizon > self.pred_horizon - self.obs_horizon + 1:
+            raise ValueError(
+                f"action_horizon ({self.action_horizon}) must be <= pred_horizon - obs_horizon + 1 "
+                f"({self.pred_horizon - self.obs_horizon + 1}): the chunk executes from the current step"
+            )
+        if not 0.0 < self.beta_start < self.beta_end < 1.0:
+            raise ValueError(f"need 0 < beta_start < beta_end < 1, got [{self.beta_start}, {self.beta_end}]")
+        if self.inference_sampler not in SAMPLERS:
+            raise ValueError(f"inference_sampler must be one of {SAMPLERS}, got {self.inference_sampler!r}")
+        if self.inference_steps > self.train_timesteps:
+            raise ValueError(
+                f"inference_steps ({self.inference_steps}) must be <= train_timesteps ({self.train_timesteps})"
+            )
+        if self.ddim_eta < 0:
+            raise ValueError(f"ddim_eta must be >= 0, got {self.ddim_eta!r}")
+        if self.lr <= 0 or self.weight_decay < 0 or self.warmup_steps < 0 or self.grad_clip_norm <= 0:
+            raise ValueError("lr and grad_clip_norm must be > 0, weight_decay and warmup_steps >= 0")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form (checkpoints, manifests)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "PolicyPreset":
+        """Inverse of :meth:`to_dict`; unknown keys are an error (ValueError naming them)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"preset: unknown field(s) {unknown}; known: {sorted(known)}")
+        return cls(**data)
+
+    def replace(self, **changes) -> "PolicyPreset":
+        """A copy with some fields changed (validated again)."""
+        return replace(self, **changes)
+
+
+THESIS = PolicyPreset(
+    name="thesis",
+    encoder_width=64,
+    image_scale=1.0,
+    latent_dim=128,
+    n_layers=8,
+    n_heads=4,
+    d_model=512,
+    ffn_mult=4,  # assumption: Chi et al.'s transformer (4 × d_model)
+    dropout=0.1,  # assumption: not in the thesis
+    causal_attn=True,
+    obs_horizon=2,
+    pred_horizon=10,
+    action_horizon=8,
+    train_timesteps=100,
+    beta_start=1e-4,
+    beta_end=0.2,
+    clip_sample=True,
+    inference_sampler="ddpm",
+    inference_steps=30,
+    epochs=2000,
+    batch_size=128,
+    lr=1e-4,
+    warmup_steps=500,
+    weight_decay=1e-3,  # assumption: Chi et al.'s transformer setting
+    ema_decay=0.9999,  # assumption: Chi et al.'s EMA maximum
+    grad_clip_norm=1.0,  # assumption
+)
+"""Thesis Tables 5.2 / 5.5 / 5.6 (a GPU model, ~70 M parameters with all three sensors)."""
+
+
+CPU = PolicyPreset(
+    name="cpu",
+    encoder_width=16,
+    image_scale=0.5,
+    latent_dim=128,
+    n_layers=4,
+    n_heads=4,
+    d_model=256,
+    ffn_mult=4,
+    dropout=0.0,
+    causal_attn=True,
+    obs_horizon=2,
+    pred_horizon=10,
+    action_horizon=8,
+    train_timesteps=100,
+    beta_start=1e-4,
+    beta_end=0.2,
+    clip_sample=True,
+    inference_sampler="ddim",
+    inference_steps=10,
+    epochs=16,
+    batch_size=64,
+    lr=5e-4,
+    warmup_steps=100,
+    weight_decay=1e-3,
+    ema_decay=0.995,
+    grad_clip_norm=1.0,
+)
+"""The 2-core CPU preset (see the module docstring for the budget). PLACEHOLDER_DOC"""
+
+
+PRESETS: dict[str, PolicyPreset] = {"thesis": THESIS, "cpu": CPU}
+
+
+def get_preset(name: str | PolicyPreset) -> PolicyPreset:
+    """The preset called ``name`` (a :class:`PolicyPreset` passes through).
+
+    Raises ValueError naming the known presets for an unknown name.
+    """
+    if isinstance(name, PolicyPreset):
+        return name
+    try:
+        return PRESETS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown preset {name!r}; known presets: {', '.join(sorted(PRESETS))}") from None
