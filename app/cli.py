@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from .cli_data import add_data_commands
+from .cli_train import add_train_commands
 
 
 def _print_json(payload: dict) -> None:
@@ -95,6 +96,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
             "sensors": loader["sensors"],
             **recording,
         }
+    elif args.what == "train":
+        from ..policy.train.bench import bench_train
+
+        result = bench_train(preset="cpu")
     else:  # argparse restricts choices; kept for clarity
         raise AssertionError(args.what)
     if not args.json:
@@ -127,9 +132,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=cmd_sim_run)
 
     add_data_commands(sub)
+    add_train_commands(sub)
 
     bench = sub.add_parser("bench", help="benchmarks; --json prints one JSON object on the last line")
-    bench.add_argument("what", choices=["sim", "demonstrator", "dataset"])
+    bench.add_argument("what", choices=["sim", "demonstrator", "dataset", "train"])
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--repeats", type=int, default=3, help="sim/dataset: repeats for the median")
     bench.add_argument("--seeds", type=int, default=20, help="demonstrator: seeds per pose")

@@ -179,6 +179,10 @@ class DiffusionPolicy(nn.Module):
         x_t = self.noise_scheduler.add_noise(x0, noise, t)
         return F.mse_loss(self.denoiser(x_t, t, cond), noise)
 
+    def forward(self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        """Same as :meth:`compute_loss` (so the policy can be wrapped by DDP / called directly)."""
+        return self.compute_loss(batch, generator)
+
     # --- inference ----------------------------------------------------------------
     def make_sampler(self, sampler: str | None = None, steps: int | None = None) -> DDPMScheduler | DDIMScheduler:
         """Scheduler for sampling: the preset's ``inference_sampler`` / ``inference_steps`` by default."""

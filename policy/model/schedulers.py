@@ -142,10 +142,18 @@ class _CosineScheduler:
     # --- forward process ----------------------------------------------------------
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """x_t = √ᾱ_t x0 + √(1−ᾱ_t) ε; ``t``: (B,) integer steps (or a scalar) for x0 (B, ...)."""
-        t = torch.as_tensor(t, device=self.alphas_cumprod.device).long().reshape(-1)
-        ab = self.alphas_cumprod[t].to(device=x0.device, dtype=x0.dtype)
+        t = torch.as_tensor(t, device=x0.device).long().reshape(-1)
+        ab = self._alphas_cumprod_on(x0.device, x0.dtype)[t]
         ab = ab.reshape(-1, *([1] * (x0.dim() - 1)))
         return ab.sqrt() * x0 + (1.0 - ab).sqrt() * noise
+
+    def _alphas_cumprod_on(self, device, dtype) -> torch.Tensor:
+        """ᾱ table cast to ``dtype`` on ``device`` (cached: no host transfer per training step)."""
+        key = (torch.device(device), dtype)
+        cache = self.__dict__.setdefault("_ab_cache", {})
+        if key not in cache:
+            cache[key] = self.alphas_cumprod.to(device=device, dtype=dtype)
+        return cache[key]
 
     def predict_x0(self, model_output: torch.Tensor, t: int, x_t: torch.Tensor) -> torch.Tensor:
         """x̂_0 = (x_t − √(1−ᾱ_t) ε) / √ᾱ_t, clipped to [-1, 1] when ``clip_sample``."""

@@ -1,0 +1,112 @@
+"""Command-line options of a training run, shared by ``tactilab train`` and the ``torchrun`` entry (:mod:`.ddp`).
+
+Only argparse here; :func:`config_from_args` turns the options into a :class:`TrainConfig`
+(or, with ``--resume RUN_DIR``, the run's saved one with the given overrides).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def preset_assignment(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` → (key, JSON value, or the string itself when it is not JSON)."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError:
+        parsed = value
+    return key.strip(), parsed
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    parser.add_argument("--dataset", default=None, help="recorded dataset to train on (required unless --resume)")
+    parser.add_argument("--sensors", default=None, help="comma-separated subset of realsense,gelsight,evetac (default: all three)")
+    parser.add_argument("--preset", default=None, help="policy preset: cpu (default) or thesis")
+    parser.add_argument("--set", dest="preset_set", action="append", type=preset_assignment, default=[], metavar="KEY=VALUE",
+                        help="change one preset field for this run (repeatable), e.g. --set lr=3e-4")
+    parser.add_argument("--epochs", type=positive_int, default=None, help="epochs (default: the preset's)")
+    parser.add_argument("--max-steps", type=positive_int, default=None, help="stop after this many optimiser steps")
+    parser.add_argument("--batch-size", type=positive_int, default=None, help="batch size per process (default: the preset's)")
+    parser.add_argument("--seed", type=non_negative_int, default=None, help="seed of everything (default 0)")
+    parser.add_argument("--run-dir", default=None, help="run folder (default <data-dir>/runs/<dataset>-<preset>-<sensors>-<time>)")
+    parser.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint")
+    parser.add_argument("--eval-every", type=positive_int, default=None, help="evaluate every N epochs (default 1)")
+    parser.add_argument("--eval-samples", type=positive_int, default=None, help="test samples per evaluation (default 512)")
+    parser.add_argument("--split", choices=["auto", "thesis", "none"], default=None, help="train/test split (default auto)")
+    parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="default auto: CUDA when present")
+    parser.add_argument("--num-workers", type=non_negative_int, default=None, help="DataLoader worker processes (default 0)")
+    parser.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (default: usable cores / local processes)")
+    parser.add_argument("--data-dir", default=None, help="data folder (default ./data or $TACTILAB_DATA_DIR)")
+    parser.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite in the data folder)")
+    parser.add_argument("--json", action="store_true", help="only the JSON line on stdout")
+    return parser
+
+
+def config_from_args(args: argparse.Namespace):
+    """``(TrainConfig, resume: bool)``; ValueError with a one-line message on bad input."""
+    from .trainer import TrainConfig, resume_config
+
+    overrides = {
+        "epochs": args.epochs,
+        "max_steps": args.max_steps,
+        "batch_size": args.batch_size,
+        "eval_every_epochs": args.eval_every,
+        "eval_max_samples": args.eval_samples,
+        "device": args.device,
+        "num_workers": args.num_workers,
+        "num_threads": args.threads,
+    }
+    if args.resume:
+        for name in ("dataset", "sensors", "preset", "seed", "split"):
+            if getattr(args, name) is not None:
+                raise ValueError(f"--{name} cannot change on --resume (the run folder fixes it)")
+        if args.preset_set:
+            raise ValueError("--set cannot change on --resume (the run folder fixes the preset)")
+        if args.run_dir is not None and os.path.abspath(args.run_dir) != os.path.abspath(args.resume):
+            raise ValueError("--run-dir and --resume name different folders")
+        overrides["data_dir"] = args.data_dir
+        overrides["database_url"] = args.database_url
+        return resume_config(args.resume, **overrides), True
+    if not args.dataset:
+        raise ValueError("--dataset is required (or --resume RUN_DIR)")
+    # The same defaults as tactilab.app.settings.Settings (flags over environment over defaults).
+    data_dir = args.data_dir or os.environ.get("TACTILAB_DATA_DIR") or "data"
+    database_url = args.database_url or os.environ.get("TACTILAB_DATABASE_URL") or None
+    config = TrainConfig(
+        dataset=args.dataset,
+        sensors=tuple(args.sensors.split(",")) if args.sensors is not None else ("realsense", "gelsight", "evetac"),
+        preset=args.preset or "cpu",
+        preset_overrides=dict(args.preset_set),
+        seed=args.seed if args.seed is not None else 0,
+        split=args.split or "auto",
+        data_dir=str(data_dir),
+        database_url=database_url,
+        run_dir=args.run_dir,
+        **{k: v for k, v in overrides.items() if v is not None},
+    )
+    return config, False

@@ -1,0 +1,705 @@
+"""Training jobs of the diffusion policy: ``TrainConfig`` and :func:`train`.
+
+One run = one folder (``run_dir``, see :mod:`.runlog` for the files). :func:`train`
+
+1. opens the dataset in the database and builds train/test :class:`SequenceDataset` s
+   (horizons from the preset). Split ``"auto"``: the thesis per-pose split (§5.3.1) when
+   every pose has enough demos for it (the thesis counts, Table 5.1, or more), else every
+   demo trains and there is no test split (a note says so, and the evaluation runs on the
+   train demos without augmentation);
+2. builds ``DiffusionPolicy(preset, sensors)``, AdamW (preset ``lr``, ``weight_decay``; no
+   decay on biases and norms), a per-step LR schedule (linear warm-up of
+   ``min(preset.warmup_steps, total_steps // 10)`` steps, then cosine to 0), an EMA of the
+   weights (preset ``ema_decay``), gradient clipping (preset ``grad_clip_norm``);
+3. trains ``epochs`` epochs (or ``max_steps`` optimiser steps); on CUDA (``device="auto"``
+   with a GPU) under bf16 autocast, on CPU in plain fp32 with ``torch.set_num_threads`` =
+   the cores this process may use (divided among the local ranks of a distributed run);
+4. every ``eval_every_epochs`` epochs and after the last one evaluates the **EMA** policy on
+   the test split: test loss, and the error of *sampled* actions in mm and degrees
+   (:mod:`.evaluation`); ``best.pt`` keeps the EMA policy with the lowest
+   ``err_mm + err_deg``;
+5. at each epoch end writes ``latest.pt`` (atomically), appends the epoch's row to
+   ``metrics.jsonl`` and replaces ``status.json``.
+
+Seeding: python/numpy/torch are seeded from ``seed``; the shuffling order, the
+augmentation draws and the DataLoader's worker seeds are reseeded at every epoch from
+``(seed, epoch)``, the diffusion noise of training comes from a generator of its own and the
+evaluation uses fixed generators. Every state is in ``latest.pt``, so a run killed at any
+point (SIGKILL included) and resumed (``resume=True`` / ``tactilab train --resume RUN_DIR``)
+continues from its last finished epoch and produces the same losses as a run that was
+never interrupted (same machine, same thread count).
+
+Multi-process (``torchrun``) runs go through :mod:`.ddp`, which calls :func:`train` with a
+:class:`DistContext`; only rank 0 writes files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import Sampler
+
+from . import runlog
+from .checkpoint import FORMAT, atomic_torch_save, capture_rng, load_checkpoint, restore_rng, seed_everything
+from .evaluation import SUM_KEYS, eval_indices, evaluate_sums, executed_steps, finalize
+from .optim import EMA, cosine_with_warmup, effective_warmup, param_groups
+
+SPLITS = ("auto", "thesis", "none")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+class TrainingCancelled(Exception):
+    """Raised inside :func:`train` when ``<run_dir>/CANCEL`` appears or ``should_stop()`` is true."""
+
+
+@dataclass
+class TrainConfig:
+    """What one training run does. Paths may be str or Path; None = default.
+
+    ``preset``: a name of :data:`tactilab.policy.model.presets.PRESETS`;
+    ``preset_overrides``: fields of the preset changed for this run (e.g. ``{"lr": 3e-4}``);
+    ``epochs`` / ``batch_size``: override the preset's; ``max_steps``: stop after this many
+    optimiser steps in total (the LR schedule then spans ``max_steps``).
+    ``eval_every_epochs``: evaluate every N epochs (and always after the last);
+    ``eval_max_samples``: evaluate on at most this many test samples, spread evenly (None: all).
+    ``split``: ``"auto"``, ``"thesis"`` or ``"none"`` (see the module docstring).
+    ``run_dir``: default ``<data_dir>/runs/<dataset>-<preset>-<sensors>-<YYYYmmdd-HHMMSS>``.
+    ``device``: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``.
+    ``num_threads``: torch intra-op threads on CPU (None: the usable cores / local ranks).
+    """
+
+    dataset: str
+    sensors: tuple[str, ...] = ("realsense", "gelsight", "evetac")
+    preset: str = "cpu"
+    preset_overrides: dict[str, Any] = field(default_factory=dict)
+    seed: int = 0
+    epochs: int | None = None
+    max_steps: int | None = None
+    batch_size: int | None = None
+    eval_every_epochs: int = 1
+    eval_max_samples: int | None = 512
+    split: str = "auto"
+    data_dir: str | Path = "data"
+    database_url: str | None = None
+    run_dir: str | Path | None = None
+    device: str = "auto"
+    num_workers: int = 0
+    num_threads: int | None = None
+
+    def __post_init__(self):
+        from ..data.sequence_dataset import SENSORS
+
+        items = (self.sensors,) if isinstance(self.sensors, str) else tuple(self.sensors)
+        sensors = tuple(name.strip() for item in items for name in str(item).split(",") if name.strip())
+        if not sensors:
+            raise ValueError(f"sensors: the combination is empty; choose a non-empty subset of {', '.join(SENSORS)}")
+        for s in sensors:
+            if s not in SENSORS:
+                raise ValueError(f"unknown sensor {s!r}; choose from {', '.join(SENSORS)}")
+        if len(set(sensors)) != len(sensors):
+            raise ValueError(f"sensors: duplicate entries in {','.join(sensors)}")
+        self.sensors = tuple(s for s in SENSORS if s in sensors)  # the policy's (fixed) order
+        if not self.dataset or not isinstance(self.dataset, str):
+            raise ValueError("dataset: a dataset name is required")
+        for name in ("epochs", "max_steps", "batch_size", "eval_max_samples", "num_threads"):
+            v = getattr(self, name)
+            if v is not None and (int(v) != v or v < 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if int(self.eval_every_epochs) != self.eval_every_epochs or self.eval_every_epochs < 1:
+            raise ValueError(f"eval_every_epochs must be an integer >= 1, got {self.eval_every_epochs!r}")
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
+        if self.device not in DEVICES:
+            raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
+        self.preset_overrides = dict(self.preset_overrides or {})
+        self.data_dir = str(Path(self.data_dir).expanduser().absolute())
+        if self.run_dir is not None:
+            self.run_dir = str(Path(self.run_dir).expanduser().absolute())
+        self.resolved_preset()  # unknown preset / bad override → ValueError now
+
+    def resolved_preset(self):
+        """The preset of this run: ``preset`` with ``preset_overrides``, ``epochs`` and ``batch_size`` applied."""
+        from ..model.presets import PolicyPreset, get_preset
+
+        base = get_preset(self.preset)
+        changes = dict(self.preset_overrides)
+        known = {f.name for f in dataclasses.fields(PolicyPreset)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise ValueError(f"unknown preset field(s) {unknown}; known: {sorted(known)}")
+        if self.epochs is not None:
+            changes["epochs"] = int(self.epochs)
+        if self.batch_size is not None:
+            changes["batch_size"] = int(self.batch_size)
+        return base.replace(**changes) if changes else base
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["sensors"] = list(self.sensors)
+        for k in ("data_dir", "run_dir"):
+            d[k] = None if d[k] is None else str(d[k])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+    def default_run_dir(self) -> Path:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        return Path(self.data_dir) / "runs" / f"{self.dataset}-{self.preset}-{'+'.join(self.sensors)}-{stamp}"
+
+
+@dataclass(frozen=True)
+class DistContext:
+    """Where this process sits in a distributed run (single process: the defaults)."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    local_world_size: int = 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+class EpochShardSampler(Sampler[int]):
+    """Seeded shuffle per epoch, sharded across ranks (like ``DistributedSampler``).
+
+    Epoch e's order is ``randperm(n)`` of a generator seeded with ``(seed, e)`` — the same on
+    every rank and independent of what ran before, so a resumed run draws the same order.
+    The order is padded by repetition to a multiple of ``world_size``; rank r takes every
+    ``world_size``-th index from r.
+    """
+
+    def __init__(self, n: int, seed: int, rank: int = 0, world_size: int = 1, shuffle: bool = True):
+        self.n, self.seed, self.rank, self.world_size, self.shuffle = int(n), int(seed), int(rank), int(world_size), shuffle
+        self.epoch = 0
+        self.per_rank = math.ceil(self.n / self.world_size)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def indices(self) -> list[int]:
+        if self.shuffle:
+            g = torch.Generator().manual_seed(derive_seed(self.seed, "shuffle", self.epoch))
+            order = torch.randperm(self.n, generator=g).tolist()
+        else:
+            order = list(range(self.n))
+        total = self.per_rank * self.world_size
+        order = (order * math.ceil(total / max(len(order), 1)))[:total]
+        return order[self.rank : total : self.world_size]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices())
+
+    def __len__(self) -> int:
+        return self.per_rank
+
+
+def derive_seed(seed: int, *parts) -> int:
+    """A 63-bit seed from ``seed`` and labels (stable across processes and runs)."""
+    import hashlib
+
+    h = hashlib.blake2b(repr((int(seed), *parts)).encode(), digest_size=8).digest()
+    return int.from_bytes(h, "little") & (2**63 - 1)
+
+
+class _LossModule(nn.Module):
+    """``forward(batch, generator) = policy.compute_loss(...)``, so DDP sees a forward."""
+
+    def __init__(self, policy: nn.Module):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch, generator=None):
+        return self.policy.compute_loss(batch, generator=generator)
+
+
+def train_step(loss_module, batch, noise_gen, optimizer, scheduler, ema, policy, params, clip_norm, bf16: bool) -> torch.Tensor:
+    """One optimiser step: loss (bf16 autocast on CUDA), backward, clip, AdamW, LR step, EMA update."""
+    with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=bf16):
+        loss = loss_module(batch, noise_gen)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if clip_norm:
+        torch.nn.utils.clip_grad_norm_(params, clip_norm)
+    optimizer.step()
+    if scheduler is not None:
+        scheduler.step()
+    if ema is not None:
+        ema.update(policy)
+    return loss.detach()
+
+
+def resolve_device(name: str, dist: DistContext) -> torch.device:
+    if name == "cpu":
+        return torch.device("cpu")
+    if name == "cuda" or (name == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            raise ValueError("device 'cuda' asked for but no CUDA device is available")
+        index = dist.local_rank % max(torch.cuda.device_count(), 1)
+        torch.cuda.set_device(index)
+        return torch.device("cuda", index)
+    return torch.device("cpu")
+
+
+def usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def build_policy(preset, sensors: Sequence[str]) -> nn.Module:
+    """``DiffusionPolicy(preset, sensors)`` (a module-level hook so tests can substitute)."""
+    from ..model.policy import DiffusionPolicy
+
+    return DiffusionPolicy(preset, tuple(sensors))
+
+
+def check_dataset(config: TrainConfig) -> int:
+    """Number of complete demos of ``config.dataset``; KeyError (naming it) if there is none or no data folder."""
+    from ...backend.demos import list_demos
+    from ...backend.storage.db import default_database_url, init_db
+
+    data_dir = Path(config.data_dir)
+    if not data_dir.is_dir():
+        raise KeyError(f"dataset {config.dataset!r} not found: data folder {str(data_dir)!r} does not exist")
+    sessions = init_db(config.database_url or default_database_url(data_dir))
+    demos = [d for d in list_demos(sessions, config.dataset) if d.status == "complete"]
+    if not demos:
+        raise KeyError(f"dataset {config.dataset!r} not found (no complete demos in {str(data_dir)!r})")
+    return len(demos)
+
+
+def open_datasets(config: TrainConfig, preset):
+    """``(RecordedDatasets, split_used, notes)`` of the run (KeyError: no such dataset / no complete demos)."""
+    from ..data.recorded import build_datasets
+    from ..data.sequence_dataset import SequenceConfig
+    from ...backend.storage.db import default_database_url, init_db
+
+    data_dir = Path(config.data_dir)
+    sessions = init_db(config.database_url or default_database_url(data_dir))
+    seq = SequenceConfig(sensors=tuple(config.sensors), obs_horizon=preset.obs_horizon, pred_horizon=preset.pred_horizon)
+    notes: list[str] = []
+    split = config.split
+    if split == "auto":
+        try:
+            datasets = build_datasets(data_dir, sessions, config.dataset, seq, split="thesis", seed=config.seed)
+            return datasets, "thesis", notes
+        except ValueError as exc:
+            notes.append(f"no thesis split ({exc}); every demo trains, evaluation on the train demos without augmentation")
+            split = "none"
+    datasets = build_datasets(data_dir, sessions, config.dataset, seq, split=split, seed=config.seed)
+    if datasets.test is None and not notes:
+        notes.append("no test split; evaluation on the train demos without augmentation")
+    return datasets, split, notes
+
+
+def _all_reduce_sums(values: dict[str, float], dist: DistContext, device: torch.device) -> dict[str, float]:
+    if not dist.distributed:
+        return values
+    import torch.distributed as tdist
+
+    keys = list(values)
+    t = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64, device=device)
+    tdist.all_reduce(t)
+    return dict(zip(keys, t.tolist()))
+
+
+def _gather(obj, dist: DistContext) -> list:
+    if not dist.distributed:
+        return [obj]
+    import torch.distributed as tdist
+
+    out = [None] * dist.world_size
+    tdist.all_gather_object(out, obj)
+    return out
+
+
+def _barrier(dist: DistContext) -> None:
+    if dist.distributed:
+        import torch.distributed as tdist
+
+        tdist.barrier()
+
+
+def _broadcast_flag(flag: bool, dist: DistContext, device: torch.device) -> bool:
+    """True on every rank if any rank says True (a cancel seen by one rank stops all)."""
+    if not dist.distributed:
+        return flag
+    import torch.distributed as tdist
+
+    t = torch.tensor([1.0 if flag else 0.0], device=device)
+    tdist.all_reduce(t, op=tdist.ReduceOp.MAX)
+    return bool(t.item() > 0)
+
+
+def _round(v, nd: int = 6):
+    return None if v is None else float(f"{float(v):.{nd}g}")
+
+
+def _final_status(run_dir: Path, state: str, message: str) -> None:
+    """``status.json`` → ``state`` with ``message``, keeping the progress fields of the last update."""
+    st = runlog.read_json(run_dir / runlog.STATUS_FILE, {}) or {}
+    extra = {k: v for k, v in st.items() if k not in ("state", "progress", "pid", "message", "updated_at")}
+    runlog.write_status(run_dir, state, st.get("progress", 0.0), message, **extra)
+
+
+def train(
+    config: TrainConfig,
+    progress: Callable[[dict], None] | None = None,
+    *,
+    resume: bool = False,
+    should_stop: Callable[[], bool] | None = None,
+    dist: DistContext | None = None,
+) -> dict:
+    """Run (or, ``resume=True``, continue) the training of ``config``; returns a summary dict.
+
+    ``progress(event)``: called with ``{"kind": "start", ...}``, ``{"kind": "step", "epoch",
+    "step", "total_steps", "loss", "lr"}`` (every step on CPU, every 10th on CUDA),
+    ``{"kind": "epoch", **metrics_row}`` and ``{"kind": "end", **summary}`` (rank 0 only).
+    ``should_stop()``: checked after every step, like the ``CANCEL`` file; either stops the run
+    with state ``cancelled`` (the last finished epoch stays resumable) and raises
+    :class:`TrainingCancelled`. Errors: KeyError (dataset not found), ValueError (bad
+    configuration, existing run without ``resume``).
+    """
+    dist = dist or DistContext()
+    preset = config.resolved_preset()
+    device = resolve_device(config.device, dist)
+    old_threads = torch.get_num_threads()
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+        torch.backends.cudnn.benchmark = True
+    else:
+        torch.set_num_threads(config.num_threads or max(1, usable_cores() // max(dist.local_world_size, 1)))
+    try:
+        return _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist) -> dict:
+    run_dir = Path(config.run_dir) if config.run_dir is not None else None
+    if run_dir is None:
+        if resume:
+            raise ValueError("resume needs the run folder (run_dir)")
+        run_dir = config.default_run_dir()
+        if dist.distributed:  # every rank must agree on the folder
+            run_dir = Path(_gather(str(run_dir), dist)[0])
+        config.run_dir = str(run_dir)
+    latest_path = run_dir / "latest.pt"
+    check_dataset(config)
+    if not resume and latest_path.exists():
+        raise ValueError(f"run folder {str(run_dir)!r} already holds a run; resume it (--resume) or choose another --run-dir")
+    if dist.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / runlog.CANCEL_FILE).unlink(missing_ok=True)
+        runlog.write_status(run_dir, "starting", 0.0, "building datasets")
+    started = time.perf_counter()
+    try:
+        return _train(config, preset, device, run_dir, progress, resume, should_stop, dist, started)
+    except TrainingCancelled as exc:
+        if dist.is_main:
+            _final_status(run_dir, "cancelled", str(exc) or "cancelled")
+        raise
+    except KeyboardInterrupt:
+        if dist.is_main:
+            _final_status(run_dir, "cancelled", "interrupted (SIGINT/SIGTERM); resume continues from the last finished epoch")
+        raise
+    except BaseException as exc:
+        if dist.is_main:
+            _final_status(run_dir, "failed", f"{type(exc).__name__}: {exc}")
+        raise
+
+
+def _train(config, preset, device, run_dir, progress, resume, should_stop, dist, started) -> dict:
+    emit = progress if (progress is not None and dist.is_main) else (lambda event: None)
+    use_cuda = device.type == "cuda"
+    seed_everything(config.seed)
+    datasets, split_used, notes = open_datasets(config, preset)
+    train_ds = datasets.train
+    eval_ds = datasets.test if datasets.test is not None else train_ds
+    eval_on = "test" if datasets.test is not None else "train"
+    normalizers = train_ds.normalizers
+    action_norm = normalizers.lowdim["action"]
+
+    # --- model, optimiser, schedule, EMA ---------------------------------------------
+    seed_everything(config.seed)  # the same initial weights whatever the dataset build drew
+    policy = build_policy(preset, config.sensors).to(device)
+    ema = EMA(policy, preset.ema_decay)
+    # betas (0.9, 0.95): Chi et al.'s transformer setting for Diffusion Policy.
+    optimizer = torch.optim.AdamW(param_groups(policy, preset.weight_decay), lr=preset.lr, betas=(0.9, 0.95))
+    loss_module: nn.Module = _LossModule(policy)
+    if dist.distributed:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        loss_module = DDP(loss_module, device_ids=[device.index] if use_cuda else None)
+
+    from ..data.sequence_dataset import make_loader
+
+    batch_size = int(preset.batch_size)
+    sampler = EpochShardSampler(len(train_ds), config.seed, dist.rank, dist.world_size)
+    drop_last = sampler.per_rank >= batch_size
+    loader = make_loader(
+        train_ds,
+        batch_size=batch_size,
+        shuffle=False,
+        sampler=sampler,
+        num_workers=config.num_workers,
+        seed=config.seed,
+        drop_last=drop_last,
+        persistent_workers=False,  # workers reseeded every epoch (exact resume)
+        pin_memory=use_cuda,
+    )
+    steps_per_epoch = len(loader)
+    if steps_per_epoch == 0:
+        raise ValueError("the train split has no batch")
+    total_steps = preset.epochs * steps_per_epoch
+    if config.max_steps is not None:
+        total_steps = min(total_steps, int(config.max_steps)) if config.epochs is not None else int(config.max_steps)
+    n_epochs = math.ceil(total_steps / steps_per_epoch)
+    warmup = effective_warmup(preset.warmup_steps, total_steps)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, cosine_with_warmup(warmup, total_steps))
+    noise_gen = torch.Generator(device=device).manual_seed(derive_seed(config.seed, "noise", dist.rank))
+    exec_steps = executed_steps(preset.obs_horizon, preset.action_horizon, preset.pred_horizon)
+    eval_idx = eval_indices(len(eval_ds), config.eval_max_samples)
+    eval_idx_rank = eval_idx[dist.rank :: dist.world_size]
+    model_config = policy.config_dict()
+
+    start_epoch, global_step = 0, 0
+    best = {"score": None, "epoch": None}
+    if resume and not (run_dir / "latest.pt").exists():
+        notes.append("resume: no checkpoint yet (killed before the first epoch ended); starting from scratch")
+        resume = False
+        if dist.is_main:
+            runlog.truncate_metrics(run_dir, 0)
+    if resume:
+        saved = runlog.read_json(run_dir / "config.json") or {}
+        ids = ([d.id for d in datasets.train_demos], [d.id for d in datasets.test_demos])
+        if "train_demo_ids" in saved and (saved["train_demo_ids"], saved.get("test_demo_ids", [])) != ids:
+            raise ValueError(
+                f"dataset {config.dataset!r} changed since the run started (its demos or split differ); "
+                "it cannot be resumed exactly — start a new run"
+            )
+        ckpt = load_checkpoint(run_dir / "latest.pt", map_location=device)
+        policy.load_state_dict(ckpt["model"])
+        ema.load_state_dict(ckpt["ema"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        start_epoch, global_step = int(ckpt["epoch"]), int(ckpt["global_step"])
+        if int(ckpt.get("total_steps", total_steps)) != total_steps:
+            notes.append(f"resume: the LR schedule now spans {total_steps} steps (was {ckpt.get('total_steps')})")
+        best = dict(ckpt.get("best") or best)
+        rng = ckpt.get("rng") or []
+        if len(rng) == dist.world_size:
+            restore_rng(rng[dist.rank], device, loader.generator, noise_gen)
+        else:  # another world size: fresh, still deterministic streams
+            notes.append(f"resumed with {dist.world_size} processes (checkpoint had {len(rng)}): RNG streams reseeded")
+            seed_everything(derive_seed(config.seed, "resume", start_epoch, dist.rank))
+        if dist.is_main:
+            runlog.truncate_metrics(run_dir, start_epoch, ckpt.get("last_row"))
+        del ckpt
+
+    config_payload = {
+        "train_config": config.to_dict(),
+        "preset": preset.to_dict(),
+        "sensors": list(config.sensors),
+        "model_config": model_config,
+        "split": split_used,
+        "eval_on": eval_on,
+        "train_demo_ids": [d.id for d in datasets.train_demos],
+        "test_demo_ids": [d.id for d in datasets.test_demos],
+        "train_samples": len(train_ds),
+        "eval_samples": int(len(eval_idx)),
+        "steps_per_epoch": steps_per_epoch,
+        "total_steps": total_steps,
+        "epochs": n_epochs,
+        "warmup_steps": warmup,
+        "world_size": dist.world_size,
+        "device": str(device),
+        "autocast": "bf16" if use_cuda else None,
+        "notes": notes,
+        "parameters": sum(p.numel() for p in policy.parameters()),
+    }
+    if dist.is_main:
+        runlog.atomic_write_json(run_dir / "config.json", config_payload)
+        runlog.atomic_write_json(run_dir / "normalizers.json", normalizers.to_dict())
+    emit({"kind": "start", "run_dir": str(run_dir), "start_epoch": start_epoch, **{k: config_payload[k] for k in ("epochs", "total_steps", "steps_per_epoch", "train_samples", "split", "notes", "device")}})
+
+    def status(state: str, message: str, epoch: int) -> None:
+        if dist.is_main:
+            runlog.write_status(run_dir, state, global_step / total_steps, message, epoch=epoch, epochs=n_epochs, step=global_step, total_steps=total_steps)
+
+    status("running", f"epoch {start_epoch}/{n_epochs} done, step {global_step}/{total_steps}", start_epoch)
+    cancel_file = run_dir / runlog.CANCEL_FILE
+
+    def move(batch: dict) -> dict:
+        return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+    log_every = 10 if use_cuda else 1
+    rank_samples = 0
+    last_row = None
+    params = [p for p in policy.parameters() if p.requires_grad]
+    for epoch in range(start_epoch, n_epochs):
+        if global_step >= total_steps:
+            break
+        # Everything an epoch draws depends on (seed, epoch) or on restored state only.
+        sampler.set_epoch(epoch)
+        loader.generator.manual_seed(derive_seed(config.seed, "loader", epoch, dist.rank))
+        train_ds.generator().manual_seed(derive_seed(config.seed, "augment", epoch, dist.rank))
+        train_ds.train_mode(True)
+        loss_module.train()
+        t_epoch = time.perf_counter()
+        loss_sum = torch.zeros((), dtype=torch.float64, device=device)
+        n_samples = 0
+        steps_this_epoch = 0
+        for batch in loader:
+            if global_step >= total_steps:
+                break
+            batch = move(batch)
+            b = int(batch["action"].shape[0])
+            loss = train_step(loss_module, batch, noise_gen, optimizer, scheduler, ema, policy, params, preset.grad_clip_norm, use_cuda)
+            global_step += 1
+            steps_this_epoch += 1
+            loss_sum += loss.detach().double() * b
+            n_samples += b
+            rank_samples += b
+            if global_step % log_every == 0 or steps_this_epoch == steps_per_epoch:
+                emit({"kind": "step", "epoch": epoch + 1, "epochs": n_epochs, "step": global_step, "total_steps": total_steps, "loss": float(loss.detach()), "lr": scheduler.get_last_lr()[0]})
+            if dist.distributed and global_step % log_every:
+                continue  # the cancel check is a collective: every log_every steps on CUDA
+            stop = cancel_file.exists() or (should_stop is not None and should_stop())
+            if _broadcast_flag(stop, dist, device):
+                raise TrainingCancelled(f"cancelled at step {global_step} (epoch {epoch + 1}); resume continues from epoch {epoch}")
+        epoch_s = time.perf_counter() - t_epoch
+        sums = _all_reduce_sums({"loss_sum": float(loss_sum), "n": float(n_samples)}, dist, device)
+        train_loss = sums["loss_sum"] / max(sums["n"], 1.0)
+        row = {
+            "epoch": epoch + 1,
+            "step": global_step,
+            "train_loss": _round(train_loss),
+            "lr": _round(scheduler.get_last_lr()[0]),
+            "epoch_s": round(epoch_s, 3),
+            "samples_per_s": round(sums["n"] / max(epoch_s, 1e-9), 2),
+        }
+        last_epoch = epoch + 1 == n_epochs or global_step >= total_steps
+        evaluated = (epoch + 1) % config.eval_every_epochs == 0 or last_epoch
+        t_eval = time.perf_counter()
+        if evaluated:
+            ema.module.eval()
+            ev = evaluate_sums(
+                ema.module, eval_ds, eval_idx_rank, action_norm, exec_steps, batch_size, device,
+                seed=derive_seed(config.seed, "eval", dist.rank),
+                sampler=preset.inference_sampler, sample_steps=preset.inference_steps, to_device=move,
+            )
+            metrics = finalize(_all_reduce_sums(ev, dist, device))
+        else:
+            metrics = finalize(dict.fromkeys(SUM_KEYS, 0.0))
+        row.update({k: _round(v) for k, v in metrics.items()})
+        row["eval_s"] = round(time.perf_counter() - t_eval, 3) if evaluated else None
+        score = metrics["test_action_score"]
+        is_best = evaluated and score is not None and (best["score"] is None or score < best["score"])
+        row["best"] = bool(is_best)
+        row["time"] = round(time.time(), 3)
+        if is_best:
+            best = {"score": float(score), "epoch": epoch + 1}
+        rng_states = _gather(capture_rng(device, loader.generator, noise_gen), dist)
+        if dist.is_main:
+            common = {
+                "format": FORMAT,
+                "model_config": model_config,
+                "preset": preset.to_dict(),
+                "sensors": list(config.sensors),
+                "normalizers": normalizers.to_dict(),
+                "train_config": config.to_dict(),
+                "dataset": config.dataset,
+                "epoch": epoch + 1,
+                "global_step": global_step,
+            }
+            if is_best:
+                atomic_torch_save({**common, "kind": "best", "policy_state": ema.module.state_dict(), "metrics": row}, run_dir / "best.pt")
+            atomic_torch_save(
+                {
+                    **common,
+                    "kind": "latest",
+                    "total_steps": total_steps,
+                    "model": policy.state_dict(),
+                    "ema": ema.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "scheduler": scheduler.state_dict(),
+                    "rng": rng_states,
+                    "best": best,
+                    "last_row": row,
+                    "world_size": dist.world_size,
+                },
+                run_dir / "latest.pt",
+            )
+            runlog.append_metrics(run_dir, row)
+        status("running", f"epoch {epoch + 1}/{n_epochs} done, step {global_step}/{total_steps}", epoch + 1)
+        emit({"kind": "epoch", "epochs": n_epochs, **row})
+        last_row = row
+        _barrier(dist)
+
+    wall_s = time.perf_counter() - started
+    rows = runlog.read_metrics(run_dir) if dist.is_main else []
+    final_epoch = rows[-1]["epoch"] if rows else (last_row or {}).get("epoch", start_epoch)
+    summary = {
+        "run_dir": str(run_dir),
+        "dataset": config.dataset,
+        "preset": preset.name,
+        "sensors": list(config.sensors),
+        "epochs": final_epoch,
+        "steps": global_step,
+        "resumed_from_epoch": start_epoch if resume else None,
+        "split": split_used,
+        "eval_on": eval_on,
+        "train_samples": len(train_ds),
+        "device": str(device),
+        "world_size": dist.world_size,
+        "best_epoch": best["epoch"],
+        "best_score": _round(best["score"]),
+        "final": rows[-1] if rows else last_row,
+        "samples_per_s": _round(np.mean([r["samples_per_s"] for r in rows if r["epoch"] > start_epoch]) if rows and final_epoch > start_epoch else None),
+        "wall_s": round(wall_s, 2),
+        "best_path": str(run_dir / "best.pt"),
+        "latest_path": str(run_dir / "latest.pt"),
+        "notes": notes,
+        "rank": dist.rank,
+        "rank_samples": rank_samples,
+        "param_checksum": float(sum(p.detach().double().abs().sum() for p in policy.parameters())),
+    }
+    if dist.is_main:
+        runlog.write_status(run_dir, "finished", 1.0, f"finished: {final_epoch} epochs, {global_step} steps, best epoch {best['epoch']}", epoch=final_epoch, epochs=n_epochs, step=global_step, total_steps=total_steps)
+    emit({"kind": "end", **summary})
+    return summary
+
+
+def resume_config(run_dir: str | Path, **overrides) -> TrainConfig:
+    """The :class:`TrainConfig` saved in ``run_dir/config.json``, with ``overrides`` (e.g. ``epochs``) applied."""
+    run_dir = Path(run_dir)
+    payload = runlog.read_json(run_dir / "config.json")
+    if payload is None:
+        raise ValueError(f"{str(run_dir)!r} is not a training run folder (no config.json)")
+    d = dict(payload["train_config"])
+    d.update({k: v for k, v in overrides.items() if v is not None})
+    d["run_dir"] = str(run_dir)
+    return TrainConfig.from_dict(d)
