@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from .cli_data import add_data_commands
+from .cli_policy import add_policy_commands
 from .cli_train import add_train_commands
 
 
@@ -96,6 +97,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
             "sensors": loader["sensors"],
             **recording,
         }
+    elif args.what == "inference":
+        from .cli_policy import bench_inference
+
+        result = bench_inference(progress=not args.json or sys.stderr.isatty())
     elif args.what == "train":
         from ..policy.train.bench import bench_train
 
@@ -133,9 +138,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_data_commands(sub)
     add_train_commands(sub)
+    add_policy_commands(sub)
 
     bench = sub.add_parser("bench", help="benchmarks; --json prints one JSON object on the last line")
-    bench.add_argument("what", choices=["sim", "demonstrator", "dataset", "train"])
+    bench.add_argument("what", choices=["sim", "demonstrator", "dataset", "train", "inference"])
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--repeats", type=int, default=3, help="sim/dataset: repeats for the median")
     bench.add_argument("--seeds", type=int, default=20, help="demonstrator: seeds per pose")

@@ -1,0 +1,10 @@
+"""tactilab.policy.export: ONNX export of a trained diffusion policy (needs torch).
+
+:func:`~.onnx_export.export_policy` writes the encoder, condition and denoiser graphs,
+normalisers, scheduler tables and a manifest, after a parity check against PyTorch;
+:class:`tactilab.policy.runtime.OnnxPolicy` runs the result without torch.
+"""
+
+from .onnx_export import PARITY_TOLERANCE, ExportError, ParityError, export_policy, parity_summary
+
+__all__ = ["PARITY_TOLERANCE", "ExportError", "ParityError", "export_policy", "parity_summary"]

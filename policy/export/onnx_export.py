@@ -1,0 +1,615 @@
+"""ONNX export of a trained diffusion policy, gated by a parity check against PyTorch.
+
+:func:`export_policy` writes into one folder (read by :class:`tactilab.policy.runtime.OnnxPolicy`)::
+
+    encoder_<sensor>.onnx   image (N, C, H, W) normalised float32 → latent (N, latent_dim)
+    condition.onnx          latent_<sensor> (B, T_o, latent_dim) …, ee_pose (B, T_o, 7)
+                            → memory_obs (B, n_layers, 2, T_o, d_model): the cross-attention
+                            keys / values of the observation tokens (once per inference)
+    denoiser.onnx           noisy_actions (B, T_p, 7), timestep (B,) int64, memory_obs
+                            → noise_pred (B, T_p, 7): one reverse step; the time token's
+                            keys / values of all T train steps are a table in the graph
+                            (they depend on the step only), gathered by ``timestep``
+    *.fp16.onnx             with ``fp16=True``: fp16 weights and activations, float32 I/O
+                            (for GPU execution providers; the CPU provider is no faster)
+    *.int8.onnx             with ``int8=True``: dynamic int8 quantisation (onnxruntime) of
+                            the MatMul / Gemm weights of the condition and denoiser graphs
+                            (the encoders stay fp32: ConvInteger is slower than fp32 Conv
+                            on the CPU provider)
+    normalizers.json        ``Normalizers.to_dict()`` of the policy's train split
+    scheduler.json          β, α, ᾱ tables and, for every exported sampler, its timesteps
+                            and step coefficients (``step_coefficients`` of
+                            :mod:`tactilab.policy.model.schedulers`)
+    manifest.json           preset, sensors, horizons, samplers, image specs / shapes,
+                            file names and I/O names, opset, parity results, source
+
+Parity, before anything reaches ``out_dir``: the graphs are written to a temporary folder
+next to it, loaded in onnxruntime (CPU) and run through the runtime's sampler on a batch
+of 2 random observations; PyTorch runs the **uncached training path**
+(``policy.condition`` + ``denoiser.forward`` every step + the scheduler's ``step``) on the
+same observations with the same initial noise and the same per-step noise. For every
+exported sampler the max abs difference of the denoised chunk (normalised units) must be
+≤ :data:`PARITY_TOLERANCE` (1e-3) for fp32, else :class:`ParityError` (with the measured
+values) is raised and the temporary folder removed; fp16 / int8 differences are measured
+the same way and recorded, not gated. On success the folder is renamed into place (a
+previous export there is replaced).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import math
+import os
+import shutil
+import tempfile
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec
+from ..runtime.onnx_policy import MANIFEST_FILE, MANIFEST_FORMAT, OnnxPolicy, step_coefficient_row
+
+PARITY_TOLERANCE = 1e-3
+"""Max abs difference (normalised action units) of the fp32 chunk allowed against PyTorch."""
+PARITY_BATCH = 2
+EXTRA_SAMPLERS = (("ddpm", 30), ("ddim", 10))
+"""Exported besides the preset's own sampler: the thesis sampler (DDPM 30) and DDIM 10."""
+EXPORTERS = ("dynamo", "torchscript")
+NORMALIZERS_FILE = "normalizers.json"
+SCHEDULER_FILE = "scheduler.json"
+
+ENC_IN, ENC_OUT = "image", "latent"
+COND_POSE, COND_OUT = "ee_pose", "memory_obs"
+DEN_NOISY, DEN_T, DEN_MEM, DEN_OUT = "noisy_actions", "timestep", "memory_obs", "noise_pred"
+
+
+class ExportError(ValueError):
+    """Bad input to the exporter (missing checkpoint, normalisers, folder in the way …)."""
+
+
+class ParityError(RuntimeError):
+    """The fp32 ONNX policy differs from PyTorch by more than the tolerance; nothing was written."""
+
+    def __init__(self, message: str, parity: dict):
+        super().__init__(message)
+        self.parity = parity
+        diffs = [v.get("max_abs_diff", math.nan) for v in parity.values()]
+        self.max_abs_diff = max((d if math.isfinite(d) else math.inf for d in diffs), default=math.nan)
+
+
+# --- graph wrappers ----------------------------------------------------------------------
+class _EncoderGraph(nn.Module):
+    def __init__(self, encoder: nn.Module):
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.encoder(image)
+
+
+class _ConditionBase(nn.Module):
+    def __init__(self, denoiser: nn.Module):
+        super().__init__()
+        self.denoiser = denoiser
+
+    def _memory(self, parts) -> torch.Tensor:
+        return self.denoiser.encode_condition(torch.cat(parts, dim=-1))
+
+
+class _Condition1(_ConditionBase):
+    def forward(self, l0, ee_pose):
+        return self._memory([l0, ee_pose])
+
+
+class _Condition2(_ConditionBase):
+    def forward(self, l0, l1, ee_pose):
+        return self._memory([l0, l1, ee_pose])
+
+
+class _Condition3(_ConditionBase):
+    def forward(self, l0, l1, l2, ee_pose):
+        return self._memory([l0, l1, l2, ee_pose])
+
+
+_CONDITIONS = {1: _Condition1, 2: _Condition2, 3: _Condition3}
+
+
+class _DenoiserGraph(nn.Module):
+    """``denoise_step`` with the time token's K/V gathered from a table of all train steps."""
+
+    def __init__(self, denoiser: nn.Module, train_timesteps: int):
+        super().__init__()
+        self.denoiser = denoiser
+        with torch.no_grad():
+            table = denoiser.time_kv(torch.arange(int(train_timesteps)))  # (T, L, 2, 1, d)
+        self.register_buffer("time_kv_table", table.detach().clone(), persistent=False)
+
+    def forward(self, noisy_actions, timestep, memory_obs):
+        kv = self.time_kv_table.index_select(0, timestep)
+        return self.denoiser.denoise_step(noisy_actions, timestep, memory_obs, time_kv=kv)
+
+
+# --- helpers -------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _quiet(root_logger: bool = False):
+    """torch.onnx prints progress to stdout and logs warnings; keep the CLI's stdout clean."""
+    loggers = [logging.getLogger(n) for n in ("torch.onnx", "torch.export", "torch._dynamo", "onnxscript")]
+    if root_logger:  # onnxruntime.quantization warns through the root logger
+        loggers.append(logging.getLogger())
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        for lg, lv in zip(loggers, levels):
+            lg.setLevel(lv)
+
+
+def _onnx_export(module: nn.Module, args: tuple, path: Path, input_names, output_names, batch_axes: dict,
+                 exporter: str, opset: int | None) -> None:
+    """Export ``module`` on ``args`` to ``path``; ``batch_axes``: input name → dim name of axis 0."""
+    module.eval()
+    with _quiet(), torch.no_grad():
+        if exporter == "dynamo":
+            dims = {d: torch.export.Dim(d) for d in set(batch_axes.values())}
+            shapes = tuple({0: dims[batch_axes[n]]} if n in batch_axes else None for n in input_names)
+            program = torch.onnx.export(
+                module, args, dynamo=True, input_names=list(input_names), output_names=list(output_names),
+                dynamic_shapes=shapes, opset_version=opset, external_data=False, optimize=True, verbose=False,
+            )
+            program.save(str(path), external_data=False)
+        else:
+            axes = {n: {0: d} for n, d in batch_axes.items()}
+            axes.update({n: {0: next(iter(batch_axes.values()))} for n in output_names})
+            torch.onnx.export(
+                module, args, str(path), dynamo=False, input_names=list(input_names), output_names=list(output_names),
+                dynamic_axes=axes, opset_version=opset or 17, do_constant_folding=True,
+            )
+
+
+def _opset(path: Path) -> int:
+    import onnx
+
+    model = onnx.load(str(path), load_external_data=False)
+    return int(next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0))
+
+
+def _spec_dict(spec: ImageSpec) -> dict:
+    return {
+        "channels": int(spec.channels),
+        "out_hw": [int(v) for v in spec.out_hw],
+        "roi_hw": None if spec.roi_hw is None else [int(v) for v in spec.roi_hw],
+        "roi_offset": [int(v) for v in spec.roi_offset],
+        "interpolation": int(spec.interpolation),
+        "shape": list(spec.shape),
+    }
+
+
+def _policy_shape(spec: ImageSpec) -> tuple[int, int, int]:
+    return tuple(int(v) for v in spec.shape)
+
+
+def _sampler_list(policy, samplers) -> list[tuple[str, int]]:
+    p = policy.preset
+    default = (p.inference_sampler, int(p.inference_steps))
+    wanted = [default, *(EXTRA_SAMPLERS if samplers is None else samplers)]
+    out: list[tuple[str, int]] = []
+    for item in wanted:
+        if isinstance(item, str):
+            kind, _, steps = item.partition("-")
+            item = (kind, int(steps) if steps else p.inference_steps)
+        kind, steps = str(item[0]), min(int(item[1]), p.train_timesteps)
+        if kind not in ("ddpm", "ddim"):
+            raise ExportError(f"unknown sampler {kind!r}; choose ddpm or ddim")
+        if (kind, steps) not in out:
+            out.append((kind, steps))
+    return out
+
+
+def _scheduler_json(policy, samplers: list[tuple[str, int]]) -> dict:
+    from ..model.schedulers import make_scheduler
+
+    p = policy.preset
+    base = policy.make_sampler("ddpm", p.train_timesteps)
+    table: dict[str, Any] = {
+        "train_timesteps": int(p.train_timesteps),
+        "beta_start": p.beta_start,
+        "beta_end": p.beta_end,
+        "schedule": "cosine",
+        "clip_sample": bool(p.clip_sample),
+        "betas": base.betas.tolist(),
+        "alphas": base.alphas.tolist(),
+        "alphas_cumprod": base.alphas_cumprod.tolist(),
+        "default": f"{samplers[0][0]}-{samplers[0][1]}",
+        "samplers": {},
+    }
+    for kind, steps in samplers:
+        sched = make_scheduler(kind, p, steps)
+        rows = []
+        for t in sched.timesteps:
+            prev = sched.prev_timestep(t)
+            rows.append(step_coefficient_row(t, prev, sched.step_coefficients(t)))
+        entry = {"kind": kind, "steps": int(steps), "timesteps": [int(t) for t in sched.timesteps], "coefficients": rows}
+        if kind == "ddim":
+            entry["eta"] = float(sched.eta)
+        table["samplers"][f"{kind}-{steps}"] = entry
+    return table
+
+
+def _normalizers(policy, normalizers):
+    from ..data.normalize import Normalizers
+
+    if normalizers is None:
+        raise ExportError("normalizers: required when exporting a policy object (they come with a checkpoint)")
+    if isinstance(normalizers, (str, Path)):
+        normalizers = json.loads(Path(normalizers).read_text())
+    if isinstance(normalizers, Mapping):
+        normalizers = Normalizers.from_dict(dict(normalizers))
+    if not isinstance(normalizers, Normalizers):
+        raise ExportError(f"normalizers: expected Normalizers, a dict or a JSON path, got {type(normalizers).__name__}")
+    for key in ("obs.ee_pose", "action"):
+        if key not in normalizers.lowdim:
+            raise ExportError(f"normalizers: no low-dim normaliser for {key!r}")
+    for s in policy.sensors:
+        if s not in normalizers.images:
+            raise ExportError(f"normalizers: no image normaliser for {s!r}")
+    return normalizers
+
+
+def _load_source(checkpoint_or_policy, normalizers):
+    from ..model.policy import DiffusionPolicy
+
+    if isinstance(checkpoint_or_policy, DiffusionPolicy):
+        return checkpoint_or_policy, _normalizers(checkpoint_or_policy, normalizers), {"checkpoint": None}
+    if not isinstance(checkpoint_or_policy, (str, os.PathLike)):
+        raise ExportError(f"expected a checkpoint path or a DiffusionPolicy, got {type(checkpoint_or_policy).__name__}")
+    path = Path(checkpoint_or_policy)
+    if path.is_dir():
+        path = path / "best.pt" if (path / "best.pt").exists() else path / "latest.pt"
+    if not path.is_file():
+        raise ExportError(f"checkpoint not found: {checkpoint_or_policy}")
+    from ..train.checkpoint import load_policy
+
+    try:
+        policy, norms, ckpt = load_policy(path)
+    except ExportError:
+        raise
+    except Exception as exc:  # a foreign file, a torn one, a mismatched state dict
+        raise ExportError(f"{path}: cannot load a policy checkpoint ({type(exc).__name__}: {exc})") from None
+    if normalizers is not None:
+        norms = normalizers
+    source = {
+        "checkpoint": str(path.resolve()),
+        "kind": ckpt.get("kind"),
+        "epoch": ckpt.get("epoch"),
+        "global_step": ckpt.get("global_step"),
+        "dataset": ckpt.get("dataset"),
+    }
+    return policy, _normalizers(policy, norms), source
+
+
+# --- parity -------------------------------------------------------------------------------
+def _parity_inputs(policy, normalizers, specs: Mapping[str, ImageSpec], seed: int):
+    """Random uint8 frames (normalised as the runtime does) and poses, noise per sampler step."""
+    rng = np.random.default_rng(seed)
+    B, To = PARITY_BATCH, policy.obs_horizon
+    images = {}
+    for s in policy.sensors:
+        C, H, W = _policy_shape(specs[s])
+        u8 = rng.integers(0, 256, size=(B, To, C, H, W), dtype=np.uint8)
+        images[s] = normalizers.images[s].normalize(u8).astype(np.float32)
+    pose = rng.uniform(-1.0, 1.0, size=(B, To, 7)).astype(np.float32)
+    return images, pose, rng
+
+
+def _torch_reference(policy, images, pose, kind: str, steps: int, x_init: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """The chunk of the uncached training path (``denoiser.forward`` each step)."""
+    batch = {f"obs.{s}": torch.from_numpy(v) for s, v in images.items()}
+    batch["obs.ee_pose"] = torch.from_numpy(pose)
+    sched = policy.make_sampler(kind, steps)
+    with torch.inference_mode():
+        cond = policy.condition(batch)
+        x = torch.from_numpy(x_init).clone()
+        B = x.shape[0]
+        for i, t in enumerate(sched.timesteps):
+            eps = policy.denoiser(x, torch.full((B,), int(t), dtype=torch.long), cond)
+            x = sched.step(eps, t, x, noise=torch.from_numpy(z[i]))
+    return x.numpy()
+
+
+def _measure(runtime: OnnxPolicy, policy, images, pose, samplers, rng, reference: dict | None) -> tuple[dict, dict]:
+    """Max abs diff per sampler of ``runtime`` against the torch chunks (computed if ``reference`` is None)."""
+    results, refs = {}, reference if reference is not None else {}
+    B, Tp = PARITY_BATCH, policy.pred_horizon
+    for kind, steps in samplers:
+        key = f"{kind}-{steps}"
+        if reference is None:
+            x_init = rng.standard_normal((B, Tp, 7), dtype=np.float32)
+            z = rng.standard_normal((steps, B, Tp, 7), dtype=np.float32)
+            refs[key] = (x_init, z, _torch_reference(policy, images, pose, kind, steps, x_init, z))
+        x_init, z, ref = refs[key]
+        t0 = time.perf_counter()
+        try:
+            got, _ = runtime.sample_normalized(images, pose, key, noise=x_init, step_noise=z)
+        except Exception as exc:  # e.g. an fp16 kernel the CPU provider lacks
+            results[key] = {"max_abs_diff": math.nan, "error": f"{type(exc).__name__}: {exc}"[:300]}
+            continue
+        diff = np.abs(got.astype(np.float64) - ref.astype(np.float64))
+        results[key] = {
+            "max_abs_diff": float(np.nanmax(diff)) if np.isfinite(got).all() else math.inf,
+            "mean_abs_diff": float(np.mean(diff)) if np.isfinite(got).all() else math.inf,
+            "ms": round((time.perf_counter() - t0) * 1e3, 2),
+        }
+    return results, refs
+
+
+# --- conversions ---------------------------------------------------------------------------
+def _to_fp16(src: Path, dst: Path) -> None:
+    import onnx
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    with _quiet():
+        model = convert_float_to_float16(onnx.load(str(src)), keep_io_types=True)
+    onnx.save(model, str(dst))
+
+
+def _to_int8(src: Path, dst: Path) -> None:
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    with _quiet(root_logger=True):
+        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+
+
+def _variant_files(files: dict, suffix: str, encoders_too: bool) -> dict:
+    def name(f: str) -> str:
+        return f[: -len(".onnx")] + f".{suffix}.onnx"
+
+    return {
+        "encoders": {s: (name(f) if encoders_too else f) for s, f in files["encoders"].items()},
+        "condition": name(files["condition"]),
+        "denoiser": name(files["denoiser"]),
+    }
+
+
+def _replace_dir(tmp: Path, out: Path) -> None:
+    """Move ``tmp`` to ``out``; an existing export (or empty folder) there is replaced."""
+    if out.exists():
+        if not out.is_dir():
+            raise ExportError(f"{out}: exists and is not a folder")
+        if any(out.iterdir()) and not (out / MANIFEST_FILE).exists():
+            raise ExportError(f"{out}: exists, is not empty and holds no policy export; choose another --out")
+        old = out.with_name(f".{out.name}.old-{os.getpid()}-{int(time.time() * 1e3)}")
+        os.replace(out, old)
+        try:
+            os.replace(tmp, out)
+        except BaseException:
+            os.replace(old, out)
+            raise
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
+def _write_json(path: Path, payload: dict) -> None:
+    path.write_text(json.dumps(payload, indent=1, default=float) + "\n")
+
+
+# --- the exporter ----------------------------------------------------------------------------
+def export_policy(
+    checkpoint_or_policy,
+    normalizers=None,
+    out_dir: str | Path | None = None,
+    fp16: bool = False,
+    int8: bool = False,
+    *,
+    samplers: Sequence | None = None,
+    image_specs: Mapping[str, ImageSpec] | None = None,
+    f_ds_hz: float | None = None,
+    exporter: str = "dynamo",
+    opset: int | None = None,
+    parity_seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Export a policy (a checkpoint path / run folder, or a ``DiffusionPolicy``) to ``out_dir``.
+
+    ``normalizers``: ``Normalizers`` (or its dict / a JSON path) — required with a policy
+    object, taken from the checkpoint otherwise. ``out_dir``: default ``<run folder>/onnx``
+    for a checkpoint. ``fp16`` / ``int8``: also write those variants (parity measured, not
+    gated). ``samplers``: extra samplers besides the preset's (default DDPM-30 and DDIM-10;
+    items ``("ddpm", 30)`` or ``"ddpm-30"``). ``image_specs``: the preprocessing the policy
+    was trained with (default :data:`DEFAULT_IMAGE_SPECS`); ``f_ds_hz``: its policy rate
+    (default 10 Hz). ``exporter``: ``"dynamo"`` (``torch.onnx.export(dynamo=True)``, the
+    default) or ``"torchscript"`` (the legacy exporter: 3–4× faster to export, deprecated
+    by torch). Returns the manifest; raises :class:`ParityError` (nothing written) when
+    the fp32 chunk differs from PyTorch by more than :data:`PARITY_TOLERANCE`.
+    """
+    from ..data.downsample import DEFAULT_F_DS_HZ
+
+    say = progress or (lambda msg: None)
+    if exporter not in EXPORTERS:
+        raise ExportError(f"exporter must be one of {EXPORTERS}, got {exporter!r}")
+    started = time.perf_counter()
+    policy, norms, source = _load_source(checkpoint_or_policy, normalizers)
+    if out_dir is None:
+        if source["checkpoint"] is None:
+            raise ExportError("out_dir: required when exporting a policy object")
+        out_dir = Path(source["checkpoint"]).parent / "onnx"
+    out = Path(out_dir).expanduser().absolute()
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST_FILE).exists())):
+        raise ExportError(f"{out}: exists, is not empty and holds no policy export; choose another --out")
+    specs = dict(DEFAULT_IMAGE_SPECS if image_specs is None else image_specs)
+    for s in policy.sensors:
+        if s not in specs:
+            raise ExportError(f"image_specs: no ImageSpec for sensor {s!r}")
+        if specs[s].channels != norms.images[s].channels:
+            raise ExportError(f"{s}: image normaliser has {norms.images[s].channels} channels, the spec {specs[s].channels}")
+    sampler_list = _sampler_list(policy, samplers)
+
+    was_training = policy.training
+    device = policy.device
+    policy.to("cpu").eval()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        p = policy.preset
+        B, To, Tp = PARITY_BATCH, p.obs_horizon, p.pred_horizon
+        files = {"encoders": {}, "condition": "condition.onnx", "denoiser": "denoiser.onnx"}
+        gen = torch.Generator().manual_seed(parity_seed)
+        for s in policy.sensors:
+            say(f"exporting encoder_{s}")
+            files["encoders"][s] = f"encoder_{s}.onnx"
+            x = torch.randn((B, *_policy_shape(specs[s])), generator=gen)
+            _onnx_export(_EncoderGraph(policy.encoders[s]), (x,), tmp / files["encoders"][s], [ENC_IN], [ENC_OUT],
+                         {ENC_IN: "n"}, exporter, opset)
+        say("exporting condition")
+        cond_names = [f"latent_{s}" for s in policy.sensors] + [COND_POSE]
+        cond_args = tuple(torch.randn((B, To, p.latent_dim), generator=gen) for _ in policy.sensors) + (
+            torch.rand((B, To, 7), generator=gen) * 2 - 1,
+        )
+        _onnx_export(_CONDITIONS[len(policy.sensors)](policy.denoiser), cond_args, tmp / files["condition"], cond_names,
+                     [COND_OUT], {n: "batch" for n in cond_names}, exporter, opset)
+        say("exporting denoiser")
+        with torch.no_grad():
+            memory = policy.denoiser.encode_condition(torch.cat(list(cond_args), dim=-1))
+        den_args = (torch.randn((B, Tp, 7), generator=gen), torch.tensor([p.train_timesteps - 1, 0]), memory)
+        _onnx_export(_DenoiserGraph(policy.denoiser, p.train_timesteps), den_args, tmp / files["denoiser"],
+                     [DEN_NOISY, DEN_T, DEN_MEM], [DEN_OUT], {DEN_NOISY: "batch", DEN_T: "batch", DEN_MEM: "batch"},
+                     exporter, opset)
+
+        _write_json(tmp / NORMALIZERS_FILE, norms.to_dict())
+        _write_json(tmp / SCHEDULER_FILE, _scheduler_json(policy, sampler_list))
+        manifest: dict[str, Any] = {
+            "format": MANIFEST_FORMAT,
+            "preset": p.to_dict(),
+            "sensors": list(policy.sensors),
+            "horizons": {"obs": To, "pred": Tp, "action": p.action_horizon, "action_start": To - 1},
+            "action_dim": 7,
+            "latent_dim": p.latent_dim,
+            "cond_dim": policy.cond_dim,
+            "n_layers": p.n_layers,
+            "d_model": p.d_model,
+            "f_ds_hz": float(DEFAULT_F_DS_HZ if f_ds_hz is None else f_ds_hz),
+            "sampler": {"name": sampler_list[0][0], "steps": sampler_list[0][1], "key": f"{sampler_list[0][0]}-{sampler_list[0][1]}"},
+            "samplers": [f"{k}-{n}" for k, n in sampler_list],
+            "image_specs": {s: _spec_dict(specs[s]) for s in policy.sensors},
+            "image_shapes": {s: list(_policy_shape(specs[s])) for s in policy.sensors},
+            "files": {"fp32": files},
+            "normalizers": NORMALIZERS_FILE,
+            "scheduler": SCHEDULER_FILE,
+            "io": {
+                "encoder": {"input": ENC_IN, "output": ENC_OUT, "input_shape": ["N", "C", "H", "W"], "output_shape": ["N", p.latent_dim]},
+                "condition": {"inputs": {**{s: f"latent_{s}" for s in policy.sensors}, "ee_pose": COND_POSE}, "output": COND_OUT,
+                              "output_shape": ["B", p.n_layers, 2, To, p.d_model]},
+                "denoiser": {"inputs": {"noisy": DEN_NOISY, "timestep": DEN_T, "memory": DEN_MEM}, "output": DEN_OUT,
+                             "output_shape": ["B", Tp, 7]},
+            },
+            "opset": _opset(tmp / files["denoiser"]),
+            "exporter": exporter,
+            "versions": {"torch": torch.__version__, "onnxruntime": _ort_version()},
+            "num_parameters": policy.num_parameters(),
+            "source": source,
+        }
+        _write_json(tmp / MANIFEST_FILE, manifest)
+
+        say("parity check (fp32)")
+        images, pose, rng = _parity_inputs(policy, norms, specs, parity_seed)
+        runtime = OnnxPolicy(tmp, threads=2, batch=None)
+        fp32, refs = _measure(runtime, policy, images, pose, sampler_list, rng, None)
+        del runtime
+        tol = float(PARITY_TOLERANCE)
+        failed = {k: v for k, v in fp32.items() if not (v["max_abs_diff"] <= tol)}
+        for v in fp32.values():
+            v["passed"] = bool(v["max_abs_diff"] <= tol)
+        if failed:
+            worst = max(failed.items(), key=lambda kv: kv[1]["max_abs_diff"] if math.isfinite(kv[1]["max_abs_diff"]) else math.inf)
+            why = f" ({worst[1]['error']})" if "error" in worst[1] else ""
+            raise ParityError(
+                f"parity check failed: max abs diff {worst[1]['max_abs_diff']:.3g} (sampler {worst[0]}) > tolerance "
+                f"{tol:g} between onnxruntime and PyTorch{why}; nothing written",
+                fp32,
+            )
+        parity: dict[str, Any] = {
+            "tolerance": tol,
+            "units": "normalised action ([-1, 1])",
+            "batch": B,
+            "seed": parity_seed,
+            "provider": "CPUExecutionProvider",
+            "reference": "PyTorch uncached path (condition + denoiser.forward each step)",
+            "gated": ["fp32"],
+            "passed": True,
+            "fp32": fp32,
+        }
+        if fp16:
+            say("fp16 variant")
+            f16 = _variant_files(files, "fp16", encoders_too=True)
+            for src, dst in _pairs(files, f16):
+                _to_fp16(tmp / src, tmp / dst)
+            manifest["files"]["fp16"] = f16
+        if int8:
+            say("int8 variant")
+            i8 = _variant_files(files, "int8", encoders_too=False)
+            for src, dst in _pairs(files, i8):
+                if src != dst:
+                    _to_int8(tmp / src, tmp / dst)
+            manifest["files"]["int8"] = i8
+        _write_json(tmp / MANIFEST_FILE, manifest)
+        for precision in ("fp16", "int8"):
+            if precision in manifest["files"]:
+                say(f"parity check ({precision}, measured)")
+                try:
+                    rt = OnnxPolicy(tmp, threads=2, precision=precision, batch=None)
+                    parity[precision], _ = _measure(rt, policy, images, pose, sampler_list, rng, refs)
+                    del rt
+                except Exception as exc:  # fp16 kernels missing on the CPU provider, …
+                    parity[precision] = {"error": f"{type(exc).__name__}: {exc}"[:300]}
+        manifest["parity"] = parity
+        manifest["export_s"] = round(time.perf_counter() - started, 2)
+        manifest["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        _write_json(tmp / MANIFEST_FILE, manifest)
+        _replace_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        policy.to(device)
+        policy.train(was_training)
+    manifest["out_dir"] = str(out)
+    return manifest
+
+
+def _pairs(files: dict, variant: dict):
+    for s, f in files["encoders"].items():
+        yield f, variant["encoders"][s]
+    yield files["condition"], variant["condition"]
+    yield files["denoiser"], variant["denoiser"]
+
+
+def _ort_version() -> str:
+    import onnxruntime
+
+    return onnxruntime.__version__
+
+
+def parity_summary(manifest: dict) -> dict:
+    """``{precision: {sampler: max_abs_diff}}`` of a manifest (what the CLI prints)."""
+    out = {}
+    for precision in ("fp32", "fp16", "int8"):
+        entry = manifest.get("parity", {}).get(precision)
+        if entry is None:
+            continue
+        if "error" in entry and not isinstance(entry.get("error"), dict) and len(entry) == 1:
+            out[precision] = {"error": entry["error"]}
+            continue
+        out[precision] = {k: v.get("max_abs_diff") for k, v in entry.items()}
+    return out

@@ -1,0 +1,13 @@
+"""tactilab.policy.runtime: real-time inference of an exported policy on onnxruntime — no torch.
+
+- :class:`~.onnx_policy.OnnxPolicy` — observation FIFO, encoders, condition, sampler, chunk.
+- :class:`~.async_runner.AsyncPolicyRunner` — inference in a background thread at f_ds,
+  chunks interpolated to 1 kHz into the robot's trajectory buffer (latest chunk wins).
+- :mod:`.bench` — ``bench_inference()`` (imports torch for the side-by-side comparison;
+  not imported here).
+"""
+
+from .async_runner import AsyncPolicyRunner
+from .onnx_policy import InferenceResult, OnnxPolicy, load_manifest
+
+__all__ = ["AsyncPolicyRunner", "InferenceResult", "OnnxPolicy", "load_manifest"]

@@ -1,0 +1,529 @@
+"""Real-time inference of an exported diffusion policy through onnxruntime — no torch.
+
+An export folder (:func:`tactilab.policy.export.export_policy`) holds one ONNX graph per
+image modality (``encoder_<sensor>.onnx``: normalised (N, C, H, W) → (N, latent)), the
+condition graph (``condition.onnx``: the T_o latents of every modality + the normalised
+EE poses → the cached cross-attention keys / values of the observation tokens,
+``memory_obs`` (B, L, 2, T_o, d)), the per-step denoiser (``denoiser.onnx``: noisy
+actions, train step, ``memory_obs`` → predicted noise; the time token's keys / values
+are a table inside it), ``normalizers.json``, ``scheduler.json`` (the step coefficients
+of every exported sampler) and ``manifest.json``.
+
+One inference (:meth:`OnnxPolicy.infer`):
+
+1. the observation FIFO of T_o steps (:meth:`OnnxPolicy.observe`: raw frames are
+   preprocessed with the training :class:`~tactilab.policy.data.preprocess.ImageSpec` s and
+   normalised, eq. 4.6; the pose gets the training quaternion hemisphere and min-max
+   normalisation, eq. 4.5; the first call fills the FIFO by repetition, later calls shift);
+2. encoders: only FIFO entries that have no latent yet are encoded (a frame's latent does
+   not depend on the other frames — GroupNorm is per sample — so with ``cache_latents``
+   each inference encodes the one new frame per modality; the padded first FIFO is one
+   frame encoded once); ``cache_latents=False`` encodes all T_o frames every time;
+3. the condition graph once; the denoiser once per sampler step, the sampler update in
+   numpy from the exported coefficients (same formulas as
+   :mod:`tactilab.policy.model.schedulers`);
+4. denormalise (eq. 4.8), keep the T_a actions from the current step (chunk index
+   T_o − 1 on), renormalise the quaternions.
+
+Only the sensors of the policy are read from an observation dict. onnxruntime sessions run
+with ``session.intra_op.allow_spinning = 0`` (several sessions share 2 cores; spinning
+threads would steal them from each other) and ``intra_op_num_threads`` from the
+``threads`` budget (the condition / denoiser of a small model get 1, see
+:data:`SMALL_DENOISER_WEIGHTS`); the condition / denoiser sessions have their batch fixed
+to 1 so that onnxruntime folds the shape arithmetic.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+MANIFEST_FORMAT = "tactilab.policy.onnx/1"
+MANIFEST_FILE = "manifest.json"
+PRECISIONS = ("fp32", "fp16", "int8")
+
+
+def load_manifest(export_dir: str | Path) -> dict:
+    """``manifest.json`` of an export folder (ValueError if it is not one)."""
+    path = Path(export_dir) / MANIFEST_FILE
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{export_dir}: no {MANIFEST_FILE} (not a policy export folder)") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    if manifest.get("format") != MANIFEST_FORMAT:
+        raise ValueError(f"{path}: format {manifest.get('format')!r}, expected {MANIFEST_FORMAT!r}")
+    return manifest
+
+
+def canonicalize_quaternion(pose: np.ndarray, reference) -> np.ndarray:
+    """(…, 7) poses with each quaternion flipped into the hemisphere of ``reference``
+    (``q · ref ≥ 0``) — numpy twin of ``sequence_dataset.canonicalize_quaternions``."""
+    pose = np.array(pose, dtype=np.float64, copy=True)
+    ref = np.asarray(reference, dtype=np.float64).reshape(4)
+    q = pose[..., 3:7]
+    pose[..., 3:7] = np.where((q @ ref)[..., None] < 0, -q, q)
+    return pose
+
+
+def resolve_providers(providers=None) -> list:
+    """onnxruntime providers: None / "cpu" → CPU; "cuda" / "auto" → CUDA first when this
+    onnxruntime build has it (else CPU); a list passes through."""
+    import onnxruntime as ort
+
+    if providers is None or providers == "cpu":
+        return ["CPUExecutionProvider"]
+    if isinstance(providers, str):
+        if providers not in ("cuda", "auto"):
+            raise ValueError(f"providers: expected None, 'cpu', 'cuda', 'auto' or a list, got {providers!r}")
+        if "CUDAExecutionProvider" in ort.get_available_providers():
+            return ["CUDAExecutionProvider", "CPUExecutionProvider"]
+        return ["CPUExecutionProvider"]
+    return list(providers)
+
+
+def session_options(threads: int = 2):
+    """SessionOptions: all graph optimisations, ``threads`` intra-op threads, no spinning."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.intra_op_num_threads = int(threads)
+    so.inter_op_num_threads = 1
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    so.log_severity_level = 3
+    return so
+
+
+THREAD_PARTS = ("encoder", "condition", "denoiser")
+SMALL_DENOISER_WEIGHTS = 8_000_000
+"""Below this many decoder weights read per step (≈ 14 · n_layers · d_model²) the condition and
+denoiser sessions get one intra-op thread: at batch 1 they are a few hundred small,
+memory-bound ops, and waking a non-spinning second thread for each costs more than it
+brings (cpu preset, 3.7 M: 1.37 vs 1.69 ms per step on 2 cores; thesis, 29 M: 2 threads
+win, 10.8 vs 14.5 ms)."""
+
+
+def _thread_plan(threads, manifest: Mapping | None = None) -> dict[str, int]:
+    """``threads``: the intra-op thread budget of every session (the condition and denoiser of
+    a small model use 1, see :data:`SMALL_DENOISER_WEIGHTS`), or an explicit
+    ``{part: n}`` for "encoder", "condition", "denoiser" (missing parts: 1)."""
+    if isinstance(threads, Mapping):
+        unknown = sorted(set(threads) - set(THREAD_PARTS))
+        if unknown:
+            raise ValueError(f"threads: unknown part(s) {unknown}; known: {THREAD_PARTS}")
+        plan = {p: int(threads.get(p, 1)) for p in THREAD_PARTS}
+    else:
+        n = int(threads)
+        plan = dict.fromkeys(THREAD_PARTS, n)
+        if manifest is not None:
+            weights = 14 * int(manifest.get("n_layers", 0)) * int(manifest.get("d_model", 0)) ** 2
+            if weights < SMALL_DENOISER_WEIGHTS:
+                plan["condition"] = plan["denoiser"] = min(n, 1)
+    if any(n < 1 for n in plan.values()):
+        raise ValueError(f"threads must be >= 1, got {threads!r}")
+    return plan
+
+
+class _ImageNorm:
+    """uint8 (…, C, H, W) → float32 ``u8 · scale + bias`` per channel (eq. 4.6)."""
+
+    def __init__(self, d: Mapping):
+        mean = np.asarray(d["mean"], dtype=np.float64)
+        std = np.asarray(d["std"], dtype=np.float64)
+        std = np.where(std < float(d.get("eps", 1e-3)), 1.0, std)  # as ImageNormalizer does
+        self.channels = int(mean.shape[0])
+        self.scale = (1.0 / (255.0 * std)).astype(np.float32).reshape(-1, 1, 1)
+        self.bias = (-mean / std).astype(np.float32).reshape(-1, 1, 1)
+
+    def __call__(self, u8: np.ndarray) -> np.ndarray:
+        return u8.astype(np.float32) * self.scale + self.bias
+
+
+class _LowDimNorm:
+    """Min-max to [-1, 1] per dimension (eq. 4.5) and back (eq. 4.8)."""
+
+    def __init__(self, d: Mapping):
+        lo = np.asarray(d["min"], dtype=np.float64)
+        hi = np.asarray(d["max"], dtype=np.float64)
+        self.center = (hi + lo) / 2.0
+        half = (hi - lo) / 2.0
+        self.half_range = np.where(half * 2.0 < float(d.get("eps", 1e-6)), 1.0, half)
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        return (np.asarray(x, dtype=np.float64) - self.center) / self.half_range
+
+    def unnormalize(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(x, dtype=np.float64) * self.half_range + self.center
+
+
+def image_spec_from_dict(modality: str, d: Mapping):
+    """The training :class:`ImageSpec` from its manifest entry."""
+    from ..data.preprocess import ImageSpec
+
+    return ImageSpec(
+        modality=modality,
+        channels=int(d["channels"]),
+        out_hw=tuple(int(v) for v in d["out_hw"]),
+        roi_hw=None if d.get("roi_hw") is None else tuple(int(v) for v in d["roi_hw"]),
+        roi_offset=tuple(int(v) for v in d.get("roi_offset", (0, 0))),
+        interpolation=int(d["interpolation"]),
+    )
+
+
+@dataclass
+class InferenceResult:
+    """One chunk.
+
+    ``actions``: (T_a, 7) EE poses [x, y, z, qx, qy, qz, qw] (m, unit quaternion), the
+    denormalised chunk from the current step on; ``actions_normalized``: the whole
+    normalised chunk (T_p, 7) the sampler produced; ``latents``: sensor → (T_o, latent)
+    encoder outputs of the FIFO (oldest first); ``timing_ms``: ``observe`` (the last
+    :meth:`OnnxPolicy.observe`), ``encode``, ``condition``, ``denoise`` (all steps) and
+    ``total`` (observe + infer); ``sampler``: the sampler key (e.g. ``"ddim-10"``);
+    ``encoded_frames``: frames the encoders ran on in this inference.
+    """
+
+    actions: np.ndarray
+    actions_normalized: np.ndarray
+    latents: dict[str, np.ndarray]
+    timing_ms: dict[str, float]
+    sampler: str
+    steps: int
+    encoded_frames: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class _Entry:
+    """One FIFO step: normalised frames, normalised pose, latents once encoded."""
+
+    __slots__ = ("frames", "pose", "latents")
+
+    def __init__(self, frames: dict[str, np.ndarray], pose: np.ndarray):
+        self.frames = frames
+        self.pose = pose
+        self.latents: dict[str, np.ndarray] = {}
+
+
+class OnnxPolicy:
+    """An exported policy on onnxruntime (no torch). Not thread-safe: one caller at a time.
+
+    ``export_dir``: folder written by ``export_policy``; ``providers``: None (CPU), "cuda",
+    "auto" or an onnxruntime provider list; ``threads``: intra-op thread budget per session
+    (an int: the encoders use it, the condition / denoiser of a small model 1 — see
+    :data:`SMALL_DENOISER_WEIGHTS`; or ``{"encoder": n, "condition": n, "denoiser": n}``);
+    ``precision``: "fp32", "fp16" (GPU providers) or "int8" (dynamic quantisation, CPU) —
+    the variant must have been exported; ``sampler``: default sampler key (the preset's);
+    ``cache_latents``: encode each frame once (see the module docstring); ``batch``: the
+    batch size of the condition / denoiser sessions (1: :meth:`infer`; fixed sizes let
+    onnxruntime fold the shape arithmetic), None for any batch (:meth:`sample_normalized`).
+    """
+
+    def __init__(
+        self,
+        export_dir: str | Path,
+        providers=None,
+        threads: int = 2,
+        precision: str = "fp32",
+        sampler: str | None = None,
+        cache_latents: bool = True,
+        batch: int | None = 1,
+    ):
+        import onnxruntime as ort
+
+        self.export_dir = Path(export_dir)
+        self.manifest = m = load_manifest(self.export_dir)
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        files = m["files"].get(precision)
+        if files is None:
+            raise ValueError(f"{export_dir}: no {precision} models exported (have {sorted(m['files'])})")
+        self.precision = precision
+        self.sensors: tuple[str, ...] = tuple(m["sensors"])
+        h = m["horizons"]
+        self.obs_horizon, self.pred_horizon, self.action_horizon = int(h["obs"]), int(h["pred"]), int(h["action"])
+        self.action_start = int(h.get("action_start", self.obs_horizon - 1))
+        self.action_dim = int(m.get("action_dim", 7))
+        self.f_ds_hz = float(m.get("f_ds_hz", 10.0))
+        self.providers = resolve_providers(providers)
+        self.threads = _thread_plan(threads, m)
+        self.cache_latents = bool(cache_latents)
+
+        self.batch = None if batch is None else int(batch)
+
+        def session(name: str, part: str):
+            so = session_options(self.threads[part])
+            if self.batch is not None and part != "encoder":
+                # a fixed batch makes every shape static: ORT folds the shape arithmetic (~10 % per step)
+                so.add_free_dimension_override_by_name("batch", self.batch)
+            return ort.InferenceSession(str(self.export_dir / name), so, providers=self.providers)
+
+        self.encoders = {s: session(files["encoders"][s], "encoder") for s in self.sensors}
+        self.condition_session = session(files["condition"], "condition")
+        self.denoiser_session = session(files["denoiser"], "denoiser")
+        self.providers = list(self.denoiser_session.get_providers())  # what onnxruntime actually uses
+        io = m["io"]
+        self._enc_in = io["encoder"]["input"]
+        self._enc_out = io["encoder"]["output"]
+        self._cond_inputs = io["condition"]["inputs"]  # sensor → name, plus "ee_pose"
+        self._cond_out = io["condition"]["output"]
+        self._den_in = io["denoiser"]["inputs"]  # noisy, timestep, memory
+        self._den_out = io["denoiser"]["output"]
+
+        norms = json.loads((self.export_dir / m["normalizers"]).read_text())
+        self._img_norm = {s: _ImageNorm(norms["images"][s]) for s in self.sensors}
+        self._pose_norm = _LowDimNorm(norms["lowdim"]["obs.ee_pose"])
+        self._action_norm = _LowDimNorm(norms["lowdim"]["action"])
+        self.quat_reference = norms.get("quat_reference")
+        self.image_specs = {s: image_spec_from_dict(s, m["image_specs"][s]) for s in self.sensors}
+
+        sched = json.loads((self.export_dir / m["scheduler"]).read_text())
+        self.clip_sample = bool(sched["clip_sample"])
+        self.samplers: dict[str, dict] = sched["samplers"]
+        self.default_sampler = sampler or sched["default"]
+        if self.default_sampler not in self.samplers:
+            raise ValueError(f"sampler {self.default_sampler!r} not exported (have {sorted(self.samplers)})")
+
+        from ..data.preprocess import preprocess_frames
+
+        self._preprocess = preprocess_frames
+        self._fifo: deque[_Entry] = deque(maxlen=self.obs_horizon)
+        self._last_observe_ms = 0.0
+        self.encoder_calls = 0
+
+    # --- observation FIFO ---------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the observation history (the next :meth:`observe` pads again)."""
+        self._fifo.clear()
+        self._last_observe_ms = 0.0
+
+    @property
+    def fifo_len(self) -> int:
+        return len(self._fifo)
+
+    def _frame(self, obs: Mapping, sensor: str) -> np.ndarray:
+        try:
+            raw = obs[sensor]
+        except KeyError:
+            raise KeyError(f"observation has no {sensor!r} frame (policy sensors {self.sensors})") from None
+        raw = getattr(raw, "data", raw)  # a SensorFrame passes its data
+        spec = self.image_specs[sensor]
+        raw = np.asarray(raw)
+        u8 = self._preprocess(raw[None], spec)[0]  # (C, h, w) uint8, the training preprocessing
+        return self._img_norm[sensor](u8)
+
+    def normalize_pose(self, ee_pose) -> np.ndarray:
+        """(…, 7) raw EE pose → normalised float32 (training quaternion hemisphere, eq. 4.5)."""
+        pose = np.asarray(ee_pose, dtype=np.float64)
+        if pose.shape[-1] != 7:
+            raise ValueError(f"ee_pose: expected (7,), got {pose.shape}")
+        if self.quat_reference is not None:
+            pose = canonicalize_quaternion(pose, self.quat_reference)
+        return self._pose_norm.normalize(pose).astype(np.float32)
+
+    def observe(self, obs: Mapping) -> None:
+        """Push one observation: ``{sensor: raw frame (as recorded, uint8), "ee_pose": (7,)}``.
+
+        Reads only ``ee_pose`` and the policy's sensors (other keys may be absent). The first
+        call after construction / :meth:`reset` fills all T_o slots with it; later calls
+        shift the oldest out.
+        """
+        t0 = time.perf_counter()
+        try:
+            pose = obs["ee_pose"]
+        except KeyError:
+            raise KeyError("observation has no 'ee_pose'") from None
+        pose = self.normalize_pose(np.asarray(getattr(pose, "ee_pose", pose)).reshape(7))
+        entry = _Entry({s: self._frame(obs, s) for s in self.sensors}, pose)
+        if not self._fifo:
+            self._fifo.extend([entry] * self.obs_horizon)  # padding by repetition (one object)
+        else:
+            self._fifo.append(entry)
+        self._last_observe_ms = (time.perf_counter() - t0) * 1e3
+
+    def fifo_inputs(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """The encoder inputs ``{sensor: (T_o, C, H, W)}`` and poses (T_o, 7) of the FIFO, oldest first."""
+        if not self._fifo:
+            raise RuntimeError("no observation yet: call observe() first")
+        frames = {s: np.stack([e.frames[s] for e in self._fifo]) for s in self.sensors}
+        return frames, np.stack([e.pose for e in self._fifo])
+
+    # --- graphs ---------------------------------------------------------------------
+    def encode(self, sensor: str, images: np.ndarray) -> np.ndarray:
+        """(N, C, H, W) normalised float32 → (N, latent) through the sensor's encoder graph."""
+        self.encoder_calls += 1
+        return self.encoders[sensor].run([self._enc_out], {self._enc_in: np.ascontiguousarray(images, np.float32)})[0]
+
+    def condition(self, latents: Mapping[str, np.ndarray], ee_pose: np.ndarray) -> np.ndarray:
+        """(B, T_o, latent) per sensor + (B, T_o, 7) normalised poses → ``memory_obs``."""
+        feeds = {self._cond_inputs[s]: np.ascontiguousarray(latents[s], np.float32) for s in self.sensors}
+        feeds[self._cond_inputs["ee_pose"]] = np.ascontiguousarray(ee_pose, np.float32)
+        return self.condition_session.run([self._cond_out], feeds)[0]
+
+    def denoise(self, noisy: np.ndarray, timestep: int, memory: np.ndarray) -> np.ndarray:
+        """One ε prediction (B, T_p, 7) at train step ``timestep``."""
+        B = noisy.shape[0]
+        feeds = {
+            self._den_in["noisy"]: noisy,
+            self._den_in["timestep"]: np.full((B,), int(timestep), dtype=np.int64),
+            self._den_in["memory"]: memory,
+        }
+        return self.denoiser_session.run([self._den_out], feeds)[0]
+
+    def sampler_table(self, sampler: str | tuple | None = None) -> tuple[str, dict]:
+        """``(key, table)`` of an exported sampler: None (default), "ddim-10", ("ddpm", 30)."""
+        if sampler is None:
+            key = self.default_sampler
+        elif isinstance(sampler, (tuple, list)):
+            key = f"{sampler[0]}-{int(sampler[1])}"
+        else:
+            key = str(sampler)
+        try:
+            return key, self.samplers[key]
+        except KeyError:
+            raise ValueError(f"sampler {key!r} not exported (have {sorted(self.samplers)})") from None
+
+    def run_sampler(
+        self,
+        memory: np.ndarray,
+        sampler: str | tuple | None = None,
+        noise: np.ndarray | None = None,
+        step_noise: np.ndarray | None = None,
+        rng: np.random.Generator | int | None = None,
+    ) -> tuple[np.ndarray, str, int]:
+        """Normalised chunk (B, T_p, 7) from ``memory_obs``: x from ``noise`` (B, T_p, 7) or
+        N(0, I) drawn from ``rng``; stochastic steps (DDPM, DDIM η > 0) use ``step_noise``
+        (K, B, T_p, 7) row i at step i, or draws from ``rng``."""
+        key, table = self.sampler_table(sampler)
+        B = memory.shape[0]
+        shape = (B, self.pred_horizon, self.action_dim)
+        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        x = gen.standard_normal(shape, dtype=np.float32) if noise is None else np.asarray(noise, np.float32).reshape(shape)
+        ddpm = table["kind"] == "ddpm"
+        clip = self.clip_sample
+        for i, c in enumerate(table["coefficients"]):
+            eps = self.denoise(x, c["t"], memory)
+            sa, s1a = c["sqrt_ab_t"], c["sqrt_one_minus_ab_t"]
+            x0 = (x - s1a * eps) / sa
+            if clip:
+                np.clip(x0, -1.0, 1.0, out=x0)
+            if ddpm:
+                x = c["c_x0"] * x0 + c["c_xt"] * x
+            else:
+                x = c["c_x0"] * x0 + c["c_eps"] * eps
+            if c["sigma"] > 0.0:
+                z = gen.standard_normal(shape, dtype=np.float32) if step_noise is None else np.asarray(step_noise[i], np.float32).reshape(shape)
+                x = x + c["sigma"] * z
+            x = x.astype(np.float32, copy=False)
+        return x, key, len(table["coefficients"])
+
+    def sample_normalized(
+        self,
+        images: Mapping[str, np.ndarray],
+        ee_pose: np.ndarray,
+        sampler: str | tuple | None = None,
+        noise: np.ndarray | None = None,
+        step_noise: np.ndarray | None = None,
+        rng=None,
+    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Batch path without the FIFO: ``{sensor: (B, T_o, C, H, W)}`` normalised images and
+        (B, T_o, 7) normalised poses → ((B, T_p, 7) normalised chunk, latents (B, T_o, latent))."""
+        latents = {}
+        for s in self.sensors:
+            x = np.asarray(images[s], np.float32)
+            B, T = x.shape[:2]
+            latents[s] = self.encode(s, x.reshape(B * T, *x.shape[2:])).reshape(B, T, -1)
+        memory = self.condition(latents, ee_pose)
+        chunk, _, _ = self.run_sampler(memory, sampler, noise, step_noise, rng)
+        return chunk, latents
+
+    # --- one inference ----------------------------------------------------------------
+    def postprocess(self, chunk_normalized: np.ndarray) -> np.ndarray:
+        """(T_p, 7) normalised chunk → (T_a, 7) EE poses: denormalise (eq. 4.8), keep T_a
+        actions from the current step, unit quaternions."""
+        a = self._action_norm.unnormalize(chunk_normalized)
+        a = a[self.action_start : self.action_start + self.action_horizon].copy()
+        n = np.linalg.norm(a[:, 3:7], axis=1, keepdims=True)
+        a[:, 3:7] /= np.maximum(n, 1e-12)
+        return a
+
+    def infer(
+        self,
+        rng: np.random.Generator | int | None = None,
+        noise: np.ndarray | None = None,
+        step_noise: np.ndarray | None = None,
+        sampler: str | tuple | None = None,
+    ) -> InferenceResult:
+        """One action chunk for the current FIFO (see the module docstring).
+
+        ``noise``: initial x (T_p, 7) (else N(0, I) from ``rng``: a Generator, a seed or
+        None); ``step_noise``: (K, T_p, 7) per-step noise of a stochastic sampler;
+        ``sampler``: an exported sampler key (default: the preset's).
+        """
+        if not self._fifo:
+            raise RuntimeError("no observation yet: call observe() first")
+        t0 = time.perf_counter()
+        fifo = list(self._fifo)
+        encoded = 0
+        latents: dict[str, np.ndarray] = {}
+        for s in self.sensors:
+            if self.cache_latents:
+                todo, seen = [], set()
+                for e in fifo:
+                    if s not in e.latents and id(e) not in seen:
+                        todo.append(e)
+                        seen.add(id(e))
+                if todo:
+                    out = self.encode(s, np.stack([e.frames[s] for e in todo]))
+                    for e, lat in zip(todo, out):
+                        e.latents[s] = lat
+                    encoded += len(todo)
+                latents[s] = np.stack([e.latents[s] for e in fifo])
+            else:
+                latents[s] = self.encode(s, np.stack([e.frames[s] for e in fifo]))
+                encoded += len(fifo)
+        t1 = time.perf_counter()
+        pose = np.stack([e.pose for e in fifo])[None]
+        memory = self.condition({s: v[None] for s, v in latents.items()}, pose)
+        t2 = time.perf_counter()
+        if noise is not None:
+            noise = np.asarray(noise, np.float32).reshape(1, self.pred_horizon, self.action_dim)
+        if step_noise is not None:
+            step_noise = np.asarray(step_noise, np.float32)[:, None]
+        chunk, key, steps = self.run_sampler(memory, sampler, noise, step_noise, rng)
+        t3 = time.perf_counter()
+        actions = self.postprocess(chunk[0])
+        t4 = time.perf_counter()
+        infer_ms = (t4 - t0) * 1e3
+        timing = {
+            "observe": self._last_observe_ms,
+            "encode": (t1 - t0) * 1e3,
+            "condition": (t2 - t1) * 1e3,
+            "denoise": (t3 - t2) * 1e3,
+            "total": self._last_observe_ms + infer_ms,
+        }
+        return InferenceResult(actions, chunk[0], latents, timing, key, steps, encoded)
+
+    def __repr__(self) -> str:  # pragma: no cover - cosmetic
+        return (
+            f"OnnxPolicy({str(self.export_dir)!r}, sensors={self.sensors}, preset={self.manifest['preset']['name']!r}, "
+            f"sampler={self.default_sampler!r}, precision={self.precision!r}, providers={self.providers})"
+        )
+
+
+def step_coefficient_row(t: int, prev_t: int, coeffs: Mapping[str, float]) -> dict:
+    """A scheduler.json row (used by the exporter): the step's scalars plus √ᾱ_t, √(1−ᾱ_t)."""
+    ab = float(coeffs["ab_t"])
+    row = {"t": int(t), "prev_t": int(prev_t), "sqrt_ab_t": math.sqrt(ab), "sqrt_one_minus_ab_t": math.sqrt(1.0 - ab)}
+    row.update({k: float(v) for k, v in coeffs.items()})
+    return row
