@@ -196,7 +196,34 @@ CPU = PolicyPreset(
     ema_decay=0.995,
     grad_clip_norm=1.0,
 )
-"""The 2-core CPU preset (see the module docstring for the budget). PLACEHOLDER_DOC"""
+"""The 2-core CPU preset: a working policy in ≤ 20 min of training on the 84-demo train split.
+
+Size (7.1 M parameters with all three sensors, as the 7 M variant of NOTES "Policy cost"
+that ran DDIM-10 at ~77 Hz through onnxruntime): ResNet18 at width 16 (¼ of the thesis
+width, ~1/16 of the conv FLOPs) on half-size images (``image_scale`` 0.5: GelSight / Evetac
+54×72, RealSense 60×60 — another ¼ of the FLOPs; the match imprint, contact events and
+scene layout stay readable at that size), still 128-d latents so the condition layout
+(N_m·128 + 7) and the analyses that read latents are the thesis' ones; a 4-layer, 4-head
+decoder of width 256. DDIM with 10 deterministic steps at inference (the thesis' DDPM-30
+costs 3× the denoising; stays selectable per call).
+
+Measured here (2 cores, torch 2.13 CPU, ``torch.set_num_threads(2)``, all three sensors,
+batch 64, AdamW step included, quiet machine): **≈ 355 ms per training step** (~2/3 of it
+the three encoders' forward + backward); the augmenting loader adds ≈ 22 ms per batch
+(``tactilab.policy.data.bench``: ~2960 samples/s). One sample() at batch 1 (DDIM-10,
+torch eager): ≈ 36 ms.
+
+Budget: ~7000 samples / 64 = ~109 steps per epoch ≈ 41 s; 16 epochs = ~1750 optimizer
+steps ≈ 11 min of training. Evaluation per epoch (test loss ≈ 160 ms + DDIM-10 sampled
+actions ≈ 460 ms per batch of 64, measured alike) costs ≈ 5 s on the trainer's default
+512 test samples (≈ 20 s on all ~2000 of the 24 test demos); building the datasets ≈ 40 s.
+Total ≈ 13 min (≈ 17 min evaluating the whole test split every epoch): a margin under
+20 min for a busier or slower machine. With ~1/100 of the thesis' optimizer steps (2000 epochs × 84 demos) the peak lr
+is 5e-4 (the small model is stable there with clipping at norm 1), the warm-up 100 steps
+(~1 epoch), and the EMA decay 0.995 (an averaging horizon of ~200 steps ≈ 2 epochs instead
+of 0.9999's 10 000). No dropout: this budget underfits rather than overfits, and the image
+augmentation regularises.
+"""
 
 
 PRESETS: dict[str, PolicyPreset] = {"thesis": THESIS, "cpu": CPU}
