@@ -8,7 +8,6 @@ and without sensors) and reported as medians, because the machines are shared.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import statistics
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -115,8 +114,3 @@ def bench_demonstrator(
         "seeds_per_pose": seeds,
         "wall_s": round(time.perf_counter() - started, 1),
     }
-
-
-def config_summary(config: SimCellConfig) -> dict:
-    """All parameters of the cell as a plain dict (for logs and reports)."""
-    return dataclasses.asdict(config)

@@ -273,9 +273,6 @@ class SimWorkCell(WorkCell):
         self._noise_index += 1
         return self._contact_wrench + self._perturbation_wrench + noise
 
-    def true_external_wrench(self) -> np.ndarray:
-        return self._contact_wrench + self._perturbation_wrench
-
     def _apply_perturbations(self, t: float) -> None:
         if not self.perturbations.items:
             return

@@ -210,15 +210,3 @@ class Demonstrator:
             if elapsed >= self.wait_time:
                 self._enter(Phase.DONE, t)
         return self.phase is Phase.DONE
-
-    @property
-    def expected_duration_s(self) -> float:
-        """Rough length of a demonstration (s), for progress bars and time limits."""
-        return self.transfer_time + self.standoff / self.approach_speed + 0.5 + self.stroke_time + 0.5 + self.retreat_time + self.wait_time
-
-
-def run_demonstration(cell: SimWorkCell, params: DemonstratorParams = DemonstratorParams()) -> Demonstrator:
-    """Run the expert on ``cell`` until it is done or the cell's time limit; returns the demonstrator."""
-    demo = Demonstrator(cell, params)
-    cell.run(cell.config.time_limit_s - cell.time_s(), driver=demo)
-    return demo
