@@ -47,8 +47,8 @@ def test_killed_collection_resumes_without_duplicates(tmp_path):
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    # The worker child of the pool may finish its demo after the parent died; let it end.
-    time.sleep(3)
+    # The pool's worker notices its parent is gone and exits (it polls every 0.5 s).
+    time.sleep(1.5)
 
     resumed = tactilab("demo", "collect", "--dataset", "k", "--plan", "tiny", "--resume", "--json", data_dir=data_dir)
     assert resumed.returncode == 0, resumed.stderr
@@ -59,6 +59,9 @@ def test_killed_collection_resumes_without_duplicates(tmp_path):
     complete = [key for key, status in rows if status == "complete"]
     assert sorted(complete) == ["tiny:000", "tiny:001", "tiny:002"], rows
     assert all(status in ("complete", "incomplete") for _, status in rows)
+
+    orphans = subprocess.run(["pgrep", "-f", f"--data-dir {data_dir}"], capture_output=True, text=True).stdout.split()
+    assert orphans == [], f"collection workers outlived their killed parent: {orphans}"
 
     stats = tactilab("dataset", "stats", "k", "--json", data_dir=data_dir)
     assert stats.returncode == 0, stats.stderr
