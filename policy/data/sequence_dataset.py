@@ -34,6 +34,20 @@ from .normalize import ImageNormalizer, LowDimNormalizer, Normalizers
 from .preprocess import DEFAULT_IMAGE_SPECS, ImageSpec, preprocess_frames
 
 SENSORS = ("realsense", "gelsight", "evetac")
+
+
+def validate_sensors(sensors) -> tuple[str, ...]:
+    """A sensor combination as a tuple in the given order; ValueError naming ``sensors`` if
+    it is empty, names an unknown sensor or repeats one."""
+    combination = (sensors,) if isinstance(sensors, str) else tuple(sensors)
+    if not combination:
+        raise ValueError(f"sensors: the combination is empty; choose a non-empty subset of {SENSORS}")
+    unknown = [x for x in combination if x not in SENSORS]
+    if unknown:
+        raise ValueError(f"sensors: unknown sensor {unknown[0]!r}; choose from {SENSORS}")
+    if len(set(combination)) != len(combination):
+        raise ValueError(f"sensors: duplicate entries in {combination}")
+    return combination
 """Image modalities a policy may observe (SPEC §2 sensor combinations are subsets)."""
 ACTION_FIELDS = ("ee_pose", "target_pose")
 
@@ -66,14 +80,7 @@ class SequenceConfig:
     rates_hz: Mapping[str, float] | None = None
 
     def __post_init__(self):
-        sensors = (self.sensors,) if isinstance(self.sensors, str) else tuple(self.sensors)
-        if not sensors:
-            raise ValueError(f"sensors: the combination is empty; choose a non-empty subset of {SENSORS}")
-        unknown = [s for s in sensors if s not in SENSORS]
-        if unknown:
-            raise ValueError(f"sensors: unknown sensor {unknown[0]!r}; choose from {SENSORS}")
-        if len(set(sensors)) != len(sensors):
-            raise ValueError(f"sensors: duplicate entries in {sensors}")
+        sensors = validate_sensors(self.sensors)
         object.__setattr__(self, "sensors", sensors)
         if int(self.obs_horizon) != self.obs_horizon or self.obs_horizon < 1:
             raise ValueError(f"obs_horizon (T_o) must be an integer >= 1, got {self.obs_horizon!r}")

@@ -24,12 +24,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..data.sequence_dataset import SENSORS, validate_sensors
 from .denoiser import NoisePredictionTransformer
 from .presets import PolicyPreset, get_preset
 from .resnet import ResNet18
 from .schedulers import DDIMScheduler, DDPMScheduler, make_scheduler
 
-SENSORS = ("realsense", "gelsight", "evetac")
 """Image modalities, in the order their latents are concatenated."""
 SENSOR_CHANNELS = {"realsense": 3, "gelsight": 3, "evetac": 1}
 ACTION_DIM = 7
@@ -39,14 +39,7 @@ ACTION_KEY = "action"
 
 def canonical_sensors(sensors) -> tuple[str, ...]:
     """Validate a sensor combination; return it in the fixed order of :data:`SENSORS`."""
-    s = (sensors,) if isinstance(sensors, str) else tuple(sensors)
-    if not s:
-        raise ValueError(f"sensors: the combination is empty; choose a non-empty subset of {SENSORS}")
-    unknown = [x for x in s if x not in SENSORS]
-    if unknown:
-        raise ValueError(f"sensors: unknown sensor {unknown[0]!r}; choose from {SENSORS}")
-    if len(set(s)) != len(s):
-        raise ValueError(f"sensors: duplicate entries in {s}")
+    s = validate_sensors(sensors)
     return tuple(x for x in SENSORS if x in s)
 
 
