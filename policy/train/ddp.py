@@ -29,7 +29,7 @@ with a :class:`~.trainer.DistContext`::
 - only rank 0 writes ``config.json``, ``normalizers.json``, ``metrics.jsonl``,
   ``status.json``, ``latest.pt`` and ``best.pt``; ``latest.pt`` holds the RNG states of every
   rank, so a resume with the same world size is exact;
-- every rank prints one ``{"ddp_rank": r, …}`` JSON line when done (steps, samples, a
+- rank 0 prints one ``{"ddp_rank": r, …}`` JSON line per rank when done (steps, samples, a
   checksum of its weights: equal on all ranks); rank 0 then prints the run summary as the last line.
 """
 
@@ -93,12 +93,17 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         summary = train(config, progress, resume=resume, dist=ctx)
-        print(json.dumps({"ddp_rank": ctx.rank, "world_size": ctx.world_size, "backend": backend if ctx.world_size > 1 else None,
-                          "steps": summary["steps"], "rank_samples": summary.get("rank_samples"),
-                          "param_checksum": summary.get("param_checksum")}), flush=True)
+        rank_line = {"ddp_rank": ctx.rank, "world_size": ctx.world_size, "backend": backend if ctx.world_size > 1 else None,
+                     "steps": summary["steps"], "rank_samples": summary.get("rank_samples"),
+                     "param_checksum": summary.get("param_checksum")}
+        # Ranks share one stdout pipe; gathering to rank 0 keeps the JSON lines whole.
+        rank_lines = [rank_line]
         if ctx.world_size > 1:
-            dist.barrier()
+            rank_lines = [None] * ctx.world_size
+            dist.all_gather_object(rank_lines, rank_line)
         if ctx.rank == 0:
+            for line in rank_lines:
+                print(json.dumps(line), flush=True)
             print(json.dumps({"state": "finished", **summary}, default=str), flush=True)
     except (TrainingCancelled, KeyboardInterrupt) as exc:
         if ctx.rank == 0:
