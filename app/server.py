@@ -1,34 +1,90 @@
-"""The FastAPI application. For now: health and the work-cell registry; the
-dashboard pages, recording, training and trials arrive with their issues."""
+"""The FastAPI application: one router per resource, pages, static files, error mapping."""
 
 from __future__ import annotations
 
-from fastapi import FastAPI
-from fastapi.responses import HTMLResponse
+from contextlib import asynccontextmanager
+from pathlib import Path
 
-from ..robot.registry import WORKCELLS, workcell_entry
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from ..backend.demos import UnknownPoseLabel
+from ..backend.recorder import NoRecording
+from ..backend.runtime import ActivityConflict, EStopped
+from .routers import analysis, datasets, demos, jobs, pages, perturbations, policies, robot, stream, trials
+from .security import load_or_create_token
+from .services import Services
 from .settings import Settings
 
-PLACEHOLDER_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>tactilab</title></head>
-<body><h1>tactilab</h1><p>The dashboard is not built yet. The API is at <a href="/docs">/docs</a>.</p></body></html>"""
+
+def plotly_js_dir() -> Path:
+    import plotly
+
+    return Path(plotly.__file__).parent / "package_data"
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """Build the app for ``settings`` (defaults from the environment)."""
+def create_app(settings: Settings | None = None, services: Services | None = None, realtime: bool = True) -> FastAPI:
+    """Build the app for ``settings`` (defaults from the environment); ``services`` to swap them in tests."""
     settings = settings or Settings.from_env()
-    app = FastAPI(title="tactilab", version="0.1.0", description="Operator API for tactile skill learning.")
-    app.state.settings = settings
 
-    @app.get("/api/health")
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        app.state.services.start()
+        try:
+            yield
+        finally:
+            app.state.services.close()
+
+    app = FastAPI(title="tactilab", version="0.1.0", lifespan=lifespan,
+                  description="Operator API for learning tactile skills: demos, training jobs, trials, analysis. "
+                              "Mutating calls need `Authorization: Bearer <operator token>`.")
+    app.state.settings = settings
+    app.state.services = services or Services.build(settings, realtime=realtime)
+    app.state.operator_token = load_or_create_token(settings.data_dir, settings.operator_token)
+
+    @app.get("/api/health", tags=["robot"])
     def health() -> dict:
         return {"status": "ok", "robot_backend": settings.robot_backend}
 
-    @app.get("/api/robot/backends")
-    def backends() -> dict:
-        return {name: workcell_entry(name).description for name in WORKCELLS}
-
-    @app.get("/", response_class=HTMLResponse)
-    def index() -> str:
-        return PLACEHOLDER_PAGE
-
+    for module in (robot, datasets, demos, jobs, policies, trials, perturbations, analysis, stream, pages):
+        app.include_router(module.router)
+    app.mount("/static/vendor", StaticFiles(directory=plotly_js_dir()), name="vendor")
+    app.mount("/static", StaticFiles(directory=pages.FRONTEND_DIR / "static"), name="static")
+    _add_error_handlers(app)
     return app
+
+
+def _error(status: int, message: str, **extra) -> JSONResponse:
+    return JSONResponse({"detail": message, **extra}, status_code=status)
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ActivityConflict)
+    async def conflict(_r: Request, exc: ActivityConflict):
+        return _error(409, str(exc), running=exc.running)
+
+    @app.exception_handler(EStopped)
+    async def estopped(_r: Request, exc: EStopped):
+        return _error(409, str(exc))
+
+    @app.exception_handler(NoRecording)
+    async def no_recording(_r: Request, exc: NoRecording):
+        return _error(409, str(exc))
+
+    @app.exception_handler(UnknownPoseLabel)
+    async def bad_pose(_r: Request, exc: UnknownPoseLabel):
+        field = "coverage_mm" if "coverage" in str(exc) else "angle_deg"
+        return JSONResponse({"detail": [{"loc": ["body", field], "msg": str(exc), "type": "value_error"}]}, status_code=422)
+
+    @app.exception_handler(KeyError)
+    async def not_found(_r: Request, exc: KeyError):
+        return _error(404, exc.args[0] if exc.args else "not found")
+
+    @app.exception_handler(ValueError)
+    async def bad_value(_r: Request, exc: ValueError):
+        return JSONResponse({"detail": [{"loc": ["body"], "msg": str(exc), "type": "value_error"}]}, status_code=422)
+
+    @app.exception_handler(FileNotFoundError)
+    async def missing_file(_r: Request, exc: FileNotFoundError):
+        return _error(404, str(exc))

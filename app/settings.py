@@ -12,7 +12,8 @@ class Settings:
     """Where data lives and what the server binds to.
 
     Environment variables: ``TACTILAB_DATA_DIR``, ``TACTILAB_HOST``,
-    ``TACTILAB_PORT``, ``TACTILAB_ROBOT_BACKEND``, ``TACTILAB_DATABASE_URL``.
+    ``TACTILAB_PORT``, ``TACTILAB_VISER_PORT``, ``TACTILAB_ROBOT_BACKEND``,
+    ``TACTILAB_DATABASE_URL``, ``TACTILAB_OPERATOR_TOKEN``.
     """
 
     data_dir: Path = Path("data")
@@ -22,6 +23,14 @@ class Settings:
     robot_backend: str = "sim"
     database_url: str | None = None
     """SQLAlchemy URL; None means SQLite at ``<data_dir>/tactilab.db``."""
+    viser_port: int = 8080
+    """Port of the viser 3D view (0: any free port); it binds ``host`` too."""
+    operator_token: str | None = None
+    """Bearer token of mutating calls; None: generated once into ``<data_dir>/operator_token``."""
+    viser: bool = True
+    """Start the viser view (tests that do not need it turn it off)."""
+    idle_cell: bool = True
+    """Step a simulated cell in real time while idle so the live page shows the sensors."""
 
     @property
     def resolved_database_url(self) -> str:
@@ -37,11 +46,14 @@ class Settings:
             "port": os.environ.get("TACTILAB_PORT"),
             "robot_backend": os.environ.get("TACTILAB_ROBOT_BACKEND"),
             "database_url": os.environ.get("TACTILAB_DATABASE_URL"),
+            "viser_port": os.environ.get("TACTILAB_VISER_PORT"),
+            "operator_token": os.environ.get("TACTILAB_OPERATOR_TOKEN"),
         }
         values = {k: v for k, v in env.items() if v is not None}
         values.update({k: v for k, v in overrides.items() if v is not None})
         if "data_dir" in values:
             values["data_dir"] = Path(values["data_dir"])
-        if "port" in values:
-            values["port"] = int(values["port"])
+        for key in ("port", "viser_port"):
+            if key in values:
+                values[key] = int(values[key])
         return cls(**values)

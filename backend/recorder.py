@@ -86,7 +86,10 @@ def finish_demo_row(sessions: sessionmaker, demo_id: int, outcome: DemoOutcome |
 class Recorder:
     """Owns the one active recording. Thread-safe; the API and the CLI both use it."""
 
-    def __init__(self, data_dir: Path, sessions: sessionmaker, sim_config: SimCellConfig | None = None, realtime: bool = True):
+    def __init__(self, data_dir: Path, sessions: sessionmaker, sim_config: SimCellConfig | None = None, realtime: bool = True,
+                 on_cell=None):
+        """``on_cell(cell)``: called when a recording's cell exists (the live views follow it)."""
+        self.on_cell = on_cell
         self.data_dir = Path(data_dir)
         self.sessions = sessions
         self.sim_config = sim_config or SimCellConfig()
@@ -125,6 +128,8 @@ class Recorder:
     def _run(self, state: dict, path: Path, pose: MatchPose, seed: int) -> None:
         def expose(cell: SimWorkCell) -> None:
             self.cell = cell
+            if self.on_cell is not None:
+                self.on_cell(cell)
 
         try:
             state["outcome"] = record_sim_demonstration(path, pose, seed, self.sim_config, stop=state["stop"], realtime=self.realtime, on_cell=expose)

@@ -75,6 +75,12 @@ class TrainConfig:
     ``run_dir``: default ``<data_dir>/runs/<dataset>-<preset>-<sensors>-<YYYYmmdd-HHMMSS>``.
     ``device``: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``.
     ``num_threads``: torch intra-op threads on CPU (None: the usable cores / local ranks).
+    ``action_field``: what the policy learns to command — ``"target_pose"`` (default: the
+    impedance target the demonstrator commanded) or ``"ee_pose"`` (thesis: the measured EE
+    pose). Under impedance control the EE lags the target and the press force on the
+    striker comes from the target lying below the surface, so an EE-pose policy replayed
+    through the same controller presses too lightly (measured in the simulated cell:
+    weak strikes, no ignitions); on the real robot with kinesthetic teaching both coincide.
     """
 
     dataset: str
@@ -94,6 +100,7 @@ class TrainConfig:
     device: str = "auto"
     num_workers: int = 0
     num_threads: int | None = None
+    action_field: str = "target_pose"
 
     def __post_init__(self):
         from ..data.sequence_dataset import SENSORS
@@ -120,6 +127,10 @@ class TrainConfig:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
         if self.split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
+        from ..data.sequence_dataset import ACTION_FIELDS
+
+        if self.action_field not in ACTION_FIELDS:
+            raise ValueError(f"action_field must be one of {ACTION_FIELDS}, got {self.action_field!r}")
         if self.device not in DEVICES:
             raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
         self.preset_overrides = dict(self.preset_overrides or {})
@@ -297,7 +308,10 @@ def open_datasets(config: TrainConfig, preset):
 
     data_dir = Path(config.data_dir)
     sessions = init_db(config.database_url or default_database_url(data_dir))
-    seq = SequenceConfig(sensors=tuple(config.sensors), obs_horizon=preset.obs_horizon, pred_horizon=preset.pred_horizon)
+    seq = SequenceConfig(
+        sensors=tuple(config.sensors), obs_horizon=preset.obs_horizon, pred_horizon=preset.pred_horizon,
+        action_field=config.action_field,
+    )
     notes: list[str] = []
     split = config.split
     if split == "auto":
@@ -700,6 +714,7 @@ def resume_config(run_dir: str | Path, **overrides) -> TrainConfig:
     if payload is None:
         raise ValueError(f"{str(run_dir)!r} is not a training run folder (no config.json)")
     d = dict(payload["train_config"])
+    d.setdefault("action_field", "ee_pose")  # runs written before the field existed learned EE poses
     d.update({k: v for k, v in overrides.items() if v is not None})
     d["run_dir"] = str(run_dir)
     return TrainConfig.from_dict(d)

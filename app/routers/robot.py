@@ -1,0 +1,35 @@
+"""Robot: state, activity, e-stop."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+
+from ...backend.runtime import RobotRuntime
+from ...robot.registry import WORKCELLS, workcell_entry
+from ..security import require_operator
+from ..services import get_runtime
+
+router = APIRouter(prefix="/api/robot", tags=["robot"])
+
+
+@router.get("/state")
+def robot_state(runtime: RobotRuntime = Depends(get_runtime)) -> dict:
+    """Robot state of the live cell (SI units), the running activity and the e-stop latch."""
+    return runtime.status()
+
+
+@router.get("/backends")
+def backends() -> dict:
+    return {name: workcell_entry(name).description for name in WORKCELLS}
+
+
+@router.post("/estop", dependencies=[Depends(require_operator)])
+def estop(runtime: RobotRuntime = Depends(get_runtime)) -> dict:
+    """Stop motion now (the robot holds its pose) and end the running activity; latched."""
+    return runtime.estop("operator e-stop")
+
+
+@router.post("/reset", dependencies=[Depends(require_operator)])
+def reset(runtime: RobotRuntime = Depends(get_runtime)) -> dict:
+    """Clear the e-stop latch."""
+    return runtime.reset()

@@ -1,0 +1,101 @@
+"""The services one server process runs, built once at start-up and reached through ``Depends``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fastapi import Request
+from sqlalchemy.orm import Session, sessionmaker
+
+from ..backend.demo_service import DemoService
+from ..backend.demos import recover_interrupted
+from ..backend.jobs import JobService
+from ..backend.policies import PolicyCache
+from ..backend.runtime import RobotRuntime
+from ..backend.storage.db import init_db
+from ..backend.trials.service import TrialService
+from .settings import Settings
+
+
+@dataclass
+class Services:
+    settings: Settings
+    sessions: sessionmaker[Session]
+    runtime: RobotRuntime
+    demos: DemoService
+    jobs: JobService
+    trials: TrialService
+    live_view: object | None = None
+    analysis_cache: dict = field(default_factory=dict)
+
+    @classmethod
+    def build(cls, settings: Settings, realtime: bool = True) -> "Services":
+        """Open the database (recovering demos a dead process left ``recording``) and build everything.
+
+        ``realtime``: demos and dashboard trials run at wall-clock speed (tests pass False).
+        """
+        data_dir = Path(settings.data_dir)
+        data_dir.mkdir(parents=True, exist_ok=True)
+        sessions = init_db(settings.resolved_database_url)
+        recover_interrupted(sessions, data_dir)
+        runtime = RobotRuntime(idle_cell=settings.idle_cell)
+        return cls(
+            settings=settings,
+            sessions=sessions,
+            runtime=runtime,
+            demos=DemoService(runtime, sessions, data_dir, realtime=realtime),
+            jobs=JobService(sessions, data_dir, settings.database_url),
+            trials=TrialService(runtime, sessions, data_dir, PolicyCache()),
+        )
+
+    def start(self) -> None:
+        if self.settings.viser:
+            from ..backend.viser_view import LiveView
+
+            from ..backend.live import CellSource
+
+            view = self.live_view = LiveView(host=self.settings.host, port=self.settings.viser_port)
+            view.start()
+
+            def follow(source) -> None:
+                if isinstance(source, CellSource):
+                    view.attach(source.cell)
+                else:
+                    view.detach()
+
+            self.runtime.on_show = follow
+            self.trials.view = view
+            live = self.runtime.live
+            if isinstance(live, CellSource):
+                view.attach(live.cell)
+        self.runtime.start()
+
+    def close(self) -> None:
+        self.runtime.close()
+        if self.live_view is not None:
+            self.live_view.stop()
+
+
+def get_services(request: Request) -> Services:
+    return request.app.state.services
+
+
+def get_runtime(request: Request) -> RobotRuntime:
+    return request.app.state.services.runtime
+
+
+def get_demos(request: Request) -> DemoService:
+    return request.app.state.services.demos
+
+
+def get_jobs(request: Request) -> JobService:
+    return request.app.state.services.jobs
+
+
+def get_trials(request: Request) -> TrialService:
+    return request.app.state.services.trials
+
+
+def get_sessions(request: Request) -> sessionmaker:
+    return request.app.state.services.sessions

@@ -1,0 +1,227 @@
+"""One closed-loop trial of an exported policy in the simulated cell (thesis §4.4, §5.4).
+
+The policy runs on the cell's clock, as :class:`~tactilab.policy.runtime.AsyncPolicyRunner`
+does on hardware: every ``1/f_ds`` s of simulated time it observes (latest frame of each of
+its sensors + the EE pose), infers a chunk, interpolates it to 1 kHz from the target being
+tracked and replaces the trajectory buffer — the latest chunk wins. Simulated time stands
+still while the policy infers unless ``latency_s`` is given (then the chunk reaches the
+robot that much simulated time later, its first points skipped as the async runner does),
+so results do not depend on how loaded the machine is.
+
+A trial ends when its outcome is decided — ``settle_after_lit_s`` after ignition, at a
+break or a safety stop — or when the tip has left the plate for ``retreat_s`` after having
+touched it (the policy's stroke is over), or at ``time_limit_s``. The outcome is then
+classified exactly as for demonstrations (:func:`tactilab.robot.sim.outcome.classify`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+
+from ...robot.control.interpolation import interpolate_chunk
+from ...robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
+from ...robot.sim.outcome import TrialResult
+from ...robot.sim.perturbation import Perturbation
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """How a policy trial is run. Times in seconds of simulated time."""
+
+    time_limit_s: float = 14.0
+    """Longest trial; the demonstrations take 7–11 s."""
+    settle_after_lit_s: float = 0.3
+    retreat_s: float = 1.5
+    """Tip away from the plate this long after a contact: the stroke is over."""
+    latency_s: float = 0.0
+    """Simulated inference latency (0: the cell waits for the policy)."""
+    grasp_error: bool = True
+    """Random in-hand pose error (±6 mm, ±5°) around the labelled pose, as in the thesis."""
+    step_block_s: float = 0.05
+    """Simulated time between checks of ``stop`` / ``on_progress``."""
+    replan_steps: int = 1
+    """Infer every this many f_ds steps (1: every step, latest chunk wins — thesis Fig. 4.5;
+    up to T_a − 1: receding horizon, the chunk runs further before the next one)."""
+
+
+@dataclass
+class TrialRecording:
+    """Everything a trial produced. Arrays: one row per inference unless noted.
+
+    ``t_s`` (N,) inference times; ``predicted`` (N, T_a, 7) the chunks the policy sent;
+    ``latents[sensor]`` (N, latent) the latest-step latent of each modality (for λ);
+    ``timing_ms[key]`` (N,) observe / encode / condition / denoise / total;
+    ``executed_t_s`` (M,) + ``executed`` (M, 7) the EE pose at f_ds;
+    ``perturbations`` the schedule as applied (dicts); ``result`` the classified outcome.
+    """
+
+    result: TrialResult
+    true_coverage_mm: float
+    true_angle_deg: float
+    t_s: np.ndarray
+    predicted: np.ndarray
+    latents: dict[str, np.ndarray]
+    timing_ms: dict[str, np.ndarray]
+    executed_t_s: np.ndarray
+    executed: np.ndarray
+    perturbations: list[dict] = field(default_factory=list)
+    wall_s: float = 0.0
+    stopped_early: bool = False
+    """True when ``stop`` ended the trial (e-stop / cancel) before its outcome was decided."""
+
+    def summary(self) -> dict:
+        """JSON-ready outcome, event times and timing medians (ms)."""
+        med = {k: float(np.median(v)) for k, v in self.timing_ms.items() if len(v)}
+        return {
+            **self.result.as_dict(),
+            "true_coverage_mm": self.true_coverage_mm,
+            "true_angle_deg": self.true_angle_deg,
+            "inferences": int(len(self.t_s)),
+            "median_timing_ms": med,
+            "wall_s": self.wall_s,
+            "stopped_early": self.stopped_early,
+            "perturbations": self.perturbations,
+        }
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Flat name → array mapping for ``np.savez_compressed``."""
+        out = {
+            "t_s": self.t_s,
+            "predicted": self.predicted.astype(np.float32),
+            "executed_t_s": self.executed_t_s,
+            "executed": self.executed.astype(np.float32),
+        }
+        out.update({f"latent_{s}": v.astype(np.float32) for s, v in self.latents.items()})
+        out.update({f"timing_{k}": v for k, v in self.timing_ms.items()})
+        return out
+
+
+def cell_observation(cell: SimWorkCell, sensors: Iterable[str]) -> dict | None:
+    """Latest frame of each sensor + the EE pose; None until every sensor has a frame."""
+    obs: dict = {}
+    for s in sensors:
+        frame = cell.sensors[s].latest()
+        if frame is None:
+            return None
+        obs[s] = frame.data
+    obs["ee_pose"] = cell.robot.ee_pose()
+    return obs
+
+
+def run_policy_trial(
+    policy,
+    pose: MatchPose,
+    seed: int,
+    perturbations: Iterable[Perturbation] = (),
+    config: RolloutConfig = RolloutConfig(),
+    cell_config: SimCellConfig | None = None,
+    stop: Callable[[], bool] | None = None,
+    on_cell: Callable[[SimWorkCell], None] | None = None,
+    on_progress: Callable[[SimWorkCell, object | None], None] | None = None,
+    realtime: bool = False,
+) -> TrialRecording:
+    """Run ``policy`` (an :class:`~tactilab.policy.runtime.OnnxPolicy`) for one trial.
+
+    ``seed`` draws the grasp error, match and sensor noise (same seed, same cell) and the
+    sampler noise. ``stop()`` (checked every control tick) → True stops the robot, which
+    holds its pose, and ends the trial (e-stop, cancel). ``on_cell`` sees
+    the cell once built (live views, perturbations added later); ``on_progress(cell,
+    last_inference)`` is called every ``step_block_s``. ``realtime`` paces simulated time to
+    the wall clock (the live dashboard).
+    """
+    started = time.perf_counter()
+    cell = SimWorkCell(cell_config, pose, seed, perturbations=perturbations, grasp_error=config.grasp_error)
+    if on_cell is not None:
+        on_cell(cell)
+    rng = np.random.default_rng([seed, 0x7A11])
+    policy.reset()
+    period_ticks = int(round(cell.config.arm.control_rate_hz / policy.f_ds_hz))
+    latency_ticks = int(round(config.latency_s * cell.config.arm.control_rate_hz))
+    sensors = tuple(policy.sensors)
+
+    t_inf: list[float] = []
+    predicted: list[np.ndarray] = []
+    latents: dict[str, list[np.ndarray]] = {s: [] for s in sensors}
+    timing: dict[str, list[float]] = {}
+    exec_t: list[float] = []
+    executed: list[np.ndarray] = []
+    pending: tuple[int, np.ndarray] | None = None  # (tick it arrives, points)
+    last = None
+    last_contact_tick = None
+    decided_tick = None
+    stopped_early = False
+    limit_ticks = int(round(config.time_limit_s * cell.config.arm.control_rate_hz))
+    block_ticks = max(1, int(round(config.step_block_s * cell.config.arm.control_rate_hz)))
+
+    while cell.tick < limit_ticks:
+        if stop is not None and stop():  # every tick: an e-stop holds the robot from the next one
+            cell.robot.estop("stopped")
+            stopped_early = True
+            break
+        if cell.tick % block_ticks == 0:
+            if on_progress is not None:
+                on_progress(cell, last)
+            if realtime:
+                ahead = cell.time_s() - (time.perf_counter() - started)
+                if ahead > 0:
+                    time.sleep(ahead)
+        if cell.tick % period_ticks == 0:
+            exec_t.append(cell.time_s())
+            executed.append(cell.robot.ee_pose())
+            obs = cell_observation(cell, sensors)
+            step = cell.tick // period_ticks
+            if obs is not None:
+                policy.observe(obs)
+            if obs is not None and step % config.replan_steps == 0:
+                last = policy.infer(rng=rng)
+                t_inf.append(cell.time_s())
+                predicted.append(last.actions)
+                for s in sensors:
+                    latents[s].append(last.latents[s][-1])
+                for k, v in last.timing_ms.items():
+                    timing.setdefault(k, []).append(v)
+                start = cell.robot.active_target
+                # actions[0] is the pose for now: the chunk is followed from actions[1], one period on.
+                points = interpolate_chunk(last.actions[1:], policy.f_ds_hz, cell.config.arm.control_rate_hz, start_pose=start)
+                pending = (cell.tick + latency_ticks, points[min(latency_ticks, len(points) - 1):])
+        if pending is not None and cell.tick >= pending[0]:
+            cell.robot.command_trajectory(pending[1], replace=True)
+            pending = None
+        cell.step()
+
+        match = cell.match
+        if match.last.in_contact:
+            last_contact_tick = cell.tick
+        if decided_tick is None and (match.broken or cell.robot.guard.stopped):
+            break
+        if decided_tick is None and match.events.ignition_t_s is not None:
+            decided_tick = cell.tick + int(config.settle_after_lit_s * cell.config.arm.control_rate_hz)
+        if decided_tick is not None and cell.tick >= decided_tick:
+            break
+        if last_contact_tick is not None and cell.tick - last_contact_tick >= config.retreat_s * cell.config.arm.control_rate_hz:
+            cell.finished = True
+            break
+
+    if not stopped_early and stop is not None and stop():  # the e-stop reached the robot before the check above
+        stopped_early = True
+    result = cell.result()
+    n_act = getattr(policy, "action_horizon", 8)
+    return TrialRecording(
+        result=result,
+        true_coverage_mm=cell.true_coverage_m * 1e3,
+        true_angle_deg=math.degrees(cell.true_angle_rad),
+        t_s=np.asarray(t_inf, dtype=np.float64),
+        predicted=np.asarray(predicted, dtype=np.float64).reshape(-1, n_act, 7),
+        latents={s: np.asarray(v, dtype=np.float32).reshape(len(v), -1) for s, v in latents.items()},
+        timing_ms={k: np.asarray(v, dtype=np.float64) for k, v in timing.items()},
+        executed_t_s=np.asarray(exec_t, dtype=np.float64),
+        executed=np.asarray(executed, dtype=np.float64).reshape(-1, 7),
+        perturbations=cell.perturbations.log(),
+        wall_s=time.perf_counter() - started,
+        stopped_early=stopped_early,
+    )

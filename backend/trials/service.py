@@ -1,0 +1,241 @@
+"""The trial runner service: one trial live (in this process, real time) or a campaign (workers).
+
+Both claim the robot runtime, so nothing else runs meanwhile (409). Every trial is a row
+before it starts (``running``) and is finished with its outcome and arrays; a trial cut
+short by e-stop or cancel is stored as ``stopped`` and counts in no tally.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from sqlalchemy.orm import sessionmaker
+
+from ...robot.sim.cell import MatchPose, THESIS_POSES
+from ...robot.sim.perturbation import Perturbation, PerturbationKind
+from ..demos import validate_pose_label
+from ..live import FeedSource
+from ..policies import PolicyCache, get_policy
+from ..runtime import RobotRuntime
+from . import store
+from .campaign import STANDARD_PERTURBATIONS, CampaignWorkers
+from .rollout import RolloutConfig, run_policy_trial
+
+
+@dataclass(frozen=True)
+class TrialRequest:
+    policy_id: int
+    coverage_mm: float
+    angle_deg: float
+    seed: int | None = None
+    perturbations: tuple[Perturbation, ...] = ()
+
+
+@dataclass(frozen=True)
+class CampaignRequest:
+    policy_id: int
+    poses: tuple[MatchPose, ...] = THESIS_POSES
+    trials_per_pose: int = 20
+    perturbation: str | None = None
+    """None, or a kind of :data:`STANDARD_PERTURBATIONS` applied in every trial's approach."""
+    seed: int = 0
+    workers: int = 2
+    name: str = ""
+
+
+@dataclass
+class _Live:
+    trial_id: int
+    cell: object = None
+    stop: threading.Event = field(default_factory=threading.Event)
+    thread: threading.Thread | None = None
+    done: threading.Event = field(default_factory=threading.Event)
+
+
+class TrialService:
+    def __init__(self, runtime: RobotRuntime, sessions: sessionmaker, data_dir: Path, policies: PolicyCache | None = None,
+                 rollout: RolloutConfig | None = None):
+        self.runtime = runtime
+        self.sessions = sessions
+        self.data_dir = Path(data_dir)
+        self.policies = policies or PolicyCache()
+        self.rollout = rollout or RolloutConfig()
+        self._live: _Live | None = None
+        self._campaign: dict | None = None
+        self._lock = threading.Lock()
+        self.view = None
+        """The 3D view (``set_predicted``) that shows each new chunk of a live trial."""
+
+    # --- one live trial -----------------------------------------------------------------------
+    def start_trial(self, request: TrialRequest, realtime: bool = True) -> int:
+        """Start a trial in the background; returns its id (409 / 404 / 422 raised before any row)."""
+        validate_pose_label(request.coverage_mm, request.angle_deg)
+        info = get_policy(self.sessions, request.policy_id)
+        policy = self.policies.get(info.export_dir)
+        live = _Live(trial_id=-1)
+        activity = self.runtime.claim("trial", "trial (starting)", stop=live.stop.set)
+        try:
+            seed = request.seed if request.seed is not None else int(time.time() * 1000) % 1_000_000
+            live.trial_id = store.create_trial(self.sessions, request.policy_id, request.coverage_mm, request.angle_deg, seed)
+        except BaseException:
+            self.runtime.release(activity)
+            raise
+        activity.ref = f"trial {live.trial_id}"
+
+        def on_cell(cell) -> None:
+            live.cell = cell
+            self.runtime.show_cell(cell)
+
+        shown = [None]
+
+        def on_progress(cell, last) -> None:
+            activity.progress.update(t_s=cell.time_s(), trial_id=live.trial_id)
+            if self.view is not None and last is not None and last is not shown[0]:
+                shown[0] = last
+                self.view.set_predicted(last.actions[:, :3])
+
+        def run() -> None:
+            try:
+                rec = run_policy_trial(policy, MatchPose(request.coverage_mm, request.angle_deg), seed, request.perturbations,
+                                       self.rollout, stop=live.stop.is_set, on_cell=on_cell, on_progress=on_progress,
+                                       realtime=realtime)
+                rel = store.save_artifact(self.data_dir, live.trial_id, rec.arrays())
+                store.finish_trial(self.sessions, live.trial_id, rec.summary(), rel)
+            except Exception as exc:
+                store.fail_trial(self.sessions, live.trial_id, f"{type(exc).__name__}: {exc}")
+            finally:
+                with self._lock:
+                    self._live = None
+                live.done.set()
+                self.runtime.release(activity)
+
+        with self._lock:
+            self._live = live
+        live.thread = threading.Thread(target=run, name=f"trial-{live.trial_id}", daemon=True)
+        live.thread.start()
+        return live.trial_id
+
+    def wait_trial(self, trial_id: int, timeout_s: float | None = None) -> dict:
+        with self._lock:
+            live = self._live
+        if live is not None and live.trial_id == trial_id:
+            live.done.wait(timeout_s)
+        return store.get_trial(self.sessions, trial_id)
+
+    def stop_trial(self) -> None:
+        with self._lock:
+            live = self._live
+        if live is not None:
+            live.stop.set()
+
+    def apply_perturbation(self, trial_id: int, kind: str, start_s: float | None, duration_s: float, magnitude: float,
+                           source: str = "api") -> dict:
+        """Log a perturbation; on the live simulated trial it is also applied (from ``start_s``, default now)."""
+        store.get_trial(self.sessions, trial_id)  # 404 first
+        if kind not in store.PERTURBATION_KINDS:
+            raise ValueError(f"type must be one of {', '.join(store.PERTURBATION_KINDS)}, got {kind!r}")
+        with self._lock:
+            live = self._live if self._live is not None and self._live.trial_id == trial_id else None
+        applied = False
+        if live is not None and live.cell is not None:
+            now = live.cell.time_s()
+            start_s = now if start_s is None else max(start_s, now)
+            live.cell.perturbations.add(Perturbation(PerturbationKind(kind), duration_s=duration_s, magnitude=magnitude, at_s=start_s))
+            applied = True
+        return store.log_perturbation(self.sessions, trial_id, kind, 0.0 if start_s is None else start_s, duration_s,
+                                      magnitude, source=source, applied=applied)
+
+    # --- campaigns ----------------------------------------------------------------------------
+    def start_campaign(self, request: CampaignRequest) -> int:
+        """Run policy × poses × N trials in worker processes; returns the campaign id."""
+        for pose in request.poses:
+            validate_pose_label(pose.coverage_mm, pose.angle_deg)
+        if request.perturbation is not None and request.perturbation not in STANDARD_PERTURBATIONS:
+            raise ValueError(f"perturbation must be one of {', '.join(STANDARD_PERTURBATIONS)}, got {request.perturbation!r}")
+        if request.trials_per_pose < 1:
+            raise ValueError("trials_per_pose must be >= 1")
+        info = get_policy(self.sessions, request.policy_id)
+        state = {"cancel": threading.Event(), "done": threading.Event(), "id": None, "total": 0, "finished": 0, "successes": 0}
+        activity = self.runtime.claim("campaign", "campaign (starting)", stop=state["cancel"].set)
+        try:
+            plan = {"poses": [[p.coverage_mm, p.angle_deg] for p in request.poses], "trials_per_pose": request.trials_per_pose,
+                    "perturbation": request.perturbation, "seed": request.seed}
+            campaign_id = store.create_campaign(self.sessions, request.policy_id, plan, request.name)
+        except BaseException:
+            self.runtime.release(activity)
+            raise
+        state["id"] = campaign_id
+        activity.ref = f"campaign {campaign_id}"
+        jobs = [(p.coverage_mm, p.angle_deg, request.seed + 1000 * k + i) for k in range(request.trials_per_pose)
+                for i, p in enumerate(request.poses)]
+        state["total"] = len(jobs)
+        activity.progress.update(campaign_id=campaign_id, total=len(jobs), finished=0, successes=0)
+
+        def run() -> None:
+            feed = FeedSource()
+            workers = None
+            final = "complete"
+            try:
+                workers = CampaignWorkers(info.export_dir, self.data_dir, request.workers, self.rollout)
+                feed.estop_flag = workers.estop_flag
+                self.runtime.show(feed)
+                for c, a, seed in jobs:
+                    tid = store.create_trial(self.sessions, request.policy_id, c, a, seed, campaign_id, request.perturbation)
+                    workers.submit(tid, c, a, seed, request.perturbation)
+                while workers.pending:
+                    if state["cancel"].is_set():
+                        workers.cancel_flag.value = 1
+                        final = "cancelled"
+                    if self.runtime.estopped:
+                        workers.estop_flag.value = 1
+                    item = workers.next_feed()
+                    if item is not None:
+                        feed.update(item[1], item[2])
+                    result = workers.next_result(0.02)
+                    if result is None:
+                        continue
+                    kind, tid, payload, rel = result
+                    if kind == "done":
+                        row = store.finish_trial(self.sessions, tid, payload, rel)
+                        state["finished"] += 1
+                        state["successes"] += bool(row["success"])
+                    elif kind == "failed":
+                        store.fail_trial(self.sessions, tid, payload)
+                        state["finished"] += 1
+                    else:
+                        store.fail_trial(self.sessions, tid, "cancelled before it ran")
+                    activity.progress.update(finished=state["finished"], successes=state["successes"])
+            except Exception as exc:
+                final = f"failed: {type(exc).__name__}: {exc}"
+            finally:
+                if workers is not None:
+                    workers.close()
+                store.set_campaign_state(self.sessions, campaign_id, final[:16] if not final.startswith("failed") else "failed")
+                state["final"] = final
+                state["done"].set()
+                with self._lock:
+                    self._campaign = None
+                self.runtime.show(None)
+                self.runtime.release(activity)
+
+        with self._lock:
+            self._campaign = state
+        threading.Thread(target=run, name=f"campaign-{campaign_id}", daemon=True).start()
+        return campaign_id
+
+    def wait_campaign(self, timeout_s: float | None = None) -> dict | None:
+        with self._lock:
+            state = self._campaign
+        if state is None:
+            return None
+        state["done"].wait(timeout_s)
+        return {k: state.get(k) for k in ("id", "total", "finished", "successes", "final")}
+
+    def cancel_campaign(self) -> None:
+        with self._lock:
+            state = self._campaign
+        if state is not None:
+            state["cancel"].set()
