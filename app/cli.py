@@ -6,6 +6,7 @@ Every ``--json`` command prints exactly one JSON object on its last stdout line.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -13,6 +14,7 @@ from pathlib import Path
 
 from .cli_data import add_data_commands
 from .cli_policy import add_policy_commands
+from .cli_study import add_study_commands
 from .cli_train import add_train_commands
 
 
@@ -26,11 +28,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from .server import create_app
     from .settings import Settings
 
-    settings = Settings.from_env(data_dir=args.data_dir, host=args.host, port=args.port, robot_backend=args.robot_backend)
+    settings = Settings.from_env(data_dir=args.data_dir, host=args.host, port=args.port, robot_backend=args.robot_backend,
+                                 viser_port=args.viser_port, database_url=args.database_url, operator_token=args.token)
+    if args.no_viser:
+        settings = dataclasses.replace(settings, viser=False)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    print("tactilab: dashboard not built yet; serving the API (see /docs)", flush=True)
-    print(f"tactilab: http://{settings.host}:{settings.port}  backend={settings.robot_backend}  data={settings.data_dir}", flush=True)
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    app = create_app(settings)
+    print(f"tactilab: dashboard http://{settings.host}:{settings.port}/live  API docs /docs  backend={settings.robot_backend}  "
+          f"data={settings.data_dir}", flush=True)
+    print(f"tactilab: operator token in {settings.data_dir / 'operator_token'} (pages on this machine use it automatically)", flush=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning", ws_ping_interval=20)
     return 0
 
 
@@ -105,6 +112,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from ..policy.train.bench import bench_train
 
         result = bench_train(preset="cpu")
+    elif args.what == "api":
+        from ..backend.bench_api import bench_api
+
+        def say(msg: str) -> None:
+            if not args.json or sys.stderr.isatty():
+                print(f"  {msg}", file=sys.stderr, flush=True)
+
+        result = bench_api(duration_s=args.duration, rate_hz=args.rate, workers=args.campaign_workers,
+                           export_dir=args.policy, progress=say)
     else:  # argparse restricts choices; kept for clarity
         raise AssertionError(args.what)
     if not args.json:
@@ -124,6 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
     serve.add_argument("--data-dir", default=None, help="data folder (default ./data)")
     serve.add_argument("--robot-backend", default=None, help="work cell backend (default sim)")
+    serve.add_argument("--viser-port", type=int, default=None, help="port of the 3D view (default 8080)")
+    serve.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
+    serve.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite in the data folder)")
+    serve.add_argument("--token", default=None, help="operator token (default: generated into <data-dir>/operator_token)")
     serve.set_defaults(func=cmd_serve)
 
     sim = sub.add_parser("sim", help="the simulated work cell")
@@ -139,13 +159,18 @@ def build_parser() -> argparse.ArgumentParser:
     add_data_commands(sub)
     add_train_commands(sub)
     add_policy_commands(sub)
+    add_study_commands(sub)
 
     bench = sub.add_parser("bench", help="benchmarks; --json prints one JSON object on the last line")
-    bench.add_argument("what", choices=["sim", "demonstrator", "dataset", "train", "inference"])
+    bench.add_argument("what", choices=["sim", "demonstrator", "dataset", "train", "inference", "api"])
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--repeats", type=int, default=3, help="sim/dataset: repeats for the median")
     bench.add_argument("--seeds", type=int, default=20, help="demonstrator: seeds per pose")
     bench.add_argument("--workers", type=int, default=2, help="demonstrator: worker processes")
+    bench.add_argument("--duration", type=float, default=10.0, help="api: seconds of load")
+    bench.add_argument("--rate", type=float, default=200.0, help="api: requests per second (half state reads, half outcome posts)")
+    bench.add_argument("--campaign-workers", type=int, default=1, help="api: trial worker processes of the background campaign")
+    bench.add_argument("--policy", default=None, help="api: export folder to run (default: a tiny untrained export)")
     bench.set_defaults(func=cmd_bench)
     return parser
 

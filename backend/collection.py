@@ -10,8 +10,6 @@ the keys that are missing.
 from __future__ import annotations
 
 import os
-import threading
-import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +20,7 @@ from sqlalchemy.orm import sessionmaker
 
 from ..robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM, MatchPose, SimCellConfig
 from .demos import recover_interrupted, validate_dataset_name
+from .procs import exit_with_parent
 from .recorder import DemoRequest, create_demo_row, finish_demo_row
 from .sim_demonstration import DemoOutcome, record_sim_demonstration
 from .storage.models import DatasetRow, DemoRow, DemoStatus
@@ -64,18 +63,6 @@ def plan_items(name: str) -> list[PlanItem]:
         return PLANS[name]()
     except KeyError:
         raise ValueError(f"unknown plan {name!r}; known: {', '.join(sorted(PLANS))}") from None
-
-
-def _exit_with_parent(parent_pid: int) -> None:
-    """Worker initializer: end this worker when the collecting process dies (even by SIGKILL),
-    instead of idling forever as an orphan; its demo is then recovered as ``incomplete``."""
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def _record_job(path: str, coverage_mm: float, angle_deg: float, seed: int, config: SimCellConfig | None) -> DemoOutcome:
@@ -122,7 +109,7 @@ def collect(
     failures: list[str] = []
     running: dict[Future, int] = {}
     queue = list(pending)
-    with ProcessPoolExecutor(max_workers=workers, initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
+    with ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:
         while queue or running:
             while queue and len(running) < workers:
                 item = queue.pop(0)

@@ -13,8 +13,11 @@ router = APIRouter(prefix="/api/robot", tags=["robot"])
 
 
 @router.get("/state")
-def robot_state(runtime: RobotRuntime = Depends(get_runtime)) -> dict:
-    """Robot state of the live cell (SI units), the running activity and the e-stop latch."""
+async def robot_state(runtime: RobotRuntime = Depends(get_runtime)) -> dict:
+    """Robot state of the live cell (SI units), the running activity and the e-stop latch.
+
+    ``async``: it only reads memory, so it skips the thread-pool hop (the hottest read of the pages).
+    """
     return runtime.status()
 
 

@@ -12,6 +12,7 @@ tick (e-stop); a second one cancels after the trial in flight.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import queue
 import time
 from dataclasses import asdict
@@ -46,9 +47,13 @@ def standard_perturbation(kind: str, seed: int) -> Perturbation:
                         phase=Phase.APPROACH, after_s=draw(spec["after_s"]))
 
 
-def _worker(index: int, export_dir: str, data_dir: str, rollout: dict, jobs, results, feed, estop_flag, cancel_flag) -> None:
+def _worker(index: int, parent_pid: int, export_dir: str, data_dir: str, rollout: dict, jobs, results, feed, estop_flag,
+            cancel_flag) -> None:
     import os
 
+    from ..procs import exit_with_parent
+
+    exit_with_parent(parent_pid)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from ...policy.runtime.onnx_policy import OnnxPolicy
     from ..live import cell_state, encode_jpeg
@@ -108,7 +113,7 @@ class CampaignWorkers:
         for i in range(max(1, workers)):
             feed_cfg = asdict(rollout) | ({"step_block_s": 0.02} if i == 0 and live_feed else {})
             p = ctx.Process(target=_worker, name=f"trial-worker-{i}", daemon=True,
-                            args=(i, str(export_dir), str(data_dir), feed_cfg, self.jobs, self.results_queue,
+                            args=(i, os.getpid(), str(export_dir), str(data_dir), feed_cfg, self.jobs, self.results_queue,
                                   self.feed if i == 0 else None, self.estop_flag, self.cancel_flag))
             p.start()
             self.procs.append(p)

@@ -1,0 +1,68 @@
+"""``tactilab study``: the sensor-combination study of thesis chapter 6, end to end and resumable."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from ..backend.storage.db import init_db
+    from ..backend.study.plan import STUDY_PLANS
+    from .settings import Settings
+
+    settings = Settings.from_env(data_dir=args.data_dir, database_url=args.database_url)
+    plan = STUDY_PLANS[args.plan]
+    if args.workers is not None:
+        plan = dataclasses.replace(plan, workers=args.workers)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    sessions = init_db(settings.resolved_database_url)
+    name = args.name or plan.name
+    if args.action == "report":
+        from ..backend.study.report import build_report
+
+        report = build_report(settings.data_dir, sessions, plan, name, with_figures=False)
+        if not args.json:
+            for key in ("success_by_combo", "robustness", "eval_trials_per_hour", "stage_minutes", "ranking", "targets"):
+                print(f"{key}: {json.dumps(report[key], default=str)}")
+        print(json.dumps(report, default=str))
+        return 0
+
+    from ..backend.study.runner import run_study
+
+    def progress(kind: str, info: dict) -> None:
+        if args.json and not sys.stderr.isatty():
+            return
+        if kind == "stage":
+            extra = f" ({info['minutes']:.2f} min)" if "minutes" in info else ""
+            print(f"[study {name}] {info['stage']}: {info['state']}{extra}", file=sys.stderr, flush=True)
+        elif kind == "epoch":
+            print(f"  {info['stage']} epoch {info['epoch']}/{info['epochs']} loss {info['train_loss']} "
+                  f"test {info['test_action_err_mm']} mm", file=sys.stderr, flush=True)
+        elif kind == "trial" and (info["done"] % 20 == 0 or info["done"] == info["total"]):
+            print(f"  {info['stage']}: {info['done']}/{info['total']} trials", file=sys.stderr, flush=True)
+
+    try:
+        state = run_study(settings.data_dir, sessions, plan, name, progress, database_url=settings.database_url)
+    except (KeyError, ValueError) as exc:
+        print(f"error: {exc.args[0] if exc.args else exc}", file=sys.stderr)
+        return 2
+    minutes = {k: v.get("minutes") for k, v in state["stages"].items()}
+    print(json.dumps({"study": name, "plan": plan.name, "stages_done": sum(v.get("done", False) for v in state["stages"].values()),
+                      "stage_minutes": minutes}))
+    return 0
+
+
+def add_study_commands(sub) -> None:
+    study = sub.add_parser("study", help="the sensor-combination study (collect, train, export, evaluate, analyse); "
+                                         "'study report' prints its results")
+    study.add_argument("action", nargs="?", choices=["run", "report"], default="run")
+    study.add_argument("--plan", choices=["thesis", "tiny"], default="thesis")
+    study.add_argument("--name", default=None, help="study name (default: the plan's); its state is <data-dir>/studies/<name>")
+    study.add_argument("--workers", type=int, default=None, help="trial / collection worker processes (default 2)")
+    study.add_argument("--data-dir", default=None)
+    study.add_argument("--database-url", default=None)
+    study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
+    study.set_defaults(func=cmd_study)

@@ -1,0 +1,63 @@
+"""Study plans: what the sensor-combination study of thesis chapter 6 runs, at two sizes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ...robot.sim.cell import THESIS_POSES, MatchPose
+
+THESIS_COMBINATIONS = (
+    ("realsense", "gelsight", "evetac"),
+    ("realsense", "gelsight"),
+    ("realsense", "evetac"),
+    ("gelsight", "evetac"),
+    ("realsense",),
+)
+"""The five sensor combinations of thesis §5.4.1, in its order."""
+
+
+@dataclass(frozen=True)
+class StudyPlan:
+    """Every number of one study. ``train_epochs`` / ``train_max_steps``: None = the preset's."""
+
+    name: str
+    collection_plan: str
+    combinations: tuple[tuple[str, ...], ...]
+    eval_poses: tuple[MatchPose, ...]
+    eval_trials_per_pose: int
+    robustness_trials: int
+    """Trials per combination and perturbation type (spread over the poses)."""
+    perturbations: tuple[str, ...] = ("force", "visual", "tactile")
+    preset: str = "cpu"
+    train_epochs: int | None = None
+    train_max_steps: int | None = None
+    train_split: str = "auto"
+    preset_overrides: dict = field(default_factory=dict)
+    pose_recovery: bool = True
+    trial_time_limit_s: float = 14.0
+    workers: int = 2
+    """Trial worker processes (and collection workers)."""
+
+    def as_dict(self) -> dict:
+        return {
+            "name": self.name, "collection_plan": self.collection_plan,
+            "combinations": [list(c) for c in self.combinations],
+            "eval_poses": [[p.coverage_mm, p.angle_deg] for p in self.eval_poses],
+            "eval_trials_per_pose": self.eval_trials_per_pose, "robustness_trials": self.robustness_trials,
+            "perturbations": list(self.perturbations), "preset": self.preset, "train_epochs": self.train_epochs,
+            "train_max_steps": self.train_max_steps, "preset_overrides": dict(self.preset_overrides),
+            "trial_time_limit_s": self.trial_time_limit_s, "workers": self.workers,
+        }
+
+
+STUDY_PLANS: dict[str, StudyPlan] = {
+    "thesis": StudyPlan(
+        name="thesis", collection_plan="thesis", combinations=THESIS_COMBINATIONS, eval_poses=THESIS_POSES,
+        eval_trials_per_pose=20, robustness_trials=20,
+    ),
+    "tiny": StudyPlan(
+        name="tiny", collection_plan="tiny", combinations=(("gelsight", "evetac"), ("realsense",)),
+        eval_poses=(MatchPose(14.0, -10.0), MatchPose(21.0, 20.0)), eval_trials_per_pose=2, robustness_trials=2,
+        train_max_steps=3, train_split="none", trial_time_limit_s=3.0,
+    ),
+}

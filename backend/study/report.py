@@ -1,0 +1,128 @@
+"""The study report: chapter 6 of the thesis from our data, beside the thesis's real-robot numbers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import sessionmaker
+
+from .. import figures, figures_analysis
+from ..storage.models import TrialRow
+from ..trials.store import load_artifact
+from .plan import StudyPlan
+from .runner import combo_slug
+
+
+def _trials(sessions: sessionmaker, study: str, stage: str) -> list[TrialRow]:
+    with sessions() as session:
+        return list(session.scalars(select(TrialRow).where(TrialRow.plan_key.like(f"study:{study}:{stage}:%"),
+                                                           TrialRow.status == "complete")))
+
+
+def _ranking(values: dict[str, float | None]) -> list[str]:
+    return [k for k, v in sorted(values.items(), key=lambda kv: -(kv[1] if kv[1] is not None else -1.0))]
+
+
+def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str | None = None,
+                 with_figures: bool = True) -> dict:
+    """Report dict with the keys of the issue (``success_by_combo``, ``success_grid``, ``robustness``,
+    ``eval_trials_per_hour``, ``stage_minutes``) plus the thesis numbers, λ and pose recovery."""
+    name = name or plan.name
+    folder = Path(data_dir) / "studies" / name
+    state = json.loads((folder / "study.json").read_text()) if (folder / "study.json").exists() else {"stages": {}}
+    stages = state["stages"]
+    success_by_combo, success_grid, robustness, trials_per_hour, n_by_combo = {}, {}, {}, [], {}
+    eval_rows: dict[str, list[TrialRow]] = {}
+    for sensors in plan.combinations:
+        key, slug = figures.combination_key(sensors), combo_slug(sensors)
+        rows = _trials(sessions, name, f"eval:{slug}")
+        eval_rows[key] = rows
+        records = [{"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg, "success": bool(r.success)} for r in rows]
+        n_by_combo[key] = len(rows)
+        if records:
+            success_grid[key] = figures.success_grid(records)["rates"]
+            success_by_combo[key] = figures.marginals(records)["mean"]
+        robustness[key] = {}
+        for kind in plan.perturbations:
+            rrows = _trials(sessions, name, f"robust:{slug}:{kind}")
+            robustness[key][kind] = {"success_rate": (sum(bool(r.success) for r in rrows) / len(rrows)) if rrows else None,
+                                     "n": len(rrows)}
+        rate = stages.get(f"eval:{slug}", {}).get("trials_per_hour")
+        if rate:
+            trials_per_hour.append(rate)
+    full = figures.combination_key(plan.combinations[0])
+    measured_rank = _ranking(success_by_combo)
+    thesis_rank = _ranking({k: v for k, v in figures.THESIS_MEAN_SUCCESS.items() if k in success_by_combo})
+    vision_only = success_by_combo.get("realsense")
+    report = {
+        "study": name,
+        "plan": plan.as_dict(),
+        "success_by_combo": success_by_combo,
+        "trials_by_combo": n_by_combo,
+        "success_grid": success_grid,
+        "robustness": robustness,
+        "eval_trials_per_hour": float(np.median(trials_per_hour)) if trials_per_hour else None,
+        "stage_minutes": {k: v.get("minutes") for k, v in stages.items() if v.get("done")},
+        "stages_done": sorted(k for k, v in stages.items() if v.get("done")),
+        "thesis": {"success_by_combo": figures.THESIS_MEAN_SUCCESS, "robustness": figures.THESIS_ROBUSTNESS},
+        "ranking": {"measured": measured_rank, "thesis": thesis_rank, "same_as_thesis": measured_rank == thesis_rank},
+        "targets": {
+            "full_sensor_success_ge_0_6": (success_by_combo.get(full) or 0.0) >= 0.6 if full in success_by_combo else None,
+            "tactile_beats_vision_only": (all((v or 0.0) > vision_only for k, v in success_by_combo.items() if k != "realsense")
+                                          if vision_only is not None and len(success_by_combo) > 1 else None),
+        },
+        "pose_recovery": {figures.combination_key(s): _offdiag(stages.get(f"pose_recovery:{combo_slug(s)}", {}).get("similarity"))
+                          for s in plan.combinations},
+    }
+    report["responsiveness"] = _responsiveness(data_dir, sessions, eval_rows.get(full, []), with_figures)
+    if with_figures:
+        report["figures"] = {
+            "mean_success": figures.mean_success_bars(success_by_combo),
+            "heatmaps": {k: figures.success_heatmap([{"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg,
+                                                      "success": bool(r.success)} for r in rows], sensors=k)
+                         for k, rows in eval_rows.items() if rows},
+            "marginals": figures.marginal_success_bars({k: [{"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg,
+                                                             "success": bool(r.success)} for r in rows]
+                                                        for k, rows in eval_rows.items() if rows}) if any(eval_rows.values()) else None,
+            "robustness": figures.robustness_table({k: {t: v["success_rate"] for t, v in r.items() if v["n"]} for k, r in robustness.items()}),
+            "pose_recovery": {figures.combination_key(s): figures_analysis.pose_similarity_heatmap(
+                np.asarray(st["similarity"]), st["labels"], sensors=s)
+                for s in plan.combinations if (st := stages.get(f"pose_recovery:{combo_slug(s)}", {})).get("similarity")},
+        }
+    return report
+
+
+def _offdiag(similarity) -> dict | None:
+    if not similarity:
+        return None
+    m = np.asarray(similarity, dtype=float)
+    off = m[~np.eye(len(m), dtype=bool)]
+    return {"mean_off_diagonal": round(float(off.mean()), 4), "min": round(float(off.min()), 4), "poses": len(m)}
+
+
+def _responsiveness(data_dir: Path, sessions: sessionmaker, rows: list[TrialRow], with_figure: bool) -> dict | None:
+    """λ per modality of the first successful full-sensor trial (Fig 6.4)."""
+    from ...policy.analysis import responsiveness_by_modality
+
+    chosen = next((r for r in rows if r.success and r.artifact_path), None)
+    if chosen is None:
+        return None
+    arrays = load_artifact(data_dir, sessions, chosen.id)
+    latents = {k[len("latent_"):]: v for k, v in arrays.items() if k.startswith("latent_")}
+    t, lam = responsiveness_by_modality(latents, arrays["t_s"])
+    events = chosen.events or {}
+    contact = events.get("first_contact_t_s")
+    summary = {}
+    for s, v in lam.items():
+        v = np.asarray(v)
+        before = v[t < contact] if contact is not None else v[:0]
+        after = v[t >= contact] if contact is not None else v
+        summary[s] = {"mean_before_contact": float(before.mean()) if len(before) else None,
+                      "mean_after_contact": float(after.mean()) if len(after) else None, "max": float(v.max()) if len(v) else None}
+    out = {"trial_id": chosen.id, "events": events, "by_modality": summary}
+    if with_figure:
+        out["figure"] = figures_analysis.responsiveness_figure(t, lam, events, title=f"Trial {chosen.id}: temporal responsiveness λ")
+    return out

@@ -1,0 +1,205 @@
+"""Run a study end to end, resumably: collect → train → export → evaluate → robustness → analyses.
+
+State lives in ``<data>/studies/<name>/study.json`` (each stage: ``done``, start / end times,
+outputs) and in the database (demos, policies, trials keyed by ``plan_key``). A rerun
+skips finished stages; a training stage resumes from its last checkpoint; a trial stage
+runs only the trials that have no finished row, so a killed study loses at most the trials
+in flight (their rows stay ``running`` and are marked ``failed`` on the next start).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable
+
+from sqlalchemy import select
+from sqlalchemy.orm import sessionmaker
+
+from ...robot.sim.cell import MatchPose
+from ..policies import combo_label, register_policy
+from ..storage.models import TrialRow
+from ..trials import store
+from ..trials.campaign import CampaignWorkers
+from ..trials.rollout import RolloutConfig
+from .plan import StudyPlan
+
+Progress = Callable[[str, dict], None]
+
+
+def combo_slug(sensors) -> str:
+    return combo_label(sensors).replace("+", "-")
+
+
+class StudyState:
+    """The study's ``study.json``: stage records, written atomically after every change."""
+
+    def __init__(self, folder: Path, plan: StudyPlan):
+        self.folder = Path(folder)
+        self.path = self.folder / "study.json"
+        self.folder.mkdir(parents=True, exist_ok=True)
+        if self.path.exists():
+            self.data = json.loads(self.path.read_text())
+        else:
+            self.data = {"plan": plan.as_dict(), "stages": {}, "created_at": time.time()}
+            self.save()
+
+    def save(self) -> None:
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.data, indent=1, default=str))
+        tmp.replace(self.path)
+
+    def stage(self, key: str) -> dict:
+        return self.data["stages"].setdefault(key, {"done": False})
+
+    def begin(self, key: str) -> dict:
+        st = self.stage(key)
+        st.setdefault("started_at", time.time())
+        st["resumed"] = st.get("resumed", -1) + 1
+        self.save()
+        return st
+
+    def finish(self, key: str, **outputs) -> None:
+        st = self.stage(key)
+        st.update(outputs, done=True, finished_at=time.time())
+        st["minutes"] = round((st["finished_at"] - st["started_at"]) / 60.0, 3)
+        self.save()
+
+
+def _stage(state: StudyState, key: str, progress: Progress | None, fn: Callable[[dict], dict]) -> dict:
+    st = state.stage(key)
+    if st.get("done"):
+        return st
+    st = state.begin(key)
+    if progress:
+        progress("stage", {"stage": key, "state": "running"})
+    outputs = fn(st) or {}
+    state.finish(key, **outputs)
+    if progress:
+        progress("stage", {"stage": key, "state": "done", "minutes": state.stage(key)["minutes"]})
+    return state.stage(key)
+
+
+def run_study(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str | None = None,
+              progress: Progress | None = None, database_url: str | None = None) -> dict:
+    """Run (or continue) the study; returns its state (stage records)."""
+    name = name or plan.name
+    data_dir = Path(data_dir)
+    state = StudyState(data_dir / "studies" / name, plan)
+    dataset = f"study-{name}"
+    _mark_interrupted(sessions, name)
+
+    def collect_stage(_st):
+        from ..collection import collect
+
+        summary = collect(data_dir, sessions, dataset, plan.collection_plan, resume=True, workers=plan.workers)
+        return {"dataset": dataset, "recorded": summary["recorded"], "total": summary["total"]}
+
+    _stage(state, "collect", progress, collect_stage)
+
+    for sensors in plan.combinations:
+        slug = combo_slug(sensors)
+        run_dir = state.folder / "runs" / slug
+
+        def train_stage(_st, sensors=sensors, run_dir=run_dir):
+            from ...policy.train.trainer import TrainConfig, train
+
+            config = TrainConfig(dataset=dataset, sensors=tuple(sensors), preset=plan.preset, epochs=plan.train_epochs,
+                                 max_steps=plan.train_max_steps, split=plan.train_split, data_dir=str(data_dir),
+                                 database_url=database_url, run_dir=str(run_dir), preset_overrides=dict(plan.preset_overrides))
+            resume = (run_dir / "latest.pt").exists()
+
+            def report(event: dict) -> None:
+                if progress and event.get("kind") == "epoch":
+                    progress("epoch", {"stage": f"train:{slug}", **{k: event.get(k) for k in ("epoch", "epochs", "train_loss", "test_action_err_mm")}})
+
+            summary = train(config, report, resume=resume)
+            final = summary.get("final") or {}
+            return {"run_dir": str(run_dir), "best_epoch": summary.get("best_epoch"), "epochs": summary.get("epochs"),
+                    "steps": summary.get("steps"), "train_wall_s": summary.get("wall_s"),
+                    "test_action_err_mm": final.get("test_action_err_mm"), "test_action_err_deg": final.get("test_action_err_deg")}
+
+        _stage(state, f"train:{slug}", progress, train_stage)
+
+        def export_stage(_st, sensors=sensors, run_dir=run_dir, slug=slug):
+            from ...policy.export import export_policy
+
+            out = run_dir / "onnx"
+            export_policy(run_dir / "best.pt", out_dir=out)
+            info = register_policy(sessions, out, name=f"study-{name}-{slug}", run_dir=run_dir, dataset=dataset)
+            return {"policy_id": info.id, "export_dir": str(out)}
+
+        exported = _stage(state, f"export:{slug}", progress, export_stage)
+        policy_id, export_dir = exported["policy_id"], exported["export_dir"]
+
+        jobs = [(p, 1000 * k + i, None) for k in range(plan.eval_trials_per_pose) for i, p in enumerate(plan.eval_poses)]
+        _stage(state, f"eval:{slug}", progress,
+               lambda st, jobs=jobs, pid=policy_id, ed=export_dir, slug=slug: _run_trials(
+                   data_dir, sessions, plan, name, f"eval:{slug}", pid, ed, jobs, progress))
+        for kind in plan.perturbations:
+            rjobs = [(plan.eval_poses[k % len(plan.eval_poses)], 500_000 + k, kind) for k in range(plan.robustness_trials)]
+            _stage(state, f"robust:{slug}:{kind}", progress,
+                   lambda st, rjobs=rjobs, pid=policy_id, ed=export_dir, key=f"robust:{slug}:{kind}": _run_trials(
+                       data_dir, sessions, plan, name, key, pid, ed, rjobs, progress))
+        if plan.pose_recovery:
+            def pose_stage(_st, ed=export_dir):
+                from ..analysis import collect_pose_latents
+
+                result = collect_pose_latents(ed, seed=0)
+                return {"labels": result.labels, "similarity": result.similarity.round(4).tolist()}
+
+            _stage(state, f"pose_recovery:{slug}", progress, pose_stage)
+    return state.data
+
+
+def _plan_key(study: str, stage: str, index: int) -> str:
+    return f"study:{study}:{stage}:{index:05d}"
+
+
+def _mark_interrupted(sessions: sessionmaker, study: str) -> None:
+    with sessions() as session, session.begin():
+        for row in session.scalars(select(TrialRow).where(TrialRow.plan_key.like(f"study:{study}:%"), TrialRow.status == "running")):
+            row.status = "failed"
+            row.operator_note = "interrupted (the study process died)"
+
+
+def _run_trials(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, study: str, stage: str, policy_id: int,
+                export_dir: str, jobs: list[tuple[MatchPose, int, str | None]], progress: Progress | None) -> dict:
+    """Run the trials of ``stage`` that have no finished row; returns counts and the rate."""
+    prefix = f"study:{study}:{stage}:"
+    with sessions() as session:
+        finished = set(session.scalars(select(TrialRow.plan_key).where(TrialRow.plan_key.like(prefix + "%"),
+                                                                        TrialRow.status == "complete")))
+    todo = [(i, job) for i, job in enumerate(jobs) if _plan_key(study, stage, i) not in finished]
+    started = time.perf_counter()
+    if todo:
+        rollout = replace(RolloutConfig(), time_limit_s=plan.trial_time_limit_s)
+        workers = CampaignWorkers(export_dir, data_dir, min(plan.workers, len(todo)), rollout, live_feed=False)
+        try:
+            for i, (pose, seed, kind) in todo:
+                tid = store.create_trial(sessions, policy_id, pose.coverage_mm, pose.angle_deg, seed,
+                                         perturbation_kind=kind, plan_key=_plan_key(study, stage, i))
+                workers.submit(tid, pose.coverage_mm, pose.angle_deg, seed, kind)
+            done = 0
+            while workers.pending:
+                item = workers.next_result(0.5)
+                if item is None:
+                    continue
+                status, tid, payload, rel = item
+                if status == "done":
+                    store.finish_trial(sessions, tid, payload, rel)
+                else:
+                    store.fail_trial(sessions, tid, str(payload))
+                done += 1
+                if progress:
+                    progress("trial", {"stage": stage, "done": done, "total": len(todo)})
+        finally:
+            workers.close()
+    wall = time.perf_counter() - started
+    with sessions() as session:
+        rows = session.scalars(select(TrialRow).where(TrialRow.plan_key.like(prefix + "%"), TrialRow.status == "complete")).all()
+        n, wins = len(rows), sum(bool(r.success) for r in rows)
+    return {"trials": n, "successes": wins, "success_rate": wins / n if n else None, "ran_now": len(todo),
+            "trials_per_hour": round(len(todo) / wall * 3600.0, 1) if todo and wall > 0 else None}

@@ -1,0 +1,68 @@
+"""The tiny study end to end, killed mid-campaign and resumed (real processes, SQLite, simulator)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from tactilab.backend.storage.db import default_database_url, init_db
+from tactilab.backend.storage.models import TrialRow
+from tactilab.backend.study.plan import STUDY_PLANS
+from tactilab.backend.study.report import build_report
+
+
+def study_cmd(data_dir, *extra):
+    return [sys.executable, "-m", "tactilab.app.cli", "study", "--plan", "tiny", "--data-dir", str(data_dir), *extra]
+
+
+def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path):
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    state_path = data_dir / "studies" / "tiny" / "study.json"
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
+    proc = subprocess.Popen(study_cmd(data_dir), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    sessions = init_db(default_database_url(data_dir))
+    deadline = time.monotonic() + 240
+    killed_in = None
+    while time.monotonic() < deadline and proc.poll() is None:
+        if state_path.exists():
+            stages = json.loads(state_path.read_text())["stages"]
+            with sessions() as session:
+                running = session.query(TrialRow).filter_by(status="running").count()
+            if "eval:GS-ET" in stages and running:
+                os.killpg(proc.pid, signal.SIGKILL)  # the study and its trial workers
+                killed_in = "eval:GS-ET"
+                break
+        time.sleep(0.05)
+    proc.wait(30)
+    assert killed_in, proc.stderr.read().decode()[-2000:]
+    before = json.loads(state_path.read_text())["stages"]
+    assert before["collect"]["done"] and before["export:GS-ET"]["done"] and not before["eval:GS-ET"]["done"]
+
+    res = subprocess.run(study_cmd(data_dir, "--json"), env=env, capture_output=True, text=True, timeout=400)
+    assert res.returncode == 0, res.stderr[-3000:]
+    after = json.loads(state_path.read_text())["stages"]
+    for key in ("collect", "train:GS-ET", "export:GS-ET"):  # finished stages are not redone
+        assert after[key]["started_at"] == before[key]["started_at"] and after[key].get("resumed", 0) == 0, key
+    assert after["eval:GS-ET"]["resumed"] == 1 and after["eval:GS-ET"]["trials"] == 4
+    with sessions() as session:
+        keys = [r.plan_key for r in session.query(TrialRow).filter(TrialRow.status == "complete")]
+        interrupted = session.query(TrialRow).filter_by(status="failed").count()
+    assert len(keys) == len(set(keys)) == 2 * (4 + 3 * 2)  # every trial once, no duplicates
+    assert interrupted >= 1  # the trials in flight at the kill
+
+    report = build_report(data_dir, sessions, STUDY_PLANS["tiny"])
+    assert set(report["success_by_combo"]) == {"gelsight+evetac", "realsense"}
+    assert all(len(g) == 3 and len(g[0]) == 6 for g in report["success_grid"].values())
+    assert all(report["robustness"][c][k]["n"] == 2 for c in report["robustness"] for k in ("force", "visual", "tactile"))
+    assert report["eval_trials_per_hour"] > 0 and report["stage_minutes"]["collect"] > 0
+    assert {"mean_success", "heatmaps", "marginals", "robustness", "pose_recovery"} <= set(report["figures"])
+    assert report["pose_recovery"]["gelsight+evetac"]["poses"] == 18
+    printed = subprocess.run(study_cmd(data_dir, "--json")[:3] + ["study", "report", "--plan", "tiny", "--data-dir", str(data_dir), "--json"],
+                             env=env, capture_output=True, text=True, timeout=60)
+    last = json.loads(printed.stdout.strip().splitlines()[-1])
+    assert {"success_by_combo", "success_grid", "robustness", "eval_trials_per_hour", "stage_minutes"} <= set(last)
