@@ -32,3 +32,17 @@ def test_record_and_sample_example_prints_batch_shapes(tmp_path):
     assert "recorded 3 demos" in proc.stdout
     assert "obs.realsense" in proc.stdout and "(8, 2, 3, 120, 120)" in proc.stdout
     assert "action" in proc.stdout and "(8, 10, 7)" in proc.stdout
+
+
+def test_run_trial_example_runs_the_closed_loop(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "examples/run_trial.py"), "--time-limit", "2"],
+                          capture_output=True, text=True, timeout=240, check=True)
+    assert "outcome: " in proc.stdout and "inferences: 20" in proc.stdout
+    assert "predicted chunks (20, 8, 7)" in proc.stdout and "evetac (20, " in proc.stdout
+
+
+def test_api_client_example_records_runs_and_logs(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "examples/api_client.py"), "--data-dir", str(tmp_path / "d")],
+                          capture_output=True, text=True, timeout=300, check=True)
+    assert "grid row 14 mm: {'-20': 0, '-10': 0, '0': 0, '10': 1" in proc.stdout
+    assert "'successes': 0" in proc.stdout and "'n': 1" in proc.stdout
