@@ -237,6 +237,9 @@ def test_two_gloo_processes_through_torchrun(tiny_data, tmp_path):
     assert summary["state"] == "finished" and summary["world_size"] == 2 and summary["epochs"] == 1
     ckpt = load_checkpoint(run_dir / "latest.pt")
     assert ckpt["world_size"] == 2 and len(ckpt["rng"]) == 2 and ckpt["epoch"] == 1
+    # What the export needs to preprocess live frames as in training travels with the weights.
+    assert ckpt["data"]["f_ds_hz"] == 10.0 and ckpt["data"]["action_field"] == "target_pose"
+    assert list(ckpt["data"]["image_specs"]) == ["evetac"] and ckpt["data"]["image_specs"]["evetac"]["channels"] == 1
     assert (run_dir / "best.pt").exists()
     assert [r["epoch"] for r in runlog.read_metrics(run_dir)] == [1]  # one writer
     assert sorted(p.name for p in run_dir.iterdir()) == sorted(

@@ -42,6 +42,17 @@ class ImageSpec:
         """Policy shape (C, H, W)."""
         return (self.channels, self.out_hw[0], self.out_hw[1])
 
+    def to_dict(self) -> dict:
+        """JSON-ready form (checkpoints, export manifests); read back by ``image_spec_from_dict``."""
+        return {
+            "channels": int(self.channels),
+            "out_hw": [int(v) for v in self.out_hw],
+            "roi_hw": None if self.roi_hw is None else [int(v) for v in self.roi_hw],
+            "roi_offset": [int(v) for v in self.roi_offset],
+            "interpolation": int(self.interpolation),
+            "shape": list(self.shape),
+        }
+
     def roi_box(self, frame_hw: tuple[int, int]) -> tuple[int, int, int, int]:
         """(y0, x0, h, w) px of the ROI inside a frame of (H, W) px; ValueError if it does not fit."""
         H, W = int(frame_hw[0]), int(frame_hw[1])

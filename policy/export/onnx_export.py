@@ -185,17 +185,6 @@ def _opset(path: Path) -> int:
     return int(next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0))
 
 
-def _spec_dict(spec: ImageSpec) -> dict:
-    return {
-        "channels": int(spec.channels),
-        "out_hw": [int(v) for v in spec.out_hw],
-        "roi_hw": None if spec.roi_hw is None else [int(v) for v in spec.roi_hw],
-        "roi_offset": [int(v) for v in spec.roi_offset],
-        "interpolation": int(spec.interpolation),
-        "shape": list(spec.shape),
-    }
-
-
 def _policy_shape(spec: ImageSpec) -> tuple[int, int, int]:
     return tuple(int(v) for v in spec.shape)
 
@@ -295,6 +284,7 @@ def _load_source(checkpoint_or_policy, normalizers):
         "epoch": ckpt.get("epoch"),
         "global_step": ckpt.get("global_step"),
         "dataset": ckpt.get("dataset"),
+        "data": ckpt.get("data"),
     }
     return policy, _normalizers(policy, norms), source
 
@@ -448,6 +438,13 @@ def export_policy(
     out = Path(out_dir).expanduser().absolute()
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST_FILE).exists())):
         raise ExportError(f"{out}: exists, is not empty and holds no policy export; choose another --out")
+    trained = source.get("data") or {}  # what the checkpoint says the policy was trained on
+    if image_specs is None and trained.get("image_specs"):
+        from ..runtime.onnx_policy import image_spec_from_dict
+
+        image_specs = {s: image_spec_from_dict(s, d) for s, d in trained["image_specs"].items()}
+    if f_ds_hz is None and trained.get("f_ds_hz"):
+        f_ds_hz = float(trained["f_ds_hz"])
     specs = dict(DEFAULT_IMAGE_SPECS if image_specs is None else image_specs)
     for s in policy.sensors:
         if s not in specs:
@@ -500,9 +497,10 @@ def export_policy(
             "n_layers": p.n_layers,
             "d_model": p.d_model,
             "f_ds_hz": float(DEFAULT_F_DS_HZ if f_ds_hz is None else f_ds_hz),
+            "action_field": trained.get("action_field"),
             "sampler": {"name": sampler_list[0][0], "steps": sampler_list[0][1], "key": f"{sampler_list[0][0]}-{sampler_list[0][1]}"},
             "samplers": [f"{k}-{n}" for k, n in sampler_list],
-            "image_specs": {s: _spec_dict(specs[s]) for s in policy.sensors},
+            "image_specs": {s: specs[s].to_dict() for s in policy.sensors},
             "image_shapes": {s: list(_policy_shape(specs[s])) for s in policy.sensors},
             "files": {"fp32": files},
             "normalizers": NORMALIZERS_FILE,

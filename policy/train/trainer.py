@@ -450,6 +450,10 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
     use_cuda = device.type == "cuda"
     seed_everything(config.seed)
     datasets, split_used, notes = open_datasets(config, preset)
+    seq = datasets.train.config
+    # The export reads these back, so a policy is run with the preprocessing it was trained on.
+    data_spec = {"f_ds_hz": float(seq.f_ds_hz), "action_field": seq.action_field,
+                 "image_specs": {s: seq.image_specs[s].to_dict() for s in seq.sensors}}
     train_ds = datasets.train
     eval_ds = datasets.test if datasets.test is not None else train_ds
     eval_on = "test" if datasets.test is not None else "train"
@@ -646,6 +650,7 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
                 "normalizers": normalizers.to_dict(),
                 "train_config": config.to_dict(),
                 "dataset": config.dataset,
+                "data": data_spec,
                 "epoch": epoch + 1,
                 "global_step": global_step,
             }
