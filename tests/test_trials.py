@@ -1,0 +1,119 @@
+"""Closed-loop policy trials in the simulated cell: recording, determinism, e-stop with stuck inference."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from tactilab.backend.live import CellSource
+from tactilab.backend.runtime import ActivityConflict, RobotRuntime
+from tactilab.backend.trials.campaign import STANDARD_PERTURBATIONS, standard_perturbation
+from tactilab.backend.trials.rollout import RolloutConfig, run_policy_trial
+from tactilab.policy.export.fixtures import cached_export
+from tactilab.policy.runtime import OnnxPolicy
+from tactilab.robot.sim.cell import MatchPose
+from tactilab.robot.sim.perturbation import Phase
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory):
+    return OnnxPolicy(cached_export(tmp_path_factory.mktemp("export"))[0])
+
+
+def test_a_trial_records_every_inference_and_is_reproducible(policy):
+    config = RolloutConfig(time_limit_s=1.5)
+    a = run_policy_trial(policy, MatchPose(14.0, 10.0), seed=5, config=config)
+    b = run_policy_trial(policy, MatchPose(14.0, 10.0), seed=5, config=config)
+    n = len(a.t_s)
+    assert n == 15 and np.allclose(np.diff(a.t_s), 0.1)  # f_ds = 10 Hz on the cell clock
+    assert a.predicted.shape == (n, 8, 7) and a.executed.shape == (15, 7)
+    latent = policy.manifest["latent_dim"]
+    assert {s: v.shape for s, v in a.latents.items()} == {s: (n, latent) for s in ("realsense", "gelsight", "evetac")}
+    assert set(a.timing_ms) >= {"encode", "denoise", "total"} and np.all(a.timing_ms["total"] > 0)
+    # Same seed: same grasp error, same sampler noise, same path.
+    assert np.array_equal(a.predicted, b.predicted) and np.array_equal(a.executed, b.executed)
+    assert a.true_angle_deg == b.true_angle_deg and a.result.outcome == b.result.outcome
+    c = run_policy_trial(policy, MatchPose(14.0, 10.0), seed=6, config=config)
+    assert c.true_angle_deg != a.true_angle_deg
+    arrays = a.arrays()
+    assert arrays["predicted"].dtype == np.float32 and arrays["latent_gelsight"].shape[0] == n
+
+
+class SlowPolicy:
+    """The real ONNX policy whose inference hangs once (a stuck model / a busy CPU)."""
+
+    def __init__(self, policy, hang_s: float, at_call: int):
+        self.policy, self.hang_s, self.at_call, self.calls = policy, hang_s, at_call, 0
+        self.hanging = threading.Event()
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def infer(self, *a, **kw):
+        self.calls += 1
+        if self.calls == self.at_call:
+            self.hanging.set()
+            time.sleep(self.hang_s)
+        return self.policy.infer(*a, **kw)
+
+
+def test_estop_while_inference_hangs_holds_the_robot_from_the_next_tick(policy):
+    runtime = RobotRuntime(idle_cell=False)
+    slow = SlowPolicy(policy, hang_s=1.0, at_call=5)
+    stop = threading.Event()
+    activity = runtime.claim("trial", "trial test", stop=stop.set)
+    with pytest.raises(ActivityConflict):
+        runtime.claim("recording")
+    cells = []
+    result = {}
+
+    def run():
+        result["rec"] = run_policy_trial(slow, MatchPose(7.0, 0.0), seed=1, config=RolloutConfig(time_limit_s=5.0),
+                                         stop=stop.is_set, on_cell=lambda c: (cells.append(c), runtime.show_cell(c)))
+        runtime.release(activity)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    assert slow.hanging.wait(30)
+    cell = cells[0]
+    tick_at_estop = cell.tick
+    runtime.estop("test")  # while the policy is stuck inside infer()
+    assert cell.robot.mode.value == "stopped"
+    thread.join(30)
+    rec = result["rec"]
+    assert rec.stopped_early and cell.tick - tick_at_estop <= 1
+    assert runtime.activity is None and runtime.status()["estop"]["latched"]
+    with pytest.raises(Exception):
+        runtime.claim("trial")  # latched until reset
+    runtime.reset()
+    assert cell.robot.mode.value == "impedance"
+    runtime.release(runtime.claim("trial"))
+
+
+def test_live_source_serves_each_frame_once_as_jpeg():
+    from tactilab.robot.sim.cell import SimWorkCell
+
+    cell = SimWorkCell(grasp_error=False)
+    for _ in range(120):
+        cell.step()
+    src = CellSource(cell)
+    first = src.frame("gelsight")
+    assert first is not None and first[1][:2] == b"\xff\xd8"
+    assert src.frame("gelsight") is first  # cached: the same frame is not encoded twice
+    for _ in range(60):
+        cell.step()
+    assert src.frame("gelsight")[0] > first[0]
+    state = src.state()
+    assert len(state["q_rad"]) == 7 and state["mode"] == "impedance" and state["lit"] is False
+
+
+def test_standard_perturbations_happen_in_the_approach():
+    for kind in STANDARD_PERTURBATIONS:
+        p = standard_perturbation(kind, seed=3)
+        assert p.kind.value == kind and p.phase is Phase.APPROACH and p.duration_s > 0
+        assert standard_perturbation(kind, seed=3) == p  # reproducible per trial seed
+    visual = [standard_perturbation("visual", s).duration_s for s in range(20)]
+    assert 1.0 <= min(visual) and max(visual) <= 3.0  # RealSense blocked 1–3 s (SPEC §2)
