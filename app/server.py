@@ -12,7 +12,7 @@ from fastapi.staticfiles import StaticFiles
 from ..backend.demos import UnknownPoseLabel
 from ..backend.recorder import NoRecording
 from ..backend.runtime import ActivityConflict, EStopped
-from .routers import analysis, datasets, demos, jobs, pages, perturbations, policies, robot, stream, trials
+from .routers import analysis, datasets, demos, jobs, pages, perturbations, policies, robot, stream, studies, trials
 from .security import load_or_create_token
 from .services import Services
 from .settings import Settings
@@ -47,7 +47,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     def health() -> dict:
         return {"status": "ok", "robot_backend": settings.robot_backend}
 
-    for module in (robot, datasets, demos, jobs, policies, trials, perturbations, analysis, stream, pages):
+    for module in (robot, datasets, demos, jobs, policies, trials, perturbations, analysis, studies, stream, pages):
         app.include_router(module.router)
     app.mount("/static/vendor", StaticFiles(directory=plotly_js_dir()), name="vendor")
     app.mount("/static", StaticFiles(directory=pages.FRONTEND_DIR / "static"), name="static")

@@ -14,6 +14,7 @@ from ..backend.jobs import JobService
 from ..backend.policies import PolicyCache
 from ..backend.runtime import RobotRuntime
 from ..backend.storage.db import init_db
+from ..backend.study.service import StudyService
 from ..backend.trials.service import TrialService
 from .settings import Settings
 
@@ -26,6 +27,7 @@ class Services:
     demos: DemoService
     jobs: JobService
     trials: TrialService
+    studies: StudyService
     live_view: object | None = None
     analysis_cache: dict = field(default_factory=dict)
 
@@ -47,6 +49,7 @@ class Services:
             demos=DemoService(runtime, sessions, data_dir, realtime=realtime),
             jobs=JobService(sessions, data_dir, settings.database_url),
             trials=TrialService(runtime, sessions, data_dir, PolicyCache()),
+            studies=StudyService(data_dir, settings.database_url),
         )
 
     def start(self) -> None:

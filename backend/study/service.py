@@ -1,0 +1,62 @@
+"""Studies started from the dashboard: ``tactilab study`` as a detached child process."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from .plan import STUDY_PLANS
+
+
+class StudyService:
+    def __init__(self, data_dir: Path, database_url: str | None = None):
+        self.data_dir = Path(data_dir)
+        self.database_url = database_url
+        self._procs: dict[str, subprocess.Popen] = {}
+
+    def folder(self, name: str) -> Path:
+        return self.data_dir / "studies" / name
+
+    def start(self, plan: str, name: str | None = None, workers: int | None = None) -> dict:
+        """Start (or resume) a study; ValueError for an unknown plan or one already running."""
+        if plan not in STUDY_PLANS:
+            raise ValueError(f"plan must be one of {', '.join(STUDY_PLANS)}, got {plan!r}")
+        name = name or plan
+        proc = self._procs.get(name)
+        if proc is not None and proc.poll() is None:
+            raise ValueError(f"study {name!r} is already running (pid {proc.pid})")
+        folder = self.folder(name)
+        folder.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "tactilab.app.cli", "study", "--plan", plan, "--name", name, "--data-dir", str(self.data_dir)]
+        if self.database_url:
+            cmd += ["--database-url", self.database_url]
+        if workers:
+            cmd += ["--workers", str(workers)]
+        with open(folder / "study.log", "ab") as log:
+            self._procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                                 start_new_session=True, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+        return self.get(name)
+
+    def get(self, name: str) -> dict:
+        folder = self.folder(name)
+        state_path = folder / "study.json"
+        if not folder.is_dir():
+            raise KeyError(f"no study {name!r}")
+        state = json.loads(state_path.read_text()) if state_path.exists() else {"stages": {}, "plan": {}}
+        proc = self._procs.get(name)
+        stages = state["stages"]
+        return {
+            "name": name,
+            "plan": state.get("plan", {}).get("name"),
+            "running": proc is not None and proc.poll() is None,
+            "exit_code": None if proc is None else proc.poll(),
+            "stages": {k: {"done": v.get("done", False), "minutes": v.get("minutes")} for k, v in stages.items()},
+            "current": next((k for k, v in stages.items() if not v.get("done")), None),
+        }
+
+    def list(self) -> list[dict]:
+        root = self.data_dir / "studies"
+        return [self.get(p.name) for p in sorted(root.iterdir()) if p.is_dir()] if root.is_dir() else []
