@@ -3,6 +3,7 @@ preprocessing, augmentation, split, loader. In-memory episodes only (no episode 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pickle
 
@@ -142,6 +143,20 @@ def test_action_can_be_the_impedance_target():
     ep = timed_episode()
     ds = SequenceDataset([ep], SequenceConfig(sensors=("evetac",), action_field="target_pose"), train=False)
     np.testing.assert_allclose(ds.raw_action[:, 0], ds.raw_obs_ee_pose[:, 0] + 0.5)
+
+
+def test_relative_actions_are_offsets_from_the_current_position():
+    ep = timed_episode()
+    base = SequenceConfig(sensors=("evetac",), action_field="target_pose")
+    absolute = SequenceDataset([ep], base, train=False)
+    relative = SequenceDataset([ep], dataclasses.replace(base, relative_position=True), train=False)
+    assert len(relative) == len(absolute)
+    for i in (0, 5, len(absolute) - 1):
+        a_abs = absolute.normalizers.lowdim["action"].inverse(absolute[i]["action"].numpy())
+        a_rel = relative.normalizers.lowdim["action"].inverse(relative[i]["action"].numpy())
+        current = absolute.normalizers.lowdim["obs.ee_pose"].inverse(absolute[i]["obs.ee_pose"].numpy())[-1]
+        np.testing.assert_allclose(a_rel[:, :3] + current[:3], a_abs[:, :3], atol=1e-5)
+        np.testing.assert_allclose(a_rel[:, 3:], a_abs[:, 3:], atol=1e-5)  # orientations stay absolute
 
 
 def test_quaternions_are_put_in_one_hemisphere():

@@ -321,3 +321,22 @@ def test_async_runner_drives_the_sim_cell(main_export):
     assert stats["max_clock_advance_s"] > 0.0  # the cell kept stepping while the policy inferred
     assert cell.robot.mode is RobotMode.IMPEDANCE
     assert np.abs(cell.robot.active_target[:3] - home[:3]).max() < 0.01
+
+
+def test_relative_position_policy_adds_the_current_position_back(main_export, tmp_path):
+    import shutil
+
+    out, _ = main_export
+    rel = tmp_path / "relative"
+    shutil.copytree(out, rel)
+    manifest = json.loads((rel / "manifest.json").read_text())
+    assert manifest.get("action_frame", "absolute") == "absolute"
+    manifest["action_frame"] = "relative_position"
+    (rel / "manifest.json").write_text(json.dumps(manifest))
+    absolute, relative = OnnxPolicy(out), OnnxPolicy(rel)
+    obs = _obs(np.random.default_rng(4))
+    absolute.observe(obs)
+    relative.observe(obs)
+    a, r = absolute.infer(rng=2), relative.infer(rng=2)
+    np.testing.assert_allclose(r.actions[:, :3] - a.actions[:, :3], np.broadcast_to(obs["ee_pose"][:3], (8, 3)), atol=1e-9)
+    np.testing.assert_array_equal(r.actions[:, 3:], a.actions[:, 3:])

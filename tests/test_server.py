@@ -18,10 +18,10 @@ def _free_port() -> int:
 
 
 def test_serve_starts_on_loopback_and_reports_health(tmp_path):
-    port = _free_port()
+    port, viser_port = _free_port(), _free_port()
     env = {**os.environ, "TACTILAB_DATA_DIR": str(tmp_path / "data")}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tactilab.app.cli", "serve", "--port", str(port)],
+        [sys.executable, "-m", "tactilab.app.cli", "serve", "--port", str(port), "--viser-port", str(viser_port)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
     )
     try:
@@ -37,10 +37,13 @@ def test_serve_starts_on_loopback_and_reports_health(tmp_path):
         assert response.json() == {"status": "ok", "robot_backend": "sim"}
         backends = httpx.get(f"http://127.0.0.1:{port}/api/robot/backends", timeout=2).json()
         assert "sim" in backends
-        assert "not built yet" in httpx.get(f"http://127.0.0.1:{port}/", timeout=2).text
-        assert (tmp_path / "data").is_dir()
+        page = httpx.get(f"http://127.0.0.1:{port}/", timeout=5, follow_redirects=True)
+        assert page.status_code == 200 and 'name="tactilab-page" content="live"' in page.text
+        assert f'name="tactilab-viser-port" content="{viser_port}"' in page.text  # the 3D view runs
+        assert httpx.get(f"http://127.0.0.1:{viser_port}/", timeout=5).status_code == 200
+        assert (tmp_path / "data" / "tactilab.db").is_file() and (tmp_path / "data" / "operator_token").is_file()
     finally:
         proc.terminate()
         output, _ = proc.communicate(timeout=10)
-    assert "dashboard not built yet" in output
+    assert f"dashboard http://127.0.0.1:{port}/live" in output
     assert f"127.0.0.1:{port}" in output

@@ -66,6 +66,11 @@ class SequenceConfig:
     of fitted ones (eq. 4.6 allows configured values; e.g. Evetac, mostly flat grey, gets
     very small fitted stds).
     ``rates_hz``: nominal stream rates overriding the recording rates of SPEC §2.
+    ``relative_position``: action positions relative to the EE position of the current
+    observation step (metres; orientations stay absolute). The min-max range of the
+    motion within one horizon (a few cm) is far smaller than the workspace, so the same
+    normalised error is several times fewer millimetres — what pressing through a stiff
+    impedance controller needs. The runtime adds the current position back.
     """
 
     sensors: tuple[str, ...] = SENSORS
@@ -78,6 +83,7 @@ class SequenceConfig:
     image_specs: Mapping[str, ImageSpec] = field(default_factory=lambda: dict(DEFAULT_IMAGE_SPECS))
     augment: Mapping[str, AugmentParams] = field(default_factory=lambda: dict(DEFAULT_AUGMENT))
     rates_hz: Mapping[str, float] | None = None
+    relative_position: bool = False
 
     def __post_init__(self):
         sensors = validate_sensors(self.sensors)
@@ -179,6 +185,8 @@ class SequenceDataset(Dataset):
         self.frames: dict[str, torch.Tensor] = {m: torch.cat(v).contiguous() for m, v in frames.items()}
         self.raw_obs_ee_pose = np.concatenate(obs_low)
         self.raw_action = np.concatenate(act_low)
+        obs_rows_all = np.concatenate(obs_rows)
+        act_rows_all = np.concatenate(act_rows)
         quat_ref = None
         if cfg.canonical_quaternions:
             quat_ref = normalizers.quat_reference if normalizers is not None else None
@@ -187,6 +195,12 @@ class SequenceDataset(Dataset):
                 quat_ref = (q0 / max(np.linalg.norm(q0), 1e-12)).tolist()
             self.raw_obs_ee_pose = canonicalize_quaternions(self.raw_obs_ee_pose, quat_ref)
             self.raw_action = canonicalize_quaternions(self.raw_action, quat_ref)
+        if cfg.relative_position:
+            # One (T_p, 7) action sequence per sample, positions minus the current EE position.
+            seq = self.raw_action[act_rows_all].copy()
+            seq[..., :3] -= self.raw_obs_ee_pose[obs_rows_all[:, -1], None, :3]
+            self.raw_action = seq.reshape(-1, seq.shape[-1])
+            act_rows_all = np.arange(len(self.raw_action)).reshape(seq.shape[:2])
         if normalizers is None:
             stats = dict(cfg.image_stats or {})
             normalizers = Normalizers(
@@ -205,8 +219,8 @@ class SequenceDataset(Dataset):
         lowdim = normalizers.lowdim
         self._obs_ee = torch.from_numpy(lowdim["obs.ee_pose"].normalize(self.raw_obs_ee_pose).astype(np.float32))
         self._act = torch.from_numpy(lowdim["action"].normalize(self.raw_action).astype(np.float32))
-        self._obs_rows = torch.from_numpy(np.concatenate(obs_rows)).long()
-        self._act_rows = torch.from_numpy(np.concatenate(act_rows)).long()
+        self._obs_rows = torch.from_numpy(obs_rows_all).long()
+        self._act_rows = torch.from_numpy(act_rows_all).long()
         self._episode = torch.from_numpy(np.concatenate(ep_col)).long()
         self._step = torch.from_numpy(np.concatenate(step_col)).long()
         self.episode_lengths = [len(t) for t in self.tick_times_s]

@@ -498,6 +498,7 @@ def export_policy(
             "d_model": p.d_model,
             "f_ds_hz": float(DEFAULT_F_DS_HZ if f_ds_hz is None else f_ds_hz),
             "action_field": trained.get("action_field"),
+            "action_frame": trained.get("action_frame", "absolute"),
             "sampler": {"name": sampler_list[0][0], "steps": sampler_list[0][1], "key": f"{sampler_list[0][0]}-{sampler_list[0][1]}"},
             "samplers": [f"{k}-{n}" for k, n in sampler_list],
             "image_specs": {s: specs[s].to_dict() for s in policy.sensors},

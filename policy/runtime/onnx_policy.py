@@ -255,6 +255,8 @@ class OnnxPolicy:
         self.action_start = int(h.get("action_start", self.obs_horizon - 1))
         self.action_dim = int(m.get("action_dim", 7))
         self.f_ds_hz = float(m.get("f_ds_hz", 10.0))
+        self.relative_position = m.get("action_frame", "absolute") == "relative_position"
+        self._last_position = np.zeros(3)
         self.providers = resolve_providers(providers)
         self.threads = _thread_plan(threads, m)
         self.cache_latents = bool(cache_latents)
@@ -343,7 +345,9 @@ class OnnxPolicy:
             pose = obs["ee_pose"]
         except KeyError:
             raise KeyError("observation has no 'ee_pose'") from None
-        pose = self.normalize_pose(np.asarray(getattr(pose, "ee_pose", pose)).reshape(7))
+        raw_pose = np.asarray(getattr(pose, "ee_pose", pose), dtype=np.float64).reshape(7)
+        self._last_position = raw_pose[:3].copy()
+        pose = self.normalize_pose(raw_pose)
         entry = _Entry({s: self._frame(obs, s) for s in self.sensors}, pose)
         if not self._fifo:
             self._fifo.extend([entry] * self.obs_horizon)  # padding by repetition (one object)
@@ -450,9 +454,12 @@ class OnnxPolicy:
     # --- one inference ----------------------------------------------------------------
     def postprocess(self, chunk_normalized: np.ndarray) -> np.ndarray:
         """(T_p, 7) normalised chunk → (T_a, 7) EE poses: denormalise (eq. 4.8), keep T_a
-        actions from the current step, unit quaternions."""
+        actions from the current step, add the current position back if the policy learned
+        relative positions, unit quaternions."""
         a = self._action_norm.unnormalize(chunk_normalized)
         a = a[self.action_start : self.action_start + self.action_horizon].copy()
+        if self.relative_position:
+            a[:, :3] += self._last_position
         n = np.linalg.norm(a[:, 3:7], axis=1, keepdims=True)
         a[:, 3:7] /= np.maximum(n, 1e-12)
         return a

@@ -59,6 +59,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--eval-samples", type=positive_int, default=None, help="test samples per evaluation (default 512)")
     parser.add_argument("--action", dest="action_field", choices=["target_pose", "ee_pose"], default=None,
                         help="what the policy commands: the impedance target (default) or the measured EE pose (thesis)")
+    parser.add_argument("--relative-actions", action="store_true", default=None,
+                        help="action positions relative to the current EE position (orientations absolute)")
     parser.add_argument("--split", choices=["auto", "thesis", "none"], default=None, help="train/test split (default auto)")
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="default auto: CUDA when present")
     parser.add_argument("--num-workers", type=non_negative_int, default=None, help="DataLoader worker processes (default 0)")
@@ -84,7 +86,7 @@ def config_from_args(args: argparse.Namespace):
         "num_threads": args.threads,
     }
     if args.resume:
-        for name in ("dataset", "sensors", "preset", "seed", "split", "action_field"):
+        for name in ("dataset", "sensors", "preset", "seed", "split", "action_field", "relative_actions"):
             if getattr(args, name) is not None:
                 raise ValueError(f"--{name} cannot change on --resume (the run folder fixes it)")
         if args.preset_set:
@@ -107,6 +109,7 @@ def config_from_args(args: argparse.Namespace):
         seed=args.seed if args.seed is not None else 0,
         split=args.split or "auto",
         action_field=args.action_field or "target_pose",
+        relative_actions=bool(args.relative_actions),
         data_dir=str(data_dir),
         database_url=database_url,
         run_dir=args.run_dir,

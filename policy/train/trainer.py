@@ -101,6 +101,8 @@ class TrainConfig:
     num_workers: int = 0
     num_threads: int | None = None
     action_field: str = "target_pose"
+    relative_actions: bool = False
+    """Action positions relative to the current EE position (see ``SequenceConfig.relative_position``)."""
 
     def __post_init__(self):
         from ..data.sequence_dataset import SENSORS
@@ -310,7 +312,7 @@ def open_datasets(config: TrainConfig, preset):
     sessions = init_db(config.database_url or default_database_url(data_dir))
     seq = SequenceConfig(
         sensors=tuple(config.sensors), obs_horizon=preset.obs_horizon, pred_horizon=preset.pred_horizon,
-        action_field=config.action_field,
+        action_field=config.action_field, relative_position=bool(config.relative_actions),
     )
     notes: list[str] = []
     split = config.split
@@ -453,6 +455,7 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
     seq = datasets.train.config
     # The export reads these back, so a policy is run with the preprocessing it was trained on.
     data_spec = {"f_ds_hz": float(seq.f_ds_hz), "action_field": seq.action_field,
+                 "action_frame": "relative_position" if seq.relative_position else "absolute",
                  "image_specs": {s: seq.image_specs[s].to_dict() for s in seq.sensors}}
     train_ds = datasets.train
     eval_ds = datasets.test if datasets.test is not None else train_ds
@@ -720,6 +723,7 @@ def resume_config(run_dir: str | Path, **overrides) -> TrainConfig:
         raise ValueError(f"{str(run_dir)!r} is not a training run folder (no config.json)")
     d = dict(payload["train_config"])
     d.setdefault("action_field", "ee_pose")  # runs written before the field existed learned EE poses
+    d.setdefault("relative_actions", False)
     d.update({k: v for k, v in overrides.items() if v is not None})
     d["run_dir"] = str(run_dir)
     return TrainConfig.from_dict(d)
