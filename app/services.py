@@ -35,7 +35,7 @@ class Services:
     def build(cls, settings: Settings, realtime: bool = True) -> "Services":
         """Open the database (recovering demos a dead process left ``recording``) and build everything.
 
-        ``realtime``: demos and dashboard trials run at wall-clock speed (tests pass False).
+        ``realtime``: demos run at wall-clock speed (tests pass False); dashboard trials always do.
         """
         data_dir = Path(settings.data_dir)
         data_dir.mkdir(parents=True, exist_ok=True)

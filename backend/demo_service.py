@@ -44,6 +44,10 @@ class DemoService:
 
         def watch() -> None:
             try:
+                while not self.recorder.finished(0.2):
+                    active = self.recorder.active
+                    if active is not None:
+                        activity.progress.update(demo_id=demo_id, t_s=active["elapsed_s"])
                 self.last = self.recorder.wait()
             except (NoRecording, RuntimeError):
                 pass  # stopped / discarded by a request, or failed (the row says incomplete)

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from ..robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM
 from .storage.episode_store import EpisodeError, EpisodeReader, recover_episode
-from .storage.models import DatasetRow, DemoRow, DemoStatus
+from .storage.models import DatasetRow, DemoRow, DemoStatus, iso_utc
 
 
 class UnknownPoseLabel(ValueError):
@@ -85,7 +85,7 @@ class DemoSummary:
             operator_note=row.operator_note,
             episode_path=row.episode_path,
             plan_key=row.plan_key,
-            created_at=row.created_at.isoformat() if row.created_at else "",
+            created_at=iso_utc(row.created_at),
         )
 
     def as_dict(self) -> dict:

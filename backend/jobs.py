@@ -18,7 +18,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
 from .policies import combo_label, register_policy
-from .storage.models import JobRow
+from .storage.models import JobRow, iso_utc
 
 
 class UnknownJob(KeyError):
@@ -109,7 +109,7 @@ class JobService:
             "id": row.id, "kind": row.kind, "run_dir": row.run_dir, "dataset": cfg.get("dataset"),
             "sensors": cfg.get("sensors"), "combo": combo_label(cfg.get("sensors") or []), "preset": cfg.get("preset"),
             "status": self.status(row.run_dir) or {"state": "starting", "progress": 0.0},
-            "policy_id": row.policy_id, "export": export or None, "created_at": row.created_at.isoformat(),
+            "policy_id": row.policy_id, "export": export or None, "created_at": iso_utc(row.created_at),
         }
 
     # --- export -------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ from pathlib import Path
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
-from .storage.models import PolicyRow
+from .storage.models import PolicyRow, iso_utc
 
 SENSOR_ABBREVIATIONS = {"realsense": "RS", "gelsight": "GS", "evetac": "ET"}
 SENSOR_ORDER = tuple(SENSOR_ABBREVIATIONS)
@@ -41,7 +41,7 @@ class PolicyInfo:
     @classmethod
     def of(cls, row: PolicyRow) -> "PolicyInfo":
         return cls(row.id, row.name, list(row.sensors), combo_label(row.sensors), row.preset, row.dataset,
-                   row.run_dir, row.export_dir, dict(row.metrics or {}), row.created_at.isoformat())
+                   row.run_dir, row.export_dir, dict(row.metrics or {}), iso_utc(row.created_at))
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)

@@ -136,6 +136,15 @@ class Recorder:
         except BaseException as exc:  # surfaced by wait()
             state["error"] = exc
 
+    def finished(self, timeout_s: float = 0.0) -> bool:
+        """True once the active recording's thread has ended (or none is active); waits up to ``timeout_s``."""
+        with self._lock:
+            state = self._active
+        if state is None:
+            return True
+        state["thread"].join(timeout_s)
+        return not state["thread"].is_alive()
+
     def wait(self, timeout_s: float | None = None) -> DemoSummary:
         """Block until the active demonstration ends by itself, then finish it."""
         with self._lock:

@@ -27,7 +27,8 @@ class ActivityConflict(RuntimeError):
     """The robot is busy; ``running`` describes the activity (for the 409 body)."""
 
     def __init__(self, running: dict):
-        super().__init__(f"the robot is busy: {running['kind']} {running.get('ref') or ''}".strip())
+        ref = running.get("ref") or running["kind"]
+        super().__init__(f"the robot is busy: {ref}" if ref.startswith(running["kind"]) else f"the robot is busy: {running['kind']} {ref}")
         self.running = running
 
 

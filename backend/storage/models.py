@@ -17,6 +17,15 @@ def utcnow() -> dt.datetime:
     return dt.datetime.now(dt.timezone.utc)
 
 
+def iso_utc(value: dt.datetime | None) -> str:
+    """ISO 8601 with the UTC offset; SQLite hands stored times back without their zone."""
+    if value is None:
+        return ""
+    if value.tzinfo is None:
+        value = value.replace(tzinfo=dt.timezone.utc)
+    return value.isoformat()
+
+
 class DemoStatus(str, enum.Enum):
     RECORDING = "recording"
     COMPLETE = "complete"

@@ -53,6 +53,8 @@ class _Live:
     stop: threading.Event = field(default_factory=threading.Event)
     thread: threading.Thread | None = None
     done: threading.Event = field(default_factory=threading.Event)
+    pending: list = field(default_factory=list)
+    """Perturbations requested before the cell existed; added to it as soon as it does."""
 
 
 class TrialService:
@@ -86,7 +88,11 @@ class TrialService:
         activity.ref = f"trial {live.trial_id}"
 
         def on_cell(cell) -> None:
-            live.cell = cell
+            with self._lock:
+                live.cell = cell
+                for p in live.pending:
+                    cell.perturbations.add(p)
+                live.pending.clear()
             self.runtime.show_cell(cell)
 
         shown = [None]
@@ -140,10 +146,16 @@ class TrialService:
         with self._lock:
             live = self._live if self._live is not None and self._live.trial_id == trial_id else None
         applied = False
-        if live is not None and live.cell is not None:
-            now = live.cell.time_s()
-            start_s = now if start_s is None else max(start_s, now)
-            live.cell.perturbations.add(Perturbation(PerturbationKind(kind), duration_s=duration_s, magnitude=magnitude, at_s=start_s))
+        if live is not None:
+            with self._lock:
+                cell = live.cell
+                now = cell.time_s() if cell is not None else 0.0
+                start_s = now if start_s is None else max(start_s, now)
+                p = Perturbation(PerturbationKind(kind), duration_s=duration_s, magnitude=magnitude, at_s=start_s)
+                if cell is not None:
+                    cell.perturbations.add(p)
+                else:  # the trial is still building its cell
+                    live.pending.append(p)
             applied = True
         return store.log_perturbation(self.sessions, trial_id, kind, 0.0 if start_s is None else start_s, duration_s,
                                       magnitude, source=source, applied=applied)

@@ -17,7 +17,7 @@ from ...robot.sim.outcome import FAILURE_MODES
 from ...robot.sim.perturbation import PerturbationKind
 from ..demos import validate_pose_label
 from ..policies import UnknownPolicy
-from ..storage.models import CampaignRow, PerturbationRow, PolicyRow, TrialRow
+from ..storage.models import CampaignRow, PerturbationRow, PolicyRow, TrialRow, iso_utc
 
 OPERATOR_OUTCOMES = ("success",) + tuple(o.value for o in FAILURE_MODES)
 """What an operator can log: success or one failure mode."""
@@ -37,7 +37,7 @@ def trial_dict(row: TrialRow, with_perturbations: bool = True) -> dict:
         "operator_note": row.operator_note, "success": row.success,
         "true_coverage_mm": row.true_coverage_mm, "true_angle_deg": row.true_angle_deg,
         "events": row.events or {}, "timing": row.timing or {}, "perturbation_kind": row.perturbation_kind,
-        "has_artifact": row.artifact_path is not None, "created_at": row.created_at.isoformat(),
+        "has_artifact": row.artifact_path is not None, "created_at": iso_utc(row.created_at),
     }
     if with_perturbations:
         d["perturbations"] = [perturbation_dict(p) for p in row.perturbations]
@@ -215,4 +215,4 @@ def list_campaigns(sessions: sessionmaker) -> list[dict]:
         done = dict(session.execute(select(TrialRow.campaign_id, func.count()).where(TrialRow.status != "running")
                                     .group_by(TrialRow.campaign_id)).all())
         return [{"id": r.id, "policy_id": r.policy_id, "name": r.name, "plan": r.plan, "state": r.state,
-                 "trials_done": int(done.get(r.id, 0)), "created_at": r.created_at.isoformat()} for r in rows]
+                 "trials_done": int(done.get(r.id, 0)), "created_at": iso_utc(r.created_at)} for r in rows]
