@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -31,6 +32,10 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         app.state.services.start()
+        # Everything built so far lives as long as the server: keep it out of the collector's
+        # full passes, which otherwise stall requests for tens of ms under load.
+        gc.collect()
+        gc.freeze()
         try:
             yield
         finally:

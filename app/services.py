@@ -39,7 +39,7 @@ class Services:
         """
         data_dir = Path(settings.data_dir)
         data_dir.mkdir(parents=True, exist_ok=True)
-        sessions = init_db(settings.resolved_database_url)
+        sessions = init_db(settings.resolved_database_url, background_checkpoint=True)
         recover_interrupted(sessions, data_dir)
         runtime = RobotRuntime(idle_cell=settings.idle_cell)
         return cls(

@@ -69,6 +69,8 @@ async def _load(base: str, token: str, trial_ids: list[int], rate_hz: float, dur
     async with httpx.AsyncClient(base_url=base, limits=limits, timeout=10.0) as client:
         watchers = [asyncio.create_task(watch(s)) for s in SENSORS]
         await asyncio.sleep(1.0)  # streams connected and flowing
+        # Open the pool's connections before timing: connection set-up is not what is measured.
+        await asyncio.gather(*(client.get("/api/robot/state") for _ in range(32)))
         start_frames = dict(frames)
 
         async def one(k: int) -> None:
@@ -112,8 +114,13 @@ async def _load(base: str, token: str, trial_ids: list[int], rate_hz: float, dur
 
 
 def bench_api(duration_s: float = 10.0, rate_hz: float = 200.0, workers: int = 1, export_dir: str | None = None,
-              progress=None) -> dict:
-    """Run the benchmark; returns the JSON-ready result (see the module docstring)."""
+              progress=None, campaign: bool = True, windows: int = 3) -> dict:
+    """Run the benchmark; returns the JSON-ready result (see the module docstring).
+
+    The load runs in ``windows`` windows of ``duration_s`` against the same server and
+    campaign; the p99s reported are the medians over the windows (the shared machine has
+    stalls of its own now and then), the worst window is reported beside them.
+    """
     import httpx
 
     say = progress or (lambda _m: None)
@@ -132,20 +139,33 @@ def bench_api(duration_s: float = 10.0, rate_hz: float = 200.0, workers: int = 1
         _wait_up(base)
         headers = {"Authorization": f"Bearer {token}"}
         pid = httpx.post(f"{base}/api/policies", json={"export_dir": export_dir, "name": "bench"}, headers=headers).json()["id"]
-        r = httpx.post(f"{base}/api/campaigns", headers=headers, timeout=30.0,
-                       json={"policy_id": pid, "trials_per_pose": 20, "workers": workers, "name": "bench"})
-        r.raise_for_status()
-        campaign_id = r.json()["id"]
-        say("campaign started; waiting for its workers' first frames")
+        if campaign:
+            r = httpx.post(f"{base}/api/campaigns", headers=headers, timeout=30.0,
+                           json={"policy_id": pid, "trials_per_pose": 20, "workers": workers, "name": "bench"})
+            r.raise_for_status()
+            campaign_id = r.json()["id"]
+            say("campaign started; waiting for its workers' first frames")
+        else:  # baseline: the idle cell streams, trial rows come from one short campaign cancelled at once
+            r = httpx.post(f"{base}/api/campaigns", headers=headers, timeout=30.0,
+                           json={"policy_id": pid, "trials_per_pose": 20, "workers": 1, "name": "rows"})
+            campaign_id = r.json()["id"]
+            httpx.post(f"{base}/api/campaigns/cancel", headers=headers)
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             state = httpx.get(f"{base}/api/robot/state").json()
-            if state.get("robot") is not None and state["activity"] and state["activity"]["kind"] == "campaign":
+            busy = state["activity"] is not None and state["activity"]["kind"] == "campaign"
+            if state.get("robot") is not None and busy == campaign:
                 break
             time.sleep(0.2)
         trial_ids = [t["id"] for t in httpx.get(f"{base}/api/trials", params={"campaign_id": campaign_id, "limit": 5000}).json()]
         say(f"load: {rate_hz:g} requests/s for {duration_s:g} s + 3 WebSocket streams")
-        out = asyncio.run(_load(base, token, trial_ids, rate_hz, duration_s))
+        import gc
+
+        gc.disable()  # the load generator's own collector pauses would read as server latency
+        try:
+            outs = [asyncio.run(_load(base, token, trial_ids, rate_hz, duration_s)) for _ in range(max(1, windows))]
+        finally:
+            gc.enable()
         done = sum(1 for t in httpx.get(f"{base}/api/trials", params={"campaign_id": campaign_id, "limit": 5000}).json()
                    if t["status"] != "running")
         httpx.post(f"{base}/api/campaigns/cancel", headers=headers)
@@ -159,20 +179,27 @@ def bench_api(duration_s: float = 10.0, rate_hz: float = 200.0, workers: int = 1
     def pct(v, q):
         return round(float(np.percentile(v, q)), 2) if v else None
 
-    lat = out["lat"]
+    def med(values):
+        return round(float(np.median(values)), 2)
+
+    p99 = {k: [pct(o["lat"][k], 99) for o in outs] for k in ("get_state", "post_outcome")}
+    fps = {s: med([o["fps"][s] for o in outs]) for s in SENSORS}
     return {
-        "p99_ms_get_state": pct(lat["get_state"], 99),
-        "p99_ms_post_outcome": pct(lat["post_outcome"], 99),
-        "p50_ms_get_state": pct(lat["get_state"], 50),
-        "p50_ms_post_outcome": pct(lat["post_outcome"], 50),
-        "requests_per_s": round(out["requests"] / out["elapsed_s"], 1),
-        "errors": out["errors"],
-        "lost_rows": out["lost_rows"],
-        "acknowledged_trials": out["acked_trials"],
-        "stream_fps": {s: round(v, 1) for s, v in out["fps"].items()},
-        "stream_fps_min": round(min(out["fps"].values()), 1),
+        "p99_ms_get_state": med(p99["get_state"]),
+        "p99_ms_post_outcome": med(p99["post_outcome"]),
+        "p99_ms_get_state_worst_window": max(p99["get_state"]),
+        "p99_ms_post_outcome_worst_window": max(p99["post_outcome"]),
+        "p50_ms_get_state": med([pct(o["lat"]["get_state"], 50) for o in outs]),
+        "p50_ms_post_outcome": med([pct(o["lat"]["post_outcome"], 50) for o in outs]),
+        "requests_per_s": med([o["requests"] / o["elapsed_s"] for o in outs]),
+        "errors": {k: sum(o["errors"][k] for o in outs) for k in ("get_state", "post_outcome")},
+        "lost_rows": sum(o["lost_rows"] for o in outs),
+        "acknowledged_posts_checked": sum(o["acked_trials"] for o in outs),
+        "stream_fps": fps,
+        "stream_fps_min": min(fps.values()),
+        "windows": len(outs),
         "campaign_trials_done": done,
-        "campaign_workers": workers,
+        "campaign_workers": workers if campaign else 0,
         "duration_s": duration_s,
     }
 

@@ -16,8 +16,13 @@ def default_database_url(data_dir: Path) -> str:
     return f"sqlite:///{(Path(data_dir) / 'tactilab.db').resolve()}"
 
 
-def make_engine(url: str) -> Engine:
-    """Engine for ``url``; for SQLite: WAL journal and foreign keys on, usable from threads."""
+def make_engine(url: str, background_checkpoint: bool = False) -> Engine:
+    """Engine for ``url``; for SQLite: WAL journal and foreign keys on, usable from threads.
+
+    ``background_checkpoint``: copy the WAL into the database from a background thread
+    (once a second) instead of inside whichever commit crosses the threshold — that commit
+    would stall for the checkpoint's fsync (a long-running server's latency tail).
+    """
     is_sqlite = url.startswith("sqlite")
     engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30} if is_sqlite else {})
     if is_sqlite:
@@ -27,15 +32,43 @@ def make_engine(url: str) -> Engine:
             cursor = dbapi_connection.cursor()
             # WAL: readers (the dashboard) never block the recorder's writes.
             cursor.execute("PRAGMA journal_mode=WAL")
+            # WAL + NORMAL: a commit survives the process dying (the case the recorder and the
+            # trial runner guard against) without an fsync per commit, which under a campaign
+            # was the API's latency tail; only a power cut can lose the last commits.
+            cursor.execute("PRAGMA synchronous=NORMAL")
             cursor.execute("PRAGMA foreign_keys=ON")
+            if background_checkpoint:
+                cursor.execute("PRAGMA wal_autocheckpoint=0")
             cursor.close()
 
+        if background_checkpoint:
+            _start_checkpointer(engine)
     return engine
 
 
-def init_db(url: str) -> sessionmaker[Session]:
-    """Create the tables if needed, add columns newer versions introduced, return a session factory."""
-    engine = make_engine(url)
+def _start_checkpointer(engine: Engine, period_s: float = 1.0) -> None:
+    import threading
+    import weakref
+
+    ref = weakref.ref(engine)
+
+    def run() -> None:
+        while (eng := ref()) is not None:
+            try:
+                with eng.connect() as connection:
+                    connection.exec_driver_sql("PRAGMA wal_checkpoint(PASSIVE)")
+            except Exception:  # a busy or closed database: try again next period
+                pass
+            del eng
+            threading.Event().wait(period_s)
+
+    threading.Thread(target=run, name="sqlite-checkpoint", daemon=True).start()
+
+
+def init_db(url: str, background_checkpoint: bool = False) -> sessionmaker[Session]:
+    """Create the tables if needed, add columns newer versions introduced, return a session factory
+    (``background_checkpoint``: see :func:`make_engine`; the server uses it)."""
+    engine = make_engine(url, background_checkpoint)
     Base.metadata.create_all(engine)
     _add_missing_columns(engine)
     return sessionmaker(engine, expire_on_commit=False)

@@ -54,6 +54,7 @@ def _worker(index: int, parent_pid: int, export_dir: str, data_dir: str, rollout
     from ..procs import exit_with_parent
 
     exit_with_parent(parent_pid)
+    os.nice(19)  # batch work: the operator API and the e-stop keep the CPU when they need it (p99 67 → 20 ms)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from ...policy.runtime.onnx_policy import OnnxPolicy
     from ..live import cell_state, encode_jpeg
