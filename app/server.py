@@ -13,6 +13,7 @@ from fastapi.staticfiles import StaticFiles
 from ..backend.demos import UnknownPoseLabel
 from ..backend.recorder import NoRecording
 from ..backend.runtime import ActivityConflict, EStopped
+from ..backend.study.service import StudyRunning
 from .routers import analysis, datasets, demos, jobs, pages, perturbations, policies, robot, stream, studies, trials
 from .security import load_or_create_token
 from .services import Services
@@ -71,6 +72,10 @@ def _add_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(EStopped)
     async def estopped(_r: Request, exc: EStopped):
+        return _error(409, str(exc))
+
+    @app.exception_handler(StudyRunning)
+    async def study_running(_r: Request, exc: StudyRunning):
         return _error(409, str(exc))
 
     @app.exception_handler(NoRecording)

@@ -169,7 +169,7 @@ def test_live_streams_all_three_sensors_and_estop_latches_and_resets(server, con
     expect(page.locator("#activity-big")).to_have_text("idle")
     expect(page.locator("#viser-off")).to_be_visible()  # started without the 3D view: said so, no broken iframe
     assert page.locator("#viser-frame").count() == 0
-    expect(page.locator("nav a")).to_have_count(6)
+    expect(page.locator("nav a")).to_have_count(7)  # the six pages of the issue + Study
 
     page.click("#estop-btn")
     expect(page.locator("#estop-state")).to_contain_text("E-STOP LATCHED")
@@ -362,4 +362,33 @@ def test_analysis_responsiveness_and_pose_recovery_render(server, context, fast_
     assert len(z) == 18 and all(len(r) == 18 for r in z)
     expect(page.locator("#pose-info")).to_contain_text("computed")
     tab.screenshot("analysis")
+    tab.assert_no_console_errors()
+
+
+# --- Study -----------------------------------------------------------------------------------------
+def test_study_button_starts_a_resumable_study_and_shows_its_stages(server, context):
+    tab = open_tab(context, server.url + "/study")
+    page = tab.page
+    expect(page.locator("#stage-table tbody")).to_contain_text("no study yet")
+    page.select_option("#plan", "tiny")
+    page.fill("#name", "pagetest")
+    page.click("#start-btn")
+    try:
+        expect(page.locator("#study-select")).to_have_value("pagetest")
+        row = page.locator("#stage-table tbody tr", has_text="collect")
+        expect(row).to_contain_text("done", timeout=120_000)  # the study process collected its demos
+        expect(page.locator("#study-state")).to_contain_text("running")
+        assert (server.data_dir / "studies" / "pagetest" / "study.json").is_file()
+        page.click("#start-btn")  # a second start of a running study is refused, visibly
+        expect(page.locator("#messages")).to_contain_text("already running")
+        tab.screenshot("study")
+    finally:
+        proc = server.services.studies._procs.get("pagetest")
+        if proc is not None and proc.poll() is None:
+            import os
+            import signal
+
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    tab.allow(r"status of 409", r"/api/studies")
     tab.assert_no_console_errors()

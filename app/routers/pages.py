@@ -11,7 +11,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from ..security import is_loopback
 
 FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
-PAGES = ("live", "demos", "training", "trials", "results", "analysis")
+PAGES = ("live", "demos", "training", "trials", "results", "analysis", "study")
 
 router = APIRouter(include_in_schema=False)
 

@@ -11,6 +11,10 @@ from pathlib import Path
 from .plan import STUDY_PLANS
 
 
+class StudyRunning(RuntimeError):
+    """That study is already running (HTTP 409)."""
+
+
 class StudyService:
     def __init__(self, data_dir: Path, database_url: str | None = None):
         self.data_dir = Path(data_dir)
@@ -21,13 +25,13 @@ class StudyService:
         return self.data_dir / "studies" / name
 
     def start(self, plan: str, name: str | None = None, workers: int | None = None) -> dict:
-        """Start (or resume) a study; ValueError for an unknown plan or one already running."""
+        """Start (or resume) a study; ValueError for an unknown plan, StudyRunning if it runs."""
         if plan not in STUDY_PLANS:
             raise ValueError(f"plan must be one of {', '.join(STUDY_PLANS)}, got {plan!r}")
         name = name or plan
         proc = self._procs.get(name)
         if proc is not None and proc.poll() is None:
-            raise ValueError(f"study {name!r} is already running (pid {proc.pid})")
+            raise StudyRunning(f"study {name!r} is already running (pid {proc.pid})")
         folder = self.folder(name)
         folder.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-m", "tactilab.app.cli", "study", "--plan", plan, "--name", name, "--data-dir", str(self.data_dir)]

@@ -5,7 +5,7 @@
 
 export const PAGES = [
   ["live", "Live"], ["demos", "Demos"], ["training", "Training"],
-  ["trials", "Trials"], ["results", "Results"], ["analysis", "Analysis"],
+  ["trials", "Trials"], ["results", "Results"], ["analysis", "Analysis"], ["study", "Study"],
 ];
 export const SENSORS = ["realsense", "gelsight", "evetac"];
 export const SENSOR_LABELS = { realsense: "RealSense", gelsight: "GelSight", evetac: "Evetac" };
