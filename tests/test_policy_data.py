@@ -159,6 +159,22 @@ def test_relative_actions_are_offsets_from_the_current_position():
         np.testing.assert_allclose(a_rel[:, 3:], a_abs[:, 3:], atol=1e-5)  # orientations stay absolute
 
 
+def test_trim_after_contact_drops_the_ticks_after_the_last_touch():
+    ep = synthetic_episode(duration_s=3.0, seed=0)
+    t = ep.timestamps("proprio")
+    wrench = ep.read("proprio", "wrench")  # the array itself: edited in place below
+    wrench[(t > 0.8) & (t < 1.2), 2] = 2.0  # touching the plate from 0.8 to 1.2 s
+    cfg = SequenceConfig(sensors=("gelsight",))
+    full = SequenceDataset([ep], cfg, train=False)
+    trimmed = SequenceDataset([ep], dataclasses.replace(cfg, trim_after_contact_s=0.5), train=False)
+    assert full.tick_times_s[0][-1] > 2.5
+    assert trimmed.tick_times_s[0][-1] <= 1.2 + 0.5 + 1e-9 and trimmed.tick_times_s[0][-1] > 1.5
+    assert np.array_equal(trimmed.tick_times_s[0], full.tick_times_s[0][: len(trimmed.tick_times_s[0])])
+    wrench[:] = 0.0  # no contact at all: nothing is cut
+    untouched = SequenceDataset([ep], dataclasses.replace(cfg, trim_after_contact_s=0.5), train=False)
+    assert len(untouched) == len(full)
+
+
 def test_quaternions_are_put_in_one_hemisphere():
     # orientations near qw = 0 (as in the sim cell): the sign of qw says nothing, the reference does
     q = np.array([[-0.93, 0, -0.37, 0.0003], [0.93, 0, 0.37, 0.0002], [-0.9, 0, -0.43, -0.0004], [0.89, 0, 0.45, 0]])

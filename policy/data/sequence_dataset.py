@@ -84,6 +84,11 @@ class SequenceConfig:
     augment: Mapping[str, AugmentParams] = field(default_factory=lambda: dict(DEFAULT_AUGMENT))
     rates_hz: Mapping[str, float] | None = None
     relative_position: bool = False
+    trim_after_contact_s: float | None = None
+    """Drop the ticks later than this many seconds after the last contact (|wrench| above
+    ``contact_force_n``): the lift, retreat and wait look like the start of a demo (the
+    arm at home) and teach a policy to "retreat" before it has struck. None: keep all."""
+    contact_force_n: float = 0.8
 
     def __post_init__(self):
         sensors = validate_sensors(self.sensors)
@@ -164,6 +169,8 @@ class SequenceDataset(Dataset):
             if missing:
                 raise ValueError(f"episode {eid}: stream {missing[0]!r} missing (has {sorted(present)})")
             al = align_episode(src, cfg.streams, cfg.f_ds_hz, cfg.rates_hz)
+            if cfg.trim_after_contact_s is not None:
+                al = _trim_after_contact(src, al, cfg.trim_after_contact_s, cfg.contact_force_n)
             L = len(al)
             if L == 0:
                 raise ValueError(f"episode {eid}: no tick at {cfg.f_ds_hz:g} Hz where every stream has a sample")
@@ -299,6 +306,19 @@ class SequenceDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         return {k: v[0] for k, v in self.__getitems__([int(i)]).items()}
+
+
+def _trim_after_contact(src, al, after_s: float, force_n: float):
+    """``al`` cut ``after_s`` after the last proprio sample whose force exceeds ``force_n`` (unchanged without contact)."""
+    from .downsample import Alignment
+
+    wrench = np.asarray(src.read("proprio", "wrench", None))
+    t = np.asarray(src.timestamps("proprio"))
+    touching = np.flatnonzero(np.linalg.norm(wrench[:, :3], axis=1) > force_n)
+    if not len(touching):
+        return al
+    keep = al.tick_times_s <= t[touching[-1]] + after_s
+    return Alignment(al.f_ds_hz, al.tick_times_s[keep], {k: v[keep] for k, v in al.indices.items()})
 
 
 def collate_batch(data):

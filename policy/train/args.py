@@ -61,6 +61,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                         help="what the policy commands: the impedance target (default) or the measured EE pose (thesis)")
     parser.add_argument("--relative-actions", action="store_true", default=None,
                         help="action positions relative to the current EE position (orientations absolute)")
+    parser.add_argument("--trim-after-contact", dest="trim_after_contact_s", type=float, default=None, metavar="S",
+                        help="train only up to S seconds after each demo's last contact (drops lift / retreat / wait)")
     parser.add_argument("--split", choices=["auto", "thesis", "none"], default=None, help="train/test split (default auto)")
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="default auto: CUDA when present")
     parser.add_argument("--num-workers", type=non_negative_int, default=None, help="DataLoader worker processes (default 0)")
@@ -86,7 +88,7 @@ def config_from_args(args: argparse.Namespace):
         "num_threads": args.threads,
     }
     if args.resume:
-        for name in ("dataset", "sensors", "preset", "seed", "split", "action_field", "relative_actions"):
+        for name in ("dataset", "sensors", "preset", "seed", "split", "action_field", "relative_actions", "trim_after_contact_s"):
             if getattr(args, name) is not None:
                 raise ValueError(f"--{name} cannot change on --resume (the run folder fixes it)")
         if args.preset_set:
@@ -110,6 +112,7 @@ def config_from_args(args: argparse.Namespace):
         split=args.split or "auto",
         action_field=args.action_field or "target_pose",
         relative_actions=bool(args.relative_actions),
+        trim_after_contact_s=args.trim_after_contact_s,
         data_dir=str(data_dir),
         database_url=database_url,
         run_dir=args.run_dir,

@@ -103,6 +103,8 @@ class TrainConfig:
     action_field: str = "target_pose"
     relative_actions: bool = False
     """Action positions relative to the current EE position (see ``SequenceConfig.relative_position``)."""
+    trim_after_contact_s: float | None = None
+    """Train only up to this long after each demo's last contact (see ``SequenceConfig``)."""
 
     def __post_init__(self):
         from ..data.sequence_dataset import SENSORS
@@ -313,6 +315,7 @@ def open_datasets(config: TrainConfig, preset):
     seq = SequenceConfig(
         sensors=tuple(config.sensors), obs_horizon=preset.obs_horizon, pred_horizon=preset.pred_horizon,
         action_field=config.action_field, relative_position=bool(config.relative_actions),
+        trim_after_contact_s=config.trim_after_contact_s,
     )
     notes: list[str] = []
     split = config.split
@@ -724,6 +727,7 @@ def resume_config(run_dir: str | Path, **overrides) -> TrainConfig:
     d = dict(payload["train_config"])
     d.setdefault("action_field", "ee_pose")  # runs written before the field existed learned EE poses
     d.setdefault("relative_actions", False)
+    d.setdefault("trim_after_contact_s", None)
     d.update({k: v for k, v in overrides.items() if v is not None})
     d["run_dir"] = str(run_dir)
     return TrainConfig.from_dict(d)
