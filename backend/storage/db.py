@@ -69,9 +69,24 @@ def init_db(url: str, background_checkpoint: bool = False) -> sessionmaker[Sessi
     """Create the tables if needed, add columns newer versions introduced, return a session factory
     (``background_checkpoint``: see :func:`make_engine`; the server uses it)."""
     engine = make_engine(url, background_checkpoint)
-    Base.metadata.create_all(engine)
+    _create_tables(engine)
     _add_missing_columns(engine)
     return sessionmaker(engine, expire_on_commit=False)
+
+
+def _create_tables(engine: Engine, attempts: int = 5) -> None:
+    """``create_all``, tolerating another process creating the same tables at the same moment
+    (its check-then-create is not atomic across processes: a collection's workers, the
+    server and a CLI all open the database at start-up)."""
+    from sqlalchemy.exc import OperationalError
+
+    for attempt in range(attempts):
+        try:
+            Base.metadata.create_all(engine)
+            return
+        except OperationalError as exc:
+            if "already exists" not in str(exc) or attempt == attempts - 1:
+                raise
 
 
 def _add_missing_columns(engine: Engine) -> None:
