@@ -1,15 +1,32 @@
-"""Small fixtures and helpers shared by the simulated-cell tests (tests/test_sim_*.py)."""
+"""Small fixtures and helpers shared by the tests: the simulated cell's (tests/test_sim_*.py) and the tiny policy exports."""
 
 from __future__ import annotations
 
 import hashlib
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from tactilab.robot.sim.demonstrator import Demonstrator
+
+@pytest.fixture(scope="session")
+def export_root(tmp_path_factory) -> Path:
+    """Where the session's tiny policy exports go (shared by the export and runtime tests)."""
+    root = tmp_path_factory.getbasetemp() / "policy-exports"
+    root.mkdir(exist_ok=True)
+    return root
+
+
+@pytest.fixture(scope="session")
+def main_export(export_root):
+    """The tiny all-sensor export with fp16 and int8 variants, once per session."""
+    from tactilab.policy.export.fixtures import SENSORS, cached_export
+
+    return cached_export(export_root, SENSORS, exporter="dynamo", fp16=True, int8=True, threads=1)
+
 
 DEMO_POSE = MatchPose(14.0, 10.0)
 """The pose and seed of the issue's CLI example (``sim run --coverage 14 --angle 10 --seed 3``)."""

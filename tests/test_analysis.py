@@ -3,7 +3,6 @@ simulated cell, and the plotly figure builders."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 
@@ -165,24 +164,11 @@ def test_pose_labels():
 # --- per-pose latents in the simulated cell ------------------------------------------------
 
 
-@contextlib.contextmanager
-def _torch_threads(n: int):
-    import torch
-
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
 @pytest.fixture(scope="module")
 def tiny_export(tmp_path_factory):
     from tactilab.policy.export.fixtures import SENSORS, cached_export
 
-    with _torch_threads(1):
-        return cached_export(tmp_path_factory.mktemp("analysis-export"), SENSORS, exporter="torchscript")
+    return cached_export(tmp_path_factory.mktemp("analysis-export"), SENSORS, exporter="torchscript", threads=1)
 
 
 def test_collect_pose_latents_on_a_tiny_exported_policy(tiny_export):

@@ -6,7 +6,6 @@ and int8 variants) is made once per test session and shared with test_policy_run
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
@@ -19,31 +18,7 @@ import torch
 from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS
 from tactilab.policy.export import ExportError, ParityError, export_policy
 from tactilab.policy.export import onnx_export
-from tactilab.policy.export.fixtures import SENSORS, cached_export, sim_normalizers, tiny_policy
-
-
-@pytest.fixture(scope="session")
-def export_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.getbasetemp() / "policy-exports"
-    root.mkdir(exist_ok=True)
-    return root
-
-
-@contextlib.contextmanager
-def torch_threads(n: int):
-    """torch intra-op threads for the PyTorch side of a test (OpenMP with 2 threads crawls on busy cores)."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
-@pytest.fixture(scope="session")
-def main_export(export_root):
-    with torch_threads(1):
-        return cached_export(export_root, SENSORS, exporter="dynamo", fp16=True, int8=True)
+from tactilab.policy.export.fixtures import SENSORS, sim_normalizers, tiny_policy, torch_threads
 
 
 @pytest.fixture

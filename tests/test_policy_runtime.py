@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Mapping
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,35 +17,8 @@ from tactilab.policy.runtime.bench import RAW_SHAPES
 
 
 @pytest.fixture(scope="session")
-def export_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.getbasetemp() / "policy-exports"
-    root.mkdir(exist_ok=True)
-    return root
-
-
-@contextlib.contextmanager
-def torch_threads(n: int):
-    import torch
-
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
-@pytest.fixture(scope="session")
-def main_export(export_root):
-    # same parameters as test_policy_export.py: one export per session
-    with torch_threads(1):
-        return cached_export(export_root, SENSORS, exporter="dynamo", fp16=True, int8=True)
-
-
-@pytest.fixture(scope="session")
 def gelsight_export(export_root):
-    with torch_threads(1):
-        return cached_export(export_root, ("gelsight",), exporter="torchscript")
+    return cached_export(export_root, ("gelsight",), exporter="torchscript", threads=1)
 
 
 def _obs(rng, sensors=SENSORS) -> dict:

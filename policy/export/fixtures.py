@@ -9,6 +9,7 @@ so that the random actions of an untrained policy stay within millimetres of it;
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 
@@ -21,6 +22,19 @@ TINY = get_preset("cpu").replace(name="tiny", encoder_width=4, n_layers=1, d_mod
 """A seconds-to-export stand-in for the ``cpu`` preset (same T_o/T_p/T_a, DDIM-10 default)."""
 
 _CACHE: dict[tuple, tuple[Path, dict]] = {}
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch intra-op threads for the block (OpenMP with 2 threads crawls on busy cores)."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def tiny_policy(sensors=SENSORS, seed: int = 0, preset=TINY):
@@ -59,9 +73,10 @@ def sim_normalizers(sensors=SENSORS, position_half_range_m: float = 0.005, quat_
 
 
 def cached_export(root: Path, sensors=SENSORS, exporter: str = "dynamo", fp16: bool = False, int8: bool = False,
-                  seed: int = 0) -> tuple[Path, dict]:
+                  seed: int = 0, threads: int | None = None) -> tuple[Path, dict]:
     """``(export_dir, manifest)`` of a tiny policy, exported under ``root`` on the first call
-    with these parameters in this process and reused afterwards."""
+    with these parameters in this process and reused afterwards; ``threads``: torch threads
+    of the export (None: as set)."""
     from .onnx_export import export_policy
 
     key = (tuple(sensors), exporter, bool(fp16), bool(int8), int(seed))
@@ -69,6 +84,7 @@ def cached_export(root: Path, sensors=SENSORS, exporter: str = "dynamo", fp16: b
     if hit is not None and (hit[0] / "manifest.json").exists():
         return hit
     out = Path(root) / ("tiny-" + "-".join(sensors) + f"-{exporter}-{seed}" + ("-fp16" if fp16 else "") + ("-int8" if int8 else ""))
-    manifest = export_policy(tiny_policy(sensors, seed), sim_normalizers(sensors), out, fp16=fp16, int8=int8, exporter=exporter)
+    with torch_threads(threads) if threads else contextlib.nullcontext():
+        manifest = export_policy(tiny_policy(sensors, seed), sim_normalizers(sensors), out, fp16=fp16, int8=int8, exporter=exporter)
     _CACHE[key] = (out, manifest)
     return out, manifest
