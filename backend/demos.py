@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import collections
-import os
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,6 +12,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from ..robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM
 from .storage.episode_store import EpisodeError, EpisodeReader, recover_episode
+from .procs import pid_alive
 from .storage.models import DatasetRow, DemoRow, DemoStatus, iso_utc
 
 
@@ -134,18 +134,6 @@ def dataset_stats(sessions: sessionmaker, dataset: str) -> dict:
     }
 
 
-def _process_alive(pid: int | None) -> bool:
-    if pid is None:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # exists, owned by someone else
-        return True
-    return True
-
-
 def recover_interrupted(sessions: sessionmaker, data_dir: Path) -> list[int]:
     """Demos left ``recording`` by a dead process: mark them ``incomplete`` (or ``complete``
     if their episode was in fact closed) with corrected frame counts. Returns their ids.
@@ -155,7 +143,7 @@ def recover_interrupted(sessions: sessionmaker, data_dir: Path) -> list[int]:
     recovered = []
     with sessions() as session, session.begin():
         for row in session.scalars(select(DemoRow).where(DemoRow.status == DemoStatus.RECORDING.value)):
-            if _process_alive(row.recorder_pid):
+            if pid_alive(row.recorder_pid):
                 continue
             path = Path(data_dir) / row.episode_path
             try:

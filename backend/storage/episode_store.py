@@ -105,6 +105,7 @@ except ImportError:  # pragma: no cover - a zarr 3 that moved them
     RegularChunkGrid = DefaultChunkKeyEncoding = None
 
 from ...robot.interfaces import RobotState, SensorFrame
+from ..procs import pid_alive
 from .episode_format import FieldSpec, StreamSpec
 
 FORMAT_NAME = "tactilab-episode"
@@ -210,13 +211,7 @@ def _writer_alive(path: Path, attrs: dict) -> bool:
     pid, host = writer.get("pid"), writer.get("host")
     if not isinstance(pid, int) or host != socket.gethostname() or pid == os.getpid():
         return False  # this process has no writer for it (or we cannot tell: another host)
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+    return pid_alive(pid)
 
 
 # --------------------------------------------------------------------- writer

@@ -29,6 +29,8 @@ import time
 from pathlib import Path
 from typing import Any, BinaryIO, Callable
 
+from ...backend.procs import pid_alive
+
 STATES = ("starting", "running", "finished", "failed", "cancelled")
 METRICS_FILE = "metrics.jsonl"
 STATUS_FILE = "status.json"
@@ -159,26 +161,11 @@ def read_status(run_dir: Path) -> dict | None:
     status = read_json(Path(run_dir) / STATUS_FILE)
     if status is None:
         return None
-    if status.get("state") in ("starting", "running") and not _pid_alive(status.get("pid")):
+    if status.get("state") in ("starting", "running") and not pid_alive(status.get("pid")):
         status = {**status, "state": "failed", "stale": True, "message": f"process {status.get('pid')} is gone (killed?); resume with --resume"}
     return status
 
 
-def _pid_alive(pid) -> bool:
-    if not isinstance(pid, int) or pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    # A zombie (exited, not yet reaped by its parent) still answers kill(pid, 0).
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
 
 
 def request_cancel(run_dir: Path) -> None:
