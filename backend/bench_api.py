@@ -11,7 +11,6 @@ post is checked in the database (``lost_rows``: acknowledged but not stored).
 from __future__ import annotations
 
 import asyncio
-import json
 import os
 import socket
 import subprocess
@@ -203,6 +202,3 @@ def bench_api(duration_s: float = 10.0, rate_hz: float = 200.0, workers: int = 1
         "duration_s": duration_s,
     }
 
-
-def main_json(result: dict) -> str:
-    return json.dumps(result)

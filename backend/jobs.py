@@ -104,7 +104,6 @@ class JobService:
         cfg = row.config or {}
         with self._lock:
             export = dict(self._exports.get(row.id, {}))
-        export.pop("process", None)
         return {
             "id": row.id, "kind": row.kind, "run_dir": row.run_dir, "dataset": cfg.get("dataset"),
             "sensors": cfg.get("sensors"), "combo": combo_label(cfg.get("sensors") or []), "preset": cfg.get("preset"),

@@ -36,11 +36,13 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
     stages = state["stages"]
     success_by_combo, success_grid, robustness, trials_per_hour, n_by_combo = {}, {}, {}, [], {}
     eval_rows: dict[str, list[TrialRow]] = {}
+    eval_records: dict[str, list[dict]] = {}
     for sensors in plan.combinations:
         key, slug = figures.combination_key(sensors), combo_slug(sensors)
         rows = _trials(sessions, name, f"eval:{slug}")
         eval_rows[key] = rows
-        records = [{"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg, "success": bool(r.success)} for r in rows]
+        records = eval_records[key] = [{"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg,
+                                        "success": bool(r.success)} for r in rows]
         n_by_combo[key] = len(rows)
         if records:
             success_grid[key] = figures.success_grid(records)["rates"]
@@ -81,12 +83,8 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
     if with_figures:
         report["figures"] = {
             "mean_success": figures.mean_success_bars(success_by_combo),
-            "heatmaps": {k: figures.success_heatmap([{"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg,
-                                                      "success": bool(r.success)} for r in rows], sensors=k)
-                         for k, rows in eval_rows.items() if rows},
-            "marginals": figures.marginal_success_bars({k: [{"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg,
-                                                             "success": bool(r.success)} for r in rows]
-                                                        for k, rows in eval_rows.items() if rows}) if any(eval_rows.values()) else None,
+            "heatmaps": {k: figures.success_heatmap(records, sensors=k) for k, records in eval_records.items() if records},
+            "marginals": figures.marginal_success_bars({k: r for k, r in eval_records.items() if r}) if any(eval_records.values()) else None,
             "robustness": figures.robustness_table({k: {t: v["success_rate"] for t, v in r.items() if v["n"]} for k, r in robustness.items()}),
             "pose_recovery": {figures.combination_key(s): figures_analysis.pose_similarity_heatmap(
                 np.asarray(st["similarity"]), st["labels"], sensors=s)

@@ -182,19 +182,14 @@ def _run_trials(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, study: 
                 tid = store.create_trial(sessions, policy_id, pose.coverage_mm, pose.angle_deg, seed,
                                          perturbation_kind=kind, plan_key=_plan_key(study, stage, i))
                 workers.submit(tid, pose.coverage_mm, pose.angle_deg, seed, kind)
-            done = 0
-            while workers.pending:
-                item = workers.next_result(0.5)
-                if item is None:
-                    continue
-                status, tid, payload, rel = item
-                if status == "done":
-                    store.finish_trial(sessions, tid, payload, rel)
-                else:
-                    store.fail_trial(sessions, tid, str(payload))
-                done += 1
+            done = [0]
+
+            def counted(_state: str, _row) -> None:
+                done[0] += 1
                 if progress:
-                    progress("trial", {"stage": stage, "done": done, "total": len(todo)})
+                    progress("trial", {"stage": stage, "done": done[0], "total": len(todo)})
+
+            workers.record_results(sessions, on_result=counted)
         finally:
             workers.close()
     wall = time.perf_counter() - started

@@ -135,6 +135,30 @@ class CampaignWorkers:
         self.pending -= 1
         return item
 
+    def record_results(self, sessions, poll=None, on_result=None, timeout_s: float = 0.5) -> None:
+        """Store every submitted trial's result as it arrives, until none is pending.
+
+        ``poll()`` runs between waits (cancel / e-stop checks, the live feed);
+        ``on_result(state, row)`` after each stored result (``row``: the finished trial's
+        dict, None for a failed or skipped one). The parent is the database's one writer.
+        """
+        from . import store
+
+        while self.pending:
+            if poll is not None:
+                poll()
+            item = self.next_result(timeout_s)
+            if item is None:
+                continue
+            state, trial_id, payload, artifact = item
+            row = None
+            if state == "done":
+                row = store.finish_trial(sessions, trial_id, payload, artifact)
+            else:
+                store.fail_trial(sessions, trial_id, payload if state == "failed" else "cancelled before it ran")
+            if on_result is not None:
+                on_result(state, row)
+
     def next_feed(self):
         if self.feed is None:
             return None

@@ -197,7 +197,9 @@ class TrialService:
                 for c, a, seed in jobs:
                     tid = store.create_trial(self.sessions, request.policy_id, c, a, seed, campaign_id, request.perturbation)
                     workers.submit(tid, c, a, seed, request.perturbation)
-                while workers.pending:
+
+                def poll() -> None:
+                    nonlocal final
                     if state["cancel"].is_set():
                         workers.cancel_flag.value = 1
                         final = "cancelled"
@@ -206,26 +208,20 @@ class TrialService:
                     item = workers.next_feed()
                     if item is not None:
                         feed.update(item[1], item[2])
-                    result = workers.next_result(0.02)
-                    if result is None:
-                        continue
-                    kind, tid, payload, rel = result
-                    if kind == "done":
-                        row = store.finish_trial(self.sessions, tid, payload, rel)
+
+                def counted(kind: str, row: dict | None) -> None:
+                    if kind != "skipped":
                         state["finished"] += 1
-                        state["successes"] += bool(row["success"])
-                    elif kind == "failed":
-                        store.fail_trial(self.sessions, tid, payload)
-                        state["finished"] += 1
-                    else:
-                        store.fail_trial(self.sessions, tid, "cancelled before it ran")
+                    state["successes"] += bool(row and row["success"])
                     activity.progress.update(finished=state["finished"], successes=state["successes"])
+
+                workers.record_results(self.sessions, poll, counted, timeout_s=0.02)
             except Exception as exc:
                 final = f"failed: {type(exc).__name__}: {exc}"
             finally:
                 if workers is not None:
                     workers.close()
-                store.set_campaign_state(self.sessions, campaign_id, final[:16] if not final.startswith("failed") else "failed")
+                store.set_campaign_state(self.sessions, campaign_id, final.split(":")[0])  # complete / cancelled / failed
                 state["final"] = final
                 state["done"].set()
                 with self._lock:
