@@ -1,4 +1,4 @@
-"""The ``tactilab`` command line: ``serve``, ``sim run``, ``bench``.
+"""The ``tactilab`` command line: ``serve``, ``sim run``, ``bench``, ``doctor`` and the data / train / policy / study commands.
 
 Every ``--json`` command prints exactly one JSON object on its last stdout line.
 """
@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from .cli_data import add_data_commands
+from .cli_doctor import add_doctor_command
 from .cli_policy import add_policy_commands
 from .cli_study import add_study_commands
 from .cli_train import add_train_commands
@@ -29,11 +30,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from .settings import Settings
 
     settings = Settings.from_env(data_dir=args.data_dir, host=args.host, port=args.port, robot_backend=args.robot_backend,
-                                 viser_port=args.viser_port, database_url=args.database_url, operator_token=args.token)
+                                 viser_port=args.viser_port, database_url=args.database_url, operator_token=args.token,
+                                 hardware_config=args.hardware_config)
     if args.no_viser:
         settings = dataclasses.replace(settings, viser=False)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    app = create_app(settings)
+    try:
+        app = create_app(settings)
+    except ValueError as exc:  # unknown backend, bad hardware description: one line, not a traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(f"tactilab: dashboard http://{settings.host}:{settings.port}/live  API docs /docs  backend={settings.robot_backend}  "
           f"data={settings.data_dir}", flush=True)
     print(f"tactilab: operator token in {settings.data_dir / 'operator_token'} (pages on this machine use it automatically)", flush=True)
@@ -140,7 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
     serve.add_argument("--data-dir", default=None, help="data folder (default ./data)")
-    serve.add_argument("--robot-backend", default=None, help="work cell backend (default sim)")
+    serve.add_argument("--robot-backend", default=None, help="work cell backend: sim (default) or real")
+    serve.add_argument("--hardware-config", default=None, metavar="TOML",
+                       help="hardware description of the real cell (default <data-dir>/hardware.toml if present)")
     serve.add_argument("--viser-port", type=int, default=None, help="port of the 3D view (default 8080)")
     serve.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
     serve.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite in the data folder)")
@@ -161,6 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_train_commands(sub)
     add_policy_commands(sub)
     add_study_commands(sub)
+    add_doctor_command(sub)
 
     bench = sub.add_parser("bench", help="benchmarks; --json prints one JSON object on the last line")
     bench.add_argument("what", choices=["sim", "demonstrator", "dataset", "train", "inference", "api"])

@@ -45,6 +45,11 @@ class DemoStart(PoseLabel):
     note: str = Field(default="", max_length=2000)
 
 
+class DemoStop(_Strict):
+    outcome: Literal["lit", "broken", "missed_strip", "no_contact", "weak_strike", "timeout", "safety_stop"] | None = Field(
+        default=None, description="the operator's label of a kinesthetic demonstration (hardware); the simulator classifies its own")
+
+
 class TrainStart(_Strict):
     dataset: str = Field(min_length=1, max_length=128)
     sensors: list[SensorName] = Field(min_length=1, max_length=3)

@@ -11,6 +11,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from ..backend.demos import UnknownPoseLabel
+from ..backend.hardware import HardwareUnavailable, SimulatorOnly
 from ..backend.recorder import NoRecording
 from ..backend.runtime import ActivityConflict, EStopped
 from ..backend.study.service import StudyRunning
@@ -72,6 +73,14 @@ def _add_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(EStopped)
     async def estopped(_r: Request, exc: EStopped):
+        return _error(409, str(exc))
+
+    @app.exception_handler(HardwareUnavailable)
+    async def hardware_unavailable(_r: Request, exc: HardwareUnavailable):
+        return _error(503, str(exc))
+
+    @app.exception_handler(SimulatorOnly)
+    async def simulator_only(_r: Request, exc: SimulatorOnly):
         return _error(409, str(exc))
 
     @app.exception_handler(StudyRunning)

@@ -10,13 +10,31 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from ..backend.demo_service import DemoService
 from ..backend.demos import recover_interrupted
+from ..backend.hardware import HardwareLink
 from ..backend.jobs import JobService
 from ..backend.policies import PolicyCache
 from ..backend.runtime import RobotRuntime
 from ..backend.storage.db import init_db
 from ..backend.study.service import StudyService
 from ..backend.trials.service import TrialService
+from ..robot.registry import workcell_entry
 from .settings import Settings
+
+
+def hardware_link(settings: Settings) -> HardwareLink | None:
+    """The link to the real cell of ``settings.robot_backend``; None for the simulator.
+
+    ValueError for an unknown backend or a bad hardware description, before anything starts.
+    """
+    workcell_entry(settings.robot_backend)
+    if settings.robot_backend == "sim":
+        return None
+    config = None
+    if settings.robot_backend == "real":
+        from ..robot.drivers.real_cell import load_real_cell_config
+
+        config = load_real_cell_config(settings.resolved_hardware_config)
+    return HardwareLink(settings.robot_backend, config)
 
 
 @dataclass
@@ -41,7 +59,7 @@ class Services:
         data_dir.mkdir(parents=True, exist_ok=True)
         sessions = init_db(settings.resolved_database_url, background_checkpoint=True)
         recover_interrupted(sessions, data_dir)
-        runtime = RobotRuntime(idle_cell=settings.idle_cell)
+        runtime = RobotRuntime(idle_cell=settings.idle_cell, hardware=hardware_link(settings))
         return cls(
             settings=settings,
             sessions=sessions,
@@ -56,13 +74,16 @@ class Services:
         if self.settings.viser:
             from ..backend.viser_view import LiveView
 
+            from ..backend.hardware import HardwareSource
             from ..backend.live import CellSource
 
             view = self.live_view = LiveView(host=self.settings.host, port=self.settings.viser_port)
             view.start()
 
             def follow(source) -> None:
-                if isinstance(source, CellSource):
+                if isinstance(source, HardwareSource):
+                    view.follow_robot(source.cell.robot)
+                elif isinstance(source, CellSource):
                     view.attach(source.cell)
                 else:
                     view.detach()
@@ -70,8 +91,8 @@ class Services:
             self.runtime.on_show = follow
             self.trials.view = view
             live = self.runtime.live
-            if isinstance(live, CellSource):
-                view.attach(live.cell)
+            if live is not None:
+                follow(live)
         self.runtime.start()
 
     def close(self) -> None:

@@ -13,7 +13,7 @@ class Settings:
 
     Environment variables: ``TACTILAB_DATA_DIR``, ``TACTILAB_HOST``,
     ``TACTILAB_PORT``, ``TACTILAB_VISER_PORT``, ``TACTILAB_ROBOT_BACKEND``,
-    ``TACTILAB_DATABASE_URL``, ``TACTILAB_OPERATOR_TOKEN``.
+    ``TACTILAB_DATABASE_URL``, ``TACTILAB_OPERATOR_TOKEN``, ``TACTILAB_HARDWARE_CONFIG``.
     """
 
     data_dir: Path = Path("data")
@@ -21,6 +21,9 @@ class Settings:
     """Loopback by default: the robot is not exposed to the network unless asked."""
     port: int = 8000
     robot_backend: str = "sim"
+    """Work cell from the registry: ``sim`` (the simulator) or ``real`` (Panda + sensors)."""
+    hardware_config: Path | None = None
+    """Hardware description (TOML) of the ``real`` cell; None: ``<data_dir>/hardware.toml`` if it exists."""
     database_url: str | None = None
     """SQLAlchemy URL; None means SQLite at ``<data_dir>/tactilab.db``."""
     viser_port: int = 8080
@@ -38,6 +41,13 @@ class Settings:
 
         return self.database_url or default_database_url(self.data_dir)
 
+    @property
+    def resolved_hardware_config(self) -> Path | None:
+        if self.hardware_config is not None:
+            return Path(self.hardware_config)
+        default = Path(self.data_dir) / "hardware.toml"
+        return default if default.is_file() else None
+
     @classmethod
     def from_env(cls, **overrides) -> "Settings":
         env = {
@@ -48,11 +58,13 @@ class Settings:
             "database_url": os.environ.get("TACTILAB_DATABASE_URL"),
             "viser_port": os.environ.get("TACTILAB_VISER_PORT"),
             "operator_token": os.environ.get("TACTILAB_OPERATOR_TOKEN"),
+            "hardware_config": os.environ.get("TACTILAB_HARDWARE_CONFIG"),
         }
         values = {k: v for k, v in env.items() if v is not None}
         values.update({k: v for k, v in overrides.items() if v is not None})
-        if "data_dir" in values:
-            values["data_dir"] = Path(values["data_dir"])
+        for key in ("data_dir", "hardware_config"):
+            if key in values:
+                values[key] = Path(values[key])
         for key in ("port", "viser_port"):
             if key in values:
                 values[key] = int(values[key])

@@ -25,7 +25,8 @@ class DemoService:
         self.runtime = runtime
         self.sessions = sessions
         self.data_dir = Path(data_dir)
-        self.recorder = Recorder(self.data_dir, sessions, runtime.sim_config, realtime=realtime, on_cell=runtime.show_cell)
+        self.recorder = Recorder(self.data_dir, sessions, runtime.sim_config, realtime=realtime,
+                                 on_cell=runtime.show_cell, hardware=runtime.hardware)
         self._done = threading.Event()
         self._done.set()
         self.last: DemoSummary | None = None
@@ -64,8 +65,9 @@ class DemoService:
         except NoRecording:
             pass
 
-    def stop(self) -> DemoSummary:
-        summary = self.recorder.stop()
+    def stop(self, outcome: str | None = None) -> DemoSummary:
+        """End the running recording; ``outcome`` labels a kinesthetic one (hardware)."""
+        summary = self.recorder.stop(outcome)
         self._done.wait(10.0)
         return summary
 

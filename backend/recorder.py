@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import shutil
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from sqlalchemy.orm import sessionmaker
 from ..robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from .demos import DemoSummary, episode_relpath, get_or_create_dataset, validate_pose_label
 from .sim_demonstration import DemoOutcome, record_sim_demonstration
+from .teaching_demonstration import record_teaching_demonstration
 from .storage.models import DemoRow, DemoStatus
 
 
@@ -87,9 +89,12 @@ class Recorder:
     """Owns the one active recording. Thread-safe; the API and the CLI both use it."""
 
     def __init__(self, data_dir: Path, sessions: sessionmaker, sim_config: SimCellConfig | None = None, realtime: bool = True,
-                 on_cell=None):
-        """``on_cell(cell)``: called when a recording's cell exists (the live views follow it)."""
+                 on_cell=None, hardware=None):
+        """``on_cell(cell)``: called when a recording's cell exists (the live views follow it).
+        ``hardware``: a :class:`~tactilab.backend.hardware.HardwareLink`; when given, demonstrations
+        are kinesthetic (teaching mode on the real cell) instead of the simulator's expert."""
         self.on_cell = on_cell
+        self.hardware = hardware
         self.data_dir = Path(data_dir)
         self.sessions = sessions
         self.sim_config = sim_config or SimCellConfig()
@@ -106,16 +111,23 @@ class Recorder:
             if self._active is None:
                 return None
             cell = self.cell
-            return {**{k: v for k, v in self._active.items() if k in ("demo_id", "dataset")}, "elapsed_s": cell.time_s() if cell else 0.0}
+            if self.hardware is not None:
+                elapsed = time.monotonic() - self._active["started"]
+            else:
+                elapsed = cell.time_s() if cell else 0.0
+            return {**{k: v for k, v in self._active.items() if k in ("demo_id", "dataset")}, "elapsed_s": elapsed}
 
     def start(self, request: DemoRequest) -> int:
         """Begin recording; returns the demo id. :class:`RecordingInProgress` if one runs."""
         with self._lock:
             if self._active is not None:
                 raise RecordingInProgress(f"demo {self._active['demo_id']} of dataset {self._active['dataset']!r} is being recorded")
-            demo_id, relpath, seed = create_demo_row(self.sessions, request)
+            cell = self.hardware.connect() if self.hardware is not None else None
+            backend = self.hardware.backend if self.hardware is not None else "sim"
+            demo_id, relpath, seed = create_demo_row(self.sessions, request, robot_backend=backend)
             stop = threading.Event()
-            state = {"demo_id": demo_id, "dataset": request.dataset, "stop": stop, "outcome": None, "error": None, "discard": False}
+            state = {"demo_id": demo_id, "dataset": request.dataset, "stop": stop, "outcome": None, "error": None, "discard": False,
+                     "started": time.monotonic(), "cell": cell, "label": {}}
             thread = threading.Thread(
                 target=self._run, args=(state, Path(self.data_dir) / relpath, MatchPose(request.coverage_mm, request.angle_deg), seed),
                 name=f"recorder-{demo_id}", daemon=True,
@@ -132,6 +144,10 @@ class Recorder:
                 self.on_cell(cell)
 
         try:
+            if state["cell"] is not None:
+                state["outcome"] = record_teaching_demonstration(path, pose, state["cell"], state["stop"], self.hardware.backend,
+                                                                 outcome=state["label"])
+                return
             state["outcome"] = record_sim_demonstration(path, pose, seed, self.sim_config, stop=state["stop"], realtime=self.realtime, on_cell=expose)
         except BaseException as exc:  # surfaced by wait()
             state["error"] = exc
@@ -156,8 +172,15 @@ class Recorder:
             raise TimeoutError(f"demo {state['demo_id']} still recording after {timeout_s} s")
         return self._finish(state)
 
-    def stop(self) -> DemoSummary:
-        """End the recording now; the demo is kept (complete up to this moment)."""
+    def stop(self, outcome: str | None = None) -> DemoSummary:
+        """End the recording now; the demo is kept (complete up to this moment).
+
+        ``outcome``: the operator's label of a kinesthetic demonstration (e.g. ``"lit"``);
+        the simulator classifies its own demonstrations and ignores it."""
+        if outcome is not None:
+            with self._lock:
+                if self._active is not None:
+                    self._active["label"]["outcome"] = outcome
         return self._end(discard=False)
 
     def discard(self) -> DemoSummary:

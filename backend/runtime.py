@@ -19,7 +19,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+from ..robot.interfaces import WorkCell
 from ..robot.sim.cell import SimCellConfig, SimWorkCell
+from .hardware import HardwareLink, HardwareSource
 from .live import CellSource, LiveSource
 
 
@@ -55,10 +57,13 @@ class RobotRuntime:
 
     ``idle_cell``: keep a simulated cell at home stepping in real time while idle so the
     live page shows the sensors (off in tests that do not need it).
+    ``hardware``: the link to a real cell; when given, activities run on it (no idle cell,
+    the live views always show it).
     """
 
-    def __init__(self, sim_config: SimCellConfig | None = None, idle_cell: bool = True):
+    def __init__(self, sim_config: SimCellConfig | None = None, idle_cell: bool = True, hardware: HardwareLink | None = None):
         self.sim_config = sim_config or SimCellConfig()
+        self.hardware = hardware
         self._lock = threading.Lock()
         self._activity: Activity | None = None
         self._estop_reason: str | None = None
@@ -84,8 +89,28 @@ class RobotRuntime:
             if self._activity is not None:
                 raise ActivityConflict(self._activity.as_dict())
             self._activity = Activity(kind, ref, stop)
+        if self.hardware is not None:
+            try:
+                self.hardware_cell()
+            except BaseException:
+                with self._lock:
+                    self._activity = None
+                raise
         self._stop_idle()
         return self._activity
+
+    @property
+    def on_hardware(self) -> bool:
+        """True when activities run on a real cell rather than in the simulator."""
+        return self.hardware is not None
+
+    def hardware_cell(self) -> WorkCell:
+        """The connected real cell (connecting now if needed, and shown live); HardwareUnavailable otherwise."""
+        cell = self.hardware.connect()
+        live = self._live
+        if not (isinstance(live, HardwareSource) and live.cell is cell):
+            self.show(HardwareSource(cell))
+        return cell
 
     def release(self, activity: Activity) -> None:
         """Give the robot back (only the holder's release counts)."""
@@ -144,11 +169,16 @@ class RobotRuntime:
             "activity": self.activity,
             "estop": {"latched": self._estop_reason is not None, "reason": self._estop_reason, "count": self.estop_count},
             "robot": live.state() if live is not None else None,
+            "hardware": self.hardware.status() if self.hardware is not None else None,
         }
 
     # --- idle cell -------------------------------------------------------------------------
     def start(self) -> None:
-        """Start the idle cell (if enabled)."""
+        """Connect the real cell (a failure is kept and shown, not raised) or start the idle cell."""
+        if self.hardware is not None:
+            if self.hardware.try_connect() is not None:
+                self.hardware_cell()
+            return
         self._start_idle()
 
     def close(self) -> None:
@@ -157,9 +187,11 @@ class RobotRuntime:
         if activity is not None and activity.stop is not None:
             activity.stop()
         self._stop_idle()
+        if self.hardware is not None:
+            self.hardware.close()
 
     def _start_idle(self) -> None:
-        if not self._idle_enabled or (self._idle_thread is not None and self._idle_thread.is_alive()):
+        if self.hardware is not None or not self._idle_enabled or (self._idle_thread is not None and self._idle_thread.is_alive()):
             return
         self._idle_stop.clear()
         self._idle_thread = threading.Thread(target=self._idle_loop, name="idle-cell", daemon=True)

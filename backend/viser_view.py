@@ -202,6 +202,15 @@ class LiveView:
             self._trace.clear()
             self._trace_dirty = True
 
+    def follow_robot(self, robot, trace_executed: bool = True) -> None:
+        """Follow a real robot (the :class:`~tactilab.robot.interfaces.Robot` interface): its measured
+        joints drive the drawn arm; the match, which hardware cannot see, is drawn at its nominal pose."""
+        kin = _Kinematics(*load_panda(self._home_config.arm))
+        with self._lock:
+            self._cell, self._cell_kin, self._trace_cell = _RobotJoints(robot), kin, trace_executed
+            self._trace.clear()
+            self._trace_dirty = True
+
     def detach(self) -> None:
         """Stop following the cell; the robot goes back to the home configuration."""
         with self._lock:
@@ -365,7 +374,7 @@ class LiveView:
         elif cell is not None:
             kin = cell_kin
             q = np.array(cell.q, dtype=float)
-            match = scene.MatchState.of_cell(cell)
+            match = None if isinstance(cell, _RobotJoints) else scene.MatchState.of_cell(cell)
         else:
             q = self._home_q
         if match is None:
@@ -403,3 +412,14 @@ class LiveView:
             if not self._trace or np.linalg.norm(position - self._trace[-1]) >= TRACE_MIN_STEP_M:
                 self._trace.append(position.astype(np.float32))
                 self._trace_dirty = True
+
+
+class _RobotJoints:
+    """A real robot seen the way the view reads a simulated cell: ``q`` (rad) from its latest state."""
+
+    def __init__(self, robot):
+        self.robot = robot
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.robot.state().q_rad

@@ -2,7 +2,7 @@
 
 The simulator is registered exactly like real hardware will be; the backend
 setting ``robot backend = sim`` picks the entry. Real drivers add their own
-entry (see issue "Real hardware behind the same interfaces").
+entry: ``real`` is :mod:`tactilab.robot.drivers.real_cell`.
 """
 
 from __future__ import annotations
@@ -28,8 +28,16 @@ def _sim_entry() -> WorkCellEntry:
     return WorkCellEntry(SimCellConfig, SimWorkCell, "simulated Panda + GelSight + Evetac + RealSense (pinocchio)")
 
 
+def _real_entry() -> WorkCellEntry:
+    from .drivers.real_cell import RealCellConfig, RealWorkCell
+
+    return WorkCellEntry(RealCellConfig, RealWorkCell,
+                         "Franka Panda (panda-python) + GelSight Mini (OpenCV) + Evetac (dv-processing) + RealSense (pyrealsense2)")
+
+
 WORKCELLS: dict[str, Callable[[], WorkCellEntry]] = {
     "sim": _sim_entry,
+    "real": _real_entry,
 }
 """Backend name → entry. Entries are built on first use so that a backend's
 heavy (or missing) dependencies are only imported when it is selected."""

@@ -9,7 +9,7 @@ from ...backend.demo_service import DemoService
 from ...backend.live import encode_jpeg
 from ...backend.recorder import DemoRequest
 from ...backend.storage.episode_store import EpisodeReader
-from ..schemas import Accepted, DemoStart
+from ..schemas import Accepted, DemoStart, DemoStop
 from ..security import require_operator
 from ..services import get_demos, get_services
 
@@ -29,14 +29,16 @@ def active_recording(demos: DemoService = Depends(get_demos)) -> dict:
 
 @router.post("", status_code=202, response_model=Accepted, dependencies=[Depends(require_operator)])
 def start_recording(body: DemoStart, demos: DemoService = Depends(get_demos)) -> Accepted:
-    """Record one demonstration at the labelled pose (the simulator's expert performs it)."""
+    """Record one demonstration at the labelled pose: the simulator's expert performs it, or, on
+    hardware, the robot goes into teaching mode and the operator guides it until stop."""
     demo_id = demos.start(DemoRequest(body.dataset, body.coverage_mm, body.angle_deg, body.seed, body.note))
     return Accepted(id=demo_id, status="recording")
 
 
 @router.post("/stop", dependencies=[Depends(require_operator)])
-def stop_recording(demos: DemoService = Depends(get_demos)) -> dict:
-    return demos.stop().as_dict()
+def stop_recording(body: DemoStop | None = None, demos: DemoService = Depends(get_demos)) -> dict:
+    """End the recording (kept); on hardware ``outcome`` is the operator's label of the demonstration."""
+    return demos.stop(body.outcome if body is not None else None).as_dict()
 
 
 @router.get("/{demo_id}")

@@ -28,6 +28,9 @@ from ...robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from ...robot.sim.outcome import TrialResult
 from ...robot.sim.perturbation import Perturbation
 
+UNLABELLED = "unlabelled"
+"""Outcome of a hardware trial until the operator logs what happened."""
+
 
 @dataclass(frozen=True)
 class RolloutConfig:
@@ -60,7 +63,8 @@ class TrialRecording:
     ``perturbations`` the schedule as applied (dicts); ``result`` the classified outcome.
     """
 
-    result: TrialResult
+    result: TrialResult | None
+    """None on hardware until the operator logs the outcome."""
     true_coverage_mm: float
     true_angle_deg: float
     t_s: np.ndarray
@@ -77,8 +81,11 @@ class TrialRecording:
     def summary(self) -> dict:
         """JSON-ready outcome, event times and timing medians (ms)."""
         med = {k: float(np.median(v)) for k, v in self.timing_ms.items() if len(v)}
+        outcome = self.result.as_dict() if self.result is not None else {
+            "outcome": UNLABELLED, "success": None, "first_contact_t_s": None, "ignition_t_s": None, "break_t_s": None,
+            "end_t_s": float(self.executed_t_s[-1]) if len(self.executed_t_s) else 0.0, "safety_reason": None}
         return {
-            **self.result.as_dict(),
+            **outcome,
             "true_coverage_mm": self.true_coverage_mm,
             "true_angle_deg": self.true_angle_deg,
             "inferences": int(len(self.t_s)),
@@ -99,6 +106,51 @@ class TrialRecording:
         out.update({f"latent_{s}": v.astype(np.float32) for s, v in self.latents.items()})
         out.update({f"timing_{k}": v for k, v in self.timing_ms.items()})
         return out
+
+
+class RolloutLog:
+    """What a trial records as it runs (inferences, latents, timing, executed poses), turned into a
+    :class:`TrialRecording` at the end. Used by the simulated and the hardware trial loops."""
+
+    def __init__(self, sensors: Iterable[str]):
+        self.sensors = tuple(sensors)
+        self.t_inf: list[float] = []
+        self.predicted: list[np.ndarray] = []
+        self.latents: dict[str, list[np.ndarray]] = {s: [] for s in self.sensors}
+        self.timing: dict[str, list[float]] = {}
+        self.exec_t: list[float] = []
+        self.executed: list[np.ndarray] = []
+
+    def executed_at(self, t_s: float, ee_pose: np.ndarray) -> None:
+        """The EE pose (7,) at ``t_s`` (once per f_ds step)."""
+        self.exec_t.append(t_s)
+        self.executed.append(ee_pose)
+
+    def inferred(self, t_s: float, inference) -> None:
+        """One policy inference (an :class:`~tactilab.policy.runtime.Inference`) made at ``t_s``."""
+        self.t_inf.append(t_s)
+        self.predicted.append(inference.actions)
+        for s in self.sensors:
+            self.latents[s].append(inference.latents[s][-1])
+        for k, v in inference.timing_ms.items():
+            self.timing.setdefault(k, []).append(v)
+
+    def recording(self, result: TrialResult | None, true_coverage_mm: float, true_angle_deg: float, action_horizon: int,
+                  perturbations: list[dict] | None = None, wall_s: float = 0.0, stopped_early: bool = False) -> "TrialRecording":
+        return TrialRecording(
+            result=result,
+            true_coverage_mm=true_coverage_mm,
+            true_angle_deg=true_angle_deg,
+            t_s=np.asarray(self.t_inf, dtype=np.float64),
+            predicted=np.asarray(self.predicted, dtype=np.float64).reshape(-1, action_horizon, 7),
+            latents={s: np.asarray(v, dtype=np.float32).reshape(len(v), -1) for s, v in self.latents.items()},
+            timing_ms={k: np.asarray(v, dtype=np.float64) for k, v in self.timing.items()},
+            executed_t_s=np.asarray(self.exec_t, dtype=np.float64),
+            executed=np.asarray(self.executed, dtype=np.float64).reshape(-1, 7),
+            perturbations=list(perturbations or []),
+            wall_s=wall_s,
+            stopped_early=stopped_early,
+        )
 
 
 def cell_observation(cell: SimWorkCell, sensors: Iterable[str]) -> dict | None:
@@ -144,12 +196,7 @@ def run_policy_trial(
     latency_ticks = int(round(config.latency_s * cell.config.arm.control_rate_hz))
     sensors = tuple(policy.sensors)
 
-    t_inf: list[float] = []
-    predicted: list[np.ndarray] = []
-    latents: dict[str, list[np.ndarray]] = {s: [] for s in sensors}
-    timing: dict[str, list[float]] = {}
-    exec_t: list[float] = []
-    executed: list[np.ndarray] = []
+    log = RolloutLog(sensors)
     pending: tuple[int, np.ndarray] | None = None  # (tick it arrives, points)
     last = None
     last_contact_tick = None
@@ -171,20 +218,14 @@ def run_policy_trial(
                 if ahead > 0:
                     time.sleep(ahead)
         if cell.tick % period_ticks == 0:
-            exec_t.append(cell.time_s())
-            executed.append(cell.robot.ee_pose())
+            log.executed_at(cell.time_s(), cell.robot.ee_pose())
             obs = cell_observation(cell, sensors)
             step = cell.tick // period_ticks
             if obs is not None:
                 policy.observe(obs)
             if obs is not None and step % config.replan_steps == 0:
                 last = policy.infer(rng=rng)
-                t_inf.append(cell.time_s())
-                predicted.append(last.actions)
-                for s in sensors:
-                    latents[s].append(last.latents[s][-1])
-                for k, v in last.timing_ms.items():
-                    timing.setdefault(k, []).append(v)
+                log.inferred(cell.time_s(), last)
                 start = cell.robot.active_target
                 # actions[0] is the pose for now: the chunk is followed from actions[1], one period on.
                 points = interpolate_chunk(last.actions[1:], policy.f_ds_hz, cell.config.arm.control_rate_hz, start_pose=start)
@@ -209,19 +250,6 @@ def run_policy_trial(
 
     if not stopped_early and stop is not None and stop():  # the e-stop reached the robot before the check above
         stopped_early = True
-    result = cell.result()
-    n_act = getattr(policy, "action_horizon", 8)
-    return TrialRecording(
-        result=result,
-        true_coverage_mm=cell.true_coverage_m * 1e3,
-        true_angle_deg=math.degrees(cell.true_angle_rad),
-        t_s=np.asarray(t_inf, dtype=np.float64),
-        predicted=np.asarray(predicted, dtype=np.float64).reshape(-1, n_act, 7),
-        latents={s: np.asarray(v, dtype=np.float32).reshape(len(v), -1) for s, v in latents.items()},
-        timing_ms={k: np.asarray(v, dtype=np.float64) for k, v in timing.items()},
-        executed_t_s=np.asarray(exec_t, dtype=np.float64),
-        executed=np.asarray(executed, dtype=np.float64).reshape(-1, 7),
-        perturbations=cell.perturbations.log(),
-        wall_s=time.perf_counter() - started,
-        stopped_early=stopped_early,
-    )
+    return log.recording(cell.result(), cell.true_coverage_m * 1e3, math.degrees(cell.true_angle_rad),
+                         getattr(policy, "action_horizon", 8), perturbations=cell.perturbations.log(),
+                         wall_s=time.perf_counter() - started, stopped_early=stopped_early)

@@ -17,11 +17,13 @@ from sqlalchemy.orm import sessionmaker
 from ...robot.sim.cell import MatchPose, THESIS_POSES
 from ...robot.sim.perturbation import Perturbation, PerturbationKind
 from ..demos import validate_pose_label
+from ..hardware import SimulatorOnly
 from ..live import FeedSource
 from ..policies import PolicyCache, get_policy
 from ..runtime import RobotRuntime
 from . import store
 from .campaign import STANDARD_PERTURBATIONS, CampaignWorkers
+from .hardware_rollout import run_policy_trial_on_cell
 from .rollout import RolloutConfig, run_policy_trial
 
 
@@ -105,9 +107,13 @@ class TrialService:
 
         def run() -> None:
             try:
-                rec = run_policy_trial(policy, MatchPose(request.coverage_mm, request.angle_deg), seed, request.perturbations,
-                                       self.rollout, stop=live.stop.is_set, on_cell=on_cell, on_progress=on_progress,
-                                       realtime=realtime)
+                pose = MatchPose(request.coverage_mm, request.angle_deg)
+                if self.runtime.on_hardware:
+                    rec = run_policy_trial_on_cell(policy, self.runtime.hardware_cell(), pose, seed, self.rollout,
+                                                   stop=live.stop.is_set, on_progress=on_progress)
+                else:
+                    rec = run_policy_trial(policy, pose, seed, request.perturbations, self.rollout, stop=live.stop.is_set,
+                                           on_cell=on_cell, on_progress=on_progress, realtime=realtime)
                 rel = store.save_artifact(self.data_dir, live.trial_id, rec.arrays())
                 store.finish_trial(self.sessions, live.trial_id, rec.summary(), rel)
             except Exception as exc:
@@ -139,13 +145,18 @@ class TrialService:
 
     def apply_perturbation(self, trial_id: int, kind: str, start_s: float | None, duration_s: float, magnitude: float,
                            source: str = "api") -> dict:
-        """Log a perturbation; on the live simulated trial it is also applied (from ``start_s``, default now)."""
+        """Log a perturbation; on the live simulated trial it is also applied (from ``start_s``, default now).
+
+        On hardware the operator performs the perturbation; it is logged (``applied`` False: the
+        software did not apply it) at the given time, default now on the trial's clock."""
         store.get_trial(self.sessions, trial_id)  # 404 first
         if kind not in store.PERTURBATION_KINDS:
             raise ValueError(f"type must be one of {', '.join(store.PERTURBATION_KINDS)}, got {kind!r}")
         with self._lock:
             live = self._live if self._live is not None and self._live.trial_id == trial_id else None
         applied = False
+        if live is not None and self.runtime.on_hardware:
+            live = None
         if live is not None:
             with self._lock:
                 cell = live.cell
@@ -163,6 +174,8 @@ class TrialService:
     # --- campaigns ----------------------------------------------------------------------------
     def start_campaign(self, request: CampaignRequest) -> int:
         """Run policy × poses × N trials in worker processes; returns the campaign id."""
+        if self.runtime.on_hardware:
+            raise SimulatorOnly("campaigns run in the simulator; on hardware run trials one at a time (POST /api/trials)")
         for pose in request.poses:
             validate_pose_label(pose.coverage_mm, pose.angle_deg)
         if request.perturbation is not None and request.perturbation not in STANDARD_PERTURBATIONS:

@@ -98,7 +98,8 @@ def finish_trial(sessions: sessionmaker, trial_id: int, summary: dict, artifact_
         row.status = "stopped" if summary.get("stopped_early") else "complete"
         row.outcome = summary["outcome"]
         if row.operator_outcome is None:
-            row.success = bool(summary["success"]) if not summary.get("stopped_early") else None
+            decided = summary["success"] is not None and not summary.get("stopped_early")  # hardware: the operator decides
+            row.success = bool(summary["success"]) if decided else None
         row.true_coverage_mm = summary.get("true_coverage_mm")
         row.true_angle_deg = summary.get("true_angle_deg")
         row.events = {k: summary.get(k) for k in ("first_contact_t_s", "ignition_t_s", "break_t_s", "end_t_s", "safety_reason")}

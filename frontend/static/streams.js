@@ -88,7 +88,7 @@ export class StateView {
     this.compact = compact;
     this.fields = {};
     const rows = [
-      ["activity", "activity"], ["estop", "e-stop"], ["t", "sim time"], ["mode", "mode"], ["contact", "contact"],
+      ["activity", "activity"], ["estop", "e-stop"], ["cell", "work cell"], ["t", "cell time"], ["mode", "mode"], ["contact", "contact"],
       ["lit", "match"], ["pose", "pose label"], ["pos", "EE position"], ["quat", "EE quaternion"],
       ["force", "force (N)"], ["torque", "torque (N·m)"], ["stop", "stop reason"],
     ].filter(([k]) => !compact || !["quat", "torque"].includes(k));
@@ -124,6 +124,10 @@ export class StateView {
     this.pending = null;
     this.set("activity", activityText(s.activity), s.activity ? "on" : "");
     this.set("estop", s.estop.latched ? `LATCHED${s.estop.reason ? " (" + s.estop.reason + ")" : ""}` : "released", s.estop.latched ? "bad" : "");
+    const hw = s.hardware;
+    if (hw) this.set("cell", hw.connected ? `${hw.backend}: connected` : `${hw.backend}: NOT CONNECTED — ${hw.error || "connecting"}`,
+                     hw.connected ? "good" : "bad");
+    else this.set("cell", "simulator");
     const r = s.robot;
     if (!r) {
       for (const k of ["t", "mode", "contact", "lit", "pose", "pos", "quat", "force", "torque", "stop"]) this.set(k, "—");
@@ -132,8 +136,11 @@ export class StateView {
     }
     this.set("t", fmt(r.t_s, 2, "s"));
     this.set("mode", r.mode ?? "—", r.mode === "stopped" ? "bad" : "");
-    this.set("contact", r.in_contact ? "in contact" : "free", r.in_contact ? "on" : "");
-    this.set("lit", r.broken ? "BROKEN" : r.lit ? "LIT" : "unlit", r.broken ? "bad" : r.lit ? "good" : "");
+    // Hardware cannot see the match: contact and flame are null there and the operator logs the outcome.
+    if (r.in_contact == null) this.set("contact", "—");
+    else this.set("contact", r.in_contact ? "in contact" : "free", r.in_contact ? "on" : "");
+    if (r.lit == null) this.set("lit", "— (operator logs the outcome)");
+    else this.set("lit", r.broken ? "BROKEN" : r.lit ? "LIT" : "unlit", r.broken ? "bad" : r.lit ? "good" : "");
     if (r.pose_label) this.set("pose", `${fmt(r.pose_label.coverage_mm, 0)} mm, ${fmt(r.pose_label.angle_deg, 0)}°`);
     const p = r.ee_pose || [];
     if (p.length >= 7) {

@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..control import CartesianImpedanceController, ImpedanceConfig, SafetyConfig
-from ..interfaces import RobotMode, SampleCallback, WorkCell
+from ..interfaces import SampleCallback, WorkCell
 from .arm import ArmParams, load_panda, solve_ik
 from .match_physics import MatchParams, MatchPhysics
 from .outcome import TrialResult, classify

@@ -9,7 +9,7 @@ about a microsecond and this runs 1000 times per simulated second.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
