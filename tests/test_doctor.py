@@ -42,3 +42,19 @@ def test_doctor_refuses_a_bad_hardware_description(tmp_path):
     out = subprocess.run([sys.executable, "-m", "tactilab.app.cli", "doctor", "--hardware-config", str(toml)],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and "unknown table(s) gelsigth" in out.stdout
+
+
+def test_the_example_hardware_description_loads_and_doctor_reads_it():
+    from pathlib import Path
+
+    from tactilab.robot.drivers.real_cell import load_real_cell_config
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "hardware.toml"
+    config = load_real_cell_config(example)
+    assert config.panda.robot_ip == "172.16.0.2" and config.evetac.window_ms == 10.0
+    assert (config.realsense.width_px, config.realsense.height_px, config.realsense.fps) == (640, 480, 30)
+    out = subprocess.run([sys.executable, "-m", "tactilab.app.cli", "doctor", "--json", "--hardware-config", str(example)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert report["hardware_config"] == str(example) and set(report["devices"]) == {"panda", "gelsight", "evetac", "realsense"}

@@ -447,3 +447,23 @@ def test_bad_input_is_refused_naming_the_parameter():
     ep = synthetic_episode(duration_s=1.0, sensors=("gelsight",))
     with pytest.raises(ValueError, match="'realsense' missing"):
         SequenceDataset([ep], SequenceConfig(sensors=("realsense",)))
+
+
+def test_realsense_roi_of_a_real_camera_reaches_the_preprocessing():
+    """``tactilab train --realsense-roi 360,360`` crops a 640 x 480 frame as the simulator's 180 px ROI crops 320 x 240."""
+    import argparse
+
+    from tactilab.policy.train.args import add_train_arguments, config_from_args
+    from tactilab.policy.train.trainer import image_specs_for
+
+    parser = add_train_arguments(argparse.ArgumentParser())
+    config, _ = config_from_args(parser.parse_args(["--dataset", "lab", "--realsense-roi", "360,360,10,-20"]))
+    spec = image_specs_for(config)["realsense"]
+    assert spec.roi_hw == (360, 360) and spec.roi_offset == (10, -20) and spec.out_hw == (120, 120)
+    frame = np.zeros((1, 480, 640, 3), np.uint8)
+    frame[0, 70:430, 120:480] = 255  # exactly the ROI: centre (60, 140) shifted by (10, -20)
+    assert preprocess_frames(frame, spec).min() == 255
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--dataset", "lab", "--realsense-roi", "360"])
+    default = image_specs_for(config_from_args(parser.parse_args(["--dataset", "lab"]))[0])["realsense"]
+    assert default.roi_hw == (180, 180)

@@ -63,6 +63,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                         help="action positions relative to the current EE position (orientations absolute)")
     parser.add_argument("--trim-after-contact", dest="trim_after_contact_s", type=float, default=None, metavar="S",
                         help="train only up to S seconds after each demo's last contact (drops lift / retreat / wait)")
+    parser.add_argument("--realsense-roi", type=_roi, default=None, metavar="H,W[,DY,DX]",
+                        help="RealSense crop (px of the recorded frame) before the resize; default the centre 180 px "
+                             "square of the simulator's 240x320 frame (a real 640x480 camera: e.g. 360,360)")
     parser.add_argument("--split", choices=["auto", "thesis", "none"], default=None, help="train/test split (default auto)")
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="default auto: CUDA when present")
     parser.add_argument("--num-workers", type=non_negative_int, default=None, help="DataLoader worker processes (default 0)")
@@ -71,6 +74,16 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite in the data folder)")
     parser.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     return parser
+
+
+def _roi(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected H,W or H,W,DY,DX in px, got {text!r}") from None
+    if len(values) not in (2, 4) or values[0] <= 0 or values[1] <= 0:
+        raise argparse.ArgumentTypeError(f"expected H,W or H,W,DY,DX in px with H, W > 0, got {text!r}")
+    return values
 
 
 def config_from_args(args: argparse.Namespace):
@@ -88,7 +101,8 @@ def config_from_args(args: argparse.Namespace):
         "num_threads": args.threads,
     }
     if args.resume:
-        for name in ("dataset", "sensors", "preset", "seed", "split", "action_field", "relative_actions", "trim_after_contact_s"):
+        for name in ("dataset", "sensors", "preset", "seed", "split", "action_field", "relative_actions", "trim_after_contact_s",
+                     "realsense_roi"):
             if getattr(args, name) is not None:
                 raise ValueError(f"--{name} cannot change on --resume (the run folder fixes it)")
         if args.preset_set:
@@ -113,6 +127,7 @@ def config_from_args(args: argparse.Namespace):
         action_field=args.action_field or "target_pose",
         relative_actions=bool(args.relative_actions),
         trim_after_contact_s=args.trim_after_contact_s,
+        realsense_roi=args.realsense_roi,
         data_dir=str(data_dir),
         database_url=database_url,
         run_dir=args.run_dir,

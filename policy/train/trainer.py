@@ -105,6 +105,10 @@ class TrainConfig:
     """Action positions relative to the current EE position (see ``SequenceConfig.relative_position``)."""
     trim_after_contact_s: float | None = None
     """Train only up to this long after each demo's last contact (see ``SequenceConfig``)."""
+    realsense_roi: tuple[int, ...] | None = None
+    """RealSense crop before the resize: (height, width[, dy, dx]) px of the recorded frame; None: the
+    default centre 180 px square of the simulator's 240 × 320 frame. Set it for a real camera mount
+    (the 640 × 480 RealSense frame: e.g. (360, 360))."""
 
     def __post_init__(self):
         from ..data.sequence_dataset import SENSORS
@@ -304,6 +308,23 @@ def check_dataset(config: TrainConfig) -> int:
     return len(demos)
 
 
+def image_specs_for(config: TrainConfig) -> dict:
+    """The preprocessing of every modality for this run: the defaults with the run's RealSense ROI."""
+    import dataclasses
+
+    from ..data.preprocess import DEFAULT_IMAGE_SPECS
+
+    specs = dict(DEFAULT_IMAGE_SPECS)
+    roi = config.realsense_roi
+    if roi is not None:
+        values = tuple(int(v) for v in roi)
+        if len(values) not in (2, 4) or values[0] <= 0 or values[1] <= 0:
+            raise ValueError(f"realsense_roi must be (height, width) or (height, width, dy, dx) px, got {roi!r}")
+        offset = values[2:] if len(values) == 4 else (0, 0)
+        specs["realsense"] = dataclasses.replace(specs["realsense"], roi_hw=values[:2], roi_offset=offset)
+    return specs
+
+
 def open_datasets(config: TrainConfig, preset):
     """``(RecordedDatasets, split_used, notes)`` of the run (KeyError: no such dataset / no complete demos)."""
     from ..data.recorded import build_datasets
@@ -315,7 +336,7 @@ def open_datasets(config: TrainConfig, preset):
     seq = SequenceConfig(
         sensors=tuple(config.sensors), obs_horizon=preset.obs_horizon, pred_horizon=preset.pred_horizon,
         action_field=config.action_field, relative_position=bool(config.relative_actions),
-        trim_after_contact_s=config.trim_after_contact_s,
+        trim_after_contact_s=config.trim_after_contact_s, image_specs=image_specs_for(config),
     )
     notes: list[str] = []
     split = config.split
@@ -728,6 +749,7 @@ def resume_config(run_dir: str | Path, **overrides) -> TrainConfig:
     d.setdefault("action_field", "ee_pose")  # runs written before the field existed learned EE poses
     d.setdefault("relative_actions", False)
     d.setdefault("trim_after_contact_s", None)
+    d.setdefault("realsense_roi", None)
     d.update({k: v for k, v in overrides.items() if v is not None})
     d["run_dir"] = str(run_dir)
     return TrainConfig.from_dict(d)
