@@ -225,3 +225,16 @@ def write_event_recording(path, timestamps_us, x, y, positive, resolution=(640, 
     writer = dv.io.MonoCameraWriter(str(path), dv.io.MonoCameraWriter.EventOnlyConfig("DVXplorer_SIM0001", resolution))
     writer.writeEvents(store)
     del writer  # the file is completed when the writer goes
+
+
+def collect_frames(sensor, frames: int, timeout_s: float) -> list[tuple[str, float, object]]:
+    """Run a driver (a StreamingSensor) until ``frames`` arrived, its source ended or ``timeout_s``;
+    returns every ``(stream, t_s, payload)`` it published."""
+    received = []
+    sensor.set_sink(lambda name, t, payload: received.append((name, t, payload)))
+    sensor.start()
+    try:
+        sensor.wait_frames(frames, timeout_s=timeout_s)
+    finally:
+        sensor.stop()
+    return received

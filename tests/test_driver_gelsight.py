@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
+from hardware_fakes import collect_frames
 from tactilab.robot.drivers.errors import DeviceUnavailable
 from tactilab.robot.drivers.gelsight_mini import (
     FrameRateLimiter,
@@ -71,17 +72,6 @@ def fake_clock(start: float = 100.0, step: float = 0.5):
     return lambda: start + step * next(ticks)
 
 
-def run_to_end(sensor: GelSightMini) -> list[tuple[str, float, object]]:
-    received = []
-    sensor.set_sink(lambda name, t, payload: received.append((name, t, payload)))
-    sensor.start()
-    try:
-        sensor.wait_frames(N_FRAMES + 1, timeout_s=5.0)
-    finally:
-        sensor.stop()
-    return received
-
-
 def check_stream(received, sensor: GelSightMini) -> list[np.ndarray]:
     assert sensor.error is None
     assert sensor.exhausted
@@ -110,7 +100,7 @@ def check_colour_order_and_crop(frame: np.ndarray) -> None:
 
 def test_png_sequence_matches_the_reference_pipeline_exactly(png_pattern):
     sensor = GelSightMini(GelSightMiniConfig(source=png_pattern), clock=fake_clock())
-    frames = check_stream(run_to_end(sensor), sensor)
+    frames = check_stream(collect_frames(sensor, N_FRAMES + 1, timeout_s=5.0), sensor)
     for k, frame in enumerate(frames):
         np.testing.assert_array_equal(frame, expected_frame(raw_frame(k)))
     check_colour_order_and_crop(frames[0])
@@ -119,7 +109,7 @@ def test_png_sequence_matches_the_reference_pipeline_exactly(png_pattern):
 
 def test_mjpg_video_within_compression_tolerance(avi_path):
     sensor = GelSightMini(GelSightMiniConfig(source=avi_path), clock=fake_clock())
-    frames = check_stream(run_to_end(sensor), sensor)
+    frames = check_stream(collect_frames(sensor, N_FRAMES + 1, timeout_s=5.0), sensor)
     for k, frame in enumerate(frames):
         diff = np.abs(frame.astype(int) - expected_frame(raw_frame(k)).astype(int))
         assert diff.mean() < 3.0 and np.percentile(diff, 99) < 15
@@ -129,7 +119,7 @@ def test_mjpg_video_within_compression_tolerance(avi_path):
 
 def test_realtime_replay_is_paced_at_rate_hz(png_pattern):
     sensor = GelSightMini(GelSightMiniConfig(source=png_pattern, realtime=True, rate_hz=100.0))
-    received = run_to_end(sensor)
+    received = collect_frames(sensor, N_FRAMES + 1, timeout_s=5.0)
     stamps = np.array([t for _, t, _ in received])
     assert len(stamps) == N_FRAMES and np.all(np.diff(stamps) > 0)
     assert stamps[-1] - stamps[0] >= 0.9 * (N_FRAMES - 1) / 100.0
@@ -159,7 +149,7 @@ def test_discovery_by_name_takes_the_lowest_index_that_opens(tmp_path, png_patte
     config = GelSightMiniConfig(throttle=False)
     sensor = GelSightMini(config, clock=fake_clock(), sysfs_root=sysfs, dev_root=tmp_path / "dev",
                           capture_factory=factory)
-    received = run_to_end(sensor)
+    received = collect_frames(sensor, N_FRAMES + 1, timeout_s=5.0)
     assert tried == [1, 3]
     assert "video3" in sensor.source_label and "28J3" in sensor.source_label
     assert len(received) == N_FRAMES
@@ -177,7 +167,7 @@ def test_device_frames_are_throttled_to_rate_hz(tmp_path, png_pattern):
     sensor = GelSightMini(GelSightMiniConfig(rate_hz=18.0), clock=fake_clock(0.0, 1 / 25),
                           sysfs_root=sysfs, dev_root=tmp_path / "dev",
                           capture_factory=lambda index, api: cv2.VideoCapture(png_pattern))
-    received = run_to_end(sensor)
+    received = collect_frames(sensor, N_FRAMES + 1, timeout_s=5.0)
     # camera frames at 0, 40, ... 360 ms; each 55.6 ms slot of the 18 Hz grid takes the nearest one
     assert [round(t * 1000) for _, t, _ in received] == [0, 40, 120, 160, 200, 280, 320]
     assert [p.index for _, _, p in received] == list(range(7))

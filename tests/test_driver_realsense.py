@@ -17,7 +17,7 @@ import sys
 import numpy as np
 import pytest
 
-from hardware_fakes import FakeRealSense
+from hardware_fakes import FakeRealSense, collect_frames
 from tactilab.robot.drivers.errors import DeviceUnavailable
 from tactilab.robot.drivers.realsense import RealSenseCamera, RealSenseConfig, load_pyrealsense2, realsense_status
 from tactilab.robot.interfaces import SensorFrame
@@ -28,24 +28,13 @@ def colour_images(count: int) -> list[np.ndarray]:
     return [rng.integers(0, 256, (480, 640, 3), dtype=np.uint8) for _ in range(count)]
 
 
-def run_until_done(camera: RealSenseCamera, frames: int):
-    received = []
-    camera.set_sink(lambda name, t, payload: received.append((name, t, payload)))
-    camera.start()
-    try:
-        camera.wait_frames(frames + 1, timeout_s=3.0)
-    finally:
-        camera.stop()
-    return received
-
-
 def test_requests_colour_640x480_rgb8_30fps_and_delivers_uncropped_copies():
     images = colour_images(3)
     rs = FakeRealSense(frames=images)
     ticks = itertools.count()
     camera = RealSenseCamera(clock=lambda: 10.0 + next(ticks) / 30.0, rs_module=rs)
     assert (camera.name, camera.rate_hz, camera.frame_shape) == ("realsense", 30.0, (480, 640, 3))
-    received = run_until_done(camera, 3)
+    received = collect_frames(camera, 4, timeout_s=3.0)
 
     (cfg,) = rs.configs
     assert cfg.devices == []  # no serial: the first camera
@@ -66,7 +55,7 @@ def test_serial_is_passed_to_enable_device():
     rs = FakeRealSense(cameras=[("Intel RealSense D405", "111"), ("Intel RealSense D435", "222")],
                        frames=colour_images(1))
     camera = RealSenseCamera(RealSenseConfig(serial="222", timeout_ms=200), rs_module=rs)
-    run_until_done(camera, 1)
+    collect_frames(camera, 2, timeout_s=3.0)
     assert rs.configs[0].devices == ["222"]
     assert camera.frames == 1
     assert set(rs.pipelines[0].timeouts) == {200}
@@ -75,7 +64,7 @@ def test_serial_is_passed_to_enable_device():
 def test_timeout_is_a_one_line_error_on_the_sensor():
     rs = FakeRealSense(frames=colour_images(2))
     camera = RealSenseCamera(rs_module=rs)
-    run_until_done(camera, 2)
+    collect_frames(camera, 3, timeout_s=3.0)
     assert camera.frames == 2 and not camera.running and not camera.exhausted
     assert camera.error is not None and "\n" not in camera.error
     assert camera.error.startswith("realsense: capture stopped (no colour frame within 1000 ms")
@@ -85,7 +74,7 @@ def test_timeout_is_a_one_line_error_on_the_sensor():
 def test_frameset_without_colour_is_skipped_and_a_wrong_size_is_an_error():
     images = [np.zeros((0, 0, 3), np.uint8), *colour_images(1), np.zeros((240, 320, 3), np.uint8)]
     camera = RealSenseCamera(rs_module=FakeRealSense(frames=images))
-    run_until_done(camera, 2)
+    collect_frames(camera, 3, timeout_s=3.0)
     assert camera.frames == 1
     assert "(240, 320, 3)" in camera.error and "\n" not in camera.error
 

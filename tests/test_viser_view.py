@@ -108,6 +108,23 @@ def test_mesh_poses_follow_q(view, cell):
     assert np.allclose(hand, data.oMf[model.getFrameId("panda_hand")].translation, atol=1e-6)
 
 
+def test_follows_a_robot_through_the_robot_interface(view):
+    """On hardware the view follows ``Robot.state().q_rad`` (here the simulator's robot, same interface)."""
+    cell = SimWorkCell(pose=MatchPose(14.0, 0.0), seed=1)
+    target = cell.robot.ee_pose().copy()
+    target[:3] += (0.0, -0.04, 0.03)
+    cell.robot.command_target(target)
+    for _ in range(600):
+        cell.step()
+    view.follow_robot(cell.robot)
+    wait_updates(view)
+    hand = view.snapshot()["links"]["/panda/panda_hand_0"][0]
+    model, data = cell.model, cell.model.createData()
+    pin.framesForwardKinematics(model, data, cell.robot.state().q_rad)
+    assert np.allclose(hand, data.oMf[model.getFrameId("panda_hand")].translation, atol=1e-6)
+    view.detach()
+
+
 def test_predicted_and_executed_paths(view, cell):
     view.attach(cell, trace_executed=False)
     s = np.linspace(0.0, 1.0, 10)[:, None]

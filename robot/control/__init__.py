@@ -6,6 +6,7 @@ Poses are ``[x, y, z, qx, qy, qz, qw]`` (m, scalar-last unit quaternion).
 from .impedance import CartesianImpedanceController, ImpedanceConfig, rotation_to_quaternion
 from .interpolation import interpolate_chunk, slerp
 from .safety import SafetyConfig, SafetyGuard
+from .target_feed import TargetFeed
 from .trajectory_buffer import TrajectoryBuffer, TrajectoryBufferStats
 
 __all__ = [
@@ -16,6 +17,7 @@ __all__ = [
     "slerp",
     "SafetyConfig",
     "SafetyGuard",
+    "TargetFeed",
     "TrajectoryBuffer",
     "TrajectoryBufferStats",
 ]

@@ -29,7 +29,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..control import ImpedanceConfig, SafetyConfig, SafetyGuard, TrajectoryBuffer
+from ..control import ImpedanceConfig, SafetyConfig, SafetyGuard, TargetFeed, TrajectoryBuffer
 from ..interfaces import Robot, RobotMode, RobotState
 from . import panda_connect
 from .errors import DeviceUnavailable, import_driver_module
@@ -133,11 +133,9 @@ class PandaRobot(Robot):
         self._publish = publish
         self.guard = SafetyGuard(self.config.safety)
         self.trajectory = TrajectoryBuffer(max_points=self.config.trajectory_max_points)
+        self.feed = TargetFeed(self.guard, self.trajectory)
         self._lock = threading.RLock()
         self._mode = RobotMode.STOPPED
-        self._commanded = self._active = np.zeros(7)
-        self._filtered_from: np.ndarray | None = None
-        self._following_trajectory = False
         self._controller = None
         self.faults = 0  # libfranka errors turned into stops; the latest one in last_error
         self.last_error: str | None = None
@@ -167,7 +165,8 @@ class PandaRobot(Robot):
     def _start_impedance(self) -> None:
         self._controller = self._module.controllers.CartesianImpedance(**self.config.controller_kwargs())
         self._panda.start_controller(self._controller)
-        self._controller.set_control(self._active[:3], self._active[3:], self._nullspace_q)
+        active = self.feed.active
+        self._controller.set_control(active[:3], active[3:], self._nullspace_q)
 
     def _stop_controller_quietly(self) -> None:
         try:
@@ -183,38 +182,23 @@ class PandaRobot(Robot):
             self._hold(pose)
 
     def _hold(self, pose: np.ndarray) -> None:
-        self._commanded = pose.copy()
-        self._active = pose.copy()
-        self._filtered_from = None
-        self.trajectory.clear()
-        self._following_trajectory = False
+        self.feed.reset(pose)
 
     @property
     def active_target(self) -> np.ndarray:
         """The target the controller tracks, after safety filtering (7,), a copy."""
         with self._lock:
-            return self._active.copy()
+            return self.feed.active.copy()
 
     def _next_target(self) -> np.ndarray:
-        if self._following_trajectory:
-            point = self.trajectory.next_target()
-            if point is not None and point is not self._commanded:
-                self._commanded = point
-                self._filtered_from = None
-        if self._commanded is not self._filtered_from:
-            counters_before = sum(self.guard.counters.values())
-            self._active = self.guard.filter_target(self._commanded, self._active)
-            # Filter again next tick only while a clamp is still walking the target in.
-            clamped = sum(self.guard.counters.values()) != counters_before
-            self._filtered_from = None if clamped else self._commanded
-        return self._active
+        return self.feed.next()
 
     # --- Robot interface ---------------------------------------------------------
     def state(self) -> RobotState:
         with self._lock:
             sample = self._latest
             if sample.mode is not self._mode:
-                sample = replace(sample, mode=self._mode, target_pose=self._active.copy())
+                sample = replace(sample, mode=self._mode, target_pose=self.feed.active.copy())
             return sample
 
     def command_target(self, pose: np.ndarray) -> None:
@@ -224,11 +208,7 @@ class PandaRobot(Robot):
         with self._lock:
             if self._refused_while_stopped():
                 return
-            if self._following_trajectory:
-                self.trajectory.clear()
-                self._following_trajectory = False
-            self._commanded = pose
-            self._filtered_from = None
+            self.feed.command(pose)
 
     def command_trajectory(self, points: np.ndarray, replace: bool = True) -> None:
         points = np.asarray(points, dtype=float)
@@ -237,8 +217,7 @@ class PandaRobot(Robot):
         with self._lock:
             if self._refused_while_stopped():
                 return
-            self.trajectory.push_chunk(points, replace=replace)
-            self._following_trajectory = True
+            self.feed.push(points, replace=replace)
 
     def _refused_while_stopped(self) -> bool:
         if self._mode is RobotMode.STOPPED:
@@ -261,7 +240,7 @@ class PandaRobot(Robot):
                 if mode is RobotMode.TEACHING:
                     self._panda.stop_controller()
                     self._panda.teaching_mode(True)
-                    self._hold(self._active)
+                    self._hold(self.feed.active)
                 elif mode is RobotMode.IMPEDANCE:
                     if previous is RobotMode.TEACHING:
                         self._panda.teaching_mode(False)
@@ -309,7 +288,7 @@ class PandaRobot(Robot):
         with self._lock:
             self._stop_controller_quietly()
             self._mode = RobotMode.STOPPED
-            self._hold(self._active)
+            self._hold(self.feed.active)
 
     # --- control thread ----------------------------------------------------------
     def _fault(self, exc: BaseException) -> None:
@@ -321,7 +300,7 @@ class PandaRobot(Robot):
             self.guard.stopped = True
             self.guard.stop_reason = f"safety_stop: {self.last_error}"
         self._stop_controller_quietly()
-        self._hold(self._active)
+        self._hold(self.feed.active)
 
     def _tick(self) -> RobotState:
         panda = self._panda
@@ -334,7 +313,7 @@ class PandaRobot(Robot):
                     flags = active_errors(panda.get_state())
                     raise RuntimeError(f"libfranka control loop ended {flags}".strip())
             state = panda.get_state()
-            sample = robot_state_from_libfranka(state, self.clock(), self._active, mode)
+            sample = robot_state_from_libfranka(state, self.clock(), self.feed.active, mode)
             if mode is RobotMode.IMPEDANCE:
                 target = self._next_target()
                 self._controller.set_control(target[:3], target[3:], self._nullspace_q)
@@ -343,7 +322,7 @@ class PandaRobot(Robot):
                     panda.stop_controller()
                     self._mode = RobotMode.STOPPED
                     self._hold(sample.ee_pose)
-                sample = replace(sample, mode=self._mode, target_pose=self._active.copy())
+                sample = replace(sample, mode=self._mode, target_pose=self.feed.active.copy())
             self._latest = sample
             return sample
 

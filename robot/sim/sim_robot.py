@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from ..control import CartesianImpedanceController, SafetyConfig, SafetyGuard, TrajectoryBuffer
+from ..control import CartesianImpedanceController, SafetyConfig, SafetyGuard, TargetFeed, TrajectoryBuffer
 from ..interfaces import Robot, RobotMode, RobotState
 from .arm import rotation_to_quaternion
 
@@ -31,24 +31,15 @@ class SimRobot(Robot):
         self.controller = controller
         self.guard = SafetyGuard(safety)
         self.trajectory = TrajectoryBuffer(max_points=4000)
+        self.feed = TargetFeed(self.guard, self.trajectory)
         self._mode = RobotMode.IMPEDANCE
-        self._commanded = np.zeros(7)
-        self._active = np.zeros(7)
         self._wrench_estimate = np.zeros(6)
-        self._filtered_from: np.ndarray | None = None
-        """The commanded target the active target was last filtered from (identity check)."""
         self.perturbing = False
         self.joint_limit_stop = False
-        self._following_trajectory = False
 
     def reset_target(self) -> None:
         """Target the current pose (used at start and when stopping)."""
-        pose = self.ee_pose()
-        self._commanded = pose.copy()
-        self._active = pose.copy()
-        self._filtered_from = None
-        self.trajectory.clear()
-        self._following_trajectory = False
+        self.feed.reset(self.ee_pose())
 
     def ee_pose(self) -> np.ndarray:
         cell = self._cell
@@ -62,7 +53,7 @@ class SimRobot(Robot):
     @property
     def active_target(self) -> np.ndarray:
         """The target the controller tracks this tick, after safety filtering (7,), a copy."""
-        return self._active.copy()
+        return self.feed.active.copy()
 
     # --- Robot interface ----------------------------------------------------
     def state(self) -> RobotState:
@@ -73,7 +64,7 @@ class SimRobot(Robot):
             dq_rad_per_s=cell.dq.copy(),
             ee_pose=self.ee_pose(),
             external_wrench=self._wrench_estimate.copy(),
-            target_pose=self._active.copy(),
+            target_pose=self.feed.active.copy(),
             mode=self._mode,
         )
 
@@ -84,11 +75,7 @@ class SimRobot(Robot):
         pose = np.array(pose, dtype=float).reshape(7)
         if not math.isfinite(pose.sum()):
             raise ValueError("target pose must be finite")
-        if self._following_trajectory:
-            self.trajectory.clear()
-            self._following_trajectory = False
-        self._commanded = pose
-        self._filtered_from = None
+        self.feed.command(pose)
 
     def command_trajectory(self, points: np.ndarray, replace: bool = True) -> None:
         if self._mode is RobotMode.STOPPED:
@@ -97,8 +84,7 @@ class SimRobot(Robot):
         points = np.asarray(points, dtype=float)
         if points.ndim != 2 or points.shape[1] != 7 or not np.all(np.isfinite(points)):
             raise ValueError("trajectory points must be a finite (N, 7) array")
-        self.trajectory.push_chunk(points, replace=replace)
-        self._following_trajectory = True
+        self.feed.push(points, replace=replace)
 
     def set_mode(self, mode: RobotMode) -> None:
         mode = RobotMode(mode)
@@ -136,19 +122,8 @@ class SimRobot(Robot):
         """Joint torque (7,) for this tick (gravity is compensated separately)."""
         if self._mode is RobotMode.TEACHING:
             return np.zeros(7)
-        if self._mode is RobotMode.IMPEDANCE:
-            if self._following_trajectory:
-                point = self.trajectory.next_target()
-                if point is not None and point is not self._commanded:
-                    self._commanded = point
-                    self._filtered_from = None
-            if self._commanded is not self._filtered_from:
-                counters_before = sum(self.guard.counters.values())
-                self._active = self.guard.filter_target(self._commanded, self._active)
-                # Filter again next tick only while a clamp is still walking the target in.
-                clamped = sum(self.guard.counters.values()) != counters_before
-                self._filtered_from = None if clamped else self._commanded
-        return self.controller.torque(q, dq, jacobian, position, rotation, self._active[:3], self._active[3:])
+        active = self.feed.next() if self._mode is RobotMode.IMPEDANCE else self.feed.active
+        return self.controller.torque(q, dq, jacobian, position, rotation, active[:3], active[3:])
 
     def after_tick(self, wrench_estimate: Callable[[], np.ndarray]) -> None:
         """Update the wrench estimate and latch a safety stop if a limit is exceeded."""
