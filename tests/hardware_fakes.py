@@ -9,6 +9,7 @@ Evetac need no fake: their tests read files through the real OpenCV / dv-process
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import threading
 import time
@@ -238,3 +239,55 @@ def collect_frames(sensor, frames: int, timeout_s: float) -> list[tuple[str, flo
     finally:
         sensor.stop()
     return received
+
+
+def write_media(folder) -> tuple[str, str]:
+    """A 10-s GelSight image sequence (180 PNG frames) and a 10-s Evetac recording of sparse events."""
+    import cv2
+
+    frames = folder / "gelsight"
+    frames.mkdir()
+    yy, xx = np.mgrid[0:240, 0:320]
+    for i in range(180):
+        image = np.dstack([(xx + i) % 256, yy % 256, np.full_like(xx, 128)]).astype(np.uint8)
+        cv2.imwrite(str(frames / f"{i:04d}.png"), image)
+    rng = np.random.default_rng(0)
+    n = 20_000
+    t_us = np.sort(rng.integers(0, 10_000_000, n))
+    events = folder / "evetac.aedat4"
+    write_event_recording(events, t_us, rng.integers(0, 640, n), rng.integers(0, 480, n), rng.integers(0, 2, n))
+    return str(frames / "%04d.png"), str(events)
+
+
+@contextlib.contextmanager
+def hardware_boundary(folder):
+    """A lab's real cell as far as this machine can have one; yields the hardware description (TOML).
+
+    GelSight and Evetac read recorded files through their real libraries (paced in real time);
+    ``panda_py`` and ``pyrealsense2`` are the fakes above, put in ``sys.modules``; the FCI
+    command port is a real listening socket on 127.0.0.1.
+    """
+    import sys
+
+    from tactilab.robot.drivers import panda_connect
+
+    fci = socket.socket()
+    fci.bind(("127.0.0.1", 0))
+    fci.listen(16)
+    panda_py = fake_panda_py()
+    colour = [np.full((480, 640, 3), v, np.uint8) for v in (40, 120, 200)]
+    gelsight, evetac = write_media(folder)
+    toml = folder / "hardware.toml"
+    toml.write_text(f'[panda]\nrobot_ip = "127.0.0.1"\n[gelsight]\nsource = "{gelsight}"\nrealtime = true\n'
+                    f'[evetac]\nsource = "{evetac}"\nrealtime = true\n[realsense]\n')
+    import pytest
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(panda_connect, "FCI_COMMAND_PORT", fci.getsockname()[1])
+        mp.setitem(sys.modules, "panda_py", panda_py)
+        mp.setitem(sys.modules, "panda_py.controllers", panda_py.controllers)
+        mp.setitem(sys.modules, "pyrealsense2", FakeRealSense(frames=colour, loop_at_hz=30.0))
+        try:
+            yield toml
+        finally:
+            fci.close()

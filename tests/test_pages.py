@@ -392,3 +392,46 @@ def test_study_button_starts_a_resumable_study_and_shows_its_stages(server, cont
             proc.wait(10)
     tab.allow(r"status of 409", r"/api/studies")
     tab.assert_no_console_errors()
+
+
+# --- the same pages on backend "real" ---------------------------------------------------------------
+@pytest.fixture(scope="module")
+def hw_server(tmp_path_factory):
+    """A server on robot backend ``real`` (tests/hardware_fakes.py: recorded GelSight / Evetac files,
+    the Panda and RealSense libraries faked at their boundary)."""
+    pytest.importorskip("dv_processing")
+    from hardware_fakes import hardware_boundary
+
+    folder = tmp_path_factory.mktemp("hw")
+    with hardware_boundary(folder) as toml, running_server(folder / "data", idle_cell=False, robot_backend="real",
+                                                           hardware_config=toml) as s:
+        yield s
+
+
+def test_hardware_live_streams_and_a_kinesthetic_demo_labelled_by_the_operator(hw_server, context):
+    tab = open_tab(context, hw_server.url + "/live")
+    page = tab.page
+    expect(page.locator('#state dd[data-field="cell"]')).to_have_text("real: connected")
+    expect(page.locator('#state dd[data-field="lit"]')).to_contain_text("operator logs")
+    for sensor in ("realsense", "gelsight", "evetac"):
+        fig = page.locator(f"figure.sensor[data-sensor={sensor}]")
+        expect(fig).to_have_attribute("data-frames", re.compile(r"^([3-9]|\d{2,})$"), timeout=20_000)
+    expect(page.locator("figure.sensor[data-sensor=realsense]")).to_have_attribute("data-size", "640x480")
+    tab.screenshot("live_hardware")
+    tab.assert_no_console_errors()
+
+    tab = open_tab(context, hw_server.url + "/demos")
+    page = tab.page
+    expect(page.locator("#record-hint")).to_contain_text("teaching mode")
+    expect(page.locator("#demo-outcome")).to_be_visible()
+    page.fill("#dataset", "lab")
+    page.click("#record-btn")
+    expect(page.locator("#rec-progress")).to_contain_text("recorded (teaching mode)")
+    time.sleep(1.0)
+    page.select_option("#demo-outcome", "broken")
+    page.click("#stop-btn")
+    expect(page.locator("#rec-status")).to_contain_text("not recording", timeout=15_000)
+    demos = hw_server.api("GET", "/api/demos").json()
+    assert [(d["status"], d["outcome"], d["dataset"]) for d in demos] == [("complete", "broken", "lab")]
+    tab.screenshot("demos_hardware")
+    tab.assert_no_console_errors()

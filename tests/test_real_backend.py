@@ -15,7 +15,6 @@ runtime, trial loop, SQLite, routers — is the production code.
 
 from __future__ import annotations
 
-import sys
 import time
 
 import cv2
@@ -25,7 +24,7 @@ from fastapi.testclient import TestClient
 
 pytest.importorskip("dv_processing")
 
-from hardware_fakes import FakePanda, FakeRealSense, fake_panda_py, free_port, write_event_recording  # noqa: E402
+from hardware_fakes import FakePanda, free_port, hardware_boundary  # noqa: E402
 from tactilab.app.server import create_app  # noqa: E402
 from tactilab.app.settings import Settings  # noqa: E402
 from tactilab.backend.storage.episode_store import EpisodeReader  # noqa: E402
@@ -41,40 +40,10 @@ def export_dir(tmp_path_factory):
     return cached_export(tmp_path_factory.mktemp("export"))[0]
 
 
-def write_media(folder) -> tuple[str, str]:
-    """A 10-s GelSight image sequence (180 frames) and a 10-s Evetac recording of sparse events."""
-    frames = folder / "gelsight"
-    frames.mkdir()
-    yy, xx = np.mgrid[0:240, 0:320]
-    for i in range(180):
-        image = np.dstack([(xx + i) % 256, yy % 256, np.full_like(xx, 128)]).astype(np.uint8)
-        cv2.imwrite(str(frames / f"{i:04d}.png"), image)
-    rng = np.random.default_rng(0)
-    n = 20_000
-    t_us = np.sort(rng.integers(0, 10_000_000, n))
-    events = folder / "evetac.aedat4"
-    write_event_recording(events, t_us, rng.integers(0, 640, n), rng.integers(0, 480, n), rng.integers(0, 2, n))
-    return str(frames / "%04d.png"), str(events)
-
-
 @pytest.fixture
-def hardware(tmp_path, monkeypatch):
-    """The fake library boundary (Panda, RealSense) and a hardware description using file sources."""
-    fci = __import__("socket").socket()
-    fci.bind(("127.0.0.1", 0))
-    fci.listen(16)
-    monkeypatch.setattr(panda_connect, "FCI_COMMAND_PORT", fci.getsockname()[1])
-    panda_py = fake_panda_py()
-    monkeypatch.setitem(sys.modules, "panda_py", panda_py)
-    monkeypatch.setitem(sys.modules, "panda_py.controllers", panda_py.controllers)
-    colour = [np.full((480, 640, 3), v, np.uint8) for v in (40, 120, 200)]
-    monkeypatch.setitem(sys.modules, "pyrealsense2", FakeRealSense(frames=colour, loop_at_hz=30.0))
-    gelsight, evetac = write_media(tmp_path)
-    toml = tmp_path / "hardware.toml"
-    toml.write_text(f'[panda]\nrobot_ip = "127.0.0.1"\n[gelsight]\nsource = "{gelsight}"\nrealtime = true\n'
-                    f'[evetac]\nsource = "{evetac}"\nrealtime = true\n[realsense]\n')
-    yield toml
-    fci.close()
+def hardware(tmp_path):
+    with hardware_boundary(tmp_path) as toml:
+        yield toml
 
 
 @pytest.fixture

@@ -135,13 +135,27 @@ function setRecording(active) {
   if (!active) $("#rec-status").replaceChildren(h("span", { class: "muted" }, "not recording"));
 }
 
+let onHardware = false;
+/** On a real cell the demonstration is kinesthetic: the operator guides the arm and labels the outcome. */
+async function detectBackend() {
+  const state = await get("/api/robot/state");
+  onHardware = !!state.hardware;
+  for (const el of document.querySelectorAll(".hw-only")) el.hidden = !onHardware;
+  if (onHardware) {
+    $("#record-hint").textContent = "teaching mode: guide the arm by hand, then Stop and label the outcome";
+    $("#seed").disabled = true;
+  }
+}
+
 function renderProgress(active) {
   const frac = Math.min(0.99, active.elapsed_s / TYPICAL_DEMO_S);
+  const label = onHardware ? `${active.elapsed_s.toFixed(1)} s recorded (teaching mode)`
+    : `${active.elapsed_s.toFixed(1)} s simulated (demos take 7–11 s)`;
   $("#rec-status").replaceChildren(
     badge("recording"), h("span", {}, `demo ${active.demo_id} → ${active.dataset}`),
     h("div", { class: "progress", style: { flex: "1" }, id: "rec-progress", dataset: { elapsed: active.elapsed_s.toFixed(2) } },
       h("div", { class: "bar", style: { width: `${100 * frac}%` } }),
-      h("span", { class: "label" }, `${active.elapsed_s.toFixed(1)} s simulated (demos take 7–11 s)`)));
+      h("span", { class: "label" }, label)));
 }
 
 async function pollRecording() {
@@ -175,7 +189,9 @@ $("#record-form").addEventListener("submit", guard(async (ev) => {
     throw exc;
   }
 }));
-$("#stop-btn").addEventListener("click", guard(async () => { await post("/api/demos/stop"); }));
+$("#stop-btn").addEventListener("click", guard(async () => {
+  await post("/api/demos/stop", onHardware ? { outcome: $("#demo-outcome").value } : undefined);
+}));
 $("#discard-active-btn").addEventListener("click", guard(async () => {
   if (recording && confirm(`Discard demo ${recording.id} while it records?`)) await post(`/api/demos/${recording.id}/discard`);
 }));
@@ -197,6 +213,7 @@ on("activity", (state) => {
 
 every(300, async () => { if (recording) await pollRecording(); });
 every(10000, async () => { if (!recording) await Promise.all([loadGrid(), loadDemos()]); });
+background(detectBackend());
 refreshAll();
 background(pollRecording());
 
