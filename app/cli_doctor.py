@@ -19,7 +19,9 @@ def sim_status() -> tuple[bool, str]:
 
         model, _, _ = load_panda()
     except Exception as exc:  # noqa: BLE001 — any failure is a reason to show, not a traceback
-        return False, f"cannot load the Panda model ({(str(exc).splitlines() or [type(exc).__name__])[0]})"
+        from ..robot.drivers.errors import first_line
+
+        return False, f"cannot load the Panda model ({first_line(exc)})"
     return True, f"pinocchio Panda model loaded ({model.nq} joints)"
 
 

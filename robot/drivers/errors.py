@@ -20,6 +20,14 @@ class DeviceUnavailable(RuntimeError):
         super().__init__(f"{device}: {self.problem} — {self.fix}")
 
 
+def first_line(exc: BaseException) -> str:
+    """An exception as one line: its message's first line, whitespace collapsed (the type name if empty).
+
+    Vendor libraries append diagnostics on further lines (libfranka's success rates, C++ traces).
+    """
+    return " ".join(((str(exc).strip().splitlines() or [""])[0] or type(exc).__name__).split())
+
+
 def import_driver_module(module: str, device: str, package: str, extra: str) -> ModuleType:
     """Import a vendor module lazily; :class:`DeviceUnavailable` naming the pip extra when it is missing.
 
@@ -35,6 +43,5 @@ def import_driver_module(module: str, device: str, package: str, extra: str) -> 
             reason = f"Python package {package!r} is not installed"
         raise DeviceUnavailable(device, reason, f"pip install 'tactilab[{extra}]'") from None
     except Exception as exc:  # noqa: BLE001 — a broken native wheel raises anything (OSError, ImportError…)
-        first_line = (str(exc).splitlines() or [type(exc).__name__])[0]
-        raise DeviceUnavailable(device, f"{package!r} failed to import ({first_line})",
+        raise DeviceUnavailable(device, f"{package!r} failed to import ({first_line(exc)})",
                                 f"reinstall with pip install 'tactilab[{extra}]' and check its system libraries") from None

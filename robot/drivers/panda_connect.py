@@ -10,7 +10,7 @@ from __future__ import annotations
 import socket
 
 from .errors import DeviceUnavailable, import_driver_module
-from .panda_state import first_line
+from .errors import first_line
 
 __all__ = ["DEVICE", "CONNECT_FIX", "FCI_COMMAND_PORT", "fci_reachable", "import_panda_py", "open_panda"]
 

@@ -12,7 +12,7 @@ import numpy as np
 from ..control import rotation_to_quaternion
 from ..interfaces import RobotMode, RobotState
 
-__all__ = ["pose_from_o_t_ee", "wrench_from_o_f_ext_hat_k", "robot_state_from_libfranka", "active_errors", "first_line"]
+__all__ = ["pose_from_o_t_ee", "wrench_from_o_f_ext_hat_k", "robot_state_from_libfranka", "active_errors"]
 
 LIBFRANKA_WRENCH_SIGN = -1.0
 """libfranka reports ``O_F_ext_hat_K`` as the wrench the robot applies to the environment
@@ -69,11 +69,3 @@ def active_errors(state) -> str:
         if errors is not None and bool(errors):
             return f"{name} {errors}"
     return ""
-
-
-def first_line(exc: BaseException) -> str:
-    """A libfranka / panda-py exception as one line: its message's first line, whitespace collapsed.
-
-    libfranka appends diagnostics on further lines (e.g. ``control_command_success_rate``).
-    """
-    return " ".join(((str(exc).strip().splitlines() or [""])[0] or type(exc).__name__).split())

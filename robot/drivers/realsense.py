@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from .errors import DeviceUnavailable, import_driver_module
+from .errors import DeviceUnavailable, first_line, import_driver_module
 from .streaming import StreamingSensor
 
 DEVICE = "RealSense"
@@ -56,7 +56,7 @@ def realsense_status(config: RealSenseConfig = RealSenseConfig(), *,
     except DeviceUnavailable as exc:
         return False, str(exc)
     except Exception as exc:  # noqa: BLE001 — librealsense errors (USB, permissions) become one line
-        return False, f"{DEVICE}: cannot list cameras ({_first_line(exc)}) — {_NO_CAMERA_FIX}"
+        return False, f"{DEVICE}: cannot list cameras ({first_line(exc)}) — {_NO_CAMERA_FIX}"
     if not cameras:
         return False, str(DeviceUnavailable(DEVICE, "no RealSense camera connected", _NO_CAMERA_FIX))
     chosen = [c for c in cameras if config.serial is None or c["serial"] == config.serial]
@@ -110,7 +110,7 @@ class RealSenseCamera(StreamingSensor):
         except RuntimeError as exc:
             if self._stop.is_set():
                 return True  # the pipeline is being stopped under us
-            raise RuntimeError(f"no colour frame within {self.config.timeout_ms} ms: {_first_line(exc)}; "
+            raise RuntimeError(f"no colour frame within {self.config.timeout_ms} ms: {first_line(exc)}; "
                                "check the USB 3 cable") from None
         t_s = self.clock()
         colour = frames.get_color_frame()
@@ -151,7 +151,7 @@ class RealSenseCamera(StreamingSensor):
             return DeviceUnavailable(DEVICE, "no RealSense camera connected", _NO_CAMERA_FIX)
         cfg = self.config
         return DeviceUnavailable(
-            DEVICE, f"cannot stream colour {cfg.width_px}x{cfg.height_px} rgb8 at {cfg.fps} fps ({_first_line(exc)})",
+            DEVICE, f"cannot stream colour {cfg.width_px}x{cfg.height_px} rgb8 at {cfg.fps} fps ({first_line(exc)})",
             "close other programs using the camera (realsense-viewer), use a USB 3 port, "
             "and pick a mode `rs-enumerate-devices` lists")
 
@@ -172,7 +172,3 @@ def _serial_missing(serial: str | None, cameras: list[dict[str, str]]) -> Device
     connected = ", ".join(f"{c['name']} {c['serial']}" for c in cameras)
     return DeviceUnavailable(DEVICE, f"no RealSense with serial {serial!r} (connected: {connected})",
                              "set the serial that `rs-enumerate-devices` shows, or leave it empty for the first camera")
-
-
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).splitlines() or [type(exc).__name__])[0]

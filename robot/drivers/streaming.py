@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 
 from ..interfaces import Sensor, SensorFrame
+from .errors import first_line
 
 Sink = Callable[[str, float, object], None]
 """``sink(stream_name, t_s, payload)``, the work cell's publish function."""
@@ -124,4 +125,4 @@ class StreamingSensor(Sensor):
                     self.exhausted = True
                     break
         except Exception as exc:  # noqa: BLE001 — the operator sees one line; the thread must not die silently
-            self.error = f"{self.name}: capture stopped ({(str(exc).splitlines() or [type(exc).__name__])[0]})"
+            self.error = f"{self.name}: capture stopped ({first_line(exc)})"
