@@ -42,6 +42,26 @@ def test_a_trial_records_every_inference_and_is_reproducible(policy):
     assert arrays["predicted"].dtype == np.float32 and arrays["latent_gelsight"].shape[0] == n
 
 
+def test_fixed_noise_samples_every_chunk_from_the_same_noise(policy):
+    """``fixed_noise``: the same observation gives the same chunk at every inference of a trial;
+    by default each inference draws fresh noise (a different chunk)."""
+    from tactilab.backend.trials.rollout import cell_observation, inference_rng
+    from tactilab.robot.sim.cell import SimWorkCell
+
+    cell = SimWorkCell(None, MatchPose(14.0, 10.0), 2)
+    obs = cell_observation(cell, policy.sensors)
+    chunks = {}
+    for fixed in (True, False):
+        noise = inference_rng(7, RolloutConfig(fixed_noise=fixed))
+        policy.reset()
+        policy.observe(obs)
+        chunks[fixed] = [policy.infer(rng=noise()).actions for _ in range(2)]
+    assert np.array_equal(chunks[True][0], chunks[True][1])
+    assert not np.array_equal(chunks[False][0], chunks[False][1])
+    rec = run_policy_trial(policy, MatchPose(14.0, 10.0), seed=5, config=RolloutConfig(time_limit_s=0.5, fixed_noise=True))
+    assert len(rec.t_s) == 5
+
+
 class SlowPolicy:
     """The real ONNX policy whose inference hangs once (a stuck model / a busy CPU)."""
 

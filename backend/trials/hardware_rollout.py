@@ -19,7 +19,7 @@ from ...robot.control.interpolation import interpolate_chunk
 from ...robot.interfaces import RobotMode, WorkCell
 from ...robot.sim.cell import MatchPose
 from ...robot.sim.outcome import Outcome, TrialResult
-from .rollout import RolloutConfig, RolloutLog, TrialRecording
+from .rollout import RolloutConfig, RolloutLog, TrialRecording, inference_rng
 
 
 def hardware_observation(cell: WorkCell, sensors: tuple[str, ...]) -> tuple[dict | None, np.ndarray]:
@@ -62,7 +62,7 @@ def run_policy_trial_on_cell(
     if robot.mode is not RobotMode.IMPEDANCE:
         robot.set_mode(RobotMode.IMPEDANCE)
     sensors = tuple(policy.sensors)
-    rng = np.random.default_rng([seed, 0x7A11])
+    noise = inference_rng(seed, config)
     policy.reset()
     period_s = 1.0 / policy.f_ds_hz
     log = RolloutLog(sensors)
@@ -90,7 +90,7 @@ def run_policy_trial_on_cell(
         if obs is not None:
             policy.observe(obs)
             if step % config.replan_steps == 0:
-                last = policy.infer(rng=rng)
+                last = policy.infer(rng=noise())
                 log.inferred(now - t0, last)
                 start_pose = robot.state().target_pose
                 # actions[0] is the pose for now: the chunk is followed from actions[1], one period on;

@@ -50,6 +50,18 @@ class RolloutConfig:
     replan_steps: int = 1
     """Infer every this many f_ds steps (1: every step, latest chunk wins — thesis Fig. 4.5;
     up to T_a − 1: receding horizon, the chunk runs further before the next one)."""
+    fixed_noise: bool = False
+    """Start every inference of a trial from the same sampler noise (drawn from the trial's seed)
+    instead of fresh noise: with a deterministic sampler (DDIM, η = 0) consecutive chunks then
+    come from the same mode of the action distribution instead of switching between modes."""
+
+
+def inference_rng(seed: int, config: RolloutConfig) -> Callable[[], np.random.Generator]:
+    """The generator each inference of a trial draws its sampler noise from (see ``fixed_noise``)."""
+    if config.fixed_noise:
+        return lambda: np.random.default_rng([seed, 0x7A11])
+    rng = np.random.default_rng([seed, 0x7A11])
+    return lambda: rng
 
 
 @dataclass
@@ -190,7 +202,7 @@ def run_policy_trial(
     cell = SimWorkCell(cell_config, pose, seed, perturbations=perturbations, grasp_error=config.grasp_error)
     if on_cell is not None:
         on_cell(cell)
-    rng = np.random.default_rng([seed, 0x7A11])
+    noise = inference_rng(seed, config)
     policy.reset()
     period_ticks = int(round(cell.config.arm.control_rate_hz / policy.f_ds_hz))
     latency_ticks = int(round(config.latency_s * cell.config.arm.control_rate_hz))
@@ -224,7 +236,7 @@ def run_policy_trial(
             if obs is not None:
                 policy.observe(obs)
             if obs is not None and step % config.replan_steps == 0:
-                last = policy.infer(rng=rng)
+                last = policy.infer(rng=noise())
                 log.inferred(cell.time_s(), last)
                 start = cell.robot.active_target
                 # actions[0] is the pose for now: the chunk is followed from actions[1], one period on.
