@@ -130,7 +130,7 @@ def add_data_commands(sub) -> None:
 
     collect = demo_sub.add_parser("collect", help="record a whole plan of demonstrations (simulator)")
     collect.add_argument("--dataset", required=True)
-    collect.add_argument("--plan", default="thesis", help="thesis (108 demos, Table 5.1) or tiny")
+    collect.add_argument("--plan", default="thesis", help="thesis (108 demos, Table 5.1), thesis-x4 (Table 5.1 four times, new seeds) or tiny")
     collect.add_argument("--resume", action="store_true", help="continue an interrupted collection")
     collect.add_argument("--workers", type=int, default=2, help="parallel simulator processes")
     _common(collect)

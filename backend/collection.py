@@ -55,7 +55,19 @@ def tiny_plan() -> list[PlanItem]:
     return [PlanItem(f"tiny:{i:03d}", pose, 20_000 + i) for i, pose in enumerate(poses)]
 
 
-PLANS: dict[str, Callable[[], list[PlanItem]]] = {"thesis": thesis_plan, "tiny": tiny_plan}
+def thesis_times_plan(repeats: int) -> Callable[[], list[PlanItem]]:
+    """Table 5.1 ``repeats`` times over, each repeat with new seeds (the first is the thesis plan):
+    the same pose distribution with more demonstrations, for data-scaling experiments."""
+    def plan() -> list[PlanItem]:
+        items = list(thesis_plan())
+        for r in range(1, repeats):
+            items += [PlanItem(f"thesis-x{repeats}:{r}:{i:03d}", item.pose, THESIS_SEED_BASE + 100_000 * r + i)
+                      for i, item in enumerate(thesis_plan())]
+        return items
+    return plan
+
+
+PLANS: dict[str, Callable[[], list[PlanItem]]] = {"thesis": thesis_plan, "tiny": tiny_plan, "thesis-x4": thesis_times_plan(4)}
 
 
 def plan_items(name: str) -> list[PlanItem]:

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from tactilab.backend.collection import collect, thesis_counts, thesis_plan, tiny_plan
+from tactilab.backend.collection import collect, plan_items, thesis_counts, thesis_plan, tiny_plan
 from tactilab.backend.demos import UnknownPoseLabel, dataset_stats, list_demos
 from tactilab.backend.recorder import DemoRequest, NoRecording, Recorder, RecordingInProgress
 from tactilab.backend.storage.db import default_database_url, init_db
@@ -87,6 +87,11 @@ def test_thesis_plan_matches_table_5_1():
     assert len({item.key for item in plan}) == 108 and len({item.seed for item in plan}) == 108
     assert sum(1 for item in plan if item.pose.angle_deg == -20.0 and item.pose.coverage_mm == 7.0) == 8
     assert sum(1 for item in plan if item.pose.angle_deg == 30.0 and item.pose.coverage_mm == 21.0) == 5
+    # The data-scaling plan: Table 5.1 four times, the thesis plan first, every seed new.
+    x4 = plan_items("thesis-x4")
+    assert len(x4) == 432 and x4[:108] == plan
+    assert len({item.key for item in x4}) == 432 and len({item.seed for item in x4}) == 432
+    assert sum(1 for item in x4 if item.pose == plan[0].pose) == 4 * 8
 
 
 def test_collect_tiny_then_resume_records_nothing_twice(store):
