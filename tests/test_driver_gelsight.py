@@ -8,6 +8,7 @@ built in ``tmp_path``, and a capture factory maps "device index 3" to a recordin
 from __future__ import annotations
 
 import itertools
+import time
 
 import cv2
 import numpy as np
@@ -119,10 +120,13 @@ def test_mjpg_video_within_compression_tolerance(avi_path):
 
 def test_realtime_replay_is_paced_at_rate_hz(png_pattern):
     sensor = GelSightMini(GelSightMiniConfig(source=png_pattern, realtime=True, rate_hz=100.0))
+    started = time.monotonic()
     received = collect_frames(sensor, N_FRAMES + 1, timeout_s=5.0)
     stamps = np.array([t for _, t, _ in received])
     assert len(stamps) == N_FRAMES and np.all(np.diff(stamps) > 0)
-    assert stamps[-1] - stamps[0] >= 0.9 * (N_FRAMES - 1) / 100.0
+    # Paced frames are never early: the last one cannot leave before its slot, however loaded the
+    # machine (a late frame may be followed by catch-up frames, so gaps alone say nothing).
+    assert stamps[-1] - started >= 0.9 * (N_FRAMES - 1) / 100.0
 
 
 def write_sysfs(root, names: dict[int, str]):
