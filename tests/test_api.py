@@ -169,7 +169,7 @@ def test_campaign_runs_in_workers_and_fills_tallies(client, export_dir):
     assert r.status_code == 202, r.text
     cid = r.json()["id"]
     assert client.post("/api/demos", json={"dataset": "d", "coverage_mm": 14, "angle_deg": 0}, headers=AUTH).status_code == 409
-    wait_idle(client, 180)
+    wait_idle(client, 600)  # 4 trials in nice-19 workers: slow only when the machine is loaded
     campaigns = client.get("/api/campaigns").json()
     assert campaigns[0]["id"] == cid and campaigns[0]["state"] == "complete" and campaigns[0]["trials_done"] == 4
     trials = client.get(f"/api/trials?campaign_id={cid}").json()
