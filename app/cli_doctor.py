@@ -31,6 +31,7 @@ def doctor_report(hardware_config: str | Path | None = None, panda_timeout_s: fl
     from ..robot.drivers.gelsight_mini import gelsight_status
     from ..robot.drivers.panda import panda_status
     from ..robot.drivers.real_cell import load_real_cell_config
+    from ..robot.drivers.realsense import realsense_status
     from ..robot.registry import WORKCELLS, workcell_entry
 
     config = load_real_cell_config(hardware_config)
@@ -39,7 +40,7 @@ def doctor_report(hardware_config: str | Path | None = None, panda_timeout_s: fl
         "panda": lambda: panda_status(config.panda, panda_timeout_s),
         "gelsight": lambda: gelsight_status(config.gelsight),
         "evetac": lambda: evetac_status(config.evetac),
-        "realsense": lambda: _realsense_status(config.realsense),
+        "realsense": lambda: realsense_status(config.realsense),
     }
     for name, check in checks.items():
         if name != "panda" and getattr(config, name) is None:
@@ -58,12 +59,6 @@ def doctor_report(hardware_config: str | Path | None = None, panda_timeout_s: fl
     for name in WORKCELLS:
         backends.setdefault(name, {"usable": None, "detail": "no check", "description": workcell_entry(name).description})
     return {"backends": backends, "devices": devices, "hardware_config": None if hardware_config is None else str(hardware_config)}
-
-
-def _realsense_status(config) -> tuple[bool, str]:
-    from ..robot.drivers.realsense import realsense_status
-
-    return realsense_status(config)
 
 
 def cmd_doctor(args: argparse.Namespace) -> int:

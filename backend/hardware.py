@@ -13,7 +13,7 @@ import threading
 from typing import Any
 
 from ..robot.drivers.errors import DeviceUnavailable
-from ..robot.interfaces import RobotMode, WorkCell
+from ..robot.interfaces import WorkCell
 from ..robot.registry import build_workcell
 from .live import CellSource
 
@@ -92,17 +92,10 @@ def hardware_state(cell: WorkCell) -> dict:
 
 
 class HardwareSource(CellSource):
-    """What the live views show on hardware: the robot's state and the sensors' newest frames."""
+    """What the live views show on hardware: the robot's state and the sensors' newest frames.
+
+    Frames, e-stop and reset are the cell source's (they use only the Robot / Sensor interfaces);
+    the state is the part of the simulator's that hardware knows."""
 
     def state(self) -> dict:
         return hardware_state(self.cell)
-
-    def estop(self, reason: str) -> None:
-        self.cell.robot.estop(reason)
-
-    def reset(self) -> None:
-        robot = self.cell.robot
-        if hasattr(robot, "reset"):
-            robot.reset()
-        else:
-            robot.set_mode(RobotMode.IMPEDANCE)

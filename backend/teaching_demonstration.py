@@ -15,7 +15,7 @@ from pathlib import Path
 from ..robot.interfaces import RobotMode, WorkCell
 from ..robot.sim.cell import MatchPose
 from .sim_demonstration import DemoOutcome
-from .storage.episode_format import default_stream_specs
+from .storage.episode_format import EVENT_STREAM, default_stream_specs
 from .storage.episode_store import EpisodeWriter
 
 UNLABELLED = "unlabelled"
@@ -41,12 +41,13 @@ def record_teaching_demonstration(
     this returns — also when writing failed.
     """
     started_wall = time.perf_counter()
+    fitted = {"proprio", *cell.sensors} | ({EVENT_STREAM} if "evetac" in cell.sensors else set())
     specs = {name: spec for name, spec in default_stream_specs(
         gelsight_shape=_shape(cell, "gelsight", (120, 160, 3)),
         evetac_shape=_shape(cell, "evetac", (120, 160)),
         realsense_shape=_shape(cell, "realsense", (480, 640, 3)),
         proprio_rate_hz=float(getattr(getattr(cell, "config", None), "proprio_rate_hz", 600.0)),
-    ).items() if name == "proprio" or name in cell.sensors or (name == "evetac_events" and "evetac" in cell.sensors)}
+    ).items() if name in fitted}
     attrs = {"robot_backend": backend, "coverage_class_mm": pose.coverage_mm, "angle_class_deg": pose.angle_deg,
              "seed": None, "proprio_rate_hz": specs["proprio"].rate_hz}
     writer = EpisodeWriter(episode_path, specs, attrs, copy_payloads=True)
