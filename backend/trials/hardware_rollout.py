@@ -13,27 +13,12 @@ from __future__ import annotations
 import time
 from typing import Callable
 
-import numpy as np
 
 from ...robot.control.interpolation import interpolate_chunk
 from ...robot.interfaces import RobotMode, WorkCell
 from ...robot.sim.cell import MatchPose
 from ...robot.sim.outcome import Outcome, TrialResult
-from .rollout import RolloutConfig, RolloutLog, TrialRecording, inference_rng
-
-
-def hardware_observation(cell: WorkCell, sensors: tuple[str, ...]) -> tuple[dict | None, np.ndarray]:
-    """(observation or None until every sensor has a frame, measured EE pose (7,))."""
-    pose = cell.robot.state().ee_pose
-    obs: dict = {}
-    for name in sensors:
-        sensor = cell.sensors.get(name)
-        frame = None if sensor is None else sensor.latest()
-        if frame is None:
-            return None, pose
-        obs[name] = frame.data
-    obs["ee_pose"] = pose
-    return obs, pose
+from .rollout import RolloutConfig, RolloutLog, TrialRecording, cell_observation, inference_rng
 
 
 def run_policy_trial_on_cell(
@@ -85,7 +70,8 @@ def run_policy_trial_on_cell(
         now = cell.time_s()
         if now - t0 >= config.time_limit_s:
             break
-        obs, ee_pose = hardware_observation(cell, sensors)
+        ee_pose = robot.state().ee_pose
+        obs = cell_observation(cell, sensors, ee_pose)
         log.executed_at(now - t0, ee_pose)
         if obs is not None:
             policy.observe(obs)

@@ -24,6 +24,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from ...robot.control.interpolation import interpolate_chunk
+from ...robot.interfaces import WorkCell
 from ...robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from ...robot.sim.outcome import TrialResult
 from ...robot.sim.perturbation import Perturbation
@@ -165,15 +166,16 @@ class RolloutLog:
         )
 
 
-def cell_observation(cell: SimWorkCell, sensors: Iterable[str]) -> dict | None:
-    """Latest frame of each sensor + the EE pose; None until every sensor has a frame."""
+def cell_observation(cell: WorkCell, sensors: Iterable[str], ee_pose: np.ndarray | None = None) -> dict | None:
+    """Latest frame of each sensor + the EE pose (7,) (``ee_pose``, default the robot's measured
+    one); None until every sensor has a frame. Any work cell: simulated or real."""
     obs: dict = {}
     for s in sensors:
         frame = cell.sensors[s].latest()
         if frame is None:
             return None
         obs[s] = frame.data
-    obs["ee_pose"] = cell.robot.ee_pose()
+    obs["ee_pose"] = cell.robot.state().ee_pose if ee_pose is None else ee_pose
     return obs
 
 
@@ -230,8 +232,9 @@ def run_policy_trial(
                 if ahead > 0:
                     time.sleep(ahead)
         if cell.tick % period_ticks == 0:
-            log.executed_at(cell.time_s(), cell.robot.ee_pose())
-            obs = cell_observation(cell, sensors)
+            ee_pose = cell.robot.ee_pose()
+            log.executed_at(cell.time_s(), ee_pose)
+            obs = cell_observation(cell, sensors, ee_pose)
             step = cell.tick // period_ticks
             if obs is not None:
                 policy.observe(obs)
