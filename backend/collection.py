@@ -19,6 +19,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
 from ..robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM, MatchPose, SimCellConfig
+from ..robot.sim.jostle import JostleConfig
 from .demos import recover_interrupted, validate_dataset_name
 from .procs import exit_with_parent
 from .recorder import DemoRequest, create_demo_row, finish_demo_row
@@ -33,6 +34,8 @@ class PlanItem:
     key: str
     pose: MatchPose
     seed: int
+    jostle: JostleConfig | None = None
+    """Pushes on the arm during the approach (DART-style), or None for undisturbed demos."""
 
 
 def thesis_counts() -> dict[tuple[float, float], int]:
@@ -67,7 +70,14 @@ def thesis_times_plan(repeats: int) -> Callable[[], list[PlanItem]]:
     return plan
 
 
-PLANS: dict[str, Callable[[], list[PlanItem]]] = {"thesis": thesis_plan, "tiny": tiny_plan, "thesis-x4": thesis_times_plan(4)}
+def thesis_jostled_plan() -> list[PlanItem]:
+    """The thesis plan (same poses, seeds and expert choices) with the arm pushed during each approach
+    (:mod:`tactilab.robot.sim.jostle`): demonstrations that also show how the expert gets back on track."""
+    return [PlanItem(f"thesis-jostled:{i:03d}", item.pose, item.seed, JostleConfig()) for i, item in enumerate(thesis_plan())]
+
+
+PLANS: dict[str, Callable[[], list[PlanItem]]] = {
+    "thesis": thesis_plan, "tiny": tiny_plan, "thesis-x4": thesis_times_plan(4), "thesis-jostled": thesis_jostled_plan}
 
 
 def plan_items(name: str) -> list[PlanItem]:
@@ -77,8 +87,9 @@ def plan_items(name: str) -> list[PlanItem]:
         raise ValueError(f"unknown plan {name!r}; known: {', '.join(sorted(PLANS))}") from None
 
 
-def _record_job(path: str, coverage_mm: float, angle_deg: float, seed: int, config: SimCellConfig | None) -> DemoOutcome:
-    return record_sim_demonstration(Path(path), MatchPose(coverage_mm, angle_deg), seed, config)
+def _record_job(path: str, coverage_mm: float, angle_deg: float, seed: int, config: SimCellConfig | None,
+                jostle: JostleConfig | None = None) -> DemoOutcome:
+    return record_sim_demonstration(Path(path), MatchPose(coverage_mm, angle_deg), seed, config, jostle=jostle)
 
 
 def collect(
@@ -127,7 +138,7 @@ def collect(
                 item = queue.pop(0)
                 request = DemoRequest(dataset, item.pose.coverage_mm, item.pose.angle_deg, item.seed, plan_key=item.key)
                 demo_id, relpath, seed = create_demo_row(sessions, request)
-                future = pool.submit(_record_job, str(Path(data_dir) / relpath), item.pose.coverage_mm, item.pose.angle_deg, seed, config)
+                future = pool.submit(_record_job, str(Path(data_dir) / relpath), item.pose.coverage_mm, item.pose.angle_deg, seed, config, item.jostle)
                 running[future] = demo_id
             completed, _ = wait(list(running), return_when=FIRST_COMPLETED)
             for future in completed:

@@ -16,6 +16,7 @@ from typing import Callable
 
 from ..robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from ..robot.sim.demonstrator import Demonstrator
+from ..robot.sim.jostle import JostleConfig, jostle_pushes
 from .storage.episode_format import default_stream_specs
 from .storage.episode_store import EpisodeWriter
 
@@ -61,17 +62,20 @@ def record_sim_demonstration(
     stop: threading.Event | None = None,
     realtime: bool = False,
     on_cell: Callable[[SimWorkCell], None] | None = None,
+    jostle: JostleConfig | None = None,
 ) -> DemoOutcome:
     """Run the expert once in a fresh cell and store every stream into ``episode_path``.
 
     ``stop`` ends the demonstration early (the episode is still complete up to
     then); ``realtime`` paces simulated time to the wall clock (the live
     dashboard), otherwise it runs as fast as it can (collection).
-    ``on_cell(cell)`` is called once the cell exists (for live views).
+    ``on_cell(cell)`` is called once the cell exists (for live views). ``jostle`` pushes the arm
+    during the approach (:mod:`tactilab.robot.sim.jostle`); the pushes are stored in the episode.
     """
     config = config or SimCellConfig()
     started = time.perf_counter()
-    cell = SimWorkCell(config, pose, seed)
+    pushes = jostle_pushes(jostle, config.plate, seed) if jostle is not None else []
+    cell = SimWorkCell(config, pose, seed, perturbations=pushes)
     if on_cell is not None:
         on_cell(cell)
     specs = default_stream_specs(
@@ -84,6 +88,9 @@ def record_sim_demonstration(
         "true_coverage_mm": cell.true_coverage_m * 1e3,
         "true_angle_deg": math.degrees(cell.true_angle_rad),
     }
+    if pushes:
+        attrs["jostle_pushes"] = [{"at_s": p.at_s, "duration_s": p.duration_s, "force_n": p.magnitude, "direction": list(p.direction)}
+                                  for p in pushes]
     writer = EpisodeWriter(episode_path, specs, attrs)
     try:
         cell.subscribe(writer.append)

@@ -1,0 +1,79 @@
+"""Jostled demonstrations (DART-style pushes during the approach) in the real simulated cell."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tactilab.backend.collection import plan_items, thesis_plan
+from tactilab.backend.sim_demonstration import record_sim_demonstration
+from tactilab.backend.storage.episode_store import EpisodeReader
+from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
+from tactilab.robot.sim.demonstrator import Demonstrator, Phase
+from tactilab.robot.sim.jostle import JostleConfig, jostle_pushes
+from tactilab.robot.sim.sensor_scene import PlateGeometry
+
+
+def test_pushes_are_seeded_in_their_window_and_in_plane_once_the_expert_feels_for_contact():
+    config, plate = JostleConfig(), PlateGeometry()
+    normal = np.asarray(plate.normal)
+    counts = []
+    for seed in range(200):
+        pushes = jostle_pushes(config, plate, seed)
+        assert pushes == jostle_pushes(config, plate, seed)
+        counts.append(len(pushes))
+        for p in pushes:
+            assert config.window_s[0] <= p.at_s and p.at_s + p.duration_s <= config.window_s[1] + 1e-12
+            assert config.force_n[0] <= p.magnitude <= config.force_n[1]
+            assert np.linalg.norm(p.direction) == pytest.approx(1.0)
+            if p.at_s + p.duration_s > config.normal_until_s:
+                assert abs(np.dot(p.direction, normal)) < 1e-9
+    assert set(counts) == {2, 3, 4}
+    assert jostle_pushes(config, plate, 1) != jostle_pushes(config, plate, 2)
+
+
+def test_bad_ranges_are_refused():
+    with pytest.raises(ValueError, match="pushes"):
+        JostleConfig(pushes=(3, 1))
+    with pytest.raises(ValueError, match="force_n"):
+        JostleConfig(force_n=(-1.0, 2.0))
+    with pytest.raises(ValueError, match="window"):
+        JostleConfig(duration_s=(0.1, 3.0))
+
+
+def _run_expert(seed: int, jostle: JostleConfig | None):
+    cfg = SimCellConfig(render_sensors=False)
+    pose = MatchPose(14.0, -10.0)
+    pushes = jostle_pushes(jostle, cfg.plate, seed) if jostle else []
+    cell = SimWorkCell(cfg, pose, seed, perturbations=pushes)
+    demo = Demonstrator(cell)
+    offsets = []
+    while not demo(cell) and cell.time_s() < cfg.time_limit_s:
+        cell.step()
+        if demo.phase in (Phase.TRANSFER, Phase.APPROACH):
+            offsets.append(cell.ee_position - cell.robot.active_target[:3])
+    return cell, demo, np.asarray(offsets)
+
+
+def test_the_pushes_move_the_arm_off_the_experts_target_and_the_expert_still_lights_the_match():
+    jostled, demo, offsets = _run_expert(4, JostleConfig())
+    calm, calm_demo, calm_offsets = _run_expert(4, None)
+    assert jostled.result().outcome.value == "lit" == calm.result().outcome.value
+    # The pushes are all over before the first contact, so the press and stroke are the expert's own.
+    first_contact = jostled.result().first_contact_t_s
+    assert all(p["end_t_s"] is not None and p["end_t_s"] <= first_contact for p in jostled.perturbations.log())
+    # Off the target by millimetres more than the expert's own tracking lag.
+    extra = np.linalg.norm(offsets[: len(calm_offsets)] - calm_offsets[: len(offsets)], axis=1)
+    assert extra.max() > 0.003
+
+
+def test_jostled_plan_is_the_thesis_plan_with_pushes_and_they_are_stored_in_the_episode(tmp_path):
+    plan, jostled = thesis_plan(), plan_items("thesis-jostled")
+    assert [(i.pose, i.seed) for i in jostled] == [(i.pose, i.seed) for i in plan]
+    assert all(i.jostle == JostleConfig() for i in jostled) and all(i.jostle is None for i in plan)
+    assert len({i.key for i in jostled} | {i.key for i in plan}) == 216
+    item = jostled[0]
+    out = record_sim_demonstration(tmp_path / "ep.zarr", item.pose, item.seed, jostle=item.jostle)
+    stored = EpisodeReader(tmp_path / "ep.zarr").attrs["jostle_pushes"]
+    expected = jostle_pushes(item.jostle, SimCellConfig().plate, item.seed)
+    assert [s["at_s"] for s in stored] == [p.at_s for p in expected] and out.status == "complete"
