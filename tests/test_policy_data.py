@@ -159,6 +159,23 @@ def test_relative_actions_are_offsets_from_the_current_position():
         np.testing.assert_allclose(a_rel[:, 3:], a_abs[:, 3:], atol=1e-5)  # orientations stay absolute
 
 
+def test_ee_pose_noise_is_millimetres_per_step_in_training_only():
+    ep = timed_episode()
+    base = SequenceConfig(sensors=("evetac",), action_field="target_pose")
+    clean = SequenceDataset([ep], base, train=True, seed=1)
+    noisy = SequenceDataset([ep], dataclasses.replace(base, ee_pose_noise_m=0.002), train=True, seed=1)
+    idx = list(range(len(clean)))
+    norm = clean.normalizers.lowdim["obs.ee_pose"]
+    diff = norm.inverse(noisy.__getitems__(idx)["obs.ee_pose"].numpy()) - norm.inverse(clean.__getitems__(idx)["obs.ee_pose"].numpy())
+    assert np.std(diff[..., :3]) == pytest.approx(0.002, rel=0.2)  # metres, on every position axis
+    assert np.abs(np.corrcoef(diff[:, 0, 0], diff[:, 1, 0])[0, 1]) < 0.3  # independent per observation step
+    np.testing.assert_allclose(diff[..., 3:], 0.0, atol=1e-6)  # orientations untouched
+    noisy.eval_mode()
+    np.testing.assert_allclose(noisy.__getitems__(idx)["obs.ee_pose"].numpy(), clean.eval_mode().__getitems__(idx)["obs.ee_pose"].numpy())
+    with pytest.raises(ValueError, match="ee_pose_noise_m"):
+        SequenceConfig(ee_pose_noise_m=-0.001)
+
+
 def test_trim_after_contact_drops_the_ticks_after_the_last_touch():
     ep = synthetic_episode(duration_s=3.0, seed=0)
     t = ep.timestamps("proprio")

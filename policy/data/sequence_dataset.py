@@ -89,6 +89,11 @@ class SequenceConfig:
     ``contact_force_n``): the lift, retreat and wait look like the start of a demo (the
     arm at home) and teach a policy to "retreat" before it has struck. None: keep all."""
     contact_force_n: float = 0.8
+    ee_pose_noise_m: float = 0.0
+    """Training only: std (m) of Gaussian noise added to each observed EE position, independently per
+    observation step. With T_o = 2 the EE-pose history tells the velocity, and a policy that extrapolates
+    it closes a positive feedback loop with the arm (it sees itself move and commands more); noise of a
+    few millimetres makes that cue unreliable, so the images have to carry the state. 0: off."""
 
     def __post_init__(self):
         sensors = validate_sensors(self.sensors)
@@ -106,6 +111,8 @@ class SequenceConfig:
             if s not in self.image_specs:
                 raise ValueError(f"image_specs: no ImageSpec for sensor {s!r}")
         check_f_ds(self.f_ds_hz, ("proprio", *sensors), self.rates_hz)
+        if not 0.0 <= self.ee_pose_noise_m < 0.05:
+            raise ValueError(f"ee_pose_noise_m must be in [0, 0.05) m, got {self.ee_pose_noise_m!r}")
 
     @property
     def streams(self) -> tuple[str, ...]:
@@ -299,6 +306,12 @@ class SequenceDataset(Dataset):
             aug.enabled = self.train
             batch[f"obs.{m}"] = aug.fetch(self.frames[m], obs_rows, gen, self.normalizers.images[m])
         batch["obs.ee_pose"] = self._obs_ee[obs_rows]
+        if gen is not None and self.config.ee_pose_noise_m > 0:
+            # In normalised units: min-max maps a metre to 1 / half_range.
+            half = torch.as_tensor(self.normalizers.lowdim["obs.ee_pose"].half_range[:3], dtype=torch.float32)
+            noise = torch.randn(*obs_rows.shape, 3, generator=gen) * (self.config.ee_pose_noise_m / half)
+            batch["obs.ee_pose"] = batch["obs.ee_pose"].clone()
+            batch["obs.ee_pose"][..., :3] += noise
         batch["action"] = self._act[self._act_rows[idx]]
         batch["episode_index"] = self._episode[idx]
         batch["step"] = self._step[idx]

@@ -63,6 +63,9 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                         help="action positions relative to the current EE position (orientations absolute)")
     parser.add_argument("--trim-after-contact", dest="trim_after_contact_s", type=float, default=None, metavar="S",
                         help="train only up to S seconds after each demo's last contact (drops lift / retreat / wait)")
+    parser.add_argument("--ee-noise-mm", type=float, default=None, metavar="MM",
+                        help="training only: Gaussian noise (std, mm) on each observed EE position, per step "
+                             "(breaks the policy's reliance on the EE-pose history; default 0)")
     parser.add_argument("--realsense-roi", type=_roi, default=None, metavar="H,W[,DY,DX]",
                         help="RealSense crop (px of the recorded frame) before the resize; default the centre 180 px "
                              "square of the simulator's 240x320 frame (a real 640x480 camera: e.g. 360,360)")
@@ -102,7 +105,7 @@ def config_from_args(args: argparse.Namespace):
     }
     if args.resume:
         for name in ("dataset", "sensors", "preset", "seed", "split", "action_field", "relative_actions", "trim_after_contact_s",
-                     "realsense_roi"):
+                     "realsense_roi", "ee_noise_mm"):
             if getattr(args, name) is not None:
                 raise ValueError(f"--{name} cannot change on --resume (the run folder fixes it)")
         if args.preset_set:
@@ -128,6 +131,7 @@ def config_from_args(args: argparse.Namespace):
         relative_actions=bool(args.relative_actions),
         trim_after_contact_s=args.trim_after_contact_s,
         realsense_roi=args.realsense_roi,
+        ee_pose_noise_m=(args.ee_noise_mm or 0.0) * 1e-3,
         data_dir=str(data_dir),
         database_url=database_url,
         run_dir=args.run_dir,

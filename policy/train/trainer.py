@@ -105,6 +105,8 @@ class TrainConfig:
     """Action positions relative to the current EE position (see ``SequenceConfig.relative_position``)."""
     trim_after_contact_s: float | None = None
     """Train only up to this long after each demo's last contact (see ``SequenceConfig``)."""
+    ee_pose_noise_m: float = 0.0
+    """Noise on the observed EE positions in training, m (see ``SequenceConfig.ee_pose_noise_m``)."""
     realsense_roi: tuple[int, ...] | None = None
     """RealSense crop before the resize: (height, width[, dy, dx]) px of the recorded frame; None: the
     default centre 180 px square of the simulator's 240 × 320 frame. Set it for a real camera mount
@@ -337,6 +339,7 @@ def open_datasets(config: TrainConfig, preset):
         sensors=tuple(config.sensors), obs_horizon=preset.obs_horizon, pred_horizon=preset.pred_horizon,
         action_field=config.action_field, relative_position=bool(config.relative_actions),
         trim_after_contact_s=config.trim_after_contact_s, image_specs=image_specs_for(config),
+        ee_pose_noise_m=float(config.ee_pose_noise_m),
     )
     notes: list[str] = []
     split = config.split
@@ -750,6 +753,7 @@ def resume_config(run_dir: str | Path, **overrides) -> TrainConfig:
     d.setdefault("relative_actions", False)
     d.setdefault("trim_after_contact_s", None)
     d.setdefault("realsense_roi", None)
+    d.setdefault("ee_pose_noise_m", 0.0)
     d.update({k: v for k, v in overrides.items() if v is not None})
     d["run_dir"] = str(run_dir)
     return TrainConfig.from_dict(d)
