@@ -37,6 +37,12 @@ class StudyPlan:
     trial_time_limit_s: float = 14.0
     workers: int = 2
     """Trial worker processes (and collection workers)."""
+    train_options: dict = field(default_factory=dict)
+    """Further :class:`~tactilab.policy.train.trainer.TrainConfig` fields of every training run
+    (e.g. ``trim_after_contact_s``, ``ee_pose_noise_m``)."""
+    rollout_options: dict = field(default_factory=dict)
+    """Further :class:`~tactilab.backend.trials.rollout.RolloutConfig` fields of every trial
+    (e.g. ``ensemble_decay``)."""
 
     def as_dict(self) -> dict:
         return {
@@ -47,6 +53,7 @@ class StudyPlan:
             "perturbations": list(self.perturbations), "preset": self.preset, "train_epochs": self.train_epochs,
             "train_max_steps": self.train_max_steps, "preset_overrides": dict(self.preset_overrides),
             "trial_time_limit_s": self.trial_time_limit_s, "workers": self.workers,
+            "train_options": dict(self.train_options), "rollout_options": dict(self.rollout_options),
         }
 
 

@@ -108,7 +108,8 @@ def run_study(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str
 
             config = TrainConfig(dataset=dataset, sensors=tuple(sensors), preset=plan.preset, epochs=plan.train_epochs,
                                  max_steps=plan.train_max_steps, split=plan.train_split, data_dir=str(data_dir),
-                                 database_url=database_url, run_dir=str(run_dir), preset_overrides=dict(plan.preset_overrides))
+                                 database_url=database_url, run_dir=str(run_dir), preset_overrides=dict(plan.preset_overrides),
+                                 **plan.train_options)
             resume = (run_dir / "latest.pt").exists()
 
             def report(event: dict) -> None:
@@ -175,7 +176,7 @@ def _run_trials(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, study: 
     todo = [(i, job) for i, job in enumerate(jobs) if _plan_key(study, stage, i) not in finished]
     started = time.perf_counter()
     if todo:
-        rollout = replace(RolloutConfig(), time_limit_s=plan.trial_time_limit_s)
+        rollout = replace(RolloutConfig(), time_limit_s=plan.trial_time_limit_s, **plan.rollout_options)
         workers = CampaignWorkers(export_dir, data_dir, min(plan.workers, len(todo)), rollout, live_feed=False)
         try:
             for i, (pose, seed, kind) in todo:

@@ -23,6 +23,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from ...policy.runtime.ensemble import ChunkEnsemble
 from ...robot.control.interpolation import interpolate_chunk
 from ...robot.interfaces import WorkCell
 from ...robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
@@ -55,6 +56,10 @@ class RolloutConfig:
     """Start every inference of a trial from the same sampler noise (drawn from the trial's seed)
     instead of fresh noise: with a deterministic sampler (DDIM, η = 0) consecutive chunks then
     come from the same mode of the action distribution instead of switching between modes."""
+    ensemble_decay: float | None = None
+    """Temporal ensembling (:class:`~tactilab.policy.runtime.ensemble.ChunkEnsemble`): follow the
+    weighted mean of every chunk's prediction for a step, weight exp(-decay·k) oldest first, instead
+    of the latest chunk alone (None, thesis Fig. 4.5)."""
 
 
 def inference_rng(seed: int, config: RolloutConfig) -> Callable[[], np.random.Generator]:
@@ -211,6 +216,8 @@ def run_policy_trial(
     sensors = tuple(policy.sensors)
 
     log = RolloutLog(sensors)
+    horizon = getattr(policy, "action_horizon", 8)
+    ensemble = ChunkEnsemble(config.ensemble_decay) if config.ensemble_decay is not None else None
     pending: tuple[int, np.ndarray] | None = None  # (tick it arrives, points)
     last = None
     last_contact_tick = None
@@ -242,8 +249,12 @@ def run_policy_trial(
                 last = policy.infer(rng=noise())
                 log.inferred(cell.time_s(), last)
                 start = cell.robot.active_target
+                actions = last.actions
+                if ensemble is not None:
+                    ensemble.add(step, actions)
+                    actions = ensemble.blend(step)
                 # actions[0] is the pose for now: the chunk is followed from actions[1], one period on.
-                points = interpolate_chunk(last.actions[1:], policy.f_ds_hz, cell.config.arm.control_rate_hz, start_pose=start)
+                points = interpolate_chunk(actions[1:], policy.f_ds_hz, cell.config.arm.control_rate_hz, start_pose=start)
                 pending = (cell.tick + latency_ticks, points[min(latency_ticks, len(points) - 1):])
         if pending is not None and cell.tick >= pending[0]:
             cell.robot.command_trajectory(pending[1], replace=True)
@@ -266,5 +277,5 @@ def run_policy_trial(
     if not stopped_early and stop is not None and stop():  # the e-stop reached the robot before the check above
         stopped_early = True
     return log.recording(cell.result(), cell.true_coverage_m * 1e3, math.degrees(cell.true_angle_rad),
-                         getattr(policy, "action_horizon", 8), perturbations=cell.perturbations.log(),
+                         horizon, perturbations=cell.perturbations.log(),
                          wall_s=time.perf_counter() - started, stopped_early=stopped_early)
