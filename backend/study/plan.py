@@ -1,4 +1,17 @@
-"""Study plans: what the sensor-combination study of thesis chapter 6 runs, at two sizes."""
+"""Study plans: what the sensor-combination study of thesis chapter 6 runs, at two sizes.
+
+The thesis plan keeps the thesis' protocol (108 demos of Table 5.1, the 84/24 split, the five
+combinations, 18 poses × 20 trials with grasp error) and departs from it in three measured places,
+each the answer to a closed-loop failure of the plain recipe (0 % over 36 trials per variant):
+
+- the demonstrations are jostled (``thesis-jostled``: a few force pushes on the arm during each
+  approach, :mod:`tactilab.robot.sim.jostle`), so the data shows the way back from the states a
+  policy's own errors lead to (DART);
+- training drops each demo after 0.5 s past its last contact (the retreat looks like the start) and
+  puts 2 mm of per-step noise on the observed EE positions, so the policy cannot steer by its own
+  velocity (a stall at the standoff otherwise);
+- 80 epochs of the cpu preset instead of its 16 (the thesis trains 2000 on a GPU).
+"""
 
 from __future__ import annotations
 
@@ -57,10 +70,14 @@ class StudyPlan:
         }
 
 
+THESIS_TRAIN_EPOCHS = 80
+"""Epochs per combination in the thesis study (cpu preset; ~37 min for all three sensors on 2 cores)."""
+
 STUDY_PLANS: dict[str, StudyPlan] = {
     "thesis": StudyPlan(
-        name="thesis", collection_plan="thesis", combinations=THESIS_COMBINATIONS, eval_poses=THESIS_POSES,
-        eval_trials_per_pose=20, robustness_trials=20,
+        name="thesis", collection_plan="thesis-jostled", combinations=THESIS_COMBINATIONS, eval_poses=THESIS_POSES,
+        eval_trials_per_pose=20, robustness_trials=20, train_epochs=THESIS_TRAIN_EPOCHS,
+        train_options={"trim_after_contact_s": 0.5, "ee_pose_noise_m": 0.002},
     ),
     "tiny": StudyPlan(
         name="tiny", collection_plan="tiny", combinations=(("gelsight", "evetac"), ("realsense",)),

@@ -9,9 +9,11 @@ Two presets ship:
   of batch 128 at lr 1e-4 with 500 warm-up steps). Values the thesis does not state
   (dropout, weight decay, EMA, gradient clipping) are marked as assumptions. A GPU model:
   ~70 M parameters with all three sensors.
-- ``cpu`` — a small policy that trains to a working policy on a 2-core CPU in ≤ 20 minutes
-  on the 84-demo train split (~7000 samples at 10 Hz) and runs ≥ 25 Hz through
-  onnxruntime; see :data:`CPU` for the measured step cost behind its numbers.
+- ``cpu`` — a small policy that trains on a 2-core CPU (16 epochs ≈ 13 min on the 84-demo
+  train split, ~7000 samples at 10 Hz) and runs ≥ 25 Hz through onnxruntime; see :data:`CPU`
+  for the measured step cost behind its numbers. Its 16 epochs give a low open-loop error but
+  no closed-loop success; the study trains it for 80 epochs on jostled demonstrations
+  (:mod:`tactilab.backend.study.plan`).
 """
 
 from __future__ import annotations
@@ -196,7 +198,10 @@ CPU = PolicyPreset(
     ema_decay=0.995,
     grad_clip_norm=1.0,
 )
-"""The 2-core CPU preset: a working policy in ≤ 20 min of training on the 84-demo train split.
+"""The 2-core CPU preset: trainable in ≤ 20 min on the 84-demo train split (16 epochs).
+
+Closed loop in the simulated cell that budget is not enough (0 % success, see the study plan's
+docstring); the thesis study trains this preset for 80 epochs.
 
 Size (7.1 M parameters with all three sensors, as the 7 M variant of NOTES "Policy cost"
 that ran DDIM-10 at ~77 Hz through onnxruntime): ResNet18 at width 16 (¼ of the thesis
