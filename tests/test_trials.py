@@ -62,6 +62,33 @@ def test_fixed_noise_samples_every_chunk_from_the_same_noise(policy):
     assert len(rec.t_s) == 5
 
 
+def test_ensembling_blends_the_chunks_the_arm_follows(policy):
+    """``ensemble_decay``: the robot follows the blend of overlapping chunks, not the newest alone;
+    the first chunk (nothing to blend with) is followed as it is."""
+    from tactilab.policy.runtime.ensemble import ChunkEnsemble
+
+    targets = {}
+
+    def trial(decay):
+        seen = []
+        rec = run_policy_trial(policy, MatchPose(14.0, 10.0), seed=5, config=RolloutConfig(time_limit_s=0.6, ensemble_decay=decay),
+                               on_progress=lambda cell, _last: seen.append(cell.robot.active_target.copy()))
+        targets[decay] = np.asarray(seen)
+        return rec
+
+    plain, blended = trial(None), trial(0.0)
+    assert np.array_equal(plain.predicted[0], blended.predicted[0])  # same cell, same first observation and noise
+    np.testing.assert_allclose(targets[None][:2], targets[0.0][:2])  # 0–0.05 s: the first chunk alone
+    assert np.abs(targets[None][-1] - targets[0.0][-1]).max() > 1e-5
+    # What the blended trial followed is the mean of its own recorded chunks (decay 0).
+    ens = ChunkEnsemble(0.0)
+    for k, chunk in enumerate(blended.predicted):
+        ens.add(k, chunk)
+    expected = ens.blend(len(blended.predicted) - 1)
+    newest = blended.predicted[-1]
+    assert not np.allclose(expected[:2, :3], newest[:2, :3])
+
+
 class SlowPolicy:
     """The real ONNX policy whose inference hangs once (a stuck model / a busy CPU)."""
 

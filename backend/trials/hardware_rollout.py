@@ -14,6 +14,7 @@ import time
 from typing import Callable
 
 
+from ...policy.runtime.ensemble import ChunkEnsemble
 from ...robot.control.interpolation import interpolate_chunk
 from ...robot.interfaces import RobotMode, WorkCell
 from ...robot.sim.cell import MatchPose
@@ -57,6 +58,7 @@ def run_policy_trial_on_cell(
     t0 = cell.time_s()
     next_t = t0
     step = 0
+    ensemble = ChunkEnsemble(config.ensemble_decay) if config.ensemble_decay is not None else None
     while True:
         if stop is not None and stop():
             # The operator ending the trial is its normal end; an e-stop (robot stopped) cuts it short.
@@ -79,9 +81,13 @@ def run_policy_trial_on_cell(
                 last = policy.infer(rng=noise())
                 log.inferred(now - t0, last)
                 start_pose = robot.state().target_pose
+                actions = last.actions
+                if ensemble is not None:
+                    ensemble.add(step, actions)
+                    actions = ensemble.blend(step)
                 # actions[0] is the pose for now: the chunk is followed from actions[1], one period on;
                 # the points the inference took to compute are already in the past and are skipped.
-                points = interpolate_chunk(last.actions[1:], policy.f_ds_hz, control_rate_hz, start_pose=start_pose)
+                points = interpolate_chunk(actions[1:], policy.f_ds_hz, control_rate_hz, start_pose=start_pose)
                 late = int((cell.time_s() - now) * control_rate_hz)
                 robot.command_trajectory(points[min(late, len(points) - 1):], replace=True)
             step += 1
