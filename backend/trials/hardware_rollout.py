@@ -81,10 +81,7 @@ def run_policy_trial_on_cell(
                 last = policy.infer(rng=noise())
                 log.inferred(now - t0, last)
                 start_pose = robot.state().target_pose
-                actions = last.actions
-                if ensemble is not None:
-                    ensemble.add(step, actions)
-                    actions = ensemble.blend(step)
+                actions = ensemble.follow(step, last.actions) if ensemble is not None else last.actions
                 # actions[0] is the pose for now: the chunk is followed from actions[1], one period on;
                 # the points the inference took to compute are already in the past and are skipped.
                 points = interpolate_chunk(actions[1:], policy.f_ds_hz, control_rate_hz, start_pose=start_pose)

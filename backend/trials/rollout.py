@@ -249,10 +249,7 @@ def run_policy_trial(
                 last = policy.infer(rng=noise())
                 log.inferred(cell.time_s(), last)
                 start = cell.robot.active_target
-                actions = last.actions
-                if ensemble is not None:
-                    ensemble.add(step, actions)
-                    actions = ensemble.blend(step)
+                actions = ensemble.follow(step, last.actions) if ensemble is not None else last.actions
                 # actions[0] is the pose for now: the chunk is followed from actions[1], one period on.
                 points = interpolate_chunk(actions[1:], policy.f_ds_hz, cell.config.arm.control_rate_hz, start_pose=start)
                 pending = (cell.tick + latency_ticks, points[min(latency_ticks, len(points) - 1):])

@@ -33,14 +33,16 @@ class ChunkEnsemble:
         self.decay = float(decay)
         self._chunks: deque[tuple[int, np.ndarray]] = deque()
 
-    def reset(self) -> None:
-        self._chunks.clear()
-
     def add(self, step: int, actions: np.ndarray) -> None:
         actions = np.asarray(actions, dtype=np.float64)
         self._chunks.append((int(step), actions))
         while self._chunks and self._chunks[0][0] + len(self._chunks[0][1]) <= step:
             self._chunks.popleft()
+
+    def follow(self, step: int, actions: np.ndarray) -> np.ndarray:
+        """Add the chunk inferred at ``step`` and return the blend to follow from it."""
+        self.add(step, actions)
+        return self.blend(step)
 
     def blend(self, step: int) -> np.ndarray:
         newest_step, newest = self._chunks[-1]
