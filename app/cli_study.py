@@ -45,7 +45,8 @@ def cmd_study(args: argparse.Namespace) -> int:
             print(f"  {info['stage']}: {info['done']}/{info['total']} trials", file=sys.stderr, flush=True)
 
     try:
-        state = run_study(settings.data_dir, sessions, plan, name, progress, database_url=settings.database_url)
+        state = run_study(settings.data_dir, sessions, plan, name, progress, database_url=settings.database_url,
+                          only=tuple(args.only) if args.only else None)
     except (KeyError, ValueError) as exc:
         print(f"error: {exc.args[0] if exc.args else exc}", file=sys.stderr)
         return 2
@@ -64,5 +65,8 @@ def add_study_commands(sub) -> None:
     study.add_argument("--workers", type=int, default=None, help="trial / collection worker processes (default 2)")
     study.add_argument("--data-dir", default=None)
     study.add_argument("--database-url", default=None)
+    study.add_argument("--only", action="append", metavar="COMBO", default=None,
+                       help="work on this combination only this time (slug as in the report, e.g. RS-GS; repeatable); "
+                            "collect runs first, the others wait for a later run")
     study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     study.set_defaults(func=cmd_study)

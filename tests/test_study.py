@@ -1,4 +1,4 @@
-"""The tiny study end to end, killed mid-campaign and resumed (real processes, SQLite, simulator)."""
+"""The tiny study end to end, killed mid-campaign and resumed one combination at a time (real processes, SQLite, simulator)."""
 
 from __future__ import annotations
 
@@ -42,6 +42,14 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     assert killed_in, proc.stderr.read().decode()[-2000:]
     before = json.loads(state_path.read_text())["stages"]
     assert before["collect"]["done"] and before["export:GS-ET"]["done"] and not before["eval:GS-ET"]["done"]
+
+    bad = subprocess.run(study_cmd(data_dir, "--only", "GS"), env=env, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "no combination GS" in bad.stderr and "GS-ET, RS" in bad.stderr
+
+    res = subprocess.run(study_cmd(data_dir, "--json", "--only", "GS-ET"), env=env, capture_output=True, text=True, timeout=400)
+    assert res.returncode == 0, res.stderr[-3000:]
+    partial = json.loads(state_path.read_text())["stages"]
+    assert partial["pose_recovery:GS-ET"]["done"] and not any(k.endswith(":RS") or ":RS:" in k for k in partial)
 
     res = subprocess.run(study_cmd(data_dir, "--json"), env=env, capture_output=True, text=True, timeout=400)
     assert res.returncode == 0, res.stderr[-3000:]

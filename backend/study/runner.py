@@ -83,9 +83,15 @@ def _stage(state: StudyState, key: str, progress: Progress | None, fn: Callable[
 
 
 def run_study(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str | None = None,
-              progress: Progress | None = None, database_url: str | None = None) -> dict:
-    """Run (or continue) the study; returns its state (stage records)."""
+              progress: Progress | None = None, database_url: str | None = None,
+              only: tuple[str, ...] | None = None) -> dict:
+    """Run (or continue) the study; returns its state (stage records).
+
+    ``only``: combination slugs (``RS-GS``) to work on this time, in the plan's order; the
+    others are left for a later run (ValueError for a slug the plan does not have).
+    """
     name = name or plan.name
+    combinations = _chosen_combinations(plan, only)
     data_dir = Path(data_dir)
     state = StudyState(data_dir / "studies" / name, plan)
     dataset = f"study-{name}"
@@ -99,7 +105,7 @@ def run_study(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str
 
     _stage(state, "collect", progress, collect_stage)
 
-    for sensors in plan.combinations:
+    for sensors in combinations:
         slug = combo_slug(sensors)
         run_dir = state.folder / "runs" / slug
 
@@ -153,6 +159,16 @@ def run_study(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str
 
             _stage(state, f"pose_recovery:{slug}", progress, pose_stage)
     return state.data
+
+
+def _chosen_combinations(plan: StudyPlan, only: tuple[str, ...] | None) -> tuple[tuple[str, ...], ...]:
+    if not only:
+        return plan.combinations
+    slugs = {combo_slug(c): c for c in plan.combinations}
+    unknown = [s for s in only if s not in slugs]
+    if unknown:
+        raise ValueError(f"plan {plan.name!r} has no combination {', '.join(unknown)}; it has {', '.join(slugs)}")
+    return tuple(c for slug, c in slugs.items() if slug in only)
 
 
 def _plan_key(study: str, stage: str, index: int) -> str:
