@@ -346,3 +346,36 @@ def robustness_table(results: Mapping, include_thesis: bool = True, title: str |
     fig.update_layout(title={"text": title or "Robustness against perturbations (approach phase)"},
                       margin={"t": 60, "l": 10, "r": 10})
     return _to_dict(fig)
+
+
+# --- why trials fail: outcome shares per combination --------------------------------------
+OUTCOME_ORDER = ("lit", "weak_strike", "no_contact", "missed_strip", "broken", "timeout", "safety_stop")
+OUTCOME_COLORS = {"lit": "#2CA02C", "weak_strike": "#FFBF00", "no_contact": "#9EADC8", "missed_strip": "#FF7F0E",
+                  "broken": "#D62728", "timeout": "#8C564B", "safety_stop": "#000000"}
+
+
+def outcome_bars(outcomes: Mapping[str, Mapping[str, int]], title: str | None = None) -> dict:
+    """Share of each trial outcome per combination (stacked horizontal bars, thesis order).
+
+    ``outcomes``: combination → {outcome name → trial count}; names outside
+    :data:`OUTCOME_ORDER` are stacked after it. Bars show fractions, hovers the counts.
+    """
+    keys = _ordered_combinations([combination_key(k) for k in outcomes])
+    counts = {combination_key(k): dict(v) for k, v in outcomes.items()}
+    names = list(OUTCOME_ORDER) + sorted({o for v in counts.values() for o in v} - set(OUTCOME_ORDER))
+    y = [combination_label(k) for k in keys]
+    fig = go.Figure()
+    for name in names:
+        n = [counts[k].get(name, 0) for k in keys]
+        totals = [max(sum(counts[k].values()), 1) for k in keys]
+        if not any(n):
+            continue
+        fig.add_trace(go.Bar(
+            name=name.replace("_", " "), orientation="h", y=y, x=[c / t for c, t in zip(n, totals)], customdata=n,
+            marker={"color": OUTCOME_COLORS.get(name, OTHER_COLOR)},
+            hovertemplate="%{y}<br>" + name.replace("_", " ") + ": %{customdata} trials (%{x:.0%})<extra></extra>",
+        ))
+    fig.update_layout(title={"text": title or "How the evaluation trials ended"}, barmode="stack",
+                      xaxis={"title": {"text": "share of trials"}, "tickformat": ".0%", "range": [0, 1]},
+                      yaxis={"autorange": "reversed"}, legend={"orientation": "h", "y": -0.25}, plot_bgcolor="white")
+    return _to_dict(fig)

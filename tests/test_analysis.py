@@ -286,6 +286,19 @@ def test_robustness_table():
     assert col["Tactile perturb. — sim"][rows.index("{RealSense}")] == "N/A"
 
 
+def test_outcome_bars_stack_the_shares_in_thesis_order():
+    from tactilab.backend.figures import OUTCOME_COLORS, outcome_bars
+
+    fig = _is_figure(outcome_bars({"realsense": {"no_contact": 3, "lit": 1}, ("gelsight", "evetac"): {"lit": 3, "odd": 1}}))
+    traces = {t["name"]: t for t in fig["data"]}
+    assert list(traces) == ["lit", "no contact", "odd"]  # outcomes nobody had are left out; unknown ones last
+    assert traces["lit"]["y"] == ["{GelSight, Evetac}", "{RealSense}"]
+    assert traces["lit"]["x"] == [0.75, 0.25] and traces["lit"]["customdata"] == [3, 1]
+    assert traces["no contact"]["x"] == [0.0, 0.75]
+    assert traces["lit"]["marker"]["color"] == OUTCOME_COLORS["lit"]
+    assert fig["layout"]["barmode"] == "stack"
+
+
 def test_analysis_figures():
     from tactilab.backend.figures import SENSOR_COLORS
     from tactilab.backend.figures_analysis import pose_similarity_heatmap, responsiveness_figure, training_curves

@@ -68,7 +68,8 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     assert all(len(g) == 3 and len(g[0]) == 6 for g in report["success_grid"].values())
     assert all(report["robustness"][c][k]["n"] == 2 for c in report["robustness"] for k in ("force", "visual", "tactile"))
     assert report["eval_trials_per_hour"] > 0 and report["stage_minutes"]["collect"] > 0
-    assert {"mean_success", "heatmaps", "marginals", "robustness", "pose_recovery"} <= set(report["figures"])
+    assert {"mean_success", "heatmaps", "marginals", "outcomes", "robustness", "pose_recovery"} <= set(report["figures"])
+    assert {k: sum(v.values()) for k, v in report["outcomes_by_combo"].items()} == report["trials_by_combo"]
     assert report["pose_recovery"]["gelsight+evetac"]["poses"] == 18
     printed = subprocess.run(study_cmd(data_dir, "--json")[:3] + ["study", "report", "--plan", "tiny", "--data-dir", str(data_dir), "--json"],
                              env=env, capture_output=True, text=True, timeout=60)

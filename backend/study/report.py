@@ -29,12 +29,14 @@ def _ranking(values: dict[str, float | None]) -> list[str]:
 def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str | None = None,
                  with_figures: bool = True) -> dict:
     """Report dict with the keys of the issue (``success_by_combo``, ``success_grid``, ``robustness``,
-    ``eval_trials_per_hour``, ``stage_minutes``) plus the thesis numbers, λ and pose recovery."""
+    ``eval_trials_per_hour``, ``stage_minutes``) plus the thesis numbers, how the evaluation
+    trials ended per combination (``outcomes_by_combo``: why one combination beats another), λ
+    and pose recovery."""
     name = name or plan.name
     folder = Path(data_dir) / "studies" / name
     state = json.loads((folder / "study.json").read_text()) if (folder / "study.json").exists() else {"stages": {}}
     stages = state["stages"]
-    success_by_combo, success_grid, robustness, trials_per_hour, n_by_combo = {}, {}, {}, [], {}
+    success_by_combo, success_grid, robustness, trials_per_hour, n_by_combo, outcomes = {}, {}, {}, [], {}, {}
     eval_rows: dict[str, list[TrialRow]] = {}
     eval_records: dict[str, list[dict]] = {}
     for sensors in plan.combinations:
@@ -44,6 +46,7 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
         records = eval_records[key] = [{"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg,
                                         "success": bool(r.success)} for r in rows]
         n_by_combo[key] = len(rows)
+        outcomes[key] = _outcome_counts(rows)
         if records:
             success_grid[key] = figures.success_grid(records)["rates"]
             success_by_combo[key] = figures.marginals(records)["mean"]
@@ -65,6 +68,7 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
         "success_by_combo": success_by_combo,
         "trials_by_combo": n_by_combo,
         "success_grid": success_grid,
+        "outcomes_by_combo": outcomes,
         "robustness": robustness,
         "eval_trials_per_hour": float(np.median(trials_per_hour)) if trials_per_hour else None,
         "stage_minutes": {k: v.get("minutes") for k, v in stages.items() if v.get("done")},
@@ -85,12 +89,22 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
             "mean_success": figures.mean_success_bars(success_by_combo),
             "heatmaps": {k: figures.success_heatmap(records, sensors=k) for k, records in eval_records.items() if records},
             "marginals": figures.marginal_success_bars({k: r for k, r in eval_records.items() if r}) if any(eval_records.values()) else None,
+            "outcomes": figures.outcome_bars({k: v for k, v in outcomes.items() if v}) if any(outcomes.values()) else None,
             "robustness": figures.robustness_table({k: {t: v["success_rate"] for t, v in r.items() if v["n"]} for k, r in robustness.items()}),
             "pose_recovery": {figures.combination_key(s): figures_analysis.pose_similarity_heatmap(
                 np.asarray(st["similarity"]), st["labels"], sensors=s)
                 for s in plan.combinations if (st := stages.get(f"pose_recovery:{combo_slug(s)}", {})).get("similarity")},
         }
     return report
+
+
+def _outcome_counts(rows: list[TrialRow]) -> dict[str, int]:
+    """Trials per outcome; an operator's correction overrides the simulator's verdict."""
+    counts: dict[str, int] = {}
+    for r in rows:
+        name = ("lit" if r.operator_outcome == "success" else r.operator_outcome) or r.outcome or "unknown"
+        counts[name] = counts.get(name, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: -kv[1]))
 
 
 def _offdiag(similarity) -> dict | None:

@@ -54,6 +54,7 @@ async function refresh() {
   if (f.mean_success) drawFigure($("#fig-mean"), f.mean_success, { height: 340 });
   figureGrid($("#fig-heatmaps"), f.heatmaps, "heatmap");
   if (f.marginals) drawFigure($("#fig-marginals"), f.marginals);
+  if (f.outcomes) drawFigure($("#fig-outcomes"), f.outcomes, { height: 320 });
   if (f.robustness) drawFigure($("#fig-robustness"), f.robustness, { height: 280 });
   if (r.responsiveness && r.responsiveness.figure) drawFigure($("#fig-lambda"), r.responsiveness.figure);
   figureGrid($("#fig-pose"), f.pose_recovery, "pose");
