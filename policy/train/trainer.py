@@ -427,17 +427,23 @@ def train(
     dist = dist or DistContext()
     preset = config.resolved_preset()
     device = resolve_device(config.device, dist)
-    old_threads = torch.get_num_threads()
+    old_threads, old_mkldnn = torch.get_num_threads(), torch.backends.mkldnn.enabled
     if device.type == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = True
         torch.backends.cudnn.allow_tf32 = True
         torch.backends.cudnn.benchmark = True
     else:
-        torch.set_num_threads(config.num_threads or max(1, usable_cores() // max(dist.local_world_size, 1)))
+        threads = config.num_threads or max(1, usable_cores() // max(dist.local_world_size, 1))
+        torch.set_num_threads(threads)
+        if threads == 1:
+            # torch 2.13's oneDNN backward corrupts the heap on one thread on AMD EPYC hosts
+            # ("corrupted size vs. prev_size", measured); the native kernels are fine there.
+            torch.backends.mkldnn.enabled = False
     try:
         return _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist)
     finally:
         torch.set_num_threads(old_threads)
+        torch.backends.mkldnn.enabled = old_mkldnn
 
 
 def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist) -> dict:
