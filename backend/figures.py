@@ -364,16 +364,17 @@ def outcome_bars(outcomes: Mapping[str, Mapping[str, int]], title: str | None = 
     counts = {combination_key(k): dict(v) for k, v in outcomes.items()}
     names = list(OUTCOME_ORDER) + sorted({o for v in counts.values() for o in v} - set(OUTCOME_ORDER))
     y = [combination_label(k) for k in keys]
+    totals = [max(sum(counts[k].values()), 1) for k in keys]
     fig = go.Figure()
     for name in names:
         n = [counts[k].get(name, 0) for k in keys]
-        totals = [max(sum(counts[k].values()), 1) for k in keys]
         if not any(n):
             continue
+        label = name.replace("_", " ")
         fig.add_trace(go.Bar(
-            name=name.replace("_", " "), orientation="h", y=y, x=[c / t for c, t in zip(n, totals)], customdata=n,
+            name=label, orientation="h", y=y, x=[c / t for c, t in zip(n, totals)], customdata=n,
             marker={"color": OUTCOME_COLORS.get(name, OTHER_COLOR)},
-            hovertemplate="%{y}<br>" + name.replace("_", " ") + ": %{customdata} trials (%{x:.0%})<extra></extra>",
+            hovertemplate="%{y}<br>" + label + ": %{customdata} trials (%{x:.0%})<extra></extra>",
         ))
     fig.update_layout(title={"text": title or "How the evaluation trials ended"}, barmode="stack",
                       xaxis={"title": {"text": "share of trials"}, "tickformat": ".0%", "range": [0, 1]},
