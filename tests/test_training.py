@@ -299,3 +299,22 @@ def test_bench_train_reports_samples_per_s():
     r = bench_train(tiny, steps=2, warmup_steps=1, sensors=("evetac",), n_episodes=1, episode_s=2.0, num_threads=1)
     assert r["samples_per_s"] > 0 and r["batch_size"] == 8 and r["sensors"] == ["evetac"]
     assert 0.0 <= r["fetch_share"] <= 1.0 and r["steps"] == 2
+
+
+def test_cpu_threads_turns_onednn_off_on_one_thread_and_restores_both():
+    from tactilab.policy.train.cpu_threads import cpu_threads
+
+    before = (torch.get_num_threads(), torch.backends.mkldnn.enabled)
+    with cpu_threads(1) as n:
+        assert n == 1 and torch.get_num_threads() == 1 and not torch.backends.mkldnn.enabled
+        # a backward pass on one thread, the case that corrupted the heap with oneDNN on
+        conv = torch.nn.Conv2d(3, 4, 3)
+        conv(torch.randn(2, 3, 16, 16)).square().mean().backward()
+        assert conv.weight.grad is not None and torch.isfinite(conv.weight.grad).all()
+    assert (torch.get_num_threads(), torch.backends.mkldnn.enabled) == before
+    with cpu_threads(2) as n:
+        assert n == 2 and torch.backends.mkldnn.enabled == before[1]
+    with pytest.raises(RuntimeError):
+        with cpu_threads(1):
+            raise RuntimeError("training failed")
+    assert (torch.get_num_threads(), torch.backends.mkldnn.enabled) == before

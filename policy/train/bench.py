@@ -23,6 +23,8 @@ import time
 
 import torch
 
+from .cpu_threads import cpu_threads
+
 THESIS_TRAIN_SAMPLES = 84 * 80
 """~84 train demos × ~8 s at 10 Hz (the thesis split of the thesis dataset)."""
 
@@ -51,9 +53,7 @@ def bench_train(
     p = get_preset(preset)
     bs = int(batch_size or p.batch_size)
     dev = torch.device(device)
-    old_threads = torch.get_num_threads()
-    torch.set_num_threads(num_threads)
-    try:
+    with cpu_threads(num_threads):
         seed_everything(seed)
         t0 = time.perf_counter()
         ds = SequenceDataset(
@@ -120,8 +120,6 @@ def bench_train(
             "train_min_thesis": round(p.epochs * THESIS_TRAIN_SAMPLES / sps / 60, 1),
             "epochs": p.epochs,
         }
-    finally:
-        torch.set_num_threads(old_threads)
 
 
 def main(argv: list[str] | None = None) -> int:

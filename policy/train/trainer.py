@@ -37,8 +37,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -49,6 +49,7 @@ from torch import nn
 from torch.utils.data import Sampler
 
 from . import runlog
+from .cpu_threads import cpu_threads, usable_cores
 from .checkpoint import FORMAT, atomic_torch_save, capture_rng, load_checkpoint, restore_rng, seed_everything
 from .evaluation import SUM_KEYS, eval_indices, evaluate_sums, executed_steps, finalize
 from .optim import EMA, cosine_with_warmup, effective_warmup, param_groups
@@ -281,13 +282,6 @@ def resolve_device(name: str, dist: DistContext) -> torch.device:
     return torch.device("cpu")
 
 
-def usable_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
-
-
 def build_policy(preset, sensors: Sequence[str]) -> nn.Module:
     """``DiffusionPolicy(preset, sensors)`` (a module-level hook so tests can substitute)."""
     from ..model.policy import DiffusionPolicy
@@ -427,23 +421,15 @@ def train(
     dist = dist or DistContext()
     preset = config.resolved_preset()
     device = resolve_device(config.device, dist)
-    old_threads, old_mkldnn = torch.get_num_threads(), torch.backends.mkldnn.enabled
     if device.type == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = True
         torch.backends.cudnn.allow_tf32 = True
         torch.backends.cudnn.benchmark = True
+        threads = nullcontext()
     else:
-        threads = config.num_threads or max(1, usable_cores() // max(dist.local_world_size, 1))
-        torch.set_num_threads(threads)
-        if threads == 1:
-            # torch 2.13's oneDNN backward corrupts the heap on one thread on AMD EPYC hosts
-            # ("corrupted size vs. prev_size", measured); the native kernels are fine there.
-            torch.backends.mkldnn.enabled = False
-    try:
+        threads = cpu_threads(config.num_threads or max(1, usable_cores() // max(dist.local_world_size, 1)))
+    with threads:
         return _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist)
-    finally:
-        torch.set_num_threads(old_threads)
-        torch.backends.mkldnn.enabled = old_mkldnn
 
 
 def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist) -> dict:
