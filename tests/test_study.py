@@ -57,6 +57,8 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     for key in ("collect", "train:GS-ET", "export:GS-ET"):  # finished stages are not redone
         assert after[key]["started_at"] == before[key]["started_at"] and after[key].get("resumed", 0) == 0, key
     assert after["eval:GS-ET"]["resumed"] == 1 and after["eval:GS-ET"]["trials"] == 4
+    # the pause between the kill and the resume is not running time
+    assert 0 < after["eval:GS-ET"]["minutes"] < after["eval:GS-ET"]["wall_minutes"]
     with sessions() as session:
         keys = [r.plan_key for r in session.query(TrialRow).filter(TrialRow.status == "complete")]
         interrupted = session.query(TrialRow).filter_by(status="failed").count()
@@ -75,3 +77,21 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
                              env=env, capture_output=True, text=True, timeout=60)
     last = json.loads(printed.stdout.strip().splitlines()[-1])
     assert {"success_by_combo", "success_grid", "robustness", "eval_trials_per_hour", "stage_minutes"} <= set(last)
+
+
+def test_stage_minutes_count_running_time_only(tmp_path):
+    from tactilab.backend.study.runner import StudyState
+
+    state = StudyState(tmp_path, STUDY_PLANS["tiny"])
+    state.begin("eval:X")
+    with state.running("eval:X", heartbeat_s=0.05):
+        time.sleep(0.3)
+    saved = json.loads(state.path.read_text())["stages"]["eval:X"]
+    assert 0.25 <= saved["active_s"] <= 0.5  # on disk already: a kill now would keep it
+    time.sleep(0.5)  # stopped, e.g. between two sessions
+    with state.running("eval:X", heartbeat_s=0.05):
+        time.sleep(0.3)
+    state.finish("eval:X", trials=3)
+    stage = json.loads(state.path.read_text())["stages"]["eval:X"]
+    assert 0.5 <= stage["active_s"] <= 0.9 and stage["minutes"] == round(stage["active_s"] / 60.0, 3)
+    assert stage["wall_minutes"] * 60 >= stage["active_s"] + 0.45 and stage["trials"] == 3

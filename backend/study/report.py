@@ -31,7 +31,8 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
     """Report dict with the keys of the issue (``success_by_combo``, ``success_grid``, ``robustness``,
     ``eval_trials_per_hour``, ``stage_minutes``) plus the thesis numbers, how the evaluation
     trials ended per combination (``outcomes_by_combo``: why one combination beats another), λ
-    and pose recovery."""
+    and pose recovery. ``stage_minutes`` counts the time each stage ran, summed over the runs that
+    worked on it (a stage resumed in a later session does not count the pause)."""
     name = name or plan.name
     folder = Path(data_dir) / "studies" / name
     state = json.loads((folder / "study.json").read_text()) if (folder / "study.json").exists() else {"stages": {}}

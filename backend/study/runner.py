@@ -10,10 +10,12 @@ in flight (their rows stay ``running`` and are marked ``failed`` on the next sta
 from __future__ import annotations
 
 import json
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
@@ -40,6 +42,7 @@ class StudyState:
         self.folder = Path(folder)
         self.path = self.folder / "study.json"
         self.folder.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
         if self.path.exists():
             self.data = json.loads(self.path.read_text())
         else:
@@ -47,6 +50,10 @@ class StudyState:
             self.save()
 
     def save(self) -> None:
+        with self._lock:
+            self._write()
+
+    def _write(self) -> None:
         tmp = self.path.with_suffix(".tmp")
         tmp.write_text(json.dumps(self.data, indent=1, default=str))
         tmp.replace(self.path)
@@ -61,10 +68,43 @@ class StudyState:
         self.save()
         return st
 
+    @contextmanager
+    def running(self, key: str, heartbeat_s: float = 30.0) -> Iterator[None]:
+        """Add the block's wall time to the stage's ``active_s``, saved every ``heartbeat_s``.
+
+        A stage resumed in a later session would otherwise count the hours nobody ran it;
+        a killed run loses at most one heartbeat of the count.
+        """
+        st = self.stage(key)
+        mark = [time.time()]
+        stop = threading.Event()
+
+        def add_elapsed() -> None:
+            with self._lock:  # the heartbeat thread and the stage's own thread both get here
+                now = time.time()
+                st["active_s"] = round(st.get("active_s", 0.0) + now - mark[0], 3)
+                mark[0] = now
+                self._write()
+
+        def beat() -> None:
+            while not stop.wait(heartbeat_s):
+                add_elapsed()
+
+        thread = threading.Thread(target=beat, name=f"study-heartbeat-{key}", daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
+            add_elapsed()
+
     def finish(self, key: str, **outputs) -> None:
+        """Mark the stage done; ``minutes`` is its running time (``wall_minutes``: first start to end)."""
         st = self.stage(key)
         st.update(outputs, done=True, finished_at=time.time())
-        st["minutes"] = round((st["finished_at"] - st["started_at"]) / 60.0, 3)
+        st["wall_minutes"] = round((st["finished_at"] - st["started_at"]) / 60.0, 3)
+        st["minutes"] = round(st["active_s"] / 60.0, 3) if "active_s" in st else st["wall_minutes"]
         self.save()
 
 
@@ -75,7 +115,8 @@ def _stage(state: StudyState, key: str, progress: Progress | None, fn: Callable[
     st = state.begin(key)
     if progress:
         progress("stage", {"stage": key, "state": "running"})
-    outputs = fn(st) or {}
+    with state.running(key):
+        outputs = fn(st) or {}
     state.finish(key, **outputs)
     if progress:
         progress("stage", {"stage": key, "state": "done", "minutes": state.stage(key)["minutes"]})
