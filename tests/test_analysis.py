@@ -328,3 +328,28 @@ def test_analysis_figures():
     assert by_name["test loss"]["x"] == [2, 4, 6]
     np.testing.assert_allclose(by_name["position error (mm)"]["y"], [5.0, 2.5, 10 / 6])
     assert "rotation error (deg)" in by_name
+
+
+def test_ranking_explanation_names_the_outcome_gaps_and_the_sensor_cues():
+    from tactilab.backend.study.explain import explain_ranking
+
+    outcomes = {"realsense+evetac": {"lit": 230, "weak_strike": 60, "no_contact": 40, "broken": 30},
+                "realsense+gelsight": {"lit": 212, "weak_strike": 86, "no_contact": 39, "missed_strip": 23},
+                "realsense": {"lit": 116, "weak_strike": 111, "no_contact": 133}}
+    trials = {k: sum(v.values()) for k, v in outcomes.items()}
+    success = {k: v["lit"] / trials[k] for k, v in outcomes.items()}
+    thesis = {"realsense+gelsight": 0.46, "realsense+evetac": 0.34, "realsense": 0.17}
+    ranking = ["realsense+evetac", "realsense+gelsight", "realsense"]
+    first, second = explain_ranking(ranking, success, trials, outcomes, thesis)
+    assert (first["higher"], first["lower"], first["agrees_with_thesis"]) == ("realsense+evetac", "realsense+gelsight", False)
+    assert first["within_noise"] and abs(first["z"]) < 2  # 64 % vs 59 % of 360
+    assert first["outcome_gaps"][0]["outcome"] == "weak_strike"  # the biggest share it lost less
+    assert "order reversed" in first["text"] and "within sampling noise" in first["text"]
+    assert "Evetac's vibration events" in first["text"] and "broken" in first["text"]  # the cue, and what it loses more
+    assert second["agrees_with_thesis"] and not second["within_noise"] and second["z"] > 5
+    assert "no contact 11% vs 37%" in second["text"] and "contact onset" in second["text"]
+    # a non-neighbour pair the thesis orders the other way is explained too
+    thesis_reversed = {**thesis, "realsense": 0.9}
+    pairs = [(e["higher"], e["lower"]) for e in explain_ranking(ranking, success, trials, outcomes, thesis_reversed)]
+    assert ("realsense+evetac", "realsense") in pairs and len(pairs) == 3
+    assert explain_ranking(["realsense"], {"realsense": 0.3}, {"realsense": 10}, {"realsense": {"lit": 3}}, thesis) == []

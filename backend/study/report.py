@@ -12,6 +12,7 @@ from sqlalchemy.orm import sessionmaker
 from .. import figures, figures_analysis
 from ..storage.models import TrialRow
 from ..trials.store import load_artifact
+from .explain import explain_ranking
 from .plan import StudyPlan
 from .runner import combo_slug
 
@@ -75,7 +76,9 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
         "stage_minutes": {k: v.get("minutes") for k, v in stages.items() if v.get("done")},
         "stages_done": sorted(k for k, v in stages.items() if v.get("done")),
         "thesis": {"success_by_combo": figures.THESIS_MEAN_SUCCESS, "robustness": figures.THESIS_ROBUSTNESS},
-        "ranking": {"measured": measured_rank, "thesis": thesis_rank, "same_as_thesis": measured_rank == thesis_rank},
+        "ranking": {"measured": measured_rank, "thesis": thesis_rank, "same_as_thesis": measured_rank == thesis_rank,
+                    "explanation": explain_ranking(measured_rank, success_by_combo, n_by_combo, outcomes,
+                                                   figures.THESIS_MEAN_SUCCESS)},
         "targets": {
             "full_sensor_success_ge_0_6": (success_by_combo.get(full) or 0.0) >= 0.6 if full in success_by_combo else None,
             "tactile_beats_vision_only": (all((v or 0.0) > vision_only for k, v in success_by_combo.items() if k != "realsense")

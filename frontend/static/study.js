@@ -50,6 +50,8 @@ async function refresh() {
   const rank = r.ranking;
   $("#ranking").textContent = `ranking (sim): ${rank.measured.map(label).join(" > ") || "—"} · thesis: ${rank.thesis.map(label).join(" > ") || "—"}` +
     ` · trials per hour ${r.eval_trials_per_hour ?? "—"}`;
+  $("#ranking-why").replaceChildren(...(rank.explanation || []).map((e) =>
+    h("li", { class: e.agrees_with_thesis === false ? "reversed" : "" }, e.text)));
   const f = r.figures || {};
   if (f.mean_success) drawFigure($("#fig-mean"), f.mean_success, { height: 340 });
   figureGrid($("#fig-heatmaps"), f.heatmaps, "heatmap");
