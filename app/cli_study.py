@@ -30,6 +30,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         print(json.dumps(report, default=str))
         return 0
 
+    from ..backend.study.lock import StudyRunning
     from ..backend.study.runner import run_study
 
     def progress(kind: str, info: dict) -> None:
@@ -50,6 +51,9 @@ def cmd_study(args: argparse.Namespace) -> int:
     except (KeyError, ValueError) as exc:
         print(f"error: {exc.args[0] if exc.args else exc}", file=sys.stderr)
         return 2
+    except StudyRunning as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 3
     minutes = {k: v.get("minutes") for k, v in state["stages"].items()}
     print(json.dumps({"study": name, "plan": plan.name, "stages_done": sum(v.get("done", False) for v in state["stages"].values()),
                       "stage_minutes": minutes}))

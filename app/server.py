@@ -14,7 +14,7 @@ from ..backend.demos import UnknownPoseLabel
 from ..backend.hardware import HardwareUnavailable, SimulatorOnly
 from ..backend.recorder import NoRecording
 from ..backend.runtime import ActivityConflict, EStopped
-from ..backend.study.service import StudyRunning
+from ..backend.study.lock import StudyRunning
 from .routers import analysis, datasets, demos, jobs, pages, perturbations, policies, robot, stream, studies, trials
 from .security import load_or_create_token
 from .services import Services

@@ -9,10 +9,14 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from tactilab.backend.storage.db import default_database_url, init_db
 from tactilab.backend.storage.models import TrialRow
+from tactilab.backend.study.lock import StudyRunning
 from tactilab.backend.study.plan import STUDY_PLANS
 from tactilab.backend.study.report import build_report
+from tactilab.backend.study.service import StudyService
 
 
 def study_cmd(data_dir, *extra):
@@ -28,9 +32,18 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     sessions = init_db(default_database_url(data_dir))
     deadline = time.monotonic() + 240
     killed_in = None
+    studies, second_refused = StudyService(data_dir), False
     while time.monotonic() < deadline and proc.poll() is None:
         if state_path.exists():
             stages = json.loads(state_path.read_text())["stages"]
+            if not second_refused and "collect" in stages:
+                # one process per study: the dashboard sees the terminal's run, a second run is refused
+                assert studies.get("tiny")["running"] and studies.get("tiny")["running_in"] == f"pid {proc.pid}"
+                with pytest.raises(StudyRunning, match="already running"):
+                    studies.start("tiny")
+                second = subprocess.run(study_cmd(data_dir), env=env, capture_output=True, text=True, timeout=60)
+                assert second.returncode == 3 and f"already running (pid {proc.pid})" in second.stderr
+                second_refused = True
             with sessions() as session:
                 running = session.query(TrialRow).filter_by(status="running").count()
             if "eval:GS-ET" in stages and running:
@@ -40,6 +53,7 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
         time.sleep(0.05)
     proc.wait(30)
     assert killed_in, proc.stderr.read().decode()[-2000:]
+    assert second_refused and not studies.get("tiny")["running"]  # the kernel dropped the dead run's lock
     before = json.loads(state_path.read_text())["stages"]
     assert before["collect"]["done"] and before["export:GS-ET"]["done"] and not before["eval:GS-ET"]["done"]
 

@@ -40,7 +40,7 @@ def _z(wins_a: int, n_a: int, wins_b: int, n_b: int) -> float | None:
 
 
 def _label(key: str) -> str:
-    return "{" + combo_label(key.split("+")).replace("+", ",") + "}"
+    return "{" + combo_label(key.split("+")).replace("+", ", ") + "}"
 
 
 def compare(higher: str, lower: str, success: dict, trials: dict, outcomes: dict, thesis: dict) -> dict:

@@ -72,7 +72,7 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
         "success_grid": success_grid,
         "outcomes_by_combo": outcomes,
         "robustness": robustness,
-        "eval_trials_per_hour": float(np.median(trials_per_hour)) if trials_per_hour else None,
+        "eval_trials_per_hour": round(float(np.median(trials_per_hour)), 1) if trials_per_hour else None,
         "stage_minutes": {k: v.get("minutes") for k, v in stages.items() if v.get("done")},
         "stages_done": sorted(k for k, v in stages.items() if v.get("done")),
         "thesis": {"success_by_combo": figures.THESIS_MEAN_SUCCESS, "robustness": figures.THESIS_ROBUSTNESS},

@@ -26,6 +26,7 @@ from ..storage.models import TrialRow
 from ..trials import store
 from ..trials.campaign import CampaignWorkers
 from ..trials.rollout import RolloutConfig
+from .lock import study_lock
 from .plan import StudyPlan
 
 Progress = Callable[[str, dict], None]
@@ -130,10 +131,16 @@ def run_study(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str
 
     ``only``: combination slugs (``RS-GS``) to work on this time, in the plan's order; the
     others are left for a later run (ValueError for a slug the plan does not have).
+    StudyRunning if another process works on this study now.
     """
     name = name or plan.name
     combinations = _chosen_combinations(plan, only)
-    data_dir = Path(data_dir)
+    with study_lock(Path(data_dir) / "studies" / name, name):
+        return _run_stages(Path(data_dir), sessions, plan, name, combinations, progress, database_url)
+
+
+def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str, combinations, progress: Progress | None,
+                database_url: str | None) -> dict:
     state = StudyState(data_dir / "studies" / name, plan)
     dataset = f"study-{name}"
     _mark_interrupted(sessions, name)
@@ -200,6 +207,17 @@ def run_study(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str
 
             _stage(state, f"pose_recovery:{slug}", progress, pose_stage)
     return state.data
+
+
+def stage_keys(plan: StudyPlan) -> list[str]:
+    """Every stage of ``plan`` in the order a full run works through them."""
+    keys = ["collect"]
+    for sensors in plan.combinations:
+        slug = combo_slug(sensors)
+        keys += [f"train:{slug}", f"export:{slug}", f"eval:{slug}"]
+        keys += [f"robust:{slug}:{kind}" for kind in plan.perturbations]
+        keys += [f"pose_recovery:{slug}"] if plan.pose_recovery else []
+    return keys
 
 
 def _chosen_combinations(plan: StudyPlan, only: tuple[str, ...] | None) -> tuple[tuple[str, ...], ...]:

@@ -8,11 +8,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+from .lock import StudyRunning, running_holder
 from .plan import STUDY_PLANS
+from .runner import stage_keys
 
-
-class StudyRunning(RuntimeError):
-    """That study is already running (HTTP 409)."""
+__all__ = ["StudyRunning", "StudyService"]
 
 
 class StudyService:
@@ -33,6 +33,9 @@ class StudyService:
         if proc is not None and proc.poll() is None:
             raise StudyRunning(f"study {name!r} is already running (pid {proc.pid})")
         folder = self.folder(name)
+        holder = running_holder(folder)
+        if holder is not None:  # e.g. started by `tactilab study` in a terminal
+            raise StudyRunning(f"study {name!r} is already running ({holder})")
         folder.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-m", "tactilab.app.cli", "study", "--plan", plan, "--name", name, "--data-dir", str(self.data_dir)]
         if self.database_url:
@@ -51,14 +54,20 @@ class StudyService:
             raise KeyError(f"no study {name!r}")
         state = json.loads(state_path.read_text()) if state_path.exists() else {"stages": {}, "plan": {}}
         proc = self._procs.get(name)
-        stages = state["stages"]
+        plan = STUDY_PLANS.get(state.get("plan", {}).get("name"))
+        order = {k: i for i, k in enumerate(stage_keys(plan))} if plan else {}
+        stages = dict(sorted(state["stages"].items(), key=lambda kv: order.get(kv[0], len(order))))
+        pending = [k for k, v in stages.items() if not v.get("done")]
+        begun = sorted((k for k in pending if "started_at" in stages[k]), key=lambda k: stages[k]["started_at"])
+        holder = running_holder(folder)
         return {
             "name": name,
             "plan": state.get("plan", {}).get("name"),
-            "running": proc is not None and proc.poll() is None,
+            "running": (proc is not None and proc.poll() is None) or holder is not None,
+            "running_in": holder,
             "exit_code": None if proc is None else proc.poll(),
             "stages": {k: {"done": v.get("done", False), "minutes": v.get("minutes")} for k, v in stages.items()},
-            "current": next((k for k, v in stages.items() if not v.get("done")), None),
+            "current": begun[-1] if begun else (pending[0] if pending else None),
         }
 
     def list(self) -> list[dict]:

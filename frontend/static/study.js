@@ -35,7 +35,7 @@ async function refresh() {
     tbody.replaceChildren(h("tr", {}, h("td", { colspan: 3, class: "muted" }, "no study yet — start one above")));
     return;
   }
-  $("#study-state").textContent = study.running ? `running: ${study.current || "…"}` : (study.current ? `stopped before ${study.current} (start to resume)` : "finished");
+  $("#study-state").textContent = study.running ? `running: ${study.current || "…"}${study.running_in ? ` (${study.running_in})` : ""}` : (study.current ? `stopped before ${study.current} (start to resume)` : "finished");
   tbody.replaceChildren(...Object.entries(study.stages).map(([k, v]) =>
     h("tr", {}, h("td", {}, k), h("td", {}, v.done ? "done" : (study.running && k === study.current ? "running" : "pending")),
       h("td", { class: "num" }, v.minutes == null ? "—" : v.minutes.toFixed(2)))));
