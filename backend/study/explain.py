@@ -14,7 +14,8 @@ from ..policies import combo_label
 
 OUTCOME_CUES = {
     "no_contact": ("reaching the plate and pressing on it",
-                   "contact onset: Evetac strongly, GelSight faintly, RealSense roughly"),
+                   "where the tip is against the fixed plate: RealSense's view of both (roughly), GelSight's "
+                   "in-hand pose; and the touch itself: Evetac's onset strongly, GelSight faintly"),
     "weak_strike": ("a stroke along the strip fast and firm enough to ignite",
                     "sliding: Evetac's vibration events strongly, GelSight's marker shear faintly, RealSense not at all"),
     "missed_strip": ("aiming the tip at the strip",
