@@ -347,7 +347,7 @@ def test_ranking_explanation_names_the_outcome_gaps_and_the_sensor_cues():
     assert "order reversed" in first["text"] and "within sampling noise" in first["text"]
     assert "Evetac's vibration events" in first["text"] and "broken" in first["text"]  # the cue, and what it loses more
     assert second["agrees_with_thesis"] and not second["within_noise"] and second["z"] > 5
-    assert "no contact 11% vs 37%" in second["text"] and "contact onset" in second["text"]
+    assert "no contact 11% vs 37%" in second["text"] and "Evetac's onset strongly" in second["text"]
     # a non-neighbour pair the thesis orders the other way is explained too
     thesis_reversed = {**thesis, "realsense": 0.9}
     pairs = [(e["higher"], e["lower"]) for e in explain_ranking(ranking, success, trials, outcomes, thesis_reversed)]
