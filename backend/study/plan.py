@@ -71,7 +71,8 @@ class StudyPlan:
 
 
 THESIS_TRAIN_EPOCHS = 80
-"""Epochs per combination in the thesis study (cpu preset; ~37 min for all three sensors on 2 cores)."""
+"""Epochs per combination in the thesis study (cpu preset; 37 min for all three sensors when first measured,
+55–90 min per combination in a later study on 2 cores)."""
 
 STUDY_PLANS: dict[str, StudyPlan] = {
     "thesis": StudyPlan(
