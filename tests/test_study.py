@@ -17,6 +17,7 @@ from tactilab.backend.study.lock import StudyRunning
 from tactilab.backend.study.plan import STUDY_PLANS
 from tactilab.backend.study.report import build_report
 from tactilab.backend.study.service import StudyService
+from tactilab.backend.study.stages import stage_keys
 
 
 def study_cmd(data_dir, *extra):
@@ -68,6 +69,7 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     res = subprocess.run(study_cmd(data_dir, "--json"), env=env, capture_output=True, text=True, timeout=400)
     assert res.returncode == 0, res.stderr[-3000:]
     after = json.loads(state_path.read_text())["stages"]
+    assert sorted(after) == sorted(stage_keys(STUDY_PLANS["tiny"]))  # the page's order names every stage the runner ran
     for key in ("collect", "train:GS-ET", "export:GS-ET"):  # finished stages are not redone
         assert after[key]["started_at"] == before[key]["started_at"] and after[key].get("resumed", 0) == 0, key
     assert after["eval:GS-ET"]["resumed"] == 1 and after["eval:GS-ET"]["trials"] == 4

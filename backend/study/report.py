@@ -14,7 +14,7 @@ from ..storage.models import TrialRow
 from ..trials.store import load_artifact
 from .explain import explain_ranking
 from .plan import StudyPlan
-from .runner import combo_slug
+from .stages import ComboStages
 
 
 def _trials(sessions: sessionmaker, study: str, stage: str) -> list[TrialRow]:
@@ -42,8 +42,8 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
     eval_rows: dict[str, list[TrialRow]] = {}
     eval_records: dict[str, list[dict]] = {}
     for sensors in plan.combinations:
-        key, slug = figures.combination_key(sensors), combo_slug(sensors)
-        rows = _trials(sessions, name, f"eval:{slug}")
+        key, stage = figures.combination_key(sensors), ComboStages.of(sensors)
+        rows = _trials(sessions, name, stage.eval)
         eval_rows[key] = rows
         records = eval_records[key] = [{"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg,
                                         "success": bool(r.success)} for r in rows]
@@ -54,10 +54,10 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
             success_by_combo[key] = figures.marginals(records)["mean"]
         robustness[key] = {}
         for kind in plan.perturbations:
-            rrows = _trials(sessions, name, f"robust:{slug}:{kind}")
+            rrows = _trials(sessions, name, stage.robust(kind))
             robustness[key][kind] = {"success_rate": (sum(bool(r.success) for r in rrows) / len(rrows)) if rrows else None,
                                      "n": len(rrows)}
-        rate = stages.get(f"eval:{slug}", {}).get("trials_per_hour")
+        rate = stages.get(stage.eval, {}).get("trials_per_hour")
         if rate:
             trials_per_hour.append(rate)
     full = figures.combination_key(plan.combinations[0])
@@ -84,7 +84,7 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
             "tactile_beats_vision_only": (all((v or 0.0) > vision_only for k, v in success_by_combo.items() if k != "realsense")
                                           if vision_only is not None and len(success_by_combo) > 1 else None),
         },
-        "pose_recovery": {figures.combination_key(s): _offdiag(stages.get(f"pose_recovery:{combo_slug(s)}", {}).get("similarity"))
+        "pose_recovery": {figures.combination_key(s): _offdiag(stages.get(ComboStages.of(s).pose_recovery, {}).get("similarity"))
                           for s in plan.combinations},
     }
     report["responsiveness"] = _responsiveness(data_dir, sessions, eval_rows.get(full, []), with_figures)
@@ -97,7 +97,7 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
             "robustness": figures.robustness_table({k: {t: v["success_rate"] for t, v in r.items() if v["n"]} for k, r in robustness.items()}),
             "pose_recovery": {figures.combination_key(s): figures_analysis.pose_similarity_heatmap(
                 np.asarray(st["similarity"]), st["labels"], sensors=s)
-                for s in plan.combinations if (st := stages.get(f"pose_recovery:{combo_slug(s)}", {})).get("similarity")},
+                for s in plan.combinations if (st := stages.get(ComboStages.of(s).pose_recovery, {})).get("similarity")},
         }
     return report
 

@@ -21,19 +21,16 @@ from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
 from ...robot.sim.cell import MatchPose
-from ..policies import combo_label, register_policy
+from ..policies import register_policy
 from ..storage.models import TrialRow
 from ..trials import store
 from ..trials.campaign import CampaignWorkers
 from ..trials.rollout import RolloutConfig
 from .lock import study_lock
 from .plan import StudyPlan
+from .stages import ComboStages, combo_slug
 
 Progress = Callable[[str, dict], None]
-
-
-def combo_slug(sensors) -> str:
-    return combo_label(sensors).replace("+", "-")
 
 
 class StudyState:
@@ -155,6 +152,7 @@ def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: s
 
     for sensors in combinations:
         slug = combo_slug(sensors)
+        keys = ComboStages(slug)
         run_dir = state.folder / "runs" / slug
 
         def train_stage(_st, sensors=sensors, run_dir=run_dir):
@@ -168,7 +166,7 @@ def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: s
 
             def report(event: dict) -> None:
                 if progress and event.get("kind") == "epoch":
-                    progress("epoch", {"stage": f"train:{slug}", **{k: event.get(k) for k in ("epoch", "epochs", "train_loss", "test_action_err_mm")}})
+                    progress("epoch", {"stage": keys.train, **{k: event.get(k) for k in ("epoch", "epochs", "train_loss", "test_action_err_mm")}})
 
             summary = train(config, report, resume=resume)
             final = summary.get("final") or {}
@@ -176,7 +174,7 @@ def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: s
                     "steps": summary.get("steps"), "train_wall_s": summary.get("wall_s"),
                     "test_action_err_mm": final.get("test_action_err_mm"), "test_action_err_deg": final.get("test_action_err_deg")}
 
-        _stage(state, f"train:{slug}", progress, train_stage)
+        _stage(state, keys.train, progress, train_stage)
 
         def export_stage(_st, sensors=sensors, run_dir=run_dir, slug=slug):
             from ...policy.export import export_policy
@@ -186,17 +184,17 @@ def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: s
             info = register_policy(sessions, out, name=f"study-{name}-{slug}", run_dir=run_dir, dataset=dataset)
             return {"policy_id": info.id, "export_dir": str(out)}
 
-        exported = _stage(state, f"export:{slug}", progress, export_stage)
+        exported = _stage(state, keys.export, progress, export_stage)
         policy_id, export_dir = exported["policy_id"], exported["export_dir"]
 
         jobs = [(p, 1000 * k + i, None) for k in range(plan.eval_trials_per_pose) for i, p in enumerate(plan.eval_poses)]
-        _stage(state, f"eval:{slug}", progress,
-               lambda st, jobs=jobs, pid=policy_id, ed=export_dir, slug=slug: _run_trials(
-                   data_dir, sessions, plan, name, f"eval:{slug}", pid, ed, jobs, progress))
+        _stage(state, keys.eval, progress,
+               lambda st, jobs=jobs, pid=policy_id, ed=export_dir, key=keys.eval: _run_trials(
+                   data_dir, sessions, plan, name, key, pid, ed, jobs, progress))
         for kind in plan.perturbations:
             rjobs = [(plan.eval_poses[k % len(plan.eval_poses)], 500_000 + k, kind) for k in range(plan.robustness_trials)]
-            _stage(state, f"robust:{slug}:{kind}", progress,
-                   lambda st, rjobs=rjobs, pid=policy_id, ed=export_dir, key=f"robust:{slug}:{kind}": _run_trials(
+            _stage(state, keys.robust(kind), progress,
+                   lambda st, rjobs=rjobs, pid=policy_id, ed=export_dir, key=keys.robust(kind): _run_trials(
                        data_dir, sessions, plan, name, key, pid, ed, rjobs, progress))
         if plan.pose_recovery:
             def pose_stage(_st, ed=export_dir):
@@ -205,19 +203,8 @@ def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: s
                 result = collect_pose_latents(ed, seed=0)
                 return {"labels": result.labels, "similarity": result.similarity.round(4).tolist()}
 
-            _stage(state, f"pose_recovery:{slug}", progress, pose_stage)
+            _stage(state, keys.pose_recovery, progress, pose_stage)
     return state.data
-
-
-def stage_keys(plan: StudyPlan) -> list[str]:
-    """Every stage of ``plan`` in the order a full run works through them."""
-    keys = ["collect"]
-    for sensors in plan.combinations:
-        slug = combo_slug(sensors)
-        keys += [f"train:{slug}", f"export:{slug}", f"eval:{slug}"]
-        keys += [f"robust:{slug}:{kind}" for kind in plan.perturbations]
-        keys += [f"pose_recovery:{slug}"] if plan.pose_recovery else []
-    return keys
 
 
 def _chosen_combinations(plan: StudyPlan, only: tuple[str, ...] | None) -> tuple[tuple[str, ...], ...]:

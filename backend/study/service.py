@@ -10,7 +10,7 @@ from pathlib import Path
 
 from .lock import StudyRunning, running_holder
 from .plan import STUDY_PLANS
-from .runner import stage_keys
+from .stages import stage_keys
 
 __all__ = ["StudyRunning", "StudyService"]
 
