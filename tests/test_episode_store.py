@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tactilab.backend.storage import episode_store
+from tactilab.backend.storage import episode_reader, episode_zarr
 from tactilab.backend.storage.episode_format import EVENT_STREAM, IMAGE_STREAMS, default_stream_specs
 from tactilab.backend.storage.episode_store import (
     EpisodeError,
@@ -119,7 +119,7 @@ def check_synthetic(reader: EpisodeReader, samples) -> None:
 @pytest.mark.parametrize("flush_every_s, zarr_path", [(1.0, False), (0.25, False), (0.25, True)])
 def test_round_trip_synthetic(tmp_path, monkeypatch, flush_every_s, zarr_path):
     if zarr_path:  # zarr's own write path (used when the array layout is not the expected one)
-        monkeypatch.setattr(episode_store._ChunkWriter, "supports", staticmethod(lambda *a: False))
+        monkeypatch.setattr(episode_zarr.ChunkWriter, "supports", staticmethod(lambda *a: False))
     samples = synthetic_samples()
     path = tmp_path / "episodes" / "demo_0001.zarr"
     writer = EpisodeWriter(path, small_specs(), {"seed": 7, "pose": {"coverage_mm": 14.0}}, flush_every_s=flush_every_s)
@@ -147,7 +147,7 @@ def test_round_trip_synthetic(tmp_path, monkeypatch, flush_every_s, zarr_path):
 
 @pytest.mark.parametrize("run_bytes", [64 * 1024 * 1024, 1])  # 1: every chunk read on its own
 def test_read_selections(tmp_path, monkeypatch, run_bytes):
-    monkeypatch.setattr(episode_store, "_READ_RUN_BYTES", run_bytes)
+    monkeypatch.setattr(episode_reader, "_READ_RUN_BYTES", run_bytes)
     samples = synthetic_samples(duration_s=2.2)
     path = tmp_path / "sel.zarr"
     with EpisodeWriter(path, small_specs(), {}) as writer:
@@ -320,14 +320,14 @@ def test_wrong_frame_shape_raises_at_once(tmp_path):
 def test_writer_thread_failure_surfaces(tmp_path, monkeypatch):
     path = tmp_path / "fail.zarr"
     writer = EpisodeWriter(path, small_specs(), {})
-    original_put = episode_store._ChunkWriter._put
+    original_put = episode_zarr.ChunkWriter._put
 
     def disk_full(self, ci, block):
         if "proprio" in str(self._dir):
             raise OSError(28, "No space left on device")
         original_put(self, ci, block)
 
-    monkeypatch.setattr(episode_store._ChunkWriter, "_put", disk_full)
+    monkeypatch.setattr(episode_zarr.ChunkWriter, "_put", disk_full)
     for i in range(10):
         writer.append("proprio", (i + 1) / 600.0, robot_state(i))
     for k in range(3):

@@ -76,6 +76,10 @@ A SIGKILL therefore loses only what had not reached the disk. That is under
 flush the writer thread was busy with (milliseconds of wall time). In the
 SIGKILL test (simulation at 2x real time) about 1.0 s is lost. Nothing here
 calls fsync: the data survives a killed process, not necessarily a power cut.
+
+Modules: this one holds :class:`EpisodeWriter` and is the import point for the rest;
+:mod:`.episode_zarr` the format constants and atomic file writes, :mod:`.episode_reader`
+reading, :mod:`.episode_recovery` recovery and the registry of live writers.
 """
 
 from __future__ import annotations
@@ -86,45 +90,28 @@ import os
 import queue
 import shutil
 import socket
-import sys
 import threading
 import uuid
 from collections.abc import Mapping
 from pathlib import Path
 
-import numcodecs
 import numpy as np
 import zarr
-from zarr.codecs import BytesCodec, ZstdCodec
+from zarr.codecs import ZstdCodec
 from zarr.storage import LocalStore
 
-try:  # only to recognise the layout _ChunkWriter writes; without them zarr's own write path is used
-    from zarr.core.chunk_grids import RegularChunkGrid
-    from zarr.core.chunk_key_encodings import DefaultChunkKeyEncoding
-except ImportError:  # pragma: no cover - a zarr 3 that moved them
-    RegularChunkGrid = DefaultChunkKeyEncoding = None
-
 from ...robot.interfaces import RobotState, SensorFrame
-from ..procs import pid_alive
 from .episode_format import FieldSpec, StreamSpec
+from .episode_reader import EpisodeReader
+from .episode_recovery import LIVE_LOCK, LIVE_WRITERS, live_key, recover_episode
+from .episode_zarr import (FORMAT_NAME, FORMAT_VERSION, RESERVED_ATTRS, STATUS_COMPLETE, STATUS_DISCARDED,
+                           STATUS_INCOMPLETE, STATUS_RECORDING, STATUSES, ZSTD_LEVEL, ChunkWriter, EpisodeError,
+                           EpisodeWriteError, dir_bytes, fill_value, open_root, set_array_rows,
+                           spec_to_json, write_group_attrs)
 
-FORMAT_NAME = "tactilab-episode"
-FORMAT_VERSION = 1
-
-STATUS_RECORDING = "recording"
-STATUS_COMPLETE = "complete"
-STATUS_INCOMPLETE = "incomplete"
-STATUS_DISCARDED = "discarded"
-STATUSES = (STATUS_RECORDING, STATUS_COMPLETE, STATUS_INCOMPLETE, STATUS_DISCARDED)
-
-RESERVED_ATTRS = (
-    "format", "format_version", "status", "streams", "frame_counts", "rates_hz", "t_last", "writer", "recovered",
-)
-"""Root attribute names owned by the store; user attrs may not use them."""
-
-ZSTD_LEVEL = 1
-"""Fastest standard zstd level. The simulated RealSense frames are noisy and compress about
-1.5x at any level, and level 3 costs twice the CPU for 15 % fewer bytes."""
+__all__ = ["EpisodeReader", "EpisodeWriter", "EpisodeError", "EpisodeWriteError", "recover_episode", "STATUSES",
+           "STATUS_RECORDING", "STATUS_COMPLETE", "STATUS_INCOMPLETE", "STATUS_DISCARDED", "FORMAT_NAME",
+           "FORMAT_VERSION", "RESERVED_ATTRS", "ZSTD_LEVEL"]
 
 PROPRIO_ATTRIBUTES = {
     "q": "q_rad",
@@ -143,78 +130,6 @@ length; resizing rewrites every field's metadata); :meth:`EpisodeWriter.close`
 trims them to the exact length."""
 
 
-class EpisodeError(Exception):
-    """A missing, corrupt or unusable episode, or a failed recording (the message names the path)."""
-
-
-class EpisodeWriteError(EpisodeError):
-    """The background writer failed; raised by the next append / flush / close."""
-
-
-# --------------------------------------------------------------------- helpers
-def _fill_value(dtype: np.dtype):
-    return float("nan") if dtype.kind == "f" else 0
-
-
-def _spec_to_json(spec: StreamSpec) -> dict:
-    return {
-        "rate_hz": spec.rate_hz,
-        "chunk_samples": spec.chunk_samples,
-        "fields": {name: {"shape": list(f.shape), "dtype": f.dtype} for name, f in spec.fields.items()},
-    }
-
-
-def _spec_from_json(name: str, data: dict) -> StreamSpec:
-    fields = {k: FieldSpec(tuple(v["shape"]), v["dtype"]) for k, v in data["fields"].items()}
-    return StreamSpec(name, float(data["rate_hz"]), int(data["chunk_samples"]), fields)
-
-
-def _open_root(path: Path, mode: str):
-    store = LocalStore(path, read_only=(mode == "r"))
-    return zarr.open_group(store=store, mode=mode, zarr_format=3)
-
-
-def _valid_prefix(t: np.ndarray) -> int:
-    """Length of the longest prefix of ``t`` that is finite and non-decreasing."""
-    bad = ~np.isfinite(t)
-    bad[1:] |= t[1:] < t[:-1]
-    hits = np.flatnonzero(bad)
-    return int(hits[0]) if hits.size else int(t.size)
-
-
-def _dir_bytes(path: Path) -> int:
-    total = 0
-    for root, _, files in os.walk(path):
-        for name in files:
-            try:
-                total += os.stat(os.path.join(root, name)).st_size
-            except FileNotFoundError:
-                pass  # replaced or deleted meanwhile
-    return total
-
-
-_LIVE_WRITERS: set[str] = set()
-"""Episodes this process is recording now (their writer thread runs)."""
-_LIVE_LOCK = threading.Lock()
-
-
-def _key(path: Path) -> str:
-    return os.path.realpath(path)
-
-
-def _writer_alive(path: Path, attrs: dict) -> bool:
-    """Whether the process that records the episode may still be running (never recover those)."""
-    with _LIVE_LOCK:
-        if _key(path) in _LIVE_WRITERS:
-            return True
-    writer = attrs.get("writer") or {}
-    pid, host = writer.get("pid"), writer.get("host")
-    if not isinstance(pid, int) or host != socket.gethostname() or pid == os.getpid():
-        return False  # this process has no writer for it (or we cannot tell: another host)
-    return pid_alive(pid)
-
-
-# --------------------------------------------------------------------- writer
 class _StreamBuffer:
     """Samples of one stream not yet handed to the writer thread (caller side).
 
@@ -296,7 +211,7 @@ class EpisodeWriter:
         path.parent.mkdir(parents=True, exist_ok=True)
         self._create(path, attrs)
 
-        root = _open_root(path, "r+")
+        root = open_root(path, "r+")
         self._root = root
         # write_empty_chunks is run-time config (not stored): skip zarr's test of every chunk
         # against the fill value, which costs more than compressing it.
@@ -304,14 +219,14 @@ class EpisodeWriter:
             name: {f: root[f"{name}/{f}"].with_config({"write_empty_chunks": True}) for f in ("t", *spec.fields)}
             for name, spec in self.specs.items()
         }
-        self._chunk_writers: dict[str, dict[str, _ChunkWriter]] = {}
+        self._chunk_writers: dict[str, dict[str, ChunkWriter]] = {}
         for name, spec in self.specs.items():
             writers = {}
             for f, array in self._arrays[name].items():
                 fspec = spec.fields.get(f, FieldSpec((), "float64"))
                 dtype, shape = np.dtype(fspec.dtype), tuple(fspec.shape)
-                if _ChunkWriter.supports(array, spec.chunk_samples, shape, dtype):
-                    writers[f] = _ChunkWriter(array, path / name / f, spec.chunk_samples, shape, dtype)
+                if ChunkWriter.supports(array, spec.chunk_samples, shape, dtype):
+                    writers[f] = ChunkWriter(array, path / name / f, spec.chunk_samples, shape, dtype)
             if len(writers) == len(self._arrays[name]):
                 self._chunk_writers[name] = writers
         self._t_last: dict[str, float | None] = {name: None for name in self.specs}
@@ -326,8 +241,8 @@ class EpisodeWriter:
         self.status = STATUS_RECORDING
         self._thread = threading.Thread(target=self._run, name=f"episode-writer:{path.name}", daemon=True)
         self._thread.start()
-        with _LIVE_LOCK:
-            _LIVE_WRITERS.add(_key(path))
+        with LIVE_LOCK:
+            LIVE_WRITERS.add(live_key(path))
 
     # ------------------------------------------------------------- creation
     def _create(self, path: Path, attrs: dict) -> None:
@@ -338,7 +253,7 @@ class EpisodeWriter:
                 "format": FORMAT_NAME,
                 "format_version": FORMAT_VERSION,
                 "status": STATUS_RECORDING,
-                "streams": {name: _spec_to_json(spec) for name, spec in self.specs.items()},
+                "streams": {name: spec_to_json(spec) for name, spec in self.specs.items()},
                 "rates_hz": {name: spec.rate_hz for name, spec in self.specs.items()},
                 "writer": {"pid": os.getpid(), "host": socket.gethostname()},
             }
@@ -356,7 +271,7 @@ class EpisodeWriter:
                         shape=(rows, *fspec.shape),
                         chunks=(spec.chunk_samples, *fspec.shape),
                         dtype=dtype,
-                        fill_value=_fill_value(dtype),
+                        fill_value=fill_value(dtype),
                         compressors=ZstdCodec(level=ZSTD_LEVEL, checksum=True),
                     )
             os.rename(tmp, path)
@@ -377,7 +292,7 @@ class EpisodeWriter:
 
     def bytes_on_disk(self) -> int:
         """Total size of the episode's files (bytes)."""
-        return _dir_bytes(self.path) if self.path.exists() else 0
+        return dir_bytes(self.path) if self.path.exists() else 0
 
     def append(self, stream: str, t_s: float, payload: object) -> None:
         """Buffer one sample (or one event batch) of ``stream``; the cell's subscribe callback.
@@ -573,8 +488,8 @@ class EpisodeWriter:
         if self._thread.is_alive():
             self._queue.put(("stop",))
             self._thread.join()
-        with _LIVE_LOCK:
-            _LIVE_WRITERS.discard(_key(self.path))
+        with LIVE_LOCK:
+            LIVE_WRITERS.discard(live_key(self.path))
 
     # ------------------------------------------------------------- writer thread
     def _run(self) -> None:
@@ -609,7 +524,7 @@ class EpisodeWriter:
             # written rows, so zarr's resize (which tries to delete each chunk outside the
             # new shape) is not needed.
             for name in self._arrays[stream]:
-                _set_array_rows(self.path / stream / name, rows)
+                set_array_rows(self.path / stream / name, rows)
         else:
             for array in self._arrays[stream].values():
                 array.resize((rows, *array.shape[1:]))
@@ -641,7 +556,7 @@ class EpisodeWriter:
             else:
                 arrays[name][start:stop] = columns[name]
         t_last = float(columns["t"][-1])
-        _write_group_attrs(self.path / stream, {"committed_length": stop, "t_last": t_last})  # (c) publish
+        write_group_attrs(self.path / stream, {"committed_length": stop, "t_last": t_last})  # (c) publish
         self._committed[stream] = stop
         self._t_last[stream] = t_last
 
@@ -670,315 +585,3 @@ def _columns(spec: StreamSpec, kind: str, items: list, times: list[float]) -> di
         for name in spec.fields:
             columns[name] = np.array([m[name] for m in items], dtypes[name])
     return columns
-
-
-def _atomic_write_bytes(path: Path, data) -> None:
-    """Write ``data`` to ``path`` through a temporary file and ``os.replace`` (never torn)."""
-    tmp = path.with_name(f"{path.name}.{uuid.uuid4().hex[:12]}.partial")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
-def _set_array_rows(array_dir: Path, rows: int) -> None:
-    """Replace shape[0] in a zarr v3 array's ``zarr.json`` (atomically)."""
-    meta_path = array_dir / "zarr.json"
-    doc = json.loads(meta_path.read_bytes())
-    doc["shape"] = [rows, *doc["shape"][1:]]
-    _atomic_write_bytes(meta_path, json.dumps(doc, indent=2).encode())
-
-
-def _write_group_attrs(group_dir: Path, attributes: dict) -> None:
-    """Replace a zarr v3 group's ``zarr.json`` (the whole document: a group has nothing else)."""
-    doc = {"attributes": attributes, "zarr_format": 3, "node_type": "group"}
-    _atomic_write_bytes(group_dir / "zarr.json", json.dumps(doc, allow_nan=False).encode())
-
-
-class _ChunkWriter:
-    """Writes one zarr v3 array's chunk files directly: encode + atomic file replace.
-
-    zarr's own write path costs several times the compression in Python (event
-    loop, futures, threads) and that time holds the GIL the simulation needs.
-    This does what the array's metadata prescribes (regular grid along time,
-    default ``c/i/0/..`` chunk keys, little-endian ``bytes`` + ``zstd``), checked by
-    :meth:`supports`; edge chunks are stored full size, padded with the fill
-    value, as zarr does. The current partial chunk is kept in memory, so a
-    flush never reads a chunk back.
-    """
-
-    def __init__(self, array, array_dir: Path, chunk: int, row_shape: tuple[int, ...], dtype: np.dtype):
-        self._metadata = array.metadata
-        self._dir = array_dir
-        self._chunk = chunk
-        self._row_shape = row_shape
-        self._dtype = dtype
-        self._fill = _fill_value(dtype)
-        self._codec = numcodecs.Zstd(level=ZSTD_LEVEL, checksum=True)
-        self._zeros = (0,) * len(row_shape)
-        self._made_dirs: set[Path] = set()
-        self._tail: np.ndarray | None = None
-        self._tail_index = -1
-
-    @staticmethod
-    def supports(array, chunk: int, row_shape: tuple[int, ...], dtype: np.dtype) -> bool:
-        m = array.metadata
-        if RegularChunkGrid is None or DefaultChunkKeyEncoding is None:
-            return False
-        try:
-            codecs = m.codecs
-            return (
-                sys.byteorder == "little"
-                and dtype.byteorder in ("=", "<", "|")
-                and m.zarr_format == 3
-                and isinstance(m.chunk_grid, RegularChunkGrid)
-                and tuple(m.chunk_grid.chunk_shape) == (chunk, *row_shape)
-                and isinstance(m.chunk_key_encoding, DefaultChunkKeyEncoding)
-                and m.chunk_key_encoding.separator == "/"
-                and len(codecs) == 2
-                and isinstance(codecs[0], BytesCodec)
-                and (codecs[0].endian is None or codecs[0].endian.value == "little")
-                and isinstance(codecs[1], ZstdCodec)
-                and codecs[1].level == ZSTD_LEVEL
-                and codecs[1].checksum is True
-                and not m.storage_transformers
-                and np.dtype(m.data_type.to_native_dtype()) == dtype
-            )
-        except Exception:  # noqa: BLE001 - unknown layout: use zarr's own write path
-            return False
-
-    def write(self, start: int, values: np.ndarray) -> None:
-        chunk = self._chunk
-        n = len(values)
-        pos, index = 0, start
-        while pos < n:
-            ci, offset = divmod(index, chunk)
-            take = min(chunk - offset, n - pos)
-            if offset == 0 and take == chunk:
-                self._put(ci, values[pos : pos + take])  # a whole chunk, straight from the buffer
-                self._tail, self._tail_index = None, -1
-            else:
-                if self._tail_index != ci:
-                    if offset != 0:
-                        raise RuntimeError(f"chunk {ci} of {self._dir} continued without its start")
-                    self._tail = np.full((chunk, *self._row_shape), self._fill, self._dtype)
-                    self._tail_index = ci
-                self._tail[offset : offset + take] = values[pos : pos + take]
-                self._put(ci, self._tail)
-                if offset + take == chunk:
-                    self._tail, self._tail_index = None, -1
-            pos += take
-            index += take
-
-    def _put(self, ci: int, block: np.ndarray) -> None:
-        encoded = self._codec.encode(np.ascontiguousarray(block))
-        path = self._dir / self._metadata.encode_chunk_key((ci, *self._zeros))
-        parent = path.parent
-        if parent not in self._made_dirs:
-            parent.mkdir(parents=True, exist_ok=True)
-            self._made_dirs.add(parent)
-        _atomic_write_bytes(path, encoded)
-
-
-# --------------------------------------------------------------------- reader
-class EpisodeReader:
-    """Read one episode (implements :class:`~.episode_format.EpisodeSource`).
-
-    Only committed samples are visible (see the module docstring); an episode
-    still ``recording`` (live or crashed) reads up to its last flushed chunk.
-    """
-
-    def __init__(self, path: Path):
-        self.path = path = Path(path)
-        if not (path / "zarr.json").is_file():
-            raise EpisodeError(f"no episode at {path}")
-        try:
-            root = _open_root(path, "r")
-            attrs = root.attrs.asdict()
-        except Exception as exc:  # noqa: BLE001
-            raise EpisodeError(f"corrupt episode {path}: {type(exc).__name__}: {exc}") from exc
-        if attrs.get("format") != FORMAT_NAME:
-            raise EpisodeError(f"not a tactilab episode: {path} (format {attrs.get('format')!r})")
-        if attrs.get("format_version", 0) > FORMAT_VERSION:
-            raise EpisodeError(f"episode {path} has format version {attrs['format_version']}, newer than this reader")
-        try:
-            self.specs = {name: _spec_from_json(name, s) for name, s in attrs["streams"].items()}
-        except (KeyError, TypeError, ValueError) as exc:
-            raise EpisodeError(f"corrupt episode {path}: bad stream specs ({exc})") from exc
-        self._root_attrs = attrs
-        self._arrays: dict[str, dict[str, zarr.Array]] = {}
-        self._counts: dict[str, int] = {}
-        self._t_cache: dict[str, np.ndarray] = {}
-        status = attrs.get("status", STATUS_RECORDING)
-        stored_counts = attrs.get("frame_counts") or {}
-        for name, spec in self.specs.items():
-            try:
-                group = root[name]
-                arrays = {f: root[f"{name}/{f}"] for f in ("t", *spec.fields)}
-                committed = int(group.attrs.get("committed_length", 0))
-            except Exception as exc:  # noqa: BLE001
-                raise EpisodeError(f"corrupt episode {path}: stream {name!r}: {type(exc).__name__}: {exc}") from exc
-            n = min([committed, *(a.shape[0] for a in arrays.values())])
-            if status == STATUS_COMPLETE and name in stored_counts:
-                n = min(n, int(stored_counts[name]))
-            self._arrays[name] = arrays
-            if status != STATUS_COMPLETE and n:
-                t = self._read_array(name, "t", arrays["t"], slice(0, n))
-                n = _valid_prefix(t)
-                self._t_cache[name] = t[:n]
-            self._counts[name] = n
-        self.status: str = status
-
-    # ------------------------------------------------------------- EpisodeSource
-    def streams(self) -> list[str]:
-        return list(self.specs)
-
-    @property
-    def frame_counts(self) -> dict[str, int]:
-        """Readable samples per stream."""
-        return dict(self._counts)
-
-    @property
-    def attrs(self) -> dict:
-        """User attrs + ``status``, ``frame_counts`` (readable) and ``rates_hz``."""
-        out = {k: v for k, v in self._root_attrs.items() if k not in ("format", "format_version", "streams")}
-        out["status"] = self.status
-        out["frame_counts"] = self.frame_counts
-        out["rates_hz"] = {name: spec.rate_hz for name, spec in self.specs.items()}
-        return out
-
-    def timestamps(self, stream: str) -> np.ndarray:
-        t = self._t_cache.get(stream)
-        if t is None:
-            t = self.read(stream, "t")
-            self._t_cache[stream] = t
-        view = t.view()
-        view.flags.writeable = False
-        return view
-
-    def fields(self, stream: str) -> list[str]:
-        """Field names of ``stream`` (without ``t``)."""
-        return list(self._spec(stream).fields)
-
-    def read(self, stream: str, field: str, indices: np.ndarray | slice | None = None) -> np.ndarray:
-        """Samples ``indices`` (None: all, a slice, or integer indices) of ``field`` (``t`` too)."""
-        self._spec(stream)
-        arrays = self._arrays[stream]
-        if field not in arrays:
-            raise KeyError(f"stream {stream!r} has no field {field!r} (fields: {list(arrays)})")
-        array = arrays[field]
-        n = self._counts[stream]
-        if indices is None:
-            return self._read_array(stream, field, array, slice(0, n))
-        if isinstance(indices, slice):
-            start, stop, step = indices.indices(n)
-            if step == 1:
-                return self._read_array(stream, field, array, slice(start, max(start, stop)))
-            indices = np.arange(start, stop, step)
-        idx = np.asarray(indices)
-        if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
-            raise TypeError(f"indices must be None, a slice or a 1-D integer array, got {idx.dtype} {idx.shape}")
-        if idx.size == 0:
-            return np.empty((0, *array.shape[1:]), array.dtype)
-        idx = idx.astype(np.int64, copy=False)
-        if idx.min() < 0 or idx.max() >= n:
-            raise IndexError(f"stream {stream!r}: indices outside [0, {n})")
-        increasing = bool(np.all(idx[1:] > idx[:-1]))
-        if increasing:
-            return self._read_array(stream, field, array, idx)
-        unique, inverse = np.unique(idx, return_inverse=True)
-        return self._read_array(stream, field, array, unique)[inverse]
-
-    def _read_array(self, stream: str, field: str, array, selection) -> np.ndarray:
-        try:
-            if isinstance(selection, slice):
-                if selection.stop <= selection.start:
-                    return np.empty((0, *array.shape[1:]), array.dtype)
-                return array[selection]
-            return _read_sorted(array, selection)
-        except Exception as exc:  # noqa: BLE001
-            raise EpisodeError(
-                f"episode {self.path}: cannot read {stream}/{field}: {type(exc).__name__}: {exc}"
-            ) from exc
-
-    def _spec(self, stream: str) -> StreamSpec:
-        try:
-            return self.specs[stream]
-        except KeyError:
-            raise KeyError(f"episode {self.path} has no stream {stream!r} (streams: {list(self.specs)})") from None
-
-
-_READ_RUN_BYTES = 64 * 1024 * 1024
-"""Most bytes :func:`_read_sorted` decodes in one zarr call."""
-
-
-def _read_sorted(array, idx: np.ndarray) -> np.ndarray:
-    """Rows ``idx`` (sorted, unique) of ``array``, decoding each touched chunk once.
-
-    zarr's orthogonal selection decodes the same chunks but is several times
-    slower. Here each run of consecutive touched chunks is one plain slice
-    (zarr decodes its chunks concurrently), and the rows are picked in numpy.
-    """
-    if idx.size and idx[-1] - idx[0] + 1 == idx.size:
-        return array[int(idx[0]) : int(idx[-1]) + 1]  # contiguous: one slice
-    chunk = array.chunks[0]
-    row_bytes = max(1, array.dtype.itemsize * int(np.prod(array.shape[1:], dtype=np.int64)))
-    max_chunks = max(1, _READ_RUN_BYTES // (row_bytes * chunk))
-    out = np.empty((idx.size, *array.shape[1:]), array.dtype)
-    cid = idx // chunk
-    # Split where the next touched chunk is not adjacent, or the run grows too long.
-    starts = [0]
-    first_chunk = cid[0]
-    for i in np.flatnonzero(np.diff(cid)) + 1:
-        if cid[i] != cid[i - 1] + 1 or cid[i] - first_chunk >= max_chunks:
-            starts.append(int(i))
-            first_chunk = cid[i]
-    starts.append(idx.size)
-    for a, b in zip(starts[:-1], starts[1:]):
-        lo, hi = int(idx[a]), int(idx[b - 1]) + 1
-        out[a:b] = array[lo:hi][idx[a:b] - lo]
-    return out
-
-
-# --------------------------------------------------------------------- recovery
-def recover_episode(path: Path, *, force: bool = False) -> dict[str, int]:
-    """Mark an episode whose recording died (status ``recording``) as ``incomplete``.
-
-    Truncates every stream to its readable length (committed, with finite,
-    non-decreasing ``t``), removes temporary files, and writes the corrected
-    ``frame_counts`` and ``status="incomplete"`` last. Returns the frame counts;
-    for an episode that is not ``recording`` it changes nothing (idempotent).
-    Refuses (``EpisodeError``) while the recording process is still alive (a
-    writer of this process, or its pid on this host), unless ``force``.
-    """
-    path = Path(path)
-    reader = EpisodeReader(path)
-    counts = reader.frame_counts
-    if reader.status != STATUS_RECORDING:
-        return counts
-    if not force and _writer_alive(path, reader._root_attrs):
-        writer = reader._root_attrs.get("writer")
-        raise EpisodeError(f"episode {path} is still being recorded (writer {writer}); not recovering it")
-    try:
-        root = _open_root(path, "r+")
-        t_last = {}
-        for name, spec in reader.specs.items():
-            n = counts[name]
-            for f in ("t", *spec.fields):
-                array = root[f"{name}/{f}"]
-                if array.shape[0] != n:
-                    array.resize((n, *array.shape[1:]))
-            t = reader.timestamps(name)
-            t_last[name] = float(t[-1]) if n else None
-            root[name].update_attributes({"committed_length": n, "t_last": t_last[name]})
-        for dirpath, _, files in os.walk(path):
-            for fname in files:
-                if fname.endswith(".partial"):
-                    os.unlink(os.path.join(dirpath, fname))
-        root.update_attributes(
-            {"frame_counts": counts, "t_last": t_last, "status": STATUS_INCOMPLETE, "recovered": True}
-        )
-    except EpisodeError:
-        raise
-    except Exception as exc:  # noqa: BLE001
-        raise EpisodeError(f"cannot recover episode {path}: {type(exc).__name__}: {exc}") from exc
-    return counts
