@@ -70,66 +70,24 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
-from ...policy.data.downsample import TICK_TOLERANCE_S, Alignment, align_episode, check_f_ds
+from ...policy.data.downsample import TICK_TOLERANCE_S, Alignment, align_episode
 from ..demos import DemoSummary, list_demos
 from ..storage.episode_store import EpisodeError, EpisodeReader
 from ..storage.models import DatasetRow, DemoStatus
+from .lerobot_layout import (ACTIONS, ALIGN_STREAMS, CHUNKS_SIZE, CODEBASE_VERSION, DATA_FILES_SIZE_IN_MB, DATA_PATH,
+                             DEFAULT_FEATURES, EPISODES_PATH, IMAGE_FEATURES, IMAGE_PATH, IMAGE_STRUCT, POSE_NAMES,
+                             PROVENANCE_PATH, ROBOT_TYPE, TASK, TASKS_PATH, VIDEO_FILES_SIZE_IN_MB, WRENCH_NAMES,
+                             ExportError, as_rgb, check_out_dir, data_schema, encode_png, fixed_list, checked_fps,
+                             image_shape, tasks_table)
+from .lerobot_stats import array_stats, channel_histograms, histogram_stats, jsonable
 
-CODEBASE_VERSION = "v3.0"
-TASK = "light the match on the striker strip"
-ROBOT_TYPE = "franka_panda"
-
-CHUNKS_SIZE = 1000
-"""Files per chunk folder (LeRobot's default)."""
-DATA_FILES_SIZE_IN_MB = 100
-"""A data parquet file is closed once the next episode would take it past this size (MB)."""
-VIDEO_FILES_SIZE_IN_MB = 500
-"""Written to info.json for completeness; this exporter writes no videos."""
-
-DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-IMAGE_PATH = "images/{image_key}/episode-{episode_index:06d}/frame-{frame_index:06d}.png"
-TASKS_PATH = "meta/tasks.parquet"
-PROVENANCE_PATH = "meta/tactilab_export.json"
-
-IMAGE_FEATURES: dict[str, str] = {
-    "observation.images.gelsight": "gelsight",
-    "observation.images.evetac": "evetac",
-    "observation.images.realsense": "realsense",
-}
-"""Image feature key → recorded stream (field ``frames``)."""
-ALIGN_STREAMS = ("proprio", "gelsight", "evetac", "realsense")
-"""The streams aligned per episode: the full sensor set, as training with every sensor sees it."""
-
-POSE_NAMES = ["x", "y", "z", "qx", "qy", "qz", "qw"]
-WRENCH_NAMES = ["fx", "fy", "fz", "tx", "ty", "tz"]
-ACTIONS = ("next_ee_pose", "target_pose")
-QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
-"""Quantiles LeRobot keeps in its statistics."""
-DEFAULT_FEATURES = {
-    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
-    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
-    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
-    "index": {"dtype": "int64", "shape": [1], "names": None},
-    "task_index": {"dtype": "int64", "shape": [1], "names": None},
-}
-
-_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-_IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-
-
-class ExportError(ValueError):
-    """The export cannot be made (unknown or empty dataset, occupied output folder, bad fps, …).
-
-    Nothing has been written to the output folder when this is raised.
-    """
+__all__ = ["export_lerobot", "ExportError", "ALIGN_STREAMS", "IMAGE_FEATURES", "TASK"]
 
 
 @dataclass
@@ -140,157 +98,6 @@ class _Planned:
     reader: EpisodeReader
     alignment: Alignment
 
-
-# ------------------------------------------------------------------ statistics
-def _array_stats(values: np.ndarray) -> dict[str, np.ndarray]:
-    """LeRobot statistics of (N,) or (N, D) values, per dimension (float64)."""
-    x = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
-    stats = {
-        "min": x.min(axis=0),
-        "max": x.max(axis=0),
-        "mean": x.mean(axis=0),
-        "std": x.std(axis=0),
-        "count": np.array([x.shape[0]], dtype=np.int64),
-    }
-    for key, q in QUANTILES.items():
-        stats[key] = np.quantile(x, q, axis=0)
-    return stats
-
-
-def _channel_histograms(frames: np.ndarray) -> np.ndarray:
-    """(C, 256) pixel counts per channel of (N, H, W, C) uint8 frames (exact int64 counts)."""
-    hist = np.zeros((frames.shape[-1], 256), np.int64)
-    for frame in frames:  # per frame: OpenCV's float32 bins stay exact (< 2**24 pixels)
-        for c in range(frames.shape[-1]):
-            hist[c] += cv2.calcHist([frame], [c], None, [256], [0, 256]).reshape(-1).astype(np.int64)
-    return hist
-
-
-def _histogram_stats(hist: np.ndarray, n_frames: int) -> dict[str, np.ndarray]:
-    """LeRobot image statistics (shape (C, 1, 1), [0, 1] units) from per-channel histograms."""
-    hist = hist.astype(np.float64)
-    levels = np.arange(hist.shape[1], dtype=np.float64) / 255.0
-    n = hist.sum(axis=1)
-    mean = (hist * levels).sum(axis=1) / n
-    var = (hist * (levels[None, :] - mean[:, None]) ** 2).sum(axis=1) / n
-    seen = hist > 0
-    cdf = np.cumsum(hist, axis=1) / n[:, None]
-    stats = {
-        "min": levels[np.argmax(seen, axis=1)],
-        "max": levels[hist.shape[1] - 1 - np.argmax(seen[:, ::-1], axis=1)],
-        "mean": mean,
-        "std": np.sqrt(np.maximum(var, 0.0)),
-    }
-    for key, q in QUANTILES.items():
-        stats[key] = levels[np.argmax(cdf >= q - 1e-12, axis=1)]
-    out = {k: v.reshape(-1, 1, 1) for k, v in stats.items()}
-    out["count"] = np.array([n_frames], dtype=np.int64)
-    return out
-
-
-def _jsonable(stats: dict[str, dict[str, np.ndarray]]) -> dict:
-    return {key: {k: v.tolist() for k, v in s.items()} for key, s in stats.items()}
-
-
-# ------------------------------------------------------------------ helpers
-def _fixed_list(values: np.ndarray) -> pa.Array:
-    values = np.ascontiguousarray(values, dtype=np.float32)
-    return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), values.shape[1])
-
-
-def _hf_feature(feature: dict) -> dict:
-    """The Hugging Face ``datasets`` feature (JSON) of a LeRobot feature, for the parquet metadata."""
-    if feature["dtype"] == "image":
-        return {"_type": "Image"}
-    value = {"dtype": feature["dtype"], "_type": "Value"}
-    if feature["shape"] == [1]:
-        return value
-    return {"feature": value, "length": feature["shape"][0], "_type": "Sequence"}
-
-
-def _data_schema(features: dict) -> pa.Schema:
-    fields = []
-    for key, ft in features.items():
-        if ft["dtype"] == "image":
-            fields.append(pa.field(key, _IMAGE_STRUCT))
-        elif ft["shape"] == [1]:
-            fields.append(pa.field(key, pa.from_numpy_dtype(np.dtype(ft["dtype"]))))
-        else:
-            fields.append(pa.field(key, pa.list_(pa.from_numpy_dtype(np.dtype(ft["dtype"])), ft["shape"][0])))
-    hf = {"info": {"features": {key: _hf_feature(ft) for key, ft in features.items()}}}
-    return pa.schema(fields, metadata={"huggingface": json.dumps(hf)})
-
-
-def _tasks_table() -> pa.Table:
-    """``meta/tasks.parquet``: what ``pandas.read_parquet`` returns as a frame indexed by ``task``."""
-    pandas_meta = {
-        "index_columns": ["task"],
-        "column_indexes": [
-            {"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}
-        ],
-        "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
-            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
-        ],
-        "creator": {"library": "pyarrow", "version": pa.__version__},
-        "pandas_version": "2.2.0",
-    }
-    schema = pa.schema([("task_index", pa.int64()), ("task", pa.string())], metadata={"pandas": json.dumps(pandas_meta)})
-    return pa.Table.from_arrays([pa.array([0], pa.int64()), pa.array([TASK], pa.string())], schema=schema)
-
-
-def _encode_png(frame: np.ndarray, path: Path | None) -> bytes:
-    """PNG of an (H, W, 3) RGB frame, also written to ``path`` unless it is None."""
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), _PNG_PARAMS)
-    if not ok:  # pragma: no cover - OpenCV fails only on invalid input
-        raise ExportError(f"could not encode a {frame.shape} frame as PNG")
-    data = buf.tobytes()
-    if path is not None:
-        path.write_bytes(data)
-    return data
-
-
-def _as_rgb(frames: np.ndarray, stream: str) -> np.ndarray:
-    """(N, H, W, 3) uint8 from (N, H, W) grayscale or (N, H, W, 3) RGB frames."""
-    if frames.dtype != np.uint8:
-        raise ExportError(f"stream {stream!r}: frames are {frames.dtype}, expected uint8")
-    if frames.ndim == 3:
-        return np.repeat(frames[..., None], 3, axis=-1)
-    if frames.ndim == 4 and frames.shape[-1] == 3:
-        return frames
-    raise ExportError(f"stream {stream!r}: frames of shape {frames.shape[1:]} are neither (H, W) nor (H, W, 3)")
-
-
-def _image_shape(reader: EpisodeReader, stream: str) -> list[int]:
-    shape = tuple(reader.specs[stream].fields["frames"].shape)
-    if len(shape) == 2:
-        return [shape[0], shape[1], 3]
-    if len(shape) == 3 and shape[2] == 3:
-        return list(shape)
-    raise ExportError(f"stream {stream!r}: frames of shape {shape} are neither (H, W) nor (H, W, 3)")
-
-
-def _check_out_dir(out: Path) -> None:
-    if out.exists() or out.is_symlink():
-        if not out.is_dir():
-            raise ExportError(f"output {out} exists and is not a folder; nothing was written")
-        if any(out.iterdir()):
-            raise ExportError(f"output folder {out} exists and is not empty; refusing to overwrite it (nothing was written)")
-
-
-def _fps_int(fps: float) -> int:
-    try:
-        value = float(fps)
-    except (TypeError, ValueError):
-        raise ExportError(f"fps must be a number, got {fps!r}") from None
-    rounded = int(round(value)) if np.isfinite(value) else 0
-    if rounded <= 0 or abs(value - rounded) > 1e-9:
-        raise ExportError(f"fps must be a positive whole number of frames per second (LeRobot stores an integer fps), got {fps!r}")
-    try:
-        check_f_ds(rounded, ALIGN_STREAMS)
-    except ValueError as exc:
-        raise ExportError(f"fps: {exc}") from None
-    return rounded
 
 
 # ------------------------------------------------------------------ planning
@@ -340,10 +147,10 @@ def _plan(data_dir: Path, demos: list[DemoSummary], fps: int) -> tuple[list[_Pla
 
 
 def _features(planned: list[_Planned]) -> dict:
-    shapes = {key: _image_shape(planned[0].reader, stream) for key, stream in IMAGE_FEATURES.items()}
+    shapes = {key: image_shape(planned[0].reader, stream) for key, stream in IMAGE_FEATURES.items()}
     for p in planned[1:]:
         for key, stream in IMAGE_FEATURES.items():
-            other = _image_shape(p.reader, stream)
+            other = image_shape(p.reader, stream)
             if other != shapes[key]:
                 raise ExportError(
                     f"demo {p.demo.id}: {stream} frames are {other[:2]}, demo {planned[0].demo.id}'s {shapes[key][:2]}; "
@@ -392,13 +199,13 @@ def export_lerobot(
     ``action``, or a complete demo that cannot be read; nothing is written to ``out_dir`` then.
     """
     started = time.perf_counter()
-    fps_int = _fps_int(fps)
+    fps_int = checked_fps(fps)
     if action not in ACTIONS:
         raise ExportError(f"action must be one of {', '.join(ACTIONS)}, got {action!r}")
     if not data_files_size_in_mb > 0:
         raise ExportError(f"data_files_size_in_mb must be > 0, got {data_files_size_in_mb!r}")
     out = Path(out_dir).expanduser().absolute()
-    _check_out_dir(out)
+    check_out_dir(out)
     demos = _select_demos(sessions, dataset, include_incomplete)
     planned, skipped = _plan(Path(data_dir), demos, fps_int)
     if not planned:
@@ -413,7 +220,7 @@ def export_lerobot(
         with ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="lerobot-png") as pool:
             result = _write_export(tmp, planned, features, fps_int, action, data_files_size_in_mb, image_files, pool, progress)
         _write_meta(tmp, dataset, planned, skipped, features, fps_int, action, data_files_size_in_mb, image_files, result)
-        _check_out_dir(out)  # still free? (someone may have written there meanwhile)
+        check_out_dir(out)  # still free? (someone may have written there meanwhile)
         os.rename(tmp, out)  # onto a missing or empty folder: atomic on POSIX
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -448,7 +255,7 @@ def _write_export(
     progress: Callable[[int, int, dict | None], None] | None,
 ) -> dict:
     """Data parquet files and PNGs, episode by episode; returns what the metadata needs."""
-    schema = _data_schema(features)
+    schema = data_schema(features)
     limit_bytes = float(data_files_size_in_mb) * 1024 * 1024
     chunk_index = file_index = 0
     writer: pq.ParquetWriter | None = None
@@ -502,9 +309,9 @@ def _write_export(
     finally:
         if writer is not None:
             writer.close()
-    stats = {key: _array_stats(np.concatenate(v)) for key, v in lowdim_all.items()}
+    stats = {key: array_stats(np.concatenate(v)) for key, v in lowdim_all.items()}
     for key in IMAGE_FEATURES:
-        stats[key] = _histogram_stats(hist_all[key], global_index)
+        stats[key] = histogram_stats(hist_all[key], global_index)
     return {"episodes": episodes, "stats": {k: stats[k] for k in features}, "total_frames": global_index, "data_files": data_files}
 
 
@@ -545,22 +352,22 @@ def _episode_columns(
     }
     columns: dict[str, pa.Array] = {}
     for key in ("observation.state", "action", "observation.wrench"):
-        columns[key] = _fixed_list(lowdim[key])
+        columns[key] = fixed_list(lowdim[key])
     for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
         columns[key] = pa.array(lowdim[key])
-    ep_stats = {key: _array_stats(v) for key, v in lowdim.items()}
+    ep_stats = {key: array_stats(v) for key, v in lowdim.items()}
     hists = {}
     for key, stream in IMAGE_FEATURES.items():
-        frames = _as_rgb(reader.read(stream, "frames", al.indices[stream]), stream)
+        frames = as_rgb(reader.read(stream, "frames", al.indices[stream]), stream)
         rels = [IMAGE_PATH.format(image_key=key, episode_index=ep_index, frame_index=j) for j in range(length)]
         if image_files:
             (root / rels[0]).parent.mkdir(parents=True, exist_ok=True)
-        pngs = list(pool.map(_encode_png, frames, [root / r if image_files else None for r in rels]))
+        pngs = list(pool.map(encode_png, frames, [root / r if image_files else None for r in rels]))
         columns[key] = pa.StructArray.from_arrays(
-            [pa.array(pngs, pa.binary()), pa.array(rels, pa.string())], fields=list(_IMAGE_STRUCT)
+            [pa.array(pngs, pa.binary()), pa.array(rels, pa.string())], fields=list(IMAGE_STRUCT)
         )
-        hists[key] = _channel_histograms(frames)
-        ep_stats[key] = _histogram_stats(hists[key], length)
+        hists[key] = channel_histograms(frames)
+        ep_stats[key] = histogram_stats(hists[key], length)
     return columns, ep_stats, {"lowdim": lowdim, "hist": hists}
 
 
@@ -617,8 +424,8 @@ def _write_meta(
     episodes_path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.table(cols), episodes_path, compression="snappy")
 
-    pq.write_table(_tasks_table(), root / TASKS_PATH)
-    (meta / "stats.json").write_text(json.dumps(_jsonable(result["stats"]), indent=2))
+    pq.write_table(tasks_table(), root / TASKS_PATH)
+    (meta / "stats.json").write_text(json.dumps(jsonable(result["stats"]), indent=2))
 
     info = {
         "codebase_version": CODEBASE_VERSION,
