@@ -37,7 +37,7 @@ class JobService:
                        max_steps: int | None = None, seed: int = 0, preset_overrides: dict | None = None) -> dict:
         """Validate and start a training job; ValueError / KeyError (no dataset) before anything runs."""
         from ..policy.train.jobs import start_job
-        from ..policy.train.trainer import TrainConfig
+        from ..policy.train.config import TrainConfig
 
         config = TrainConfig(dataset=dataset, sensors=tuple(sensors), preset=preset, epochs=epochs, max_steps=max_steps,
                              seed=seed, preset_overrides=dict(preset_overrides or {}), data_dir=str(self.data_dir),
@@ -59,7 +59,7 @@ class JobService:
 
     def resume(self, job_id: int) -> dict:
         from ..policy.train.jobs import start_job
-        from ..policy.train.trainer import resume_config
+        from ..policy.train.config import resume_config
 
         row = self._row(job_id)
         status = self.status(row.run_dir)

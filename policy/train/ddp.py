@@ -1,7 +1,7 @@
 """Multi-GPU / multi-process training through ``torchrun`` (DistributedDataParallel).
 
 One process per GPU (or per CPU share), each running :func:`tactilab.policy.train.trainer.train`
-with a :class:`~.trainer.DistContext`::
+with a :class:`~.distributed.DistContext`::
 
     # all GPUs of one machine (backend nccl, bf16 autocast):
     torchrun --standalone --nproc_per_node=gpu -m tactilab.policy.train.ddp \\

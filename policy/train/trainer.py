@@ -1,4 +1,4 @@
-"""Training jobs of the diffusion policy: ``TrainConfig`` and :func:`train`.
+"""Training jobs of the diffusion policy: :func:`train` runs a :class:`~.config.TrainConfig`.
 
 One run = one folder (``run_dir``, see :mod:`.runlog` for the files). :func:`train`
 
@@ -35,212 +35,30 @@ Multi-process (``torchrun``) runs go through :mod:`.ddp`, which calls :func:`tra
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from contextlib import nullcontext
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
 from torch import nn
-from torch.utils.data import Sampler
 
 from . import runlog
-from .cpu_threads import cpu_threads, usable_cores
 from .checkpoint import FORMAT, atomic_torch_save, capture_rng, load_checkpoint, restore_rng, seed_everything
+from .config import DEVICES, SPLITS, TrainConfig, resume_config
+from .cpu_threads import cpu_threads, usable_cores
+from .distributed import DistContext, EpochShardSampler, all_reduce_sums, barrier, broadcast_flag, derive_seed, gather
 from .evaluation import SUM_KEYS, eval_indices, evaluate_sums, executed_steps, finalize
 from .optim import EMA, cosine_with_warmup, effective_warmup, param_groups
 
-SPLITS = ("auto", "thesis", "none")
-DEVICES = ("auto", "cpu", "cuda")
+__all__ = ["train", "train_step", "check_dataset", "open_datasets", "image_specs_for", "build_policy", "TrainConfig",
+           "TrainingCancelled", "resume_config", "DistContext", "derive_seed", "SPLITS", "DEVICES"]
 
 
 class TrainingCancelled(Exception):
     """Raised inside :func:`train` when ``<run_dir>/CANCEL`` appears or ``should_stop()`` is true."""
-
-
-@dataclass
-class TrainConfig:
-    """What one training run does. Paths may be str or Path; None = default.
-
-    ``preset``: a name of :data:`tactilab.policy.model.presets.PRESETS`;
-    ``preset_overrides``: fields of the preset changed for this run (e.g. ``{"lr": 3e-4}``);
-    ``epochs`` / ``batch_size``: override the preset's; ``max_steps``: stop after this many
-    optimiser steps in total (the LR schedule then spans ``max_steps``).
-    ``eval_every_epochs``: evaluate every N epochs (and always after the last);
-    ``eval_max_samples``: evaluate on at most this many test samples, spread evenly (None: all).
-    ``split``: ``"auto"``, ``"thesis"`` or ``"none"`` (see the module docstring).
-    ``run_dir``: default ``<data_dir>/runs/<dataset>-<preset>-<sensors>-<YYYYmmdd-HHMMSS>``.
-    ``device``: ``"auto"`` (CUDA when present), ``"cpu"``, ``"cuda"``.
-    ``num_threads``: torch intra-op threads on CPU (None: the usable cores / local ranks).
-    ``action_field``: what the policy learns to command — ``"target_pose"`` (default: the
-    impedance target the demonstrator commanded) or ``"ee_pose"`` (thesis: the measured EE
-    pose). Under impedance control the EE lags the target and the press force on the
-    striker comes from the target lying below the surface, so an EE-pose policy replayed
-    through the same controller presses too lightly (measured in the simulated cell:
-    weak strikes, no ignitions); on the real robot with kinesthetic teaching both coincide.
-    """
-
-    dataset: str
-    sensors: tuple[str, ...] = ("realsense", "gelsight", "evetac")
-    preset: str = "cpu"
-    preset_overrides: dict[str, Any] = field(default_factory=dict)
-    seed: int = 0
-    epochs: int | None = None
-    max_steps: int | None = None
-    batch_size: int | None = None
-    eval_every_epochs: int = 1
-    eval_max_samples: int | None = 512
-    split: str = "auto"
-    data_dir: str | Path = "data"
-    database_url: str | None = None
-    run_dir: str | Path | None = None
-    device: str = "auto"
-    num_workers: int = 0
-    num_threads: int | None = None
-    action_field: str = "target_pose"
-    relative_actions: bool = False
-    """Action positions relative to the current EE position (see ``SequenceConfig.relative_position``)."""
-    trim_after_contact_s: float | None = None
-    """Train only up to this long after each demo's last contact (see ``SequenceConfig``)."""
-    ee_pose_noise_m: float = 0.0
-    """Noise on the observed EE positions in training, m (see ``SequenceConfig.ee_pose_noise_m``)."""
-    realsense_roi: tuple[int, ...] | None = None
-    """RealSense crop before the resize: (height, width[, dy, dx]) px of the recorded frame; None: the
-    default centre 180 px square of the simulator's 240 × 320 frame. Set it for a real camera mount
-    (the 640 × 480 RealSense frame: e.g. (360, 360))."""
-
-    def __post_init__(self):
-        from ..data.sequence_dataset import SENSORS
-
-        items = (self.sensors,) if isinstance(self.sensors, str) else tuple(self.sensors)
-        sensors = tuple(name.strip() for item in items for name in str(item).split(",") if name.strip())
-        if not sensors:
-            raise ValueError(f"sensors: the combination is empty; choose a non-empty subset of {', '.join(SENSORS)}")
-        for s in sensors:
-            if s not in SENSORS:
-                raise ValueError(f"unknown sensor {s!r}; choose from {', '.join(SENSORS)}")
-        if len(set(sensors)) != len(sensors):
-            raise ValueError(f"sensors: duplicate entries in {','.join(sensors)}")
-        self.sensors = tuple(s for s in SENSORS if s in sensors)  # the policy's (fixed) order
-        if not self.dataset or not isinstance(self.dataset, str):
-            raise ValueError("dataset: a dataset name is required")
-        for name in ("epochs", "max_steps", "batch_size", "eval_max_samples", "num_threads"):
-            v = getattr(self, name)
-            if v is not None and (int(v) != v or v < 1):
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        if int(self.eval_every_epochs) != self.eval_every_epochs or self.eval_every_epochs < 1:
-            raise ValueError(f"eval_every_epochs must be an integer >= 1, got {self.eval_every_epochs!r}")
-        if self.num_workers < 0:
-            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
-        if self.split not in SPLITS:
-            raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
-        from ..data.sequence_dataset import ACTION_FIELDS
-
-        if self.action_field not in ACTION_FIELDS:
-            raise ValueError(f"action_field must be one of {ACTION_FIELDS}, got {self.action_field!r}")
-        if self.device not in DEVICES:
-            raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
-        self.preset_overrides = dict(self.preset_overrides or {})
-        self.data_dir = str(Path(self.data_dir).expanduser().absolute())
-        if self.run_dir is not None:
-            self.run_dir = str(Path(self.run_dir).expanduser().absolute())
-        self.resolved_preset()  # unknown preset / bad override → ValueError now
-
-    def resolved_preset(self):
-        """The preset of this run: ``preset`` with ``preset_overrides``, ``epochs`` and ``batch_size`` applied."""
-        from ..model.presets import PolicyPreset, get_preset
-
-        base = get_preset(self.preset)
-        changes = dict(self.preset_overrides)
-        known = {f.name for f in dataclasses.fields(PolicyPreset)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise ValueError(f"unknown preset field(s) {unknown}; known: {sorted(known)}")
-        if self.epochs is not None:
-            changes["epochs"] = int(self.epochs)
-        if self.batch_size is not None:
-            changes["batch_size"] = int(self.batch_size)
-        return base.replace(**changes) if changes else base
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["sensors"] = list(self.sensors)
-        for k in ("data_dir", "run_dir"):
-            d[k] = None if d[k] is None else str(d[k])
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in known})
-
-    def default_run_dir(self) -> Path:
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        return Path(self.data_dir) / "runs" / f"{self.dataset}-{self.preset}-{'+'.join(self.sensors)}-{stamp}"
-
-
-@dataclass(frozen=True)
-class DistContext:
-    """Where this process sits in a distributed run (single process: the defaults)."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-    local_world_size: int = 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-
-class EpochShardSampler(Sampler[int]):
-    """Seeded shuffle per epoch, sharded across ranks (like ``DistributedSampler``).
-
-    Epoch e's order is ``randperm(n)`` of a generator seeded with ``(seed, e)`` — the same on
-    every rank and independent of what ran before, so a resumed run draws the same order.
-    The order is padded by repetition to a multiple of ``world_size``; rank r takes every
-    ``world_size``-th index from r.
-    """
-
-    def __init__(self, n: int, seed: int, rank: int = 0, world_size: int = 1, shuffle: bool = True):
-        self.n, self.seed, self.rank, self.world_size, self.shuffle = int(n), int(seed), int(rank), int(world_size), shuffle
-        self.epoch = 0
-        self.per_rank = math.ceil(self.n / self.world_size)
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
-
-    def indices(self) -> list[int]:
-        if self.shuffle:
-            g = torch.Generator().manual_seed(derive_seed(self.seed, "shuffle", self.epoch))
-            order = torch.randperm(self.n, generator=g).tolist()
-        else:
-            order = list(range(self.n))
-        total = self.per_rank * self.world_size
-        order = (order * math.ceil(total / max(len(order), 1)))[:total]
-        return order[self.rank : total : self.world_size]
-
-    def __iter__(self) -> Iterator[int]:
-        return iter(self.indices())
-
-    def __len__(self) -> int:
-        return self.per_rank
-
-
-def derive_seed(seed: int, *parts) -> int:
-    """A 63-bit seed from ``seed`` and labels (stable across processes and runs)."""
-    import hashlib
-
-    h = hashlib.blake2b(repr((int(seed), *parts)).encode(), digest_size=8).digest()
-    return int.from_bytes(h, "little") & (2**63 - 1)
 
 
 class _LossModule(nn.Module):
@@ -350,45 +168,6 @@ def open_datasets(config: TrainConfig, preset):
     return datasets, split, notes
 
 
-def _all_reduce_sums(values: dict[str, float], dist: DistContext, device: torch.device) -> dict[str, float]:
-    if not dist.distributed:
-        return values
-    import torch.distributed as tdist
-
-    keys = list(values)
-    t = torch.tensor([float(values[k]) for k in keys], dtype=torch.float64, device=device)
-    tdist.all_reduce(t)
-    return dict(zip(keys, t.tolist()))
-
-
-def _gather(obj, dist: DistContext) -> list:
-    if not dist.distributed:
-        return [obj]
-    import torch.distributed as tdist
-
-    out = [None] * dist.world_size
-    tdist.all_gather_object(out, obj)
-    return out
-
-
-def _barrier(dist: DistContext) -> None:
-    if dist.distributed:
-        import torch.distributed as tdist
-
-        tdist.barrier()
-
-
-def _broadcast_flag(flag: bool, dist: DistContext, device: torch.device) -> bool:
-    """True on every rank if any rank says True (a cancel seen by one rank stops all)."""
-    if not dist.distributed:
-        return flag
-    import torch.distributed as tdist
-
-    t = torch.tensor([1.0 if flag else 0.0], device=device)
-    tdist.all_reduce(t, op=tdist.ReduceOp.MAX)
-    return bool(t.item() > 0)
-
-
 def _round(v, nd: int = 6):
     return None if v is None else float(f"{float(v):.{nd}g}")
 
@@ -439,7 +218,7 @@ def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dis
             raise ValueError("resume needs the run folder (run_dir)")
         run_dir = config.default_run_dir()
         if dist.distributed:  # every rank must agree on the folder
-            run_dir = Path(_gather(str(run_dir), dist)[0])
+            run_dir = Path(gather(str(run_dir), dist)[0])
         config.run_dir = str(run_dir)
     latest_path = run_dir / "latest.pt"
     check_dataset(config)
@@ -628,10 +407,10 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
             if dist.distributed and global_step % log_every:
                 continue  # the cancel check is a collective: every log_every steps on CUDA
             stop = cancel_file.exists() or (should_stop is not None and should_stop())
-            if _broadcast_flag(stop, dist, device):
+            if broadcast_flag(stop, dist, device):
                 raise TrainingCancelled(f"cancelled at step {global_step} (epoch {epoch + 1}); resume continues from epoch {epoch}")
         epoch_s = time.perf_counter() - t_epoch
-        sums = _all_reduce_sums({"loss_sum": float(loss_sum), "n": float(n_samples)}, dist, device)
+        sums = all_reduce_sums({"loss_sum": float(loss_sum), "n": float(n_samples)}, dist, device)
         train_loss = sums["loss_sum"] / max(sums["n"], 1.0)
         row = {
             "epoch": epoch + 1,
@@ -651,7 +430,7 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
                 seed=derive_seed(config.seed, "eval", dist.rank),
                 sampler=preset.inference_sampler, sample_steps=preset.inference_steps, to_device=move,
             )
-            metrics = finalize(_all_reduce_sums(ev, dist, device))
+            metrics = finalize(all_reduce_sums(ev, dist, device))
         else:
             metrics = finalize(dict.fromkeys(SUM_KEYS, 0.0))
         row.update({k: _round(v) for k, v in metrics.items()})
@@ -662,7 +441,7 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
         row["time"] = round(time.time(), 3)
         if is_best:
             best = {"score": float(score), "epoch": epoch + 1}
-        rng_states = _gather(capture_rng(device, loader.generator, noise_gen), dist)
+        rng_states = gather(capture_rng(device, loader.generator, noise_gen), dist)
         if dist.is_main:
             common = {
                 "format": FORMAT,
@@ -698,7 +477,7 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
         status("running", f"epoch {epoch + 1}/{n_epochs} done, step {global_step}/{total_steps}", epoch + 1)
         emit({"kind": "epoch", "epochs": n_epochs, **row})
         last_row = row
-        _barrier(dist)
+        barrier(dist)
 
     wall_s = time.perf_counter() - started
     rows = runlog.read_metrics(run_dir) if dist.is_main else []
@@ -732,20 +511,3 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
         runlog.write_status(run_dir, "finished", 1.0, f"finished: {final_epoch} epochs, {global_step} steps, best epoch {best['epoch']}", epoch=final_epoch, epochs=n_epochs, step=global_step, total_steps=total_steps)
     emit({"kind": "end", **summary})
     return summary
-
-
-def resume_config(run_dir: str | Path, **overrides) -> TrainConfig:
-    """The :class:`TrainConfig` saved in ``run_dir/config.json``, with ``overrides`` (e.g. ``epochs``) applied."""
-    run_dir = Path(run_dir)
-    payload = runlog.read_json(run_dir / "config.json")
-    if payload is None:
-        raise ValueError(f"{str(run_dir)!r} is not a training run folder (no config.json)")
-    d = dict(payload["train_config"])
-    d.setdefault("action_field", "ee_pose")  # runs written before the field existed learned EE poses
-    d.setdefault("relative_actions", False)
-    d.setdefault("trim_after_contact_s", None)
-    d.setdefault("realsense_roi", None)
-    d.setdefault("ee_pose_noise_m", 0.0)
-    d.update({k: v for k, v in overrides.items() if v is not None})
-    d["run_dir"] = str(run_dir)
-    return TrainConfig.from_dict(d)
