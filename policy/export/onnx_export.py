@@ -33,33 +33,31 @@ exported sampler the max abs difference of the denoised chunk (normalised units)
 values) is raised and the temporary folder removed; fp16 / int8 differences are measured
 the same way and recorded, not gated. On success the folder is renamed into place (a
 previous export there is replaced).
+
+The graphs as torch modules and their writing are in :mod:`.graphs`, the measurement in
+:mod:`.parity`; this module plans the export and gates it.
 """
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
-import logging
 import math
 import os
 import shutil
 import tempfile
 import time
-import warnings
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-import numpy as np
 import torch
-from torch import nn
 
 from ..data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec
 from ..runtime.onnx_policy import MANIFEST_FILE, MANIFEST_FORMAT, OnnxPolicy, step_coefficient_row
+from .graphs import CONDITIONS, DenoiserGraph, EncoderGraph, export_graph, opset_of, to_fp16, to_int8
+from .parity import PARITY_BATCH, measure_parity, parity_inputs, policy_shape
 
 PARITY_TOLERANCE = 1e-3
 """Max abs difference (normalised action units) of the fp32 chunk allowed against PyTorch."""
-PARITY_BATCH = 2
 EXTRA_SAMPLERS = (("ddpm", 30), ("ddim", 10))
 """Exported besides the preset's own sampler: the thesis sampler (DDPM 30) and DDIM 10."""
 EXPORTERS = ("dynamo", "torchscript")
@@ -83,110 +81,6 @@ class ParityError(RuntimeError):
         self.parity = parity
         diffs = [v.get("max_abs_diff", math.nan) for v in parity.values()]
         self.max_abs_diff = max((d if math.isfinite(d) else math.inf for d in diffs), default=math.nan)
-
-
-# --- graph wrappers ----------------------------------------------------------------------
-class _EncoderGraph(nn.Module):
-    def __init__(self, encoder: nn.Module):
-        super().__init__()
-        self.encoder = encoder
-
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        return self.encoder(image)
-
-
-class _ConditionBase(nn.Module):
-    def __init__(self, denoiser: nn.Module):
-        super().__init__()
-        self.denoiser = denoiser
-
-    def _memory(self, parts) -> torch.Tensor:
-        return self.denoiser.encode_condition(torch.cat(parts, dim=-1))
-
-
-class _Condition1(_ConditionBase):
-    def forward(self, l0, ee_pose):
-        return self._memory([l0, ee_pose])
-
-
-class _Condition2(_ConditionBase):
-    def forward(self, l0, l1, ee_pose):
-        return self._memory([l0, l1, ee_pose])
-
-
-class _Condition3(_ConditionBase):
-    def forward(self, l0, l1, l2, ee_pose):
-        return self._memory([l0, l1, l2, ee_pose])
-
-
-_CONDITIONS = {1: _Condition1, 2: _Condition2, 3: _Condition3}
-
-
-class _DenoiserGraph(nn.Module):
-    """``denoise_step`` with the time token's K/V gathered from a table of all train steps."""
-
-    def __init__(self, denoiser: nn.Module, train_timesteps: int):
-        super().__init__()
-        self.denoiser = denoiser
-        with torch.no_grad():
-            table = denoiser.time_kv(torch.arange(int(train_timesteps)))  # (T, L, 2, 1, d)
-        self.register_buffer("time_kv_table", table.detach().clone(), persistent=False)
-
-    def forward(self, noisy_actions, timestep, memory_obs):
-        kv = self.time_kv_table.index_select(0, timestep)
-        return self.denoiser.denoise_step(noisy_actions, timestep, memory_obs, time_kv=kv)
-
-
-# --- helpers -------------------------------------------------------------------------------
-@contextlib.contextmanager
-def _quiet(root_logger: bool = False):
-    """torch.onnx prints progress to stdout and logs warnings; keep the CLI's stdout clean."""
-    loggers = [logging.getLogger(n) for n in ("torch.onnx", "torch.export", "torch._dynamo", "onnxscript")]
-    if root_logger:  # onnxruntime.quantization warns through the root logger
-        loggers.append(logging.getLogger())
-    levels = [lg.level for lg in loggers]
-    for lg in loggers:
-        lg.setLevel(logging.ERROR)
-    try:
-        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-            warnings.simplefilter("ignore")
-            yield
-    finally:
-        for lg, lv in zip(loggers, levels):
-            lg.setLevel(lv)
-
-
-def _onnx_export(module: nn.Module, args: tuple, path: Path, input_names, output_names, batch_axes: dict,
-                 exporter: str, opset: int | None) -> None:
-    """Export ``module`` on ``args`` to ``path``; ``batch_axes``: input name → dim name of axis 0."""
-    module.eval()
-    with _quiet(), torch.no_grad():
-        if exporter == "dynamo":
-            dims = {d: torch.export.Dim(d) for d in set(batch_axes.values())}
-            shapes = tuple({0: dims[batch_axes[n]]} if n in batch_axes else None for n in input_names)
-            program = torch.onnx.export(
-                module, args, dynamo=True, input_names=list(input_names), output_names=list(output_names),
-                dynamic_shapes=shapes, opset_version=opset, external_data=False, optimize=True, verbose=False,
-            )
-            program.save(str(path), external_data=False)
-        else:
-            axes = {n: {0: d} for n, d in batch_axes.items()}
-            axes.update({n: {0: next(iter(batch_axes.values()))} for n in output_names})
-            torch.onnx.export(
-                module, args, str(path), dynamo=False, input_names=list(input_names), output_names=list(output_names),
-                dynamic_axes=axes, opset_version=opset or 17, do_constant_folding=True,
-            )
-
-
-def _opset(path: Path) -> int:
-    import onnx
-
-    model = onnx.load(str(path), load_external_data=False)
-    return int(next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0))
-
-
-def _policy_shape(spec: ImageSpec) -> tuple[int, int, int]:
-    return tuple(int(v) for v in spec.shape)
 
 
 def _sampler_list(policy, samplers) -> list[tuple[str, int]]:
@@ -287,78 +181,6 @@ def _load_source(checkpoint_or_policy, normalizers):
         "data": ckpt.get("data"),
     }
     return policy, _normalizers(policy, norms), source
-
-
-# --- parity -------------------------------------------------------------------------------
-def _parity_inputs(policy, normalizers, specs: Mapping[str, ImageSpec], seed: int):
-    """Random uint8 frames (normalised as the runtime does) and poses, noise per sampler step."""
-    rng = np.random.default_rng(seed)
-    B, To = PARITY_BATCH, policy.obs_horizon
-    images = {}
-    for s in policy.sensors:
-        C, H, W = _policy_shape(specs[s])
-        u8 = rng.integers(0, 256, size=(B, To, C, H, W), dtype=np.uint8)
-        images[s] = normalizers.images[s].normalize(u8).astype(np.float32)
-    pose = rng.uniform(-1.0, 1.0, size=(B, To, 7)).astype(np.float32)
-    return images, pose, rng
-
-
-def _torch_reference(policy, images, pose, kind: str, steps: int, x_init: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """The chunk of the uncached training path (``denoiser.forward`` each step)."""
-    batch = {f"obs.{s}": torch.from_numpy(v) for s, v in images.items()}
-    batch["obs.ee_pose"] = torch.from_numpy(pose)
-    sched = policy.make_sampler(kind, steps)
-    with torch.inference_mode():
-        cond = policy.condition(batch)
-        x = torch.from_numpy(x_init).clone()
-        B = x.shape[0]
-        for i, t in enumerate(sched.timesteps):
-            eps = policy.denoiser(x, torch.full((B,), int(t), dtype=torch.long), cond)
-            x = sched.step(eps, t, x, noise=torch.from_numpy(z[i]))
-    return x.numpy()
-
-
-def _measure(runtime: OnnxPolicy, policy, images, pose, samplers, rng, reference: dict | None) -> tuple[dict, dict]:
-    """Max abs diff per sampler of ``runtime`` against the torch chunks (computed if ``reference`` is None)."""
-    results, refs = {}, reference if reference is not None else {}
-    B, Tp = PARITY_BATCH, policy.pred_horizon
-    for kind, steps in samplers:
-        key = f"{kind}-{steps}"
-        if reference is None:
-            x_init = rng.standard_normal((B, Tp, 7), dtype=np.float32)
-            z = rng.standard_normal((steps, B, Tp, 7), dtype=np.float32)
-            refs[key] = (x_init, z, _torch_reference(policy, images, pose, kind, steps, x_init, z))
-        x_init, z, ref = refs[key]
-        t0 = time.perf_counter()
-        try:
-            got, _ = runtime.sample_normalized(images, pose, key, noise=x_init, step_noise=z)
-        except Exception as exc:  # e.g. an fp16 kernel the CPU provider lacks
-            results[key] = {"max_abs_diff": math.nan, "error": f"{type(exc).__name__}: {exc}"[:300]}
-            continue
-        diff = np.abs(got.astype(np.float64) - ref.astype(np.float64))
-        results[key] = {
-            "max_abs_diff": float(np.nanmax(diff)) if np.isfinite(got).all() else math.inf,
-            "mean_abs_diff": float(np.mean(diff)) if np.isfinite(got).all() else math.inf,
-            "ms": round((time.perf_counter() - t0) * 1e3, 2),
-        }
-    return results, refs
-
-
-# --- conversions ---------------------------------------------------------------------------
-def _to_fp16(src: Path, dst: Path) -> None:
-    import onnx
-    from onnxruntime.transformers.float16 import convert_float_to_float16
-
-    with _quiet():
-        model = convert_float_to_float16(onnx.load(str(src)), keep_io_types=True)
-    onnx.save(model, str(dst))
-
-
-def _to_int8(src: Path, dst: Path) -> None:
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
-    with _quiet(root_logger=True):
-        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
 
 
 def _variant_files(files: dict, suffix: str, encoders_too: bool) -> dict:
@@ -466,21 +288,21 @@ def export_policy(
         for s in policy.sensors:
             say(f"exporting encoder_{s}")
             files["encoders"][s] = f"encoder_{s}.onnx"
-            x = torch.randn((B, *_policy_shape(specs[s])), generator=gen)
-            _onnx_export(_EncoderGraph(policy.encoders[s]), (x,), tmp / files["encoders"][s], [ENC_IN], [ENC_OUT],
+            x = torch.randn((B, *policy_shape(specs[s])), generator=gen)
+            export_graph(EncoderGraph(policy.encoders[s]), (x,), tmp / files["encoders"][s], [ENC_IN], [ENC_OUT],
                          {ENC_IN: "n"}, exporter, opset)
         say("exporting condition")
         cond_names = [f"latent_{s}" for s in policy.sensors] + [COND_POSE]
         cond_args = tuple(torch.randn((B, To, p.latent_dim), generator=gen) for _ in policy.sensors) + (
             torch.rand((B, To, 7), generator=gen) * 2 - 1,
         )
-        _onnx_export(_CONDITIONS[len(policy.sensors)](policy.denoiser), cond_args, tmp / files["condition"], cond_names,
+        export_graph(CONDITIONS[len(policy.sensors)](policy.denoiser), cond_args, tmp / files["condition"], cond_names,
                      [COND_OUT], {n: "batch" for n in cond_names}, exporter, opset)
         say("exporting denoiser")
         with torch.no_grad():
             memory = policy.denoiser.encode_condition(torch.cat(list(cond_args), dim=-1))
         den_args = (torch.randn((B, Tp, 7), generator=gen), torch.tensor([p.train_timesteps - 1, 0]), memory)
-        _onnx_export(_DenoiserGraph(policy.denoiser, p.train_timesteps), den_args, tmp / files["denoiser"],
+        export_graph(DenoiserGraph(policy.denoiser, p.train_timesteps), den_args, tmp / files["denoiser"],
                      [DEN_NOISY, DEN_T, DEN_MEM], [DEN_OUT], {DEN_NOISY: "batch", DEN_T: "batch", DEN_MEM: "batch"},
                      exporter, opset)
 
@@ -502,7 +324,7 @@ def export_policy(
             "sampler": {"name": sampler_list[0][0], "steps": sampler_list[0][1], "key": f"{sampler_list[0][0]}-{sampler_list[0][1]}"},
             "samplers": [f"{k}-{n}" for k, n in sampler_list],
             "image_specs": {s: specs[s].to_dict() for s in policy.sensors},
-            "image_shapes": {s: list(_policy_shape(specs[s])) for s in policy.sensors},
+            "image_shapes": {s: list(policy_shape(specs[s])) for s in policy.sensors},
             "files": {"fp32": files},
             "normalizers": NORMALIZERS_FILE,
             "scheduler": SCHEDULER_FILE,
@@ -513,7 +335,7 @@ def export_policy(
                 "denoiser": {"inputs": {"noisy": DEN_NOISY, "timestep": DEN_T, "memory": DEN_MEM}, "output": DEN_OUT,
                              "output_shape": ["B", Tp, 7]},
             },
-            "opset": _opset(tmp / files["denoiser"]),
+            "opset": opset_of(tmp / files["denoiser"]),
             "exporter": exporter,
             "versions": {"torch": torch.__version__, "onnxruntime": _ort_version()},
             "num_parameters": policy.num_parameters(),
@@ -522,9 +344,9 @@ def export_policy(
         _write_json(tmp / MANIFEST_FILE, manifest)
 
         say("parity check (fp32)")
-        images, pose, rng = _parity_inputs(policy, norms, specs, parity_seed)
+        images, pose, rng = parity_inputs(policy, norms, specs, parity_seed)
         runtime = OnnxPolicy(tmp, threads=2, batch=None)
-        fp32, refs = _measure(runtime, policy, images, pose, sampler_list, rng, None)
+        fp32, refs = measure_parity(runtime, policy, images, pose, sampler_list, rng, None)
         del runtime
         tol = float(PARITY_TOLERANCE)
         failed = {k: v for k, v in fp32.items() if not (v["max_abs_diff"] <= tol)}
@@ -553,14 +375,14 @@ def export_policy(
             say("fp16 variant")
             f16 = _variant_files(files, "fp16", encoders_too=True)
             for src, dst in _pairs(files, f16):
-                _to_fp16(tmp / src, tmp / dst)
+                to_fp16(tmp / src, tmp / dst)
             manifest["files"]["fp16"] = f16
         if int8:
             say("int8 variant")
             i8 = _variant_files(files, "int8", encoders_too=False)
             for src, dst in _pairs(files, i8):
                 if src != dst:
-                    _to_int8(tmp / src, tmp / dst)
+                    to_int8(tmp / src, tmp / dst)
             manifest["files"]["int8"] = i8
         _write_json(tmp / MANIFEST_FILE, manifest)
         for precision in ("fp16", "int8"):
@@ -568,7 +390,7 @@ def export_policy(
                 say(f"parity check ({precision}, measured)")
                 try:
                     rt = OnnxPolicy(tmp, threads=2, precision=precision, batch=None)
-                    parity[precision], _ = _measure(rt, policy, images, pose, sampler_list, rng, refs)
+                    parity[precision], _ = measure_parity(rt, policy, images, pose, sampler_list, rng, refs)
                     del rt
                 except Exception as exc:  # fp16 kernels missing on the CPU provider, …
                     parity[precision] = {"error": f"{type(exc).__name__}: {exc}"[:300]}

@@ -45,141 +45,13 @@ from typing import Any, Mapping
 
 import numpy as np
 
-MANIFEST_FORMAT = "tactilab.policy.onnx/1"
-MANIFEST_FILE = "manifest.json"
-PRECISIONS = ("fp32", "fp16", "int8")
+from .normalize import ImageNorm, LowDimNorm, canonicalize_quaternion, image_spec_from_dict
+from .sessions import (MANIFEST_FILE, MANIFEST_FORMAT, PRECISIONS, SMALL_DENOISER_WEIGHTS, THREAD_PARTS, load_manifest,
+                       resolve_providers, session_options, thread_plan)
 
-
-def load_manifest(export_dir: str | Path) -> dict:
-    """``manifest.json`` of an export folder (ValueError if it is not one)."""
-    path = Path(export_dir) / MANIFEST_FILE
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{export_dir}: no {MANIFEST_FILE} (not a policy export folder)") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from None
-    if manifest.get("format") != MANIFEST_FORMAT:
-        raise ValueError(f"{path}: format {manifest.get('format')!r}, expected {MANIFEST_FORMAT!r}")
-    return manifest
-
-
-def canonicalize_quaternion(pose: np.ndarray, reference) -> np.ndarray:
-    """(…, 7) poses with each quaternion flipped into the hemisphere of ``reference``
-    (``q · ref ≥ 0``) — numpy twin of ``sequence_dataset.canonicalize_quaternions``."""
-    pose = np.array(pose, dtype=np.float64, copy=True)
-    ref = np.asarray(reference, dtype=np.float64).reshape(4)
-    q = pose[..., 3:7]
-    pose[..., 3:7] = np.where((q @ ref)[..., None] < 0, -q, q)
-    return pose
-
-
-def resolve_providers(providers=None) -> list:
-    """onnxruntime providers: None / "cpu" → CPU; "cuda" / "auto" → CUDA first when this
-    onnxruntime build has it (else CPU); a list passes through."""
-    import onnxruntime as ort
-
-    if providers is None or providers == "cpu":
-        return ["CPUExecutionProvider"]
-    if isinstance(providers, str):
-        if providers not in ("cuda", "auto"):
-            raise ValueError(f"providers: expected None, 'cpu', 'cuda', 'auto' or a list, got {providers!r}")
-        if "CUDAExecutionProvider" in ort.get_available_providers():
-            return ["CUDAExecutionProvider", "CPUExecutionProvider"]
-        return ["CPUExecutionProvider"]
-    return list(providers)
-
-
-def session_options(threads: int = 2):
-    """SessionOptions: all graph optimisations, ``threads`` intra-op threads, no spinning."""
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.intra_op_num_threads = int(threads)
-    so.inter_op_num_threads = 1
-    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    so.add_session_config_entry("session.inter_op.allow_spinning", "0")
-    so.log_severity_level = 3
-    return so
-
-
-THREAD_PARTS = ("encoder", "condition", "denoiser")
-SMALL_DENOISER_WEIGHTS = 8_000_000
-"""Below this many decoder weights read per step (≈ 14 · n_layers · d_model²) the condition and
-denoiser sessions get one intra-op thread: at batch 1 they are a few hundred small,
-memory-bound ops, and waking a non-spinning second thread for each costs more than it
-brings (cpu preset, 3.7 M: 1.37 vs 1.69 ms per step on 2 cores; thesis, 29 M: 2 threads
-win, 10.8 vs 14.5 ms)."""
-
-
-def _thread_plan(threads, manifest: Mapping | None = None) -> dict[str, int]:
-    """``threads``: the intra-op thread budget of every session (the condition and denoiser of
-    a small model use 1, see :data:`SMALL_DENOISER_WEIGHTS`), or an explicit
-    ``{part: n}`` for "encoder", "condition", "denoiser" (missing parts: 1)."""
-    if isinstance(threads, Mapping):
-        unknown = sorted(set(threads) - set(THREAD_PARTS))
-        if unknown:
-            raise ValueError(f"threads: unknown part(s) {unknown}; known: {THREAD_PARTS}")
-        plan = {p: int(threads.get(p, 1)) for p in THREAD_PARTS}
-    else:
-        n = int(threads)
-        plan = dict.fromkeys(THREAD_PARTS, n)
-        if manifest is not None:
-            weights = 14 * int(manifest.get("n_layers", 0)) * int(manifest.get("d_model", 0)) ** 2
-            if weights < SMALL_DENOISER_WEIGHTS:
-                plan["condition"] = plan["denoiser"] = min(n, 1)
-    if any(n < 1 for n in plan.values()):
-        raise ValueError(f"threads must be >= 1, got {threads!r}")
-    return plan
-
-
-class _ImageNorm:
-    """uint8 (…, C, H, W) → float32 ``u8 · scale + bias`` per channel (eq. 4.6)."""
-
-    def __init__(self, d: Mapping):
-        mean = np.asarray(d["mean"], dtype=np.float64)
-        std = np.asarray(d["std"], dtype=np.float64)
-        std = np.where(std < float(d.get("eps", 1e-3)), 1.0, std)  # as ImageNormalizer does
-        self.channels = int(mean.shape[0])
-        self.scale = (1.0 / (255.0 * std)).astype(np.float32).reshape(-1, 1, 1)
-        self.bias = (-mean / std).astype(np.float32).reshape(-1, 1, 1)
-
-    def __call__(self, u8: np.ndarray) -> np.ndarray:
-        return u8.astype(np.float32) * self.scale + self.bias
-
-
-class _LowDimNorm:
-    """Min-max to [-1, 1] per dimension (eq. 4.5) and back (eq. 4.8)."""
-
-    def __init__(self, d: Mapping):
-        lo = np.asarray(d["min"], dtype=np.float64)
-        hi = np.asarray(d["max"], dtype=np.float64)
-        self.center = (hi + lo) / 2.0
-        half = (hi - lo) / 2.0
-        self.half_range = np.where(half * 2.0 < float(d.get("eps", 1e-6)), 1.0, half)
-
-    def normalize(self, x: np.ndarray) -> np.ndarray:
-        return (np.asarray(x, dtype=np.float64) - self.center) / self.half_range
-
-    def unnormalize(self, x: np.ndarray) -> np.ndarray:
-        return np.asarray(x, dtype=np.float64) * self.half_range + self.center
-
-
-def image_spec_from_dict(modality: str, d: Mapping):
-    """The training :class:`ImageSpec` from its manifest entry."""
-    from ..data.preprocess import ImageSpec
-
-    return ImageSpec(
-        modality=modality,
-        channels=int(d["channels"]),
-        out_hw=tuple(int(v) for v in d["out_hw"]),
-        roi_hw=None if d.get("roi_hw") is None else tuple(int(v) for v in d["roi_hw"]),
-        roi_offset=tuple(int(v) for v in d.get("roi_offset", (0, 0))),
-        interpolation=int(d["interpolation"]),
-    )
-
+__all__ = ["OnnxPolicy", "InferenceResult", "step_coefficient_row", "load_manifest", "image_spec_from_dict",
+           "canonicalize_quaternion", "resolve_providers", "session_options", "MANIFEST_FILE", "MANIFEST_FORMAT",
+           "PRECISIONS", "THREAD_PARTS", "SMALL_DENOISER_WEIGHTS"]
 
 @dataclass
 class InferenceResult:
@@ -258,7 +130,7 @@ class OnnxPolicy:
         self.relative_position = m.get("action_frame", "absolute") == "relative_position"
         self._last_position = np.zeros(3)
         self.providers = resolve_providers(providers)
-        self.threads = _thread_plan(threads, m)
+        self.threads = thread_plan(threads, m)
         self.cache_latents = bool(cache_latents)
 
         self.batch = None if batch is None else int(batch)
@@ -283,9 +155,9 @@ class OnnxPolicy:
         self._den_out = io["denoiser"]["output"]
 
         norms = json.loads((self.export_dir / m["normalizers"]).read_text())
-        self._img_norm = {s: _ImageNorm(norms["images"][s]) for s in self.sensors}
-        self._pose_norm = _LowDimNorm(norms["lowdim"]["obs.ee_pose"])
-        self._action_norm = _LowDimNorm(norms["lowdim"]["action"])
+        self._img_norm = {s: ImageNorm(norms["images"][s]) for s in self.sensors}
+        self._pose_norm = LowDimNorm(norms["lowdim"]["obs.ee_pose"])
+        self._action_norm = LowDimNorm(norms["lowdim"]["action"])
         self.quat_reference = norms.get("quat_reference")
         self.image_specs = {s: image_spec_from_dict(s, m["image_specs"][s]) for s in self.sensors}
 
