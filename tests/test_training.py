@@ -268,7 +268,7 @@ def test_cli_bad_input_exits_2_with_one_line(tiny_data, tmp_path, capsys, extra,
 
 def test_background_job_can_be_cancelled_and_resumed(tiny_data, tmp_path):
     from tactilab.policy.train.jobs import start_job
-    from tactilab.policy.train.trainer import resume_config
+    from tactilab.policy.train.config import resume_config
 
     config = tiny_config(tiny_data, tmp_path / "job", epochs=3, sensors=("evetac",))
     job = start_job(config, env=subprocess_env())

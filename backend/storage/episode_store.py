@@ -105,11 +105,11 @@ from .episode_format import FieldSpec, StreamSpec
 from .episode_reader import EpisodeReader
 from .episode_recovery import LIVE_LOCK, LIVE_WRITERS, live_key, recover_episode
 from .episode_zarr import (FORMAT_NAME, FORMAT_VERSION, RESERVED_ATTRS, STATUS_COMPLETE, STATUS_DISCARDED,
-                           STATUS_INCOMPLETE, STATUS_RECORDING, STATUSES, ZSTD_LEVEL, ChunkWriter, EpisodeError,
+                           STATUS_INCOMPLETE, STATUS_RECORDING, ZSTD_LEVEL, ChunkWriter, EpisodeError,
                            EpisodeWriteError, dir_bytes, fill_value, open_root, set_array_rows,
                            spec_to_json, write_group_attrs)
 
-__all__ = ["EpisodeReader", "EpisodeWriter", "EpisodeError", "EpisodeWriteError", "recover_episode", "STATUSES",
+__all__ = ["EpisodeReader", "EpisodeWriter", "EpisodeError", "EpisodeWriteError", "recover_episode",
            "STATUS_RECORDING", "STATUS_COMPLETE", "STATUS_INCOMPLETE", "STATUS_DISCARDED", "FORMAT_NAME",
            "FORMAT_VERSION", "RESERVED_ATTRS", "ZSTD_LEVEL"]
 

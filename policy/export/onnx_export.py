@@ -52,7 +52,8 @@ from typing import Any, Callable, Mapping, Sequence
 import torch
 
 from ..data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec
-from ..runtime.onnx_policy import MANIFEST_FILE, MANIFEST_FORMAT, OnnxPolicy, step_coefficient_row
+from ..runtime.onnx_policy import OnnxPolicy, step_coefficient_row
+from ..runtime.sessions import MANIFEST_FILE, MANIFEST_FORMAT
 from .graphs import CONDITIONS, DenoiserGraph, EncoderGraph, export_graph, opset_of, to_fp16, to_int8
 from .parity import PARITY_BATCH, measure_parity, parity_inputs, policy_shape
 
@@ -262,7 +263,7 @@ def export_policy(
         raise ExportError(f"{out}: exists, is not empty and holds no policy export; choose another --out")
     trained = source.get("data") or {}  # what the checkpoint says the policy was trained on
     if image_specs is None and trained.get("image_specs"):
-        from ..runtime.onnx_policy import image_spec_from_dict
+        from ..runtime.normalize import image_spec_from_dict
 
         image_specs = {s: image_spec_from_dict(s, d) for s, d in trained["image_specs"].items()}
     if f_ds_hz is None and trained.get("f_ds_hz"):

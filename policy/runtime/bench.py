@@ -15,7 +15,7 @@ threads per session:
 - ``thesis_hz_ddpm30`` / ``thesis_hz_ddim10``: the same for the ``thesis`` preset;
 - ``thread_plan``: the intra-op threads of each session under the ``threads`` budget (the
   condition / denoiser of the small ``cpu`` model get 1, see
-  :data:`~.onnx_policy.SMALL_DENOISER_WEIGHTS`); ``hz_all_sessions_2_threads``: ``hz``
+  :data:`~.sessions.SMALL_DENOISER_WEIGHTS`); ``hz_all_sessions_2_threads``: ``hz``
   with every session at ``threads``; ``hz_threads1``: every session at 1;
 - ``hz_int8``, ``thesis_hz_*_int8``: with the int8 condition / denoiser (dynamic
   quantisation; ``parity_int8_max_abs_diff`` says how far it moves the chunk — untrained

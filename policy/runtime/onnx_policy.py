@@ -46,12 +46,9 @@ from typing import Any, Mapping
 import numpy as np
 
 from .normalize import ImageNorm, LowDimNorm, canonicalize_quaternion, image_spec_from_dict
-from .sessions import (MANIFEST_FILE, MANIFEST_FORMAT, PRECISIONS, SMALL_DENOISER_WEIGHTS, THREAD_PARTS, load_manifest,
-                       resolve_providers, session_options, thread_plan)
+from .sessions import PRECISIONS, load_manifest, resolve_providers, session_options, thread_plan
 
-__all__ = ["OnnxPolicy", "InferenceResult", "step_coefficient_row", "load_manifest", "image_spec_from_dict",
-           "canonicalize_quaternion", "resolve_providers", "session_options", "MANIFEST_FILE", "MANIFEST_FORMAT",
-           "PRECISIONS", "THREAD_PARTS", "SMALL_DENOISER_WEIGHTS"]
+__all__ = ["OnnxPolicy", "InferenceResult", "step_coefficient_row", "load_manifest"]
 
 @dataclass
 class InferenceResult:

@@ -47,14 +47,14 @@ from torch import nn
 
 from . import runlog
 from .checkpoint import FORMAT, atomic_torch_save, capture_rng, load_checkpoint, restore_rng, seed_everything
-from .config import DEVICES, SPLITS, TrainConfig, resume_config
+from .config import TrainConfig
 from .cpu_threads import cpu_threads, usable_cores
 from .distributed import DistContext, EpochShardSampler, all_reduce_sums, barrier, broadcast_flag, derive_seed, gather
 from .evaluation import SUM_KEYS, eval_indices, evaluate_sums, executed_steps, finalize
 from .optim import EMA, cosine_with_warmup, effective_warmup, param_groups
 
 __all__ = ["train", "train_step", "check_dataset", "open_datasets", "image_specs_for", "build_policy", "TrainConfig",
-           "TrainingCancelled", "resume_config", "DistContext", "derive_seed", "SPLITS", "DEVICES"]
+           "TrainingCancelled", "DistContext", "derive_seed"]
 
 
 class TrainingCancelled(Exception):
