@@ -12,11 +12,11 @@ import math
 import sys
 from pathlib import Path
 
-from .cli_data import add_data_commands
-from .cli_doctor import add_doctor_command
-from .cli_policy import add_policy_commands
-from .cli_study import add_study_commands
-from .cli_train import add_train_commands
+from tactilab.app.cli_data import add_data_commands
+from tactilab.app.cli_doctor import add_doctor_command
+from tactilab.app.cli_policy import add_policy_commands
+from tactilab.app.cli_study import add_study_commands
+from tactilab.app.cli_train import add_train_commands
 
 
 def _print_json(payload: dict) -> None:
@@ -26,8 +26,8 @@ def _print_json(payload: dict) -> None:
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from .server import create_app
-    from .settings import Settings
+    from tactilab.app.server import create_app
+    from tactilab.app.settings import Settings
 
     settings = Settings.from_env(data_dir=args.data_dir, host=args.host, port=args.port, robot_backend=args.robot_backend,
                                  viser_port=args.viser_port, database_url=args.database_url, operator_token=args.token,
@@ -48,9 +48,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_sim_run(args: argparse.Namespace) -> int:
-    from ..robot.sim.cell import MatchPose, SimCellConfig
-    from ..robot.sim.snapshot import SnapshotRecorder
-    from ..robot.sim.bench import run_demo
+    from tactilab.robot.sim.cell import MatchPose, SimCellConfig
+    from tactilab.robot.sim.snapshot import SnapshotRecorder
+    from tactilab.robot.sim.sim_bench import run_demo
 
     if not 0.0 < args.coverage <= 40.0:
         print(f"error: --coverage must be in (0, 40] mm, got {args.coverage}", file=sys.stderr)
@@ -87,7 +87,7 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from ..robot.sim import bench
+    from tactilab.robot.sim import sim_bench as bench
 
     if args.what == "sim":
         result = bench.bench_sim(repeats=args.repeats)
@@ -99,8 +99,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         result = bench.bench_demonstrator(seeds=args.seeds, workers=args.workers, progress=progress)
         print(file=sys.stderr)
     elif args.what == "dataset":
-        from ..backend.bench_recording import bench_recording
-        from ..policy.data.bench import bench_loader
+        from tactilab.backend.demos.recording_bench import bench_recording
+        from tactilab.policy.data.loader_bench import bench_loader
 
         loader = bench_loader(batch_size=64)
         recording = bench_recording(repeats=args.repeats)
@@ -111,15 +111,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
             **recording,
         }
     elif args.what == "inference":
-        from .cli_policy import bench_inference
+        from tactilab.app.cli_policy import bench_inference
 
         result = bench_inference(progress=not args.json or sys.stderr.isatty())
     elif args.what == "train":
-        from ..policy.train.bench import bench_train
+        from tactilab.policy.train.train_bench import bench_train
 
         result = bench_train(preset="cpu")
     elif args.what == "api":
-        from ..backend.bench_api import bench_api
+        from tactilab.app.api_bench import bench_api
 
         def say(msg: str) -> None:
             if not args.json or sys.stderr.isatty():

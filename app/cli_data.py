@@ -7,33 +7,20 @@ import json
 import sys
 import time
 
-from .settings import Settings
-
-
-def _sessions(args: argparse.Namespace):
-    from ..backend.demos import recover_interrupted
-    from ..backend.storage.db import init_db
-
-    settings = Settings.from_env(data_dir=args.data_dir, database_url=args.database_url)
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
-    sessions = init_db(settings.resolved_database_url)
-    recovered = recover_interrupted(sessions, settings.data_dir)
-    if recovered:
-        print(f"recovered {len(recovered)} interrupted recording(s): demo {', '.join(map(str, recovered))} marked incomplete", file=sys.stderr)
-    return settings, sessions
+from tactilab.app.cli_common import add_data_arguments, open_data
 
 
 def cmd_demo_collect(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from ..backend.collection import collect, plan_items
+    from tactilab.backend.demos.collection import collect, plan_items
 
     try:
         plan_items(args.plan)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    settings, sessions = _sessions(args)
+    settings, sessions = open_data(args)
     started = time.perf_counter()
     bar = tqdm(total=None, unit="demo", desc=f"collect {args.dataset}", file=sys.stderr, disable=args.json and not sys.stderr.isatty())
 
@@ -60,10 +47,10 @@ def cmd_demo_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_demo_record(args: argparse.Namespace) -> int:
-    from ..backend.demos import UnknownPoseLabel
-    from ..backend.recorder import DemoRequest, Recorder
+    from tactilab.backend.demos.catalog import UnknownPoseLabel
+    from tactilab.backend.demos.recorder import DemoRequest, Recorder
 
-    settings, sessions = _sessions(args)
+    settings, sessions = open_data(args)
     recorder = Recorder(settings.data_dir, sessions, realtime=False)
     try:
         summary = recorder.record(DemoRequest(args.dataset, args.coverage, args.angle, args.seed, args.note))
@@ -77,9 +64,9 @@ def cmd_demo_record(args: argparse.Namespace) -> int:
 
 
 def cmd_demo_list(args: argparse.Namespace) -> int:
-    from ..backend.demos import list_demos
+    from tactilab.backend.demos.catalog import list_demos
 
-    _, sessions = _sessions(args)
+    _, sessions = open_data(args)
     demos = list_demos(sessions, args.dataset)
     if not args.json:
         print(f"{'id':>5} {'dataset':<16} {'cov':>4} {'ang':>4} {'status':<10} {'outcome':<12} {'dur s':>6}  note")
@@ -91,9 +78,9 @@ def cmd_demo_list(args: argparse.Namespace) -> int:
 
 
 def cmd_dataset_stats(args: argparse.Namespace) -> int:
-    from ..backend.demos import dataset_stats
+    from tactilab.backend.demos.catalog import dataset_stats
 
-    _, sessions = _sessions(args)
+    _, sessions = open_data(args)
     try:
         stats = dataset_stats(sessions, args.name)
     except KeyError as exc:
@@ -109,12 +96,6 @@ def cmd_dataset_stats(args: argparse.Namespace) -> int:
         print(f"duration s: mean {d['mean']} min {d['min']} max {d['max']} total {d['total']}")
     print(json.dumps(stats))
     return 0
-
-
-def _common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data-dir", default=None, help="data folder (default ./data or $TACTILAB_DATA_DIR)")
-    parser.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite in the data folder)")
-    parser.add_argument("--json", action="store_true", help="only the JSON line on stdout")
 
 
 def non_negative_int(text: str) -> int:
@@ -133,7 +114,7 @@ def add_data_commands(sub) -> None:
     collect.add_argument("--plan", default="thesis", help="thesis (108 demos, Table 5.1), thesis-x4 (Table 5.1 four times, new seeds) or tiny")
     collect.add_argument("--resume", action="store_true", help="continue an interrupted collection")
     collect.add_argument("--workers", type=int, default=2, help="parallel simulator processes")
-    _common(collect)
+    add_data_arguments(collect)
     collect.set_defaults(func=cmd_demo_collect)
 
     record = demo_sub.add_parser("record", help="record one demonstration for a pose label")
@@ -142,21 +123,21 @@ def add_data_commands(sub) -> None:
     record.add_argument("--angle", type=float, required=True, help="angle class, degrees (-20 … 30)")
     record.add_argument("--seed", type=non_negative_int, default=None)
     record.add_argument("--note", default="")
-    _common(record)
+    add_data_arguments(record)
     record.set_defaults(func=cmd_demo_record)
 
     listing = demo_sub.add_parser("list", help="list demonstrations")
     listing.add_argument("--dataset", default=None)
-    _common(listing)
+    add_data_arguments(listing)
     listing.set_defaults(func=cmd_demo_list)
 
     dataset = sub.add_parser("dataset", help="datasets of demonstrations")
     dataset_sub = dataset.add_subparsers(dest="dataset_command", required=True)
     stats = dataset_sub.add_parser("stats", help="the Table 5.1 grid of counts, durations, success")
     stats.add_argument("name")
-    _common(stats)
+    add_data_arguments(stats)
     stats.set_defaults(func=cmd_dataset_stats)
 
-    from .cli_export import add_export_commands
+    from tactilab.app.cli_export import add_export_commands
 
     add_export_commands(dataset_sub)

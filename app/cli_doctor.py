@@ -15,11 +15,11 @@ from pathlib import Path
 def sim_status() -> tuple[bool, str]:
     """The simulator is usable when pinocchio loads the Panda model."""
     try:
-        from ..robot.sim.arm import load_panda
+        from tactilab.robot.sim.arm import load_panda
 
         model, _, _ = load_panda()
     except Exception as exc:  # noqa: BLE001 — any failure is a reason to show, not a traceback
-        from ..robot.drivers.errors import first_line
+        from tactilab.robot.drivers.errors import first_line
 
         return False, f"cannot load the Panda model ({first_line(exc)})"
     return True, f"pinocchio Panda model loaded ({model.nq} joints)"
@@ -27,12 +27,12 @@ def sim_status() -> tuple[bool, str]:
 
 def doctor_report(hardware_config: str | Path | None = None, panda_timeout_s: float = 0.5) -> dict:
     """``{"backends": {...}, "devices": {...}}``, each entry ``{"usable": bool, "detail": str}``."""
-    from ..robot.drivers.evetac import evetac_status
-    from ..robot.drivers.gelsight_mini import gelsight_status
-    from ..robot.drivers.panda import panda_status
-    from ..robot.drivers.real_cell import load_real_cell_config
-    from ..robot.drivers.realsense import realsense_status
-    from ..robot.registry import WORKCELLS, workcell_entry
+    from tactilab.robot.drivers.evetac import evetac_status
+    from tactilab.robot.drivers.gelsight_mini import gelsight_status
+    from tactilab.robot.drivers.panda import panda_status
+    from tactilab.robot.drivers.real_cell import load_real_cell_config
+    from tactilab.robot.drivers.realsense import realsense_status
+    from tactilab.robot.registry import WORKCELLS, workcell_entry
 
     config = load_real_cell_config(hardware_config)
     devices: dict[str, dict] = {}

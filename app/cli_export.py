@@ -11,15 +11,15 @@ import argparse
 import json
 import sys
 
-from .cli_data import _common, _sessions
+from tactilab.app.cli_common import add_data_arguments, open_data
 
 
 def cmd_dataset_export_lerobot(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from ..backend.export.lerobot import ExportError, export_lerobot
+    from tactilab.backend.export.lerobot import ExportError, export_lerobot
 
-    settings, sessions = _sessions(args)
+    settings, sessions = open_data(args)
     bars: list = []  # the bar appears with the first episode, not for a refused export
 
     def progress(done: int, total: int, info: dict | None) -> None:
@@ -81,7 +81,7 @@ def add_export_commands(dataset_sub) -> None:
         help="action of frame t: the TCP pose of frame t+1 (default) or the impedance target at t",
     )
     export.add_argument("--no-image-files", action="store_true", help="do not also write the PNGs under OUT/images (the parquet embeds them)")
-    _common(export)
+    add_data_arguments(export)
     export.set_defaults(func=cmd_dataset_export_lerobot)
 
 

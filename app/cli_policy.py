@@ -27,7 +27,7 @@ def _first_line(exc: BaseException) -> str:
 
 def export_summary(manifest: dict) -> dict:
     """The JSON line of ``tactilab export``."""
-    from ..policy.export import parity_summary
+    from tactilab.policy.export import parity_summary
 
     parity = manifest.get("parity", {})
     return {
@@ -50,7 +50,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     """``tactilab export``: exit 0 on success, 2 with a one-line reason on a bad path or failed parity."""
     from pathlib import Path
 
-    from ..policy.export import ExportError, ParityError, export_policy
+    from tactilab.policy.export import ExportError, ParityError, export_policy
 
     ckpt = Path(args.checkpoint)
     if not ckpt.exists():
@@ -103,8 +103,8 @@ def add_policy_commands(subparsers) -> None:
 
 
 def bench_inference(repeats: int | None = None, thesis: bool = True, progress: bool = True) -> dict:
-    """The ``tactilab bench inference`` result (see :mod:`tactilab.policy.runtime.bench`)."""
-    from ..policy.runtime.bench import bench_inference as run
+    """The ``tactilab bench inference`` result (see :mod:`tactilab.policy.runtime.inference_bench`)."""
+    from tactilab.policy.runtime.inference_bench import bench_inference as run
 
     def say(msg: str) -> None:
         if progress:

@@ -9,9 +9,9 @@ import sys
 
 
 def cmd_study(args: argparse.Namespace) -> int:
-    from ..backend.storage.db import init_db
-    from ..backend.study.plan import STUDY_PLANS
-    from .settings import Settings
+    from tactilab.backend.storage.db import init_db
+    from tactilab.backend.study.plan import STUDY_PLANS
+    from tactilab.app.settings import Settings
 
     settings = Settings.from_env(data_dir=args.data_dir, database_url=args.database_url)
     plan = STUDY_PLANS[args.plan]
@@ -21,7 +21,7 @@ def cmd_study(args: argparse.Namespace) -> int:
     sessions = init_db(settings.resolved_database_url)
     name = args.name or plan.name
     if args.action == "report":
-        from ..backend.study.report import build_report
+        from tactilab.backend.study.report import build_report
 
         report = build_report(settings.data_dir, sessions, plan, name, with_figures=False)
         if not args.json:
@@ -30,8 +30,8 @@ def cmd_study(args: argparse.Namespace) -> int:
         print(json.dumps(report, default=str))
         return 0
 
-    from ..backend.study.lock import StudyRunning
-    from ..backend.study.runner import run_study
+    from tactilab.backend.study.lock import StudyRunning
+    from tactilab.backend.study.runner import run_study
 
     def progress(kind: str, info: dict) -> None:
         if args.json and not sys.stderr.isatty():

@@ -10,7 +10,7 @@ A tqdm bar (stderr) advances per epoch and shows the running loss; the last stdo
 one JSON object: the run summary (``state`` "finished"), or ``{"state": "cancelled", …}``
 (exit 130) after SIGINT/SIGTERM or a ``CANCEL`` file. Bad input (unknown sensor or preset,
 missing dataset, nothing to resume) exits 2 with one ``error: …`` line naming it.
-Multi-GPU: see :mod:`tactilab.policy.train.ddp` (``torchrun``).
+Multi-GPU: see :mod:`tactilab.backend.training.torchrun_worker` (``torchrun``).
 """
 
 from __future__ import annotations
@@ -32,13 +32,13 @@ def _raise_interrupt(signum, frame):  # SIGTERM → the same clean stop as Ctrl-
 def cmd_train(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from ..policy.train.args import config_from_args
-    from ..policy.train.trainer import TrainingCancelled, check_dataset, train
+    from tactilab.policy.train.args import config_from_args
+    from tactilab.backend.training.demo_source import demos_for
+    from tactilab.policy.train.trainer import TrainingCancelled, train
 
     try:
         config, resume = config_from_args(args)
-        if not resume:
-            check_dataset(config)
+        demos = demos_for(config)
     except (ValueError, KeyError) as exc:
         message = exc.args[0] if exc.args else str(exc)
         print(f"error: {message}", file=sys.stderr)
@@ -68,7 +68,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     old_term = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
-        summary = train(config, progress, resume=resume)
+        summary = train(config, progress, demos=demos, resume=resume)
     except (TrainingCancelled, KeyboardInterrupt) as exc:
         if bar is not None:
             bar.close()
@@ -99,7 +99,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def add_train_commands(subparsers) -> None:
     """Register ``train`` on the ``tactilab`` sub-command parsers."""
-    from ..policy.train.args import add_train_arguments
+    from tactilab.policy.train.args import add_train_arguments
 
     train = subparsers.add_parser("train", help="train a diffusion policy on a recorded dataset (resumable)")
     add_train_arguments(train)
@@ -109,7 +109,7 @@ def add_train_commands(subparsers) -> None:
 def main(argv: list[str] | None = None) -> int:
     """``python -m tactilab.app.cli_train [train options]`` (the same as ``tactilab train``)."""
     parser = argparse.ArgumentParser(prog="tactilab train", description="Train a diffusion policy on a recorded dataset.")
-    from ..policy.train.args import add_train_arguments
+    from tactilab.policy.train.args import add_train_arguments
 
     add_train_arguments(parser)
     args = parser.parse_args(argv)

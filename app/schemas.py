@@ -9,7 +9,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from ..robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM
+from tactilab.robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM
 
 SensorName = Literal["realsense", "gelsight", "evetac"]
 PerturbationType = Literal["force", "visual", "tactile"]

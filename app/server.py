@@ -10,15 +10,15 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from ..backend.demos import UnknownPoseLabel
-from ..backend.hardware import HardwareUnavailable, SimulatorOnly
-from ..backend.recorder import NoRecording
-from ..backend.runtime import ActivityConflict, EStopped
-from ..backend.study.lock import StudyRunning
-from .routers import analysis, datasets, demos, jobs, pages, perturbations, policies, robot, stream, studies, trials
-from .security import load_or_create_token
-from .services import Services
-from .settings import Settings
+from tactilab.backend.demos.catalog import UnknownPoseLabel
+from tactilab.backend.cell.hardware_link import HardwareUnavailable, SimulatorOnly
+from tactilab.backend.demos.recorder import NoRecording
+from tactilab.backend.cell.supervisor import ActivityConflict, EStopped
+from tactilab.backend.study.lock import StudyRunning
+from tactilab.app.routers import analysis, datasets, demos, jobs, pages, perturbations, policies, robot, stream, studies, trials
+from tactilab.app.security import load_or_create_token
+from tactilab.app.services import Services
+from tactilab.app.settings import Settings
 
 
 def plotly_js_dir() -> Path:

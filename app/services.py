@@ -8,17 +8,17 @@ from pathlib import Path
 from fastapi import Request
 from sqlalchemy.orm import Session, sessionmaker
 
-from ..backend.demo_service import DemoService
-from ..backend.demos import recover_interrupted
-from ..backend.hardware import HardwareLink
-from ..backend.jobs import JobService
-from ..backend.policies import PolicyCache
-from ..backend.runtime import RobotRuntime
-from ..backend.storage.db import init_db
-from ..backend.study.service import StudyService
-from ..backend.trials.service import TrialService
-from ..robot.registry import workcell_entry
-from .settings import Settings
+from tactilab.backend.demos.service import DemoService
+from tactilab.backend.demos.catalog import recover_interrupted
+from tactilab.backend.cell.hardware_link import HardwareLink
+from tactilab.backend.training.jobs import JobService
+from tactilab.backend.training.policies import PolicyCache
+from tactilab.backend.cell.supervisor import CellSupervisor
+from tactilab.backend.storage.db import init_db
+from tactilab.backend.study.service import StudyService
+from tactilab.backend.trials.service import TrialService
+from tactilab.robot.registry import workcell_entry
+from tactilab.app.settings import Settings
 
 
 def hardware_link(settings: Settings) -> HardwareLink | None:
@@ -31,7 +31,7 @@ def hardware_link(settings: Settings) -> HardwareLink | None:
         return None
     config = None
     if settings.robot_backend == "real":
-        from ..robot.drivers.real_cell import load_real_cell_config
+        from tactilab.robot.drivers.real_cell import load_real_cell_config
 
         config = load_real_cell_config(settings.resolved_hardware_config)
     return HardwareLink(settings.robot_backend, config)
@@ -41,7 +41,7 @@ def hardware_link(settings: Settings) -> HardwareLink | None:
 class Services:
     settings: Settings
     sessions: sessionmaker[Session]
-    runtime: RobotRuntime
+    runtime: CellSupervisor
     demos: DemoService
     jobs: JobService
     trials: TrialService
@@ -59,7 +59,7 @@ class Services:
         data_dir.mkdir(parents=True, exist_ok=True)
         sessions = init_db(settings.resolved_database_url, background_checkpoint=True)
         recover_interrupted(sessions, data_dir)
-        runtime = RobotRuntime(idle_cell=settings.idle_cell, hardware=hardware_link(settings))
+        runtime = CellSupervisor(idle_cell=settings.idle_cell, hardware=hardware_link(settings))
         return cls(
             settings=settings,
             sessions=sessions,
@@ -72,10 +72,10 @@ class Services:
 
     def start(self) -> None:
         if self.settings.viser:
-            from ..backend.viser_view import LiveView
+            from tactilab.backend.views.viser_view import LiveView
 
-            from ..backend.hardware import HardwareSource
-            from ..backend.live import CellSource
+            from tactilab.backend.cell.hardware_link import HardwareSource
+            from tactilab.backend.views.live_sources import CellSource
 
             view = self.live_view = LiveView(host=self.settings.host, port=self.settings.viser_port)
             view.start()
@@ -105,7 +105,7 @@ def get_services(request: Request) -> Services:
     return request.app.state.services
 
 
-def get_runtime(request: Request) -> RobotRuntime:
+def get_runtime(request: Request) -> CellSupervisor:
     return request.app.state.services.runtime
 
 

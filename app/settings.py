@@ -37,7 +37,7 @@ class Settings:
 
     @property
     def resolved_database_url(self) -> str:
-        from ..backend.storage.db import default_database_url
+        from tactilab.backend.storage.db import default_database_url
 
         return self.database_url or default_database_url(self.data_dir)
 

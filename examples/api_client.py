@@ -34,7 +34,7 @@ def main() -> None:
     parser.add_argument("--data-dir", default=None)
     args = parser.parse_args()
     data_dir = args.data_dir or tempfile.mkdtemp(prefix="tactilab-api-")
-    from tactilab.policy.export.fixtures import cached_export
+    from tactilab.policy.export.untrained import cached_export
 
     export_dir = cached_export(f"{data_dir}/export")[0]
     port, token = free_port(), "example-token"

@@ -12,9 +12,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tactilab.backend.collection import collect
-from tactilab.backend.demos import dataset_stats
+from tactilab.backend.demos.collection import collect
+from tactilab.backend.demos.catalog import dataset_stats
 from tactilab.backend.storage.db import default_database_url, init_db
+from tactilab.backend.training.demo_source import training_demos
 from tactilab.policy.data.recorded import build_datasets
 from tactilab.policy.data.sequence_dataset import SequenceConfig, make_loader
 
@@ -32,7 +33,7 @@ def main() -> None:
     stats = dataset_stats(sessions, "example")
     print("complete demos per pose:", {c: {a: n for a, n in row.items() if n} for c, row in stats["counts_grid"].items()})
 
-    sets = build_datasets(data_dir, sessions, "example", SequenceConfig(), split="none")
+    sets = build_datasets(training_demos(data_dir, "example"), SequenceConfig(), split="none")
     batch = next(iter(make_loader(sets.train, batch_size=8, seed=0)))
     print(f"{len(sets.train)} training samples; one batch:")
     for key, value in batch.items():

@@ -27,7 +27,7 @@ def main() -> None:
     args = parser.parse_args()
     export_dir = args.policy
     if export_dir is None:
-        from tactilab.policy.export.fixtures import cached_export
+        from tactilab.policy.export.untrained import cached_export
 
         export_dir = cached_export(tempfile.mkdtemp(prefix="tactilab-example-"))[0]
     policy = OnnxPolicy(export_dir)

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from .interfaces import WorkCell
+from tactilab.robot.interfaces import WorkCell
 
 
 @dataclass(frozen=True)
@@ -23,13 +23,13 @@ class WorkCellEntry:
 
 
 def _sim_entry() -> WorkCellEntry:
-    from .sim.cell import SimCellConfig, SimWorkCell
+    from tactilab.robot.sim.cell import SimCellConfig, SimWorkCell
 
     return WorkCellEntry(SimCellConfig, SimWorkCell, "simulated Panda + GelSight + Evetac + RealSense (pinocchio)")
 
 
 def _real_entry() -> WorkCellEntry:
-    from .drivers.real_cell import RealCellConfig, RealWorkCell
+    from tactilab.robot.drivers.real_cell import RealCellConfig, RealWorkCell
 
     return WorkCellEntry(RealCellConfig, RealWorkCell,
                          "Franka Panda (panda-python) + GelSight Mini (OpenCV) + Evetac (dv-processing) + RealSense (pyrealsense2)")

@@ -23,7 +23,7 @@ def export_root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def main_export(export_root):
     """The tiny all-sensor export with fp16 and int8 variants, once per session."""
-    from tactilab.policy.export.fixtures import SENSORS, cached_export
+    from tactilab.policy.export.untrained import SENSORS, cached_export
 
     return cached_export(export_root, SENSORS, exporter="dynamo", fp16=True, int8=True, threads=1)
 

@@ -9,15 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from tactilab.policy.analysis import (
-    cosine_similarity_matrix,
-    latest_step_latents,
-    pca_scores,
-    pose_label,
-    pose_recovery,
-    responsiveness_by_modality,
-    temporal_responsiveness,
-)
+from tactilab.policy.analysis import cosine_similarity_matrix, latest_step_latents, pca_scores, pose_label, pose_recovery, responsiveness_by_modality, temporal_responsiveness
 
 # --- temporal responsiveness --------------------------------------------------------------
 
@@ -166,7 +158,7 @@ def test_pose_labels():
 
 @pytest.fixture(scope="module")
 def tiny_export(tmp_path_factory):
-    from tactilab.policy.export.fixtures import SENSORS, cached_export
+    from tactilab.policy.export.untrained import SENSORS, cached_export
 
     return cached_export(tmp_path_factory.mktemp("analysis-export"), SENSORS, exporter="torchscript", threads=1)
 
@@ -211,7 +203,7 @@ def test_collect_pose_latents_on_a_tiny_exported_policy(tiny_export):
 
 
 def _records(rng, rate_fn):
-    from tactilab.backend.figures import ANGLES_DEG, COVERAGES_MM
+    from tactilab.backend.views.figures import ANGLES_DEG, COVERAGES_MM
 
     return [{"coverage_mm": c, "angle_deg": a, "n": 20, "successes": int(round(20 * rate_fn(c, a)))}
             for c in COVERAGES_MM for a in ANGLES_DEG]
@@ -224,7 +216,7 @@ def _is_figure(d):
 
 
 def test_success_heatmap_and_marginals():
-    from tactilab.backend.figures import marginal_success_bars, marginals, success_grid, success_heatmap
+    from tactilab.backend.views.figures import marginal_success_bars, marginals, success_grid, success_heatmap
 
     rng = np.random.default_rng(0)
     recs = [r for r in _records(rng, lambda c, a: (a + 20) / 50) if not (r["coverage_mm"] == 21 and r["angle_deg"] == 30)]
@@ -252,7 +244,7 @@ def test_success_heatmap_and_marginals():
 
 
 def test_mean_success_bars_include_the_thesis_values():
-    from tactilab.backend.figures import COMBINATION_COLORS, THESIS_MEAN_SUCCESS, mean_success_bars
+    from tactilab.backend.views.figures import COMBINATION_COLORS, THESIS_MEAN_SUCCESS, mean_success_bars
 
     fig = _is_figure(mean_success_bars({"gelsight+evetac": 0.6, "realsense,gelsight,evetac": {"successes": 9, "n": 18}}))
     sim, thesis = fig["data"]
@@ -269,7 +261,7 @@ def test_mean_success_bars_include_the_thesis_values():
 
 
 def test_robustness_table():
-    from tactilab.backend.figures import robustness_table
+    from tactilab.backend.views.figures import robustness_table
 
     fig = _is_figure(robustness_table({"gelsight+evetac": {"force": 0.8, "tactile": {"successes": 2, "n": 10}},
                                        "realsense": {"force": True}}))
@@ -287,7 +279,7 @@ def test_robustness_table():
 
 
 def test_outcome_bars_stack_the_shares_in_thesis_order():
-    from tactilab.backend.figures import OUTCOME_COLORS, outcome_bars
+    from tactilab.backend.views.figures import OUTCOME_COLORS, outcome_bars
 
     fig = _is_figure(outcome_bars({"realsense": {"no_contact": 3, "lit": 1}, ("gelsight", "evetac"): {"lit": 3, "odd": 1}}))
     traces = {t["name"]: t for t in fig["data"]}
@@ -300,8 +292,8 @@ def test_outcome_bars_stack_the_shares_in_thesis_order():
 
 
 def test_analysis_figures():
-    from tactilab.backend.figures import SENSOR_COLORS
-    from tactilab.backend.figures_analysis import pose_similarity_heatmap, responsiveness_figure, training_curves
+    from tactilab.backend.views.figures import SENSOR_COLORS
+    from tactilab.backend.views.figures_analysis import pose_similarity_heatmap, responsiveness_figure, training_curves
 
     t = np.linspace(0, 5, 51)
     lam = {"realsense": np.abs(np.sin(t)), "gelsight": np.zeros(51), "evetac": np.r_[np.zeros(20), np.ones(31)]}

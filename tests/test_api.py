@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 from tactilab.app.server import create_app
 from tactilab.app.settings import Settings
 from tactilab.backend.storage.models import TrialRow
-from tactilab.policy.export.fixtures import cached_export
+from tactilab.policy.export.untrained import cached_export
 
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -10,15 +10,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from tactilab.robot.control import (
-    CartesianImpedanceController,
-    ImpedanceConfig,
-    SafetyConfig,
-    SafetyGuard,
-    TrajectoryBuffer,
-    interpolate_chunk,
-    slerp,
-)
+from tactilab.robot.control import CartesianImpedanceController, ImpedanceConfig, SafetyConfig, SafetyGuard, TrajectoryBuffer, interpolate_chunk, slerp
 
 DT = 1e-3
 JOINT_DAMPING = 0.5  # N·m·s/rad, added by hand: aba ignores model.damping

@@ -6,10 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from tactilab.backend.collection import collect
+from tactilab.backend.demos.collection import collect
 from tactilab.backend.storage.db import default_database_url, init_db
 from tactilab.policy.data.downsample import align_episode
-from tactilab.policy.data.recorded import build_datasets, complete_demos
+from tactilab.backend.demos.catalog import list_demos
+from tactilab.backend.training.demo_source import training_demos
+from tactilab.policy.data.recorded import build_datasets
+from tactilab.policy.episodes.writer import EpisodeReader
 from tactilab.policy.data.sequence_dataset import SequenceConfig, make_loader
 
 
@@ -23,7 +26,8 @@ def tiny_dataset(tmp_path_factory):
 
 def test_recorded_streams_are_monotonic_and_align_at_10_hz(tiny_dataset):
     data_dir, sessions = tiny_dataset
-    for demo, episode in complete_demos(data_dir, sessions, "tiny"):
+    for demo in list_demos(sessions, "tiny"):
+        episode = EpisodeReader(data_dir / demo.episode_path)
         for stream in ("proprio", "gelsight", "evetac", "realsense"):
             t = episode.timestamps(stream)
             assert np.all(np.diff(t) > 0) and t[0] == 0.0
@@ -40,7 +44,7 @@ def test_recorded_streams_are_monotonic_and_align_at_10_hz(tiny_dataset):
 
 def test_samples_have_policy_shapes_and_normalised_ranges(tiny_dataset):
     data_dir, sessions = tiny_dataset
-    sets = build_datasets(data_dir, sessions, "tiny", SequenceConfig(), split="none")
+    sets = build_datasets(training_demos(data_dir, "tiny"), SequenceConfig(), split="none")
     batch = next(iter(make_loader(sets.train, batch_size=16, shuffle=True, seed=1)))
     assert batch["obs.gelsight"].shape == (16, 2, 3, 108, 144)
     assert batch["obs.evetac"].shape == (16, 2, 1, 108, 144)
@@ -57,7 +61,7 @@ def test_samples_have_policy_shapes_and_normalised_ranges(tiny_dataset):
 
 def test_a_single_sensor_combination_loads_only_that_sensor(tiny_dataset):
     data_dir, sessions = tiny_dataset
-    sets = build_datasets(data_dir, sessions, "tiny", SequenceConfig(sensors=("gelsight",)), split="none")
+    sets = build_datasets(training_demos(data_dir, "tiny"), SequenceConfig(sensors=("gelsight",)), split="none")
     sample = sets.train[0]
     assert "obs.gelsight" in sample and "obs.realsense" not in sample and "obs.evetac" not in sample
 
@@ -65,4 +69,4 @@ def test_a_single_sensor_combination_loads_only_that_sensor(tiny_dataset):
 def test_thesis_split_needs_enough_demos_per_pose(tiny_dataset):
     data_dir, sessions = tiny_dataset
     with pytest.raises(ValueError, match="pose"):
-        build_datasets(data_dir, sessions, "tiny", SequenceConfig(), split="thesis")
+        build_datasets(training_demos(data_dir, "tiny"), SequenceConfig(), split="thesis")

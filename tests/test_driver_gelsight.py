@@ -16,13 +16,7 @@ import pytest
 
 from hardware_fakes import collect_frames
 from tactilab.robot.drivers.errors import DeviceUnavailable
-from tactilab.robot.drivers.gelsight_mini import (
-    FrameRateLimiter,
-    GelSightMini,
-    GelSightMiniConfig,
-    discover_gelsight,
-    gelsight_status,
-)
+from tactilab.robot.drivers.gelsight_mini import FrameRateLimiter, GelSightMini, GelSightMiniConfig, discover_gelsight, gelsight_status
 from tactilab.robot.interfaces import SensorFrame
 
 RAW_H, RAW_W = 240, 320

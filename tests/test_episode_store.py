@@ -16,15 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tactilab.backend.storage import episode_reader, episode_zarr
-from tactilab.backend.storage.episode_format import EVENT_STREAM, IMAGE_STREAMS, default_stream_specs
-from tactilab.backend.storage.episode_store import (
-    EpisodeError,
-    EpisodeReader,
-    EpisodeWriteError,
-    EpisodeWriter,
-    recover_episode,
-)
+from tactilab.policy.episodes import reader as episode_reader, zarr_layout as episode_zarr
+from tactilab.policy.episodes.format import EVENT_STREAM, IMAGE_STREAMS, default_stream_specs
+from tactilab.policy.episodes.writer import EpisodeError, EpisodeReader, EpisodeWriteError, EpisodeWriter, recover_episode
 from tactilab.robot.interfaces import RobotMode, RobotState, SensorFrame
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 

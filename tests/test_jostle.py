@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tactilab.backend.collection import plan_items, thesis_plan
-from tactilab.backend.sim_demonstration import record_sim_demonstration
-from tactilab.backend.storage.episode_store import EpisodeReader
+from tactilab.backend.demos.collection import plan_items, thesis_plan
+from tactilab.backend.demos.sim_demonstration import record_sim_demonstration
+from tactilab.policy.episodes.writer import EpisodeReader
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from tactilab.robot.sim.demonstrator import Demonstrator, Phase
 from tactilab.robot.sim.jostle import JostleConfig, jostle_pushes

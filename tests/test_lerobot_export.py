@@ -14,11 +14,11 @@ import pyarrow.parquet as pq
 import pytest
 from sqlalchemy import select
 
-from tactilab.backend.collection import collect
-from tactilab.backend.demos import get_or_create_dataset, list_demos
+from tactilab.backend.demos.collection import collect
+from tactilab.backend.demos.catalog import get_or_create_dataset, list_demos
 from tactilab.backend.export.lerobot import ALIGN_STREAMS, IMAGE_FEATURES, TASK, ExportError, export_lerobot
 from tactilab.backend.storage.db import default_database_url, init_db
-from tactilab.backend.storage.episode_store import EpisodeReader
+from tactilab.policy.episodes.writer import EpisodeReader
 from tactilab.backend.storage.models import DemoRow
 from tactilab.policy.data.downsample import align_episode
 

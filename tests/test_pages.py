@@ -129,7 +129,7 @@ def policy(server, tmp_path_factory) -> dict:
     """A tiny untrained exported policy (all three sensors), registered through the API."""
     import torch
 
-    from tactilab.policy.export.fixtures import SENSORS, cached_export
+    from tactilab.policy.export.untrained import SENSORS, cached_export
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -13,17 +13,11 @@ import torch
 from torch.utils.data import DataLoader
 
 from tactilab.policy.data.augment import DEFAULT_AUGMENT, AugmentParams, ImageAugmenter
-from tactilab.policy.data.bench import bench_loader
+from tactilab.policy.data.loader_bench import bench_loader
 from tactilab.policy.data.downsample import align_streams
 from tactilab.policy.data.normalize import ImageNormalizer, LowDimNormalizer, Normalizers
 from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec, preprocess_frames
-from tactilab.policy.data.sequence_dataset import (
-    SequenceConfig,
-    SequenceDataset,
-    canonicalize_quaternions,
-    collate_batch,
-    make_loader,
-)
+from tactilab.policy.data.sequence_dataset import SequenceConfig, SequenceDataset, canonicalize_quaternions, collate_batch, make_loader
 from tactilab.policy.data.split import split_by_pose
 from tactilab.policy.data.synthetic import ArrayEpisode, synthetic_episode
 

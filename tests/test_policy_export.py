@@ -18,7 +18,7 @@ import torch
 from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS
 from tactilab.policy.export import ExportError, ParityError, export_policy
 from tactilab.policy.export import onnx_export
-from tactilab.policy.export.fixtures import SENSORS, sim_normalizers, tiny_policy, torch_threads
+from tactilab.policy.export.untrained import SENSORS, sim_normalizers, tiny_policy, torch_threads
 
 
 @pytest.fixture
@@ -97,7 +97,7 @@ def test_runtime_end_to_end_matches_torch_with_training_preprocessing(main_expor
     from tactilab.policy.data.preprocess import preprocess_frames
     from tactilab.policy.data.sequence_dataset import canonicalize_quaternions
     from tactilab.policy.runtime import OnnxPolicy
-    from tactilab.policy.runtime.bench import RAW_SHAPES
+    from tactilab.policy.runtime.inference_bench import RAW_SHAPES
 
     out, m = main_export
     policy = tiny_policy(SENSORS)

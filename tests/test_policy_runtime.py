@@ -11,9 +11,9 @@ from collections.abc import Mapping
 import numpy as np
 import pytest
 
-from tactilab.policy.export.fixtures import SENSORS, cached_export, sim_home_pose
+from tactilab.policy.export.untrained import SENSORS, cached_export, sim_home_pose
 from tactilab.policy.runtime import AsyncPolicyRunner, OnnxPolicy
-from tactilab.policy.runtime.bench import RAW_SHAPES
+from tactilab.policy.runtime.inference_bench import RAW_SHAPES
 
 
 @pytest.fixture(scope="session")

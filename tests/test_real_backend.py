@@ -27,8 +27,8 @@ pytest.importorskip("dv_processing")
 from hardware_fakes import FakePanda, free_port, hardware_boundary  # noqa: E402
 from tactilab.app.server import create_app  # noqa: E402
 from tactilab.app.settings import Settings  # noqa: E402
-from tactilab.backend.storage.episode_store import EpisodeReader  # noqa: E402
-from tactilab.policy.export.fixtures import cached_export  # noqa: E402
+from tactilab.policy.episodes.writer import EpisodeReader  # noqa: E402
+from tactilab.policy.export.untrained import cached_export  # noqa: E402
 from tactilab.robot.drivers import panda_connect  # noqa: E402
 
 TOKEN = "hw-test-token"

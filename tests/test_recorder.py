@@ -7,11 +7,11 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from tactilab.backend.collection import collect, plan_items, thesis_counts, thesis_plan, tiny_plan
-from tactilab.backend.demos import UnknownPoseLabel, dataset_stats, list_demos
-from tactilab.backend.recorder import DemoRequest, NoRecording, Recorder, RecordingInProgress
+from tactilab.backend.demos.collection import collect, plan_items, thesis_counts, thesis_plan, tiny_plan
+from tactilab.backend.demos.catalog import UnknownPoseLabel, dataset_stats, list_demos
+from tactilab.backend.demos.recorder import DemoRequest, NoRecording, Recorder, RecordingInProgress
 from tactilab.backend.storage.db import default_database_url, init_db
-from tactilab.backend.storage.episode_store import EpisodeReader
+from tactilab.policy.episodes.writer import EpisodeReader
 from tactilab.backend.storage.models import DemoRow
 
 

@@ -15,7 +15,7 @@ from conftest import DEMO_POSE, DEMO_SEED, record_streams
 from tactilab.robot.control.interpolation import slerp
 from tactilab.robot.interfaces import RobotMode, RobotState, WorkCell
 from tactilab.robot.registry import build_workcell
-from tactilab.robot.sim.bench import run_demo
+from tactilab.robot.sim.sim_bench import run_demo
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from tactilab.robot.sim.demonstrator import Demonstrator, Phase as DemoPhase, min_jerk
 from tactilab.robot.sim.match_physics import MatchEvents

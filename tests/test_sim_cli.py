@@ -15,7 +15,7 @@ import cv2
 import pytest
 
 from conftest import DEMO_POSE, DEMO_SEED
-from tactilab.robot.sim.bench import run_demo
+from tactilab.robot.sim.sim_bench import run_demo
 from tactilab.robot.sim.cell import SimCellConfig
 from tactilab.robot.sim.outcome import Outcome
 

@@ -12,15 +12,7 @@ import numpy as np
 import pytest
 
 from tactilab.robot.sim.sensor_scene import GraspGeometry, PlateGeometry, SensorScene
-from tactilab.robot.sim.sensors import (
-    EVENT_DTYPE,
-    EvetacConfig,
-    GelSightConfig,
-    RealSenseConfig,
-    SimEvetac,
-    SimGelSight,
-    SimRealSense,
-)
+from tactilab.robot.sim.sensors import EVENT_DTYPE, EvetacConfig, GelSightConfig, RealSenseConfig, SimEvetac, SimGelSight, SimRealSense
 
 GRASP = GraspGeometry()
 PLATE = PlateGeometry()

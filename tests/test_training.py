@@ -22,19 +22,13 @@ import pytest
 import torch
 
 from tactilab.app.cli_train import main as cli_train_main
-from tactilab.backend.collection import collect
+from tactilab.backend.demos.collection import collect
 from tactilab.backend.storage.db import default_database_url, init_db
 from tactilab.policy.train import runlog
 from tactilab.policy.train.checkpoint import load_checkpoint, load_policy
-from tactilab.policy.train.evaluation import (
-    action_errors,
-    eval_indices,
-    evaluate_sums,
-    executed_steps,
-    finalize,
-    quaternion_angle_deg,
-)
+from tactilab.policy.train.evaluation import action_errors, eval_indices, evaluate_sums, executed_steps, finalize, quaternion_angle_deg
 from tactilab.policy.train.optim import EMA, cosine_with_warmup
+from tactilab.backend.training.demo_source import demos_for
 from tactilab.policy.train.trainer import TrainConfig, derive_seed, open_datasets, train
 
 TINY = {
@@ -101,7 +95,8 @@ def uninterrupted(tiny_data, tmp_path_factory):
             seen.append((event["epoch"], [r["epoch"] for r in runlog.read_metrics(run_dir)], runlog.read_status(run_dir),
                          load_checkpoint(run_dir / "latest.pt")["epoch"]))
 
-    summary = train(tiny_config(tiny_data, run_dir), progress)
+    config = tiny_config(tiny_data, run_dir)
+    summary = train(config, progress, demos=demos_for(config))
     return run_dir, summary, seen
 
 
@@ -161,7 +156,7 @@ def test_best_checkpoint_is_chosen_by_sampled_action_error(uninterrupted):
     # Sampling the saved EMA policy again on the same samples with the same noise gives the
     # recorded error: best.pt holds exactly the policy the choice was made on.
     config = TrainConfig.from_dict(ckpt["train_config"])
-    datasets, _, _ = open_datasets(config, policy.preset)
+    datasets, _, _ = open_datasets(config, policy.preset, demos_for(config))
     ds = datasets.train
     sums = evaluate_sums(
         policy, ds, eval_indices(len(ds), EVAL_SAMPLES), normalizers.lowdim["action"],
@@ -223,7 +218,7 @@ def test_resume_after_sigkill_gives_the_uninterrupted_losses(tiny_data, uninterr
 def test_two_gloo_processes_through_torchrun(tiny_data, tmp_path):
     run_dir = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           "-m", "tactilab.policy.train.ddp", *tiny_cli_args(tiny_data, run_dir, epochs=1, sensors="evetac")]
+           "-m", "tactilab.backend.training.torchrun_worker", *tiny_cli_args(tiny_data, run_dir, epochs=1, sensors="evetac")]
     res = subprocess.run(cmd, cwd=tmp_path, env=subprocess_env(), capture_output=True, text=True, timeout=180)
     assert res.returncode == 0, res.stderr[-3000:]
     lines = [json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
@@ -267,7 +262,7 @@ def test_cli_bad_input_exits_2_with_one_line(tiny_data, tmp_path, capsys, extra,
 
 
 def test_background_job_can_be_cancelled_and_resumed(tiny_data, tmp_path):
-    from tactilab.policy.train.jobs import start_job
+    from tactilab.backend.training.worker import start_job
     from tactilab.policy.train.config import resume_config
 
     config = tiny_config(tiny_data, tmp_path / "job", epochs=3, sensors=("evetac",))
@@ -293,7 +288,7 @@ def test_background_job_can_be_cancelled_and_resumed(tiny_data, tmp_path):
 
 def test_bench_train_reports_samples_per_s():
     from tactilab.policy.model.presets import get_preset
-    from tactilab.policy.train.bench import bench_train
+    from tactilab.policy.train.train_bench import bench_train
 
     tiny = get_preset("cpu").replace(**TINY, batch_size=8)
     r = bench_train(tiny, steps=2, warmup_steps=1, sensors=("evetac",), n_episodes=1, episode_s=2.0, num_threads=1)

@@ -8,11 +8,11 @@ import time
 import numpy as np
 import pytest
 
-from tactilab.backend.live import CellSource
-from tactilab.backend.runtime import ActivityConflict, RobotRuntime
+from tactilab.backend.views.live_sources import CellSource
+from tactilab.backend.cell.supervisor import ActivityConflict, CellSupervisor
 from tactilab.backend.trials.campaign import STANDARD_PERTURBATIONS, standard_perturbation
 from tactilab.backend.trials.rollout import RolloutConfig, run_policy_trial
-from tactilab.policy.export.fixtures import cached_export
+from tactilab.policy.export.untrained import cached_export
 from tactilab.policy.runtime import OnnxPolicy
 from tactilab.robot.sim.cell import MatchPose
 from tactilab.robot.sim.perturbation import Phase
@@ -108,7 +108,7 @@ class SlowPolicy:
 
 
 def test_estop_while_inference_hangs_holds_the_robot_from_the_next_tick(policy):
-    runtime = RobotRuntime(idle_cell=False)
+    runtime = CellSupervisor(idle_cell=False)
     slow = SlowPolicy(policy, hang_s=1.0, at_call=5)
     stop = threading.Event()
     activity = runtime.claim("trial", "trial test", stop=stop.set)

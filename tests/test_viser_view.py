@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from tactilab.backend.viser_view import LiveView
+from tactilab.backend.views.viser_view import LiveView
 from tactilab.robot.sim.cell import MatchPose, SimWorkCell
 
 

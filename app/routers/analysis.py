@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 from fastapi import APIRouter, Depends
 
-from ...backend import figures_analysis
-from ...backend.policies import get_policy
-from ...backend.results import results_by_combination, results_figures
-from ...backend.storage.models import AnalysisCacheRow
-from ...backend.trials import store
-from ...policy.analysis import responsiveness_by_modality
-from ..schemas import PoseRecoveryIn
-from ..security import require_operator
-from ..services import Services, get_services, get_sessions
+from tactilab.backend.views import figures_analysis
+from tactilab.backend.training.policies import get_policy
+from tactilab.backend.views.results import results_by_combination, results_figures
+from tactilab.backend.storage.models import AnalysisCacheRow
+from tactilab.backend.trials import store
+from tactilab.policy.analysis import responsiveness_by_modality
+from tactilab.app.schemas import PoseRecoveryIn
+from tactilab.app.security import require_operator
+from tactilab.app.services import Services, get_services, get_sessions
 
 router = APIRouter(prefix="/api/analysis", tags=["analysis"])
 
@@ -36,7 +36,7 @@ def responsiveness(trial_id: int, services: Services = Depends(get_services)) ->
     policy = get_policy(services.sessions, trial["policy_id"])
     obs_horizon = 2
     try:
-        from ...policy.runtime.onnx_policy import load_manifest
+        from tactilab.policy.runtime.onnx_policy import load_manifest
 
         obs_horizon = int(load_manifest(policy.export_dir)["horizons"]["obs"])
     except (ValueError, KeyError, OSError):
@@ -70,7 +70,7 @@ def cached_pose_recovery(policy_id: int, seed: int = 0, n_pca: int = 1, sessions
 def compute_pose_recovery(policy_id: int, body: PoseRecoveryIn | None = None, services: Services = Depends(get_services)) -> dict:
     """Hold the robot at home with the match at each of the 18 poses, encode the latest frames,
     compare poses by cosine similarity (eq. 5.3–5.5, Fig 6.5); cached."""
-    from ...backend.analysis import collect_pose_latents
+    from tactilab.backend.analysis import collect_pose_latents
 
     body = body or PoseRecoveryIn()
     policy = get_policy(services.sessions, policy_id)

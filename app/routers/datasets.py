@@ -5,9 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends
 from sqlalchemy import select
 
-from ...backend.demos import dataset_stats
-from ...backend.storage.models import DatasetRow
-from ..services import get_sessions
+from tactilab.backend.demos.catalog import dataset_stats
+from tactilab.backend.storage.models import DatasetRow
+from tactilab.app.services import get_sessions
 
 router = APIRouter(prefix="/api/datasets", tags=["datasets"])
 

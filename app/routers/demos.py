@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Response
 
-from ...backend.demo_service import DemoService
-from ...backend.live import encode_jpeg
-from ...backend.recorder import DemoRequest
-from ...backend.storage.episode_store import EpisodeReader
-from ..schemas import Accepted, DemoStart, DemoStop
-from ..security import require_operator
-from ..services import get_demos, get_services
+from tactilab.backend.demos.service import DemoService
+from tactilab.backend.views.live_sources import encode_jpeg
+from tactilab.backend.demos.recorder import DemoRequest
+from tactilab.policy.episodes.writer import EpisodeReader
+from tactilab.app.schemas import Accepted, DemoStart, DemoStop
+from tactilab.app.security import require_operator
+from tactilab.app.services import get_demos, get_services
 
 router = APIRouter(prefix="/api/demos", tags=["demos"])
 REPLAY_RATE_HZ = 30.0

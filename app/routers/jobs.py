@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends
 
-from ...backend.jobs import JobService
-from ..schemas import ExportStart, TrainStart
-from ..security import require_operator
-from ..services import get_jobs
+from tactilab.backend.training.jobs import JobService
+from tactilab.app.schemas import ExportStart, TrainStart
+from tactilab.app.security import require_operator
+from tactilab.app.services import get_jobs
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"])
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, RedirectResponse
 
-from ..security import is_loopback
+from tactilab.app.security import is_loopback
 
 FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
 PAGES = ("live", "demos", "training", "trials", "results", "analysis", "study")

@@ -5,12 +5,12 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends
 from sqlalchemy import select
 
-from ...backend.storage.models import PerturbationRow
-from ...backend.trials import store
-from ...backend.trials.service import TrialService
-from ..schemas import PerturbationIn
-from ..security import require_operator
-from ..services import get_sessions, get_trials
+from tactilab.backend.storage.models import PerturbationRow
+from tactilab.backend.trials import store
+from tactilab.backend.trials.service import TrialService
+from tactilab.app.schemas import PerturbationIn
+from tactilab.app.security import require_operator
+from tactilab.app.services import get_sessions, get_trials
 
 router = APIRouter(prefix="/api", tags=["perturbations"])
 

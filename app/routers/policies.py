@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends
 
-from ...backend.policies import get_policy, list_policies, register_policy
-from ..schemas import PolicyRegister
-from ..security import require_operator
-from ..services import get_sessions
+from tactilab.backend.training.policies import get_policy, list_policies, register_policy
+from tactilab.app.schemas import PolicyRegister
+from tactilab.app.security import require_operator
+from tactilab.app.services import get_sessions
 
 router = APIRouter(prefix="/api/policies", tags=["policies"])
 

@@ -8,7 +8,7 @@ import json
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import StreamingResponse
 
-from ...backend.live import SENSOR_NAMES
+from tactilab.backend.views.live_sources import SENSOR_NAMES
 
 router = APIRouter(prefix="/api/stream", tags=["stream"])
 MAX_FPS = 30.0

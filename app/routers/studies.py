@@ -5,10 +5,10 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends
 from pydantic import BaseModel, ConfigDict, Field
 
-from ...backend.study.plan import STUDY_PLANS
-from ...backend.study.report import build_report
-from ..security import require_operator
-from ..services import Services, get_services
+from tactilab.backend.study.plan import STUDY_PLANS
+from tactilab.backend.study.report import build_report
+from tactilab.app.security import require_operator
+from tactilab.app.services import Services, get_services
 
 router = APIRouter(prefix="/api/studies", tags=["studies"])
 

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends
 
-from ...backend.trials import store
-from ...backend.trials.service import CampaignRequest, TrialRequest, TrialService
-from ...robot.sim.cell import THESIS_POSES, MatchPose
-from ...robot.sim.perturbation import Perturbation, PerturbationKind
-from ..schemas import Accepted, CampaignStart, OutcomeIn, TrialStart
-from ..security import require_operator
-from ..services import get_sessions, get_trials
+from tactilab.backend.trials import store
+from tactilab.backend.trials.service import CampaignRequest, TrialRequest, TrialService
+from tactilab.robot.sim.cell import THESIS_POSES, MatchPose
+from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
+from tactilab.app.schemas import Accepted, CampaignStart, OutcomeIn, TrialStart
+from tactilab.app.security import require_operator
+from tactilab.app.services import get_sessions, get_trials
 
 router = APIRouter(prefix="/api", tags=["trials"])
 

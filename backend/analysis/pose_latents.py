@@ -31,8 +31,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from ...policy.analysis.pose_recovery import PoseRecovery, pose_label, pose_recovery
-from ...robot.sim.cell import THESIS_POSES, MatchPose, SimCellConfig, SimWorkCell
+from tactilab.policy.analysis.pose_recovery import PoseRecovery, pose_label, pose_recovery
+from tactilab.robot.sim.cell import THESIS_POSES, MatchPose, SimCellConfig, SimWorkCell
 
 DEFAULT_SETTLE_S = 0.3
 """Simulated hold time before the frames are taken (s): several frames of every stream
@@ -126,7 +126,7 @@ def collect_pose_latents(
     each on a 2-core CPU, mostly building the cell). The policy's observation FIFO is
     reset before and after. Returns :class:`PoseLatents`.
     """
-    from ...policy.runtime.onnx_policy import OnnxPolicy
+    from tactilab.policy.runtime.onnx_policy import OnnxPolicy
 
     if not poses:
         raise ValueError("poses: none given")

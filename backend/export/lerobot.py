@@ -76,16 +76,12 @@ import pyarrow.parquet as pq
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
-from ...policy.data.downsample import TICK_TOLERANCE_S, Alignment, align_episode
-from ..demos import DemoSummary, list_demos
-from ..storage.episode_store import EpisodeError, EpisodeReader
-from ..storage.models import DatasetRow, DemoStatus
-from .lerobot_layout import (ACTIONS, ALIGN_STREAMS, CHUNKS_SIZE, CODEBASE_VERSION, DATA_FILES_SIZE_IN_MB, DATA_PATH,
-                             DEFAULT_FEATURES, EPISODES_PATH, IMAGE_FEATURES, IMAGE_PATH, IMAGE_STRUCT, POSE_NAMES,
-                             PROVENANCE_PATH, ROBOT_TYPE, TASK, TASKS_PATH, VIDEO_FILES_SIZE_IN_MB, WRENCH_NAMES,
-                             ExportError, as_rgb, check_out_dir, data_schema, encode_png, fixed_list, checked_fps,
-                             image_shape, tasks_table)
-from .lerobot_stats import array_stats, channel_histograms, histogram_stats, jsonable
+from tactilab.policy.data.downsample import TICK_TOLERANCE_S, Alignment, align_episode
+from tactilab.backend.demos.catalog import DemoSummary, list_demos
+from tactilab.policy.episodes.writer import EpisodeError, EpisodeReader
+from tactilab.backend.storage.models import DatasetRow, DemoStatus
+from tactilab.backend.export.lerobot_layout import ACTIONS, ALIGN_STREAMS, CHUNKS_SIZE, CODEBASE_VERSION, DATA_FILES_SIZE_IN_MB, DATA_PATH, DEFAULT_FEATURES, EPISODES_PATH, IMAGE_FEATURES, IMAGE_PATH, IMAGE_STRUCT, POSE_NAMES, PROVENANCE_PATH, ROBOT_TYPE, TASK, TASKS_PATH, VIDEO_FILES_SIZE_IN_MB, WRENCH_NAMES, ExportError, as_rgb, check_out_dir, data_schema, encode_png, fixed_list, checked_fps, image_shape, tasks_table
+from tactilab.backend.export.lerobot_stats import array_stats, channel_histograms, histogram_stats, jsonable
 
 __all__ = ["export_lerobot", "ExportError", "ALIGN_STREAMS", "IMAGE_FEATURES", "TASK"]
 

@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
-from ...policy.data.downsample import check_f_ds
-from ..storage.episode_store import EpisodeReader
+from tactilab.policy.data.downsample import check_f_ds
+from tactilab.policy.episodes.writer import EpisodeReader
 
 CODEBASE_VERSION = "v3.0"
 TASK = "light the match on the striker strip"

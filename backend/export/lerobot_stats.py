@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .lerobot_layout import QUANTILES
+from tactilab.backend.export.lerobot_layout import QUANTILES
 
 def array_stats(values: np.ndarray) -> dict[str, np.ndarray]:
     """LeRobot statistics of (N,) or (N, D) values, per dimension (float64)."""

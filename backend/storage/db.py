@@ -8,7 +8,7 @@ from sqlalchemy import create_engine, event, inspect, text
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-from .models import Base
+from tactilab.backend.storage.models import Base
 
 
 def default_database_url(data_dir: Path) -> str:

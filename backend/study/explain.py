@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from ..policies import combo_label
+from tactilab.backend.training.policies import combo_label
 
 OUTCOME_CUES = {
     "no_contact": ("reaching the plate and pressing on it",

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ...robot.sim.cell import THESIS_POSES, MatchPose
+from tactilab.robot.sim.cell import THESIS_POSES, MatchPose
 
 THESIS_COMBINATIONS = (
     ("realsense", "gelsight", "evetac"),

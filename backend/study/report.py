@@ -9,12 +9,12 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
-from .. import figures, figures_analysis
-from ..storage.models import TrialRow
-from ..trials.store import load_artifact
-from .explain import explain_ranking
-from .plan import StudyPlan
-from .stages import ComboStages
+from tactilab.backend.views import figures, figures_analysis
+from tactilab.backend.storage.models import TrialRow
+from tactilab.backend.trials.store import load_artifact
+from tactilab.backend.study.explain import explain_ranking
+from tactilab.backend.study.plan import StudyPlan
+from tactilab.backend.study.stages import ComboStages
 
 
 def _trials(sessions: sessionmaker, study: str, stage: str) -> list[TrialRow]:
@@ -121,7 +121,7 @@ def _offdiag(similarity) -> dict | None:
 
 def _responsiveness(data_dir: Path, sessions: sessionmaker, rows: list[TrialRow], with_figure: bool) -> dict | None:
     """λ per modality of the first successful full-sensor trial (Fig 6.4)."""
-    from ...policy.analysis import responsiveness_by_modality
+    from tactilab.policy.analysis import responsiveness_by_modality
 
     chosen = next((r for r in rows if r.success and r.artifact_path), None)
     if chosen is None:

@@ -20,15 +20,15 @@ from typing import Callable, Iterator
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
-from ...robot.sim.cell import MatchPose
-from ..policies import register_policy
-from ..storage.models import TrialRow
-from ..trials import store
-from ..trials.campaign import CampaignWorkers
-from ..trials.rollout import RolloutConfig
-from .lock import study_lock
-from .plan import StudyPlan
-from .stages import ComboStages, combo_slug
+from tactilab.robot.sim.cell import MatchPose
+from tactilab.backend.training.policies import register_policy
+from tactilab.backend.storage.models import TrialRow
+from tactilab.backend.trials import store
+from tactilab.backend.trials.campaign import CampaignWorkers
+from tactilab.backend.trials.rollout import RolloutConfig
+from tactilab.backend.study.lock import study_lock
+from tactilab.backend.study.plan import StudyPlan
+from tactilab.backend.study.stages import ComboStages, combo_slug
 
 Progress = Callable[[str, dict], None]
 
@@ -143,7 +143,7 @@ def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: s
     _mark_interrupted(sessions, name)
 
     def collect_stage(_st):
-        from ..collection import collect
+        from tactilab.backend.demos.collection import collect
 
         summary = collect(data_dir, sessions, dataset, plan.collection_plan, resume=True, workers=plan.workers)
         return {"dataset": dataset, "recorded": summary["recorded"], "total": summary["total"]}
@@ -156,7 +156,8 @@ def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: s
         run_dir = state.folder / "runs" / slug
 
         def train_stage(_st, sensors=sensors, run_dir=run_dir):
-            from ...policy.train.trainer import TrainConfig, train
+            from tactilab.policy.train.trainer import TrainConfig, train
+            from tactilab.backend.training.demo_source import demos_for
 
             config = TrainConfig(dataset=dataset, sensors=tuple(sensors), preset=plan.preset, epochs=plan.train_epochs,
                                  max_steps=plan.train_max_steps, split=plan.train_split, data_dir=str(data_dir),
@@ -168,7 +169,7 @@ def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: s
                 if progress and event.get("kind") == "epoch":
                     progress("epoch", {"stage": keys.train, **{k: event.get(k) for k in ("epoch", "epochs", "train_loss", "test_action_err_mm")}})
 
-            summary = train(config, report, resume=resume)
+            summary = train(config, report, demos=demos_for(config), resume=resume)
             final = summary.get("final") or {}
             return {"run_dir": str(run_dir), "best_epoch": summary.get("best_epoch"), "epochs": summary.get("epochs"),
                     "steps": summary.get("steps"), "train_wall_s": summary.get("wall_s"),
@@ -177,7 +178,7 @@ def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: s
         _stage(state, keys.train, progress, train_stage)
 
         def export_stage(_st, sensors=sensors, run_dir=run_dir, slug=slug):
-            from ...policy.export import export_policy
+            from tactilab.policy.export import export_policy
 
             out = run_dir / "onnx"
             export_policy(run_dir / "best.pt", out_dir=out)
@@ -198,7 +199,7 @@ def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: s
                        data_dir, sessions, plan, name, key, pid, ed, rjobs, progress))
         if plan.pose_recovery:
             def pose_stage(_st, ed=export_dir):
-                from ..analysis import collect_pose_latents
+                from tactilab.backend.analysis import collect_pose_latents
 
                 result = collect_pose_latents(ed, seed=0)
                 return {"labels": result.labels, "similarity": result.similarity.round(4).tolist()}

@@ -8,9 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from .lock import StudyRunning, running_holder
-from .plan import STUDY_PLANS
-from .stages import stage_keys
+from tactilab.backend.study.lock import StudyRunning, running_holder
+from tactilab.backend.study.plan import STUDY_PLANS
+from tactilab.backend.study.stages import stage_keys
 
 __all__ = ["StudyRunning", "StudyService"]
 

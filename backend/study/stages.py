@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..policies import combo_label
-from .plan import StudyPlan
+from tactilab.backend.training.policies import combo_label
+from tactilab.backend.study.plan import StudyPlan
 
 
 def combo_slug(sensors) -> str:

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ...robot.sim.cell import MatchPose
-from ...robot.sim.perturbation import Perturbation, PerturbationKind, Phase
-from .rollout import RolloutConfig
+from tactilab.robot.sim.cell import MatchPose
+from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind, Phase
+from tactilab.backend.trials.rollout import RolloutConfig
 
 FEED_HZ = 30.0
 
@@ -51,15 +51,15 @@ def _worker(index: int, parent_pid: int, export_dir: str, data_dir: str, rollout
             cancel_flag) -> None:
     import os
 
-    from ..procs import exit_with_parent
+    from tactilab.robot.processes import exit_with_parent
 
     exit_with_parent(parent_pid)
     os.nice(19)  # batch work: the operator API and the e-stop keep the CPU when they need it (p99 67 → 20 ms)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    from ...policy.runtime.onnx_policy import OnnxPolicy
-    from ..live import cell_state, encode_jpeg
-    from .rollout import run_policy_trial
-    from .store import save_artifact
+    from tactilab.policy.runtime.onnx_policy import OnnxPolicy
+    from tactilab.backend.views.live_sources import cell_state, encode_jpeg
+    from tactilab.backend.trials.rollout import run_policy_trial
+    from tactilab.backend.trials.store import save_artifact
 
     policy = OnnxPolicy(export_dir, threads=1)
     config = RolloutConfig(**rollout)
@@ -142,7 +142,7 @@ class CampaignWorkers:
         ``on_result(state, row)`` after each stored result (``row``: the finished trial's
         dict, None for a failed or skipped one). The parent is the database's one writer.
         """
-        from . import store
+        from tactilab.backend.trials import store
 
         while self.pending:
             if poll is not None:

@@ -14,12 +14,12 @@ import time
 from typing import Callable
 
 
-from ...policy.runtime.ensemble import ChunkEnsemble
-from ...robot.control.interpolation import interpolate_chunk
-from ...robot.interfaces import RobotMode, WorkCell
-from ...robot.sim.cell import MatchPose
-from ...robot.sim.outcome import Outcome, TrialResult
-from .rollout import RolloutConfig, RolloutLog, TrialRecording, cell_observation, inference_rng
+from tactilab.policy.runtime.ensemble import ChunkEnsemble
+from tactilab.robot.control.interpolation import interpolate_chunk
+from tactilab.robot.interfaces import RobotMode, WorkCell
+from tactilab.robot.sim.cell import MatchPose
+from tactilab.robot.sim.outcome import Outcome, TrialResult
+from tactilab.backend.trials.rollout import RolloutConfig, RolloutLog, TrialRecording, cell_observation, inference_rng
 
 
 def run_policy_trial_on_cell(

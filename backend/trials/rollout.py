@@ -23,12 +23,12 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from ...policy.runtime.ensemble import ChunkEnsemble
-from ...robot.control.interpolation import interpolate_chunk
-from ...robot.interfaces import WorkCell
-from ...robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
-from ...robot.sim.outcome import TrialResult
-from ...robot.sim.perturbation import Perturbation
+from tactilab.policy.runtime.ensemble import ChunkEnsemble
+from tactilab.robot.control.interpolation import interpolate_chunk
+from tactilab.robot.interfaces import WorkCell
+from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
+from tactilab.robot.sim.outcome import TrialResult
+from tactilab.robot.sim.perturbation import Perturbation
 
 UNLABELLED = "unlabelled"
 """Outcome of a hardware trial until the operator logs what happened."""

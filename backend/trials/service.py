@@ -14,17 +14,17 @@ from pathlib import Path
 
 from sqlalchemy.orm import sessionmaker
 
-from ...robot.sim.cell import MatchPose, THESIS_POSES
-from ...robot.sim.perturbation import Perturbation, PerturbationKind
-from ..demos import validate_pose_label
-from ..hardware import SimulatorOnly
-from ..live import FeedSource
-from ..policies import PolicyCache, get_policy
-from ..runtime import RobotRuntime
-from . import store
-from .campaign import STANDARD_PERTURBATIONS, CampaignWorkers
-from .hardware_rollout import run_policy_trial_on_cell
-from .rollout import RolloutConfig, run_policy_trial
+from tactilab.robot.sim.cell import MatchPose, THESIS_POSES
+from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
+from tactilab.backend.demos.catalog import validate_pose_label
+from tactilab.backend.cell.hardware_link import SimulatorOnly
+from tactilab.backend.views.live_sources import FeedSource
+from tactilab.backend.training.policies import PolicyCache, get_policy
+from tactilab.backend.cell.supervisor import CellSupervisor
+from tactilab.backend.trials import store
+from tactilab.backend.trials.campaign import STANDARD_PERTURBATIONS, CampaignWorkers
+from tactilab.backend.trials.hardware_rollout import run_policy_trial_on_cell
+from tactilab.backend.trials.rollout import RolloutConfig, run_policy_trial
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ class _Live:
 
 
 class TrialService:
-    def __init__(self, runtime: RobotRuntime, sessions: sessionmaker, data_dir: Path, policies: PolicyCache | None = None,
+    def __init__(self, runtime: CellSupervisor, sessions: sessionmaker, data_dir: Path, policies: PolicyCache | None = None,
                  rollout: RolloutConfig | None = None):
         self.runtime = runtime
         self.sessions = sessions

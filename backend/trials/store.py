@@ -13,11 +13,11 @@ import numpy as np
 from sqlalchemy import case, func, select
 from sqlalchemy.orm import sessionmaker
 
-from ...robot.sim.outcome import FAILURE_MODES
-from ...robot.sim.perturbation import PerturbationKind
-from ..demos import validate_pose_label
-from ..policies import UnknownPolicy
-from ..storage.models import CampaignRow, PerturbationRow, PolicyRow, TrialRow, iso_utc
+from tactilab.robot.sim.outcome import FAILURE_MODES
+from tactilab.robot.sim.perturbation import PerturbationKind
+from tactilab.backend.demos.catalog import validate_pose_label
+from tactilab.backend.training.policies import UnknownPolicy
+from tactilab.backend.storage.models import CampaignRow, PerturbationRow, PolicyRow, TrialRow, iso_utc
 
 OPERATOR_OUTCOMES = ("success",) + tuple(o.value for o in FAILURE_MODES)
 """What an operator can log: success or one failure mode."""

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .normalize import ImageNormalizer
+from tactilab.policy.data.normalize import ImageNormalizer
 
 LUMA = (0.299, 0.587, 0.114)
 """ITU-R 601 grey weights (as torchvision's ``rgb_to_grayscale``)."""

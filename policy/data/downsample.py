@@ -19,7 +19,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from tactilab.backend.storage.episode_format import default_stream_specs
+from tactilab.policy.episodes.format import default_stream_specs
 
 NOMINAL_RATES_HZ: dict[str, float] = {
     name: spec.rate_hz for name, spec in default_stream_specs().items() if spec.rate_hz > 0

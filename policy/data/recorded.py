@@ -1,16 +1,28 @@
-"""Training and test datasets from a recorded dataset: database rows → episodes → split → samples."""
+"""Training and test datasets from recorded demos: episodes → split → samples.
+
+Which demos a dataset holds is the catalog's business (the backend reads it from the
+database); this module only needs each demo's id, pose label and episode folder.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from sqlalchemy.orm import sessionmaker
+from tactilab.policy.data.sequence_dataset import SequenceConfig, SequenceDataset
+from tactilab.policy.data.split import Split, split_by_pose
+from tactilab.policy.episodes.writer import EpisodeReader
 
-from ...backend.demos import DemoSummary, list_demos
-from ...backend.storage.episode_store import EpisodeReader
-from .sequence_dataset import SequenceConfig, SequenceDataset
-from .split import Split, split_by_pose
+
+@dataclass(frozen=True)
+class RecordedDemo:
+    """One complete recorded demo as training sees it."""
+
+    id: int
+    coverage_class_mm: float
+    angle_class_deg: float
+    episode_dir: Path
 
 
 @dataclass
@@ -20,33 +32,30 @@ class RecordedDatasets:
     train: SequenceDataset
     test: SequenceDataset | None
     split: Split | None
-    train_demos: list[DemoSummary]
-    test_demos: list[DemoSummary]
+    train_demos: list[RecordedDemo]
+    test_demos: list[RecordedDemo]
 
 
-def complete_demos(data_dir: Path, sessions: sessionmaker, dataset: str) -> list[tuple[DemoSummary, EpisodeReader]]:
-    """The dataset's ``complete`` demos with their episodes open; KeyError if it holds none."""
-    demos = [d for d in list_demos(sessions, dataset) if d.status == "complete"]
+def open_episodes(demos: Sequence[RecordedDemo]) -> list[tuple[RecordedDemo, EpisodeReader]]:
+    """Each demo with its episode open for reading; KeyError if there is none."""
     if not demos:
-        raise KeyError(f"dataset {dataset!r} has no complete demos")
-    return [(d, EpisodeReader(Path(data_dir) / d.episode_path)) for d in demos]
+        raise KeyError("no complete demos to train on")
+    return [(d, EpisodeReader(Path(d.episode_dir))) for d in demos]
 
 
 def build_datasets(
-    data_dir: Path,
-    sessions: sessionmaker,
-    dataset: str,
+    demos: Sequence[RecordedDemo],
     config: SequenceConfig | None = None,
     split: str = "thesis",
     seed: int = 0,
 ) -> RecordedDatasets:
-    """Train/test datasets of ``dataset``.
+    """Train/test datasets of ``demos``.
 
     ``split="thesis"``: the per-pose split of thesis §5.3.1 (normalisation fitted
     on the train demos only, the test dataset reuses it). ``split="none"``: all
     demos train, no test set (tiny datasets).
     """
-    pairs = complete_demos(data_dir, sessions, dataset)
+    pairs = open_episodes(demos)
     if split == "thesis":
         chosen = split_by_pose([(d.coverage_class_mm, d.angle_class_deg) for d, _ in pairs], seed=seed)
         train_pairs = [pairs[i] for i in chosen.train]

@@ -28,10 +28,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, get_worker_info
 
-from .augment import DEFAULT_AUGMENT, AugmentParams, ImageAugmenter
-from .downsample import DEFAULT_F_DS_HZ, align_episode, check_f_ds
-from .normalize import ImageNormalizer, LowDimNormalizer, Normalizers
-from .preprocess import DEFAULT_IMAGE_SPECS, ImageSpec, preprocess_frames
+from tactilab.policy.data.augment import DEFAULT_AUGMENT, AugmentParams, ImageAugmenter
+from tactilab.policy.data.downsample import DEFAULT_F_DS_HZ, align_episode, check_f_ds
+from tactilab.policy.data.normalize import ImageNormalizer, LowDimNormalizer, Normalizers
+from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec, preprocess_frames
 
 SENSORS = ("realsense", "gelsight", "evetac")
 
@@ -323,7 +323,7 @@ class SequenceDataset(Dataset):
 
 def _trim_after_contact(src, al, after_s: float, force_n: float):
     """``al`` cut ``after_s`` after the last proprio sample whose force exceeds ``force_n`` (unchanged without contact)."""
-    from .downsample import Alignment
+    from tactilab.policy.data.downsample import Alignment
 
     wrench = np.asarray(src.read("proprio", "wrench", None))
     t = np.asarray(src.timestamps("proprio"))

@@ -2,7 +2,7 @@
 
 Used by the loader benchmark (:mod:`.bench`) and the tests; real episodes come from the
 episode store, which implements the same protocol
-(:class:`tactilab.backend.storage.episode_format.EpisodeSource`).
+(:class:`tactilab.policy.episodes.format.EpisodeSource`).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import Mapping
 
 import numpy as np
 
-from tactilab.backend.storage.episode_format import default_stream_specs
+from tactilab.policy.episodes.format import default_stream_specs
 
 
 class ArrayEpisode:

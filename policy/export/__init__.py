@@ -5,6 +5,6 @@ normalisers, scheduler tables and a manifest, after a parity check against PyTor
 :class:`tactilab.policy.runtime.OnnxPolicy` runs the result without torch.
 """
 
-from .onnx_export import PARITY_TOLERANCE, ExportError, ParityError, export_policy, parity_summary
+from tactilab.policy.export.onnx_export import PARITY_TOLERANCE, ExportError, ParityError, export_policy, parity_summary
 
 __all__ = ["PARITY_TOLERANCE", "ExportError", "ParityError", "export_policy", "parity_summary"]

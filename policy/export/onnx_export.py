@@ -51,11 +51,11 @@ from typing import Any, Callable, Mapping, Sequence
 
 import torch
 
-from ..data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec
-from ..runtime.onnx_policy import OnnxPolicy, step_coefficient_row
-from ..runtime.sessions import MANIFEST_FILE, MANIFEST_FORMAT
-from .graphs import CONDITIONS, DenoiserGraph, EncoderGraph, export_graph, opset_of, to_fp16, to_int8
-from .parity import PARITY_BATCH, measure_parity, parity_inputs, policy_shape
+from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec
+from tactilab.policy.runtime.onnx_policy import OnnxPolicy, step_coefficient_row
+from tactilab.policy.runtime.sessions import MANIFEST_FILE, MANIFEST_FORMAT
+from tactilab.policy.export.graphs import CONDITIONS, DenoiserGraph, EncoderGraph, export_graph, opset_of, to_fp16, to_int8
+from tactilab.policy.export.parity import PARITY_BATCH, measure_parity, parity_inputs, policy_shape
 
 PARITY_TOLERANCE = 1e-3
 """Max abs difference (normalised action units) of the fp32 chunk allowed against PyTorch."""
@@ -102,7 +102,7 @@ def _sampler_list(policy, samplers) -> list[tuple[str, int]]:
 
 
 def _scheduler_json(policy, samplers: list[tuple[str, int]]) -> dict:
-    from ..model.schedulers import make_scheduler
+    from tactilab.policy.model.schedulers import make_scheduler
 
     p = policy.preset
     base = policy.make_sampler("ddpm", p.train_timesteps)
@@ -132,7 +132,7 @@ def _scheduler_json(policy, samplers: list[tuple[str, int]]) -> dict:
 
 
 def _normalizers(policy, normalizers):
-    from ..data.normalize import Normalizers
+    from tactilab.policy.data.normalize import Normalizers
 
     if normalizers is None:
         raise ExportError("normalizers: required when exporting a policy object (they come with a checkpoint)")
@@ -152,7 +152,7 @@ def _normalizers(policy, normalizers):
 
 
 def _load_source(checkpoint_or_policy, normalizers):
-    from ..model.policy import DiffusionPolicy
+    from tactilab.policy.model.policy import DiffusionPolicy
 
     if isinstance(checkpoint_or_policy, DiffusionPolicy):
         return checkpoint_or_policy, _normalizers(checkpoint_or_policy, normalizers), {"checkpoint": None}
@@ -163,7 +163,7 @@ def _load_source(checkpoint_or_policy, normalizers):
         path = path / "best.pt" if (path / "best.pt").exists() else path / "latest.pt"
     if not path.is_file():
         raise ExportError(f"checkpoint not found: {checkpoint_or_policy}")
-    from ..train.checkpoint import load_policy
+    from tactilab.policy.train.checkpoint import load_policy
 
     try:
         policy, norms, ckpt = load_policy(path)
@@ -247,7 +247,7 @@ def export_policy(
     by torch). Returns the manifest; raises :class:`ParityError` (nothing written) when
     the fp32 chunk differs from PyTorch by more than :data:`PARITY_TOLERANCE`.
     """
-    from ..data.downsample import DEFAULT_F_DS_HZ
+    from tactilab.policy.data.downsample import DEFAULT_F_DS_HZ
 
     say = progress or (lambda msg: None)
     if exporter not in EXPORTERS:
@@ -263,7 +263,7 @@ def export_policy(
         raise ExportError(f"{out}: exists, is not empty and holds no policy export; choose another --out")
     trained = source.get("data") or {}  # what the checkpoint says the policy was trained on
     if image_specs is None and trained.get("image_specs"):
-        from ..runtime.normalize import image_spec_from_dict
+        from tactilab.policy.runtime.normalize import image_spec_from_dict
 
         image_specs = {s: image_spec_from_dict(s, d) for s, d in trained["image_specs"].items()}
     if f_ds_hz is None and trained.get("f_ds_hz"):

@@ -10,8 +10,8 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from ..data.preprocess import ImageSpec
-from ..runtime.onnx_policy import OnnxPolicy
+from tactilab.policy.data.preprocess import ImageSpec
+from tactilab.policy.runtime.onnx_policy import OnnxPolicy
 
 PARITY_BATCH = 2
 """Observations per parity run."""

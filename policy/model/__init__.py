@@ -11,6 +11,6 @@ Modules:
 Only the torch-free presets are imported here; import the others from their modules.
 """
 
-from .presets import PRESETS, PolicyPreset, get_preset
+from tactilab.policy.model.presets import PRESETS, PolicyPreset, get_preset
 
 __all__ = ["PRESETS", "PolicyPreset", "get_preset"]

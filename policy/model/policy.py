@@ -24,11 +24,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..data.sequence_dataset import SENSORS, validate_sensors
-from .denoiser import NoisePredictionTransformer
-from .presets import PolicyPreset, get_preset
-from .resnet import ResNet18
-from .schedulers import DDIMScheduler, DDPMScheduler, make_scheduler
+from tactilab.policy.data.sequence_dataset import SENSORS, validate_sensors
+from tactilab.policy.model.denoiser import NoisePredictionTransformer
+from tactilab.policy.model.presets import PolicyPreset, get_preset
+from tactilab.policy.model.resnet import ResNet18
+from tactilab.policy.model.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler
 
 """Image modalities, in the order their latents are concatenated."""
 SENSOR_CHANNELS = {"realsense": 3, "gelsight": 3, "evetac": 1}

@@ -215,7 +215,7 @@ costs 3× the denoising; stays selectable per call).
 Measured here (2 cores, torch 2.13 CPU, ``torch.set_num_threads(2)``, all three sensors,
 batch 64, AdamW step included, quiet machine): **≈ 355 ms per training step** (~2/3 of it
 the three encoders' forward + backward); the augmenting loader adds ≈ 22 ms per batch
-(``tactilab.policy.data.bench``: ~2960 samples/s). One sample() at batch 1 (DDIM-10,
+(``tactilab.policy.data.loader_bench``: ~2960 samples/s). One sample() at batch 1 (DDIM-10,
 torch eager): ≈ 36 ms.
 
 Budget: ~7000 samples / 64 = ~109 steps per epoch ≈ 41 s; 16 epochs = ~1750 optimizer

@@ -7,7 +7,7 @@
   not imported here).
 """
 
-from .async_runner import AsyncPolicyRunner
-from .onnx_policy import InferenceResult, OnnxPolicy, load_manifest
+from tactilab.policy.runtime.async_runner import AsyncPolicyRunner
+from tactilab.policy.runtime.onnx_policy import InferenceResult, OnnxPolicy, load_manifest
 
 __all__ = ["AsyncPolicyRunner", "InferenceResult", "OnnxPolicy", "load_manifest"]

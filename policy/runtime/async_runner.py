@@ -26,7 +26,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ...robot.control.interpolation import interpolate_chunk
+from tactilab.robot.control.interpolation import interpolate_chunk
 
 
 class AsyncPolicyRunner:

@@ -51,7 +51,7 @@ class LowDimNorm:
 
 def image_spec_from_dict(modality: str, d: Mapping):
     """The training :class:`ImageSpec` from its manifest entry."""
-    from ..data.preprocess import ImageSpec
+    from tactilab.policy.data.preprocess import ImageSpec
 
     return ImageSpec(
         modality=modality,

@@ -45,8 +45,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .normalize import ImageNorm, LowDimNorm, canonicalize_quaternion, image_spec_from_dict
-from .sessions import PRECISIONS, load_manifest, resolve_providers, session_options, thread_plan
+from tactilab.policy.runtime.normalize import ImageNorm, LowDimNorm, canonicalize_quaternion, image_spec_from_dict
+from tactilab.policy.runtime.sessions import PRECISIONS, load_manifest, resolve_providers, session_options, thread_plan
 
 __all__ = ["OnnxPolicy", "InferenceResult", "step_coefficient_row", "load_manifest"]
 
@@ -165,7 +165,7 @@ class OnnxPolicy:
         if self.default_sampler not in self.samplers:
             raise ValueError(f"sampler {self.default_sampler!r} not exported (have {sorted(self.samplers)})")
 
-        from ..data.preprocess import preprocess_frames
+        from tactilab.policy.data.preprocess import preprocess_frames
 
         self._preprocess = preprocess_frames
         self._fifo: deque[_Entry] = deque(maxlen=self.obs_horizon)

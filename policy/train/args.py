@@ -91,7 +91,7 @@ def _roi(text: str) -> tuple[int, ...]:
 
 def config_from_args(args: argparse.Namespace):
     """``(TrainConfig, resume: bool)``; ValueError with a one-line message on bad input."""
-    from .config import TrainConfig, resume_config
+    from tactilab.policy.train.config import TrainConfig, resume_config
 
     overrides = {
         "epochs": args.epochs,

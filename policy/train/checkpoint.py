@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .runlog import atomic_write
+from tactilab.policy.train.runlog import atomic_write
 
 FORMAT = "tactilab.policy.checkpoint/1"
 
@@ -97,8 +97,8 @@ def load_policy(path: Path, device: str | torch.device = "cpu"):
     ``policy``: :class:`tactilab.policy.model.policy.DiffusionPolicy` with the EMA weights,
     in eval mode on ``device``; ``normalizers``: :class:`Normalizers` of its train split.
     """
-    from ..data.normalize import Normalizers
-    from ..model.policy import DiffusionPolicy
+    from tactilab.policy.data.normalize import Normalizers
+    from tactilab.policy.model.policy import DiffusionPolicy
 
     path = Path(path)
     if path.is_dir():

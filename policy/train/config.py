@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import runlog
+from tactilab.policy.train import runlog
 
 SPLITS = ("auto", "thesis", "none")
 DEVICES = ("auto", "cpu", "cuda")
@@ -67,7 +67,7 @@ class TrainConfig:
     (the 640 × 480 RealSense frame: e.g. (360, 360))."""
 
     def __post_init__(self):
-        from ..data.sequence_dataset import SENSORS
+        from tactilab.policy.data.sequence_dataset import SENSORS
 
         items = (self.sensors,) if isinstance(self.sensors, str) else tuple(self.sensors)
         sensors = tuple(name.strip() for item in items for name in str(item).split(",") if name.strip())
@@ -91,7 +91,7 @@ class TrainConfig:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
         if self.split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
-        from ..data.sequence_dataset import ACTION_FIELDS
+        from tactilab.policy.data.sequence_dataset import ACTION_FIELDS
 
         if self.action_field not in ACTION_FIELDS:
             raise ValueError(f"action_field must be one of {ACTION_FIELDS}, got {self.action_field!r}")
@@ -105,7 +105,7 @@ class TrainConfig:
 
     def resolved_preset(self):
         """The preset of this run: ``preset`` with ``preset_overrides``, ``epochs`` and ``batch_size`` applied."""
-        from ..model.presets import PolicyPreset, get_preset
+        from tactilab.policy.model.presets import PolicyPreset, get_preset
 
         base = get_preset(self.preset)
         changes = dict(self.preset_overrides)

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Any, BinaryIO, Callable
 
-from ...backend.procs import pid_alive
+from tactilab.robot.processes import pid_alive
 
 STATES = ("starting", "running", "finished", "failed", "cancelled")
 METRICS_FILE = "metrics.jsonl"

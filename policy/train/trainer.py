@@ -2,7 +2,7 @@
 
 One run = one folder (``run_dir``, see :mod:`.runlog` for the files). :func:`train`
 
-1. opens the dataset in the database and builds train/test :class:`SequenceDataset` s
+1. opens the given demos' episodes and builds train/test :class:`SequenceDataset` s
    (horizons from the preset). Split ``"auto"``: the thesis per-pose split (§5.3.1) when
    every pose has enough demos for it (the thesis counts, Table 5.1, or more), else every
    demo trains and there is no test split (a note says so, and the evaluation runs on the
@@ -45,15 +45,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import runlog
-from .checkpoint import FORMAT, atomic_torch_save, capture_rng, load_checkpoint, restore_rng, seed_everything
-from .config import TrainConfig
-from .cpu_threads import cpu_threads, usable_cores
-from .distributed import DistContext, EpochShardSampler, all_reduce_sums, barrier, broadcast_flag, derive_seed, gather
-from .evaluation import SUM_KEYS, eval_indices, evaluate_sums, executed_steps, finalize
-from .optim import EMA, cosine_with_warmup, effective_warmup, param_groups
+from tactilab.policy.data.recorded import RecordedDemo
+from tactilab.policy.train import runlog
+from tactilab.policy.train.checkpoint import FORMAT, atomic_torch_save, capture_rng, load_checkpoint, restore_rng, seed_everything
+from tactilab.policy.train.config import TrainConfig
+from tactilab.policy.train.cpu_threads import cpu_threads, usable_cores
+from tactilab.policy.train.distributed import DistContext, EpochShardSampler, all_reduce_sums, barrier, broadcast_flag, derive_seed, gather
+from tactilab.policy.train.evaluation import SUM_KEYS, eval_indices, evaluate_sums, executed_steps, finalize
+from tactilab.policy.train.optim import EMA, cosine_with_warmup, effective_warmup, param_groups
 
-__all__ = ["train", "train_step", "check_dataset", "open_datasets", "image_specs_for", "build_policy", "TrainConfig",
+__all__ = ["train", "train_step", "open_datasets", "image_specs_for", "build_policy", "TrainConfig",
            "TrainingCancelled", "DistContext", "derive_seed"]
 
 
@@ -102,31 +103,16 @@ def resolve_device(name: str, dist: DistContext) -> torch.device:
 
 def build_policy(preset, sensors: Sequence[str]) -> nn.Module:
     """``DiffusionPolicy(preset, sensors)`` (a module-level hook so tests can substitute)."""
-    from ..model.policy import DiffusionPolicy
+    from tactilab.policy.model.policy import DiffusionPolicy
 
     return DiffusionPolicy(preset, tuple(sensors))
-
-
-def check_dataset(config: TrainConfig) -> int:
-    """Number of complete demos of ``config.dataset``; KeyError (naming it) if there is none or no data folder."""
-    from ...backend.demos import list_demos
-    from ...backend.storage.db import default_database_url, init_db
-
-    data_dir = Path(config.data_dir)
-    if not data_dir.is_dir():
-        raise KeyError(f"dataset {config.dataset!r} not found: data folder {str(data_dir)!r} does not exist")
-    sessions = init_db(config.database_url or default_database_url(data_dir))
-    demos = [d for d in list_demos(sessions, config.dataset) if d.status == "complete"]
-    if not demos:
-        raise KeyError(f"dataset {config.dataset!r} not found (no complete demos in {str(data_dir)!r})")
-    return len(demos)
 
 
 def image_specs_for(config: TrainConfig) -> dict:
     """The preprocessing of every modality for this run: the defaults with the run's RealSense ROI."""
     import dataclasses
 
-    from ..data.preprocess import DEFAULT_IMAGE_SPECS
+    from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS
 
     specs = dict(DEFAULT_IMAGE_SPECS)
     roi = config.realsense_roi
@@ -139,14 +125,11 @@ def image_specs_for(config: TrainConfig) -> dict:
     return specs
 
 
-def open_datasets(config: TrainConfig, preset):
-    """``(RecordedDatasets, split_used, notes)`` of the run (KeyError: no such dataset / no complete demos)."""
-    from ..data.recorded import build_datasets
-    from ..data.sequence_dataset import SequenceConfig
-    from ...backend.storage.db import default_database_url, init_db
+def open_datasets(config: TrainConfig, preset, demos: Sequence[RecordedDemo]):
+    """``(RecordedDatasets, split_used, notes)`` of the run over ``demos`` (KeyError: none)."""
+    from tactilab.policy.data.recorded import build_datasets
+    from tactilab.policy.data.sequence_dataset import SequenceConfig
 
-    data_dir = Path(config.data_dir)
-    sessions = init_db(config.database_url or default_database_url(data_dir))
     seq = SequenceConfig(
         sensors=tuple(config.sensors), obs_horizon=preset.obs_horizon, pred_horizon=preset.pred_horizon,
         action_field=config.action_field, relative_position=bool(config.relative_actions),
@@ -157,12 +140,12 @@ def open_datasets(config: TrainConfig, preset):
     split = config.split
     if split == "auto":
         try:
-            datasets = build_datasets(data_dir, sessions, config.dataset, seq, split="thesis", seed=config.seed)
+            datasets = build_datasets(demos, seq, split="thesis", seed=config.seed)
             return datasets, "thesis", notes
         except ValueError as exc:
             notes.append(f"no thesis split ({exc}); every demo trains, evaluation on the train demos without augmentation")
             split = "none"
-    datasets = build_datasets(data_dir, sessions, config.dataset, seq, split=split, seed=config.seed)
+    datasets = build_datasets(demos, seq, split=split, seed=config.seed)
     if datasets.test is None and not notes:
         notes.append("no test split; evaluation on the train demos without augmentation")
     return datasets, split, notes
@@ -183,6 +166,7 @@ def train(
     config: TrainConfig,
     progress: Callable[[dict], None] | None = None,
     *,
+    demos: Sequence[RecordedDemo],
     resume: bool = False,
     should_stop: Callable[[], bool] | None = None,
     dist: DistContext | None = None,
@@ -194,8 +178,9 @@ def train(
     ``{"kind": "epoch", **metrics_row}`` and ``{"kind": "end", **summary}`` (rank 0 only).
     ``should_stop()``: checked after every step, like the ``CANCEL`` file; either stops the run
     with state ``cancelled`` (the last finished epoch stays resumable) and raises
-    :class:`TrainingCancelled`. Errors: KeyError (dataset not found), ValueError (bad
-    configuration, existing run without ``resume``).
+    :class:`TrainingCancelled`. ``demos``: what the dataset holds (the backend's
+    ``demos_for(config)``). Errors: KeyError (no demos), ValueError (bad configuration,
+    existing run without ``resume``).
     """
     dist = dist or DistContext()
     preset = config.resolved_preset()
@@ -208,10 +193,10 @@ def train(
     else:
         threads = cpu_threads(config.num_threads or max(1, usable_cores() // max(dist.local_world_size, 1)))
     with threads:
-        return _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist)
+        return _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist, demos)
 
 
-def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist) -> dict:
+def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist, demos) -> dict:
     run_dir = Path(config.run_dir) if config.run_dir is not None else None
     if run_dir is None:
         if resume:
@@ -221,7 +206,8 @@ def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dis
             run_dir = Path(gather(str(run_dir), dist)[0])
         config.run_dir = str(run_dir)
     latest_path = run_dir / "latest.pt"
-    check_dataset(config)
+    if not demos:
+        raise KeyError(f"dataset {config.dataset!r} has no complete demos")
     if not resume and latest_path.exists():
         raise ValueError(f"run folder {str(run_dir)!r} already holds a run; resume it (--resume) or choose another --run-dir")
     if dist.is_main:
@@ -230,7 +216,7 @@ def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dis
         runlog.write_status(run_dir, "starting", 0.0, "building datasets")
     started = time.perf_counter()
     try:
-        return _train(config, preset, device, run_dir, progress, resume, should_stop, dist, started)
+        return _train(config, preset, device, run_dir, progress, resume, should_stop, dist, started, demos)
     except TrainingCancelled as exc:
         if dist.is_main:
             _final_status(run_dir, "cancelled", str(exc) or "cancelled")
@@ -245,11 +231,11 @@ def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dis
         raise
 
 
-def _train(config, preset, device, run_dir, progress, resume, should_stop, dist, started) -> dict:
+def _train(config, preset, device, run_dir, progress, resume, should_stop, dist, started, demos) -> dict:
     emit = progress if (progress is not None and dist.is_main) else (lambda event: None)
     use_cuda = device.type == "cuda"
     seed_everything(config.seed)
-    datasets, split_used, notes = open_datasets(config, preset)
+    datasets, split_used, notes = open_datasets(config, preset, demos)
     seq = datasets.train.config
     # The export reads these back, so a policy is run with the preprocessing it was trained on.
     data_spec = {"f_ds_hz": float(seq.f_ds_hz), "action_field": seq.action_field,
@@ -273,7 +259,7 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
 
         loss_module = DDP(loss_module, device_ids=[device.index] if use_cuda else None)
 
-    from ..data.sequence_dataset import make_loader
+    from tactilab.policy.data.sequence_dataset import make_loader
 
     batch_size = int(preset.batch_size)
     sampler = EpochShardSampler(len(train_ds), config.seed, dist.rank, dist.world_size)

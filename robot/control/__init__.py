@@ -3,11 +3,11 @@
 Poses are ``[x, y, z, qx, qy, qz, qw]`` (m, scalar-last unit quaternion).
 """
 
-from .impedance import CartesianImpedanceController, ImpedanceConfig, rotation_to_quaternion
-from .interpolation import interpolate_chunk, slerp
-from .safety import SafetyConfig, SafetyGuard
-from .target_feed import TargetFeed
-from .trajectory_buffer import TrajectoryBuffer, TrajectoryBufferStats
+from tactilab.robot.control.impedance import CartesianImpedanceController, ImpedanceConfig, rotation_to_quaternion
+from tactilab.robot.control.interpolation import interpolate_chunk, slerp
+from tactilab.robot.control.safety import SafetyConfig, SafetyGuard
+from tactilab.robot.control.target_feed import TargetFeed
+from tactilab.robot.control.trajectory_buffer import TrajectoryBuffer, TrajectoryBufferStats
 
 __all__ = [
     "CartesianImpedanceController",

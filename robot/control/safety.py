@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .interpolation import slerp
+from tactilab.robot.control.interpolation import slerp
 
 __all__ = ["SafetyConfig", "SafetyGuard"]
 

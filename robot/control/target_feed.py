@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .safety import SafetyGuard
-from .trajectory_buffer import TrajectoryBuffer
+from tactilab.robot.control.safety import SafetyGuard
+from tactilab.robot.control.trajectory_buffer import TrajectoryBuffer
 
 
 class TargetFeed:

@@ -23,9 +23,9 @@ from typing import Callable
 
 import numpy as np
 
-from ..evetac_frames import EVENT_DTYPE, accumulate_window
-from .errors import DeviceUnavailable, import_driver_module
-from .streaming import StreamingSensor
+from tactilab.robot.evetac_frames import EVENT_DTYPE, accumulate_window
+from tactilab.robot.drivers.errors import DeviceUnavailable, import_driver_module
+from tactilab.robot.drivers.streaming import StreamingSensor
 
 DEVICE = "Evetac"
 _LIVE_FLUSH_WINDOWS = 2

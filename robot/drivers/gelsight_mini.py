@@ -27,8 +27,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .errors import DeviceUnavailable
-from .streaming import StreamingSensor
+from tactilab.robot.drivers.errors import DeviceUnavailable
+from tactilab.robot.drivers.streaming import StreamingSensor
 
 DEVICE = "GelSight Mini"
 """How errors and ``tactilab doctor`` name the device."""

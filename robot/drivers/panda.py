@@ -29,12 +29,12 @@ from typing import Callable
 
 import numpy as np
 
-from ..control import ImpedanceConfig, SafetyConfig, SafetyGuard, TargetFeed, TrajectoryBuffer
-from ..interfaces import Robot, RobotMode, RobotState
-from . import panda_connect
-from .errors import DeviceUnavailable, first_line, import_driver_module
-from .panda_connect import CONNECT_FIX, DEVICE, fci_reachable, import_panda_py, open_panda
-from .panda_state import active_errors, pose_from_o_t_ee, robot_state_from_libfranka
+from tactilab.robot.control import ImpedanceConfig, SafetyConfig, SafetyGuard, TargetFeed, TrajectoryBuffer
+from tactilab.robot.interfaces import Robot, RobotMode, RobotState
+from tactilab.robot.drivers import panda_connect
+from tactilab.robot.drivers.errors import DeviceUnavailable, first_line, import_driver_module
+from tactilab.robot.drivers.panda_connect import CONNECT_FIX, DEVICE, fci_reachable, import_panda_py, open_panda
+from tactilab.robot.drivers.panda_state import active_errors, pose_from_o_t_ee, robot_state_from_libfranka
 
 __all__ = ["PandaConfig", "PandaRobot", "panda_status", "fci_reachable"]
 

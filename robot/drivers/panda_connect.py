@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import socket
 
-from .errors import DeviceUnavailable, import_driver_module
-from .errors import first_line
+from tactilab.robot.drivers.errors import DeviceUnavailable, import_driver_module
+from tactilab.robot.drivers.errors import first_line
 
 __all__ = ["DEVICE", "CONNECT_FIX", "FCI_COMMAND_PORT", "fci_reachable", "import_panda_py", "open_panda"]
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..control import rotation_to_quaternion
-from ..interfaces import RobotMode, RobotState
+from tactilab.robot.control import rotation_to_quaternion
+from tactilab.robot.interfaces import RobotMode, RobotState
 
 __all__ = ["pose_from_o_t_ee", "wrench_from_o_f_ext_hat_k", "robot_state_from_libfranka", "active_errors"]
 

@@ -29,12 +29,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from ..interfaces import SampleCallback, Sensor, WorkCell
-from .errors import DeviceUnavailable
-from .evetac import Evetac, EvetacConfig
-from .gelsight_mini import GelSightMini, GelSightMiniConfig
-from .panda import PandaConfig, PandaRobot
-from .realsense import RealSenseCamera, RealSenseConfig
+from tactilab.robot.interfaces import SampleCallback, Sensor, WorkCell
+from tactilab.robot.drivers.errors import DeviceUnavailable
+from tactilab.robot.drivers.evetac import Evetac, EvetacConfig
+from tactilab.robot.drivers.gelsight_mini import GelSightMini, GelSightMiniConfig
+from tactilab.robot.drivers.panda import PandaConfig, PandaRobot
+from tactilab.robot.drivers.realsense import RealSenseCamera, RealSenseConfig
 
 SENSOR_DRIVERS: dict[str, tuple[type, type]] = {
     "gelsight": (GelSightMiniConfig, GelSightMini),

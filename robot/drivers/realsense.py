@@ -15,8 +15,8 @@ from typing import Callable
 
 import numpy as np
 
-from .errors import DeviceUnavailable, first_line, import_driver_module
-from .streaming import StreamingSensor
+from tactilab.robot.drivers.errors import DeviceUnavailable, first_line, import_driver_module
+from tactilab.robot.drivers.streaming import StreamingSensor
 
 DEVICE = "RealSense"
 """How errors and ``tactilab doctor`` name the device."""

@@ -15,8 +15,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..interfaces import Sensor, SensorFrame
-from .errors import first_line
+from tactilab.robot.interfaces import Sensor, SensorFrame
+from tactilab.robot.drivers.errors import first_line
 
 Sink = Callable[[str, float, object], None]
 """``sink(stream_name, t_s, payload)``, the work cell's publish function."""

@@ -17,16 +17,16 @@ from typing import Callable, Iterable
 import numpy as np
 import pinocchio as pin
 
-from ..control import CartesianImpedanceController, ImpedanceConfig, SafetyConfig
-from ..interfaces import SampleCallback, WorkCell
-from .arm import ArmParams, load_panda, solve_ik
-from .match_physics import MatchParams, MatchPhysics
-from .outcome import TrialResult, classify
-from .perturbation import Perturbation, PerturbationKind, PerturbationSchedule
-from .sensor_scene import GraspGeometry, PlateGeometry, SensorScene
-from .sensors import EvetacConfig, GelSightConfig, RealSenseConfig
-from .sim_robot import SimRobot
-from .sim_sensors import SimSensorRig
+from tactilab.robot.control import CartesianImpedanceController, ImpedanceConfig, SafetyConfig
+from tactilab.robot.interfaces import SampleCallback, WorkCell
+from tactilab.robot.sim.arm import ArmParams, load_panda, solve_ik
+from tactilab.robot.sim.match_physics import MatchParams, MatchPhysics
+from tactilab.robot.sim.outcome import TrialResult, classify
+from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind, PerturbationSchedule
+from tactilab.robot.sim.sensor_scene import GraspGeometry, PlateGeometry, SensorScene
+from tactilab.robot.sim.sensors import EvetacConfig, GelSightConfig, RealSenseConfig
+from tactilab.robot.sim.sim_robot import SimRobot
+from tactilab.robot.sim.sim_sensors import SimSensorRig
 
 HOME_SEED_Q = np.array([0.0, -0.9, 0.0, -2.8, 0.0, 3.0, 0.79])
 """IK seed on the elbow-up branch that points the hand forward at the plate."""

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .arm import rotation_to_quaternion
-from .cell import SimWorkCell, hand_rotation
-from ..control.interpolation import slerp
+from tactilab.robot.sim.arm import rotation_to_quaternion
+from tactilab.robot.sim.cell import SimWorkCell, hand_rotation
+from tactilab.robot.control.interpolation import slerp
 
 
 @dataclass(frozen=True)

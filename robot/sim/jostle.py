@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .perturbation import Perturbation, PerturbationKind
-from .sensor_scene import PlateGeometry
+from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
+from tactilab.robot.sim.sensor_scene import PlateGeometry
 
 
 @dataclass(frozen=True)

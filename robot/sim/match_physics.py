@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .sensor_scene import PlateGeometry
+from tactilab.robot.sim.sensor_scene import PlateGeometry
 
 
 @dataclass(frozen=True)

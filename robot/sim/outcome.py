@@ -5,7 +5,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from .match_physics import MatchEvents
+from tactilab.robot.sim.match_physics import MatchEvents
 
 
 class Outcome(str, enum.Enum):

@@ -7,12 +7,12 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from ..control import CartesianImpedanceController, SafetyConfig, SafetyGuard, TargetFeed, TrajectoryBuffer
-from ..interfaces import Robot, RobotMode, RobotState
-from .arm import rotation_to_quaternion
+from tactilab.robot.control import CartesianImpedanceController, SafetyConfig, SafetyGuard, TargetFeed, TrajectoryBuffer
+from tactilab.robot.interfaces import Robot, RobotMode, RobotState
+from tactilab.robot.sim.arm import rotation_to_quaternion
 
 if TYPE_CHECKING:
-    from .cell import SimWorkCell
+    from tactilab.robot.sim.cell import SimWorkCell
 
 JOINT_LIMIT_CHECK_TICKS = 5
 """Joint limits are checked every 5 ms: a limit is a slow event and the check costs µs."""

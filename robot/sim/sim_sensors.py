@@ -9,11 +9,11 @@ import time
 
 import numpy as np
 
-from ..interfaces import Sensor, SensorFrame
-from .sensors import SimEvetac, SimGelSight, SimRealSense
+from tactilab.robot.interfaces import Sensor, SensorFrame
+from tactilab.robot.sim.sensors import SimEvetac, SimGelSight, SimRealSense
 
 if TYPE_CHECKING:
-    from .cell import SimWorkCell
+    from tactilab.robot.sim.cell import SimWorkCell
 
 class SimSensor(Sensor):
     """One rendered stream; holds only the latest frame (recording subscribes to the cell)."""

@@ -7,9 +7,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..interfaces import SensorFrame
-from .cell import SimWorkCell
-from .demonstrator import Demonstrator, Phase
+from tactilab.robot.interfaces import SensorFrame
+from tactilab.robot.sim.cell import SimWorkCell
+from tactilab.robot.sim.demonstrator import Demonstrator, Phase
 
 SENSORS = ("gelsight", "evetac", "realsense")
 MOMENTS = ("first_contact", "mid_strike")

@@ -15,8 +15,8 @@ import sys
 import time
 from pathlib import Path
 
-from tactilab.backend.storage.episode_format import default_stream_specs
-from tactilab.backend.storage.episode_store import EpisodeWriter
+from tactilab.policy.episodes.format import default_stream_specs
+from tactilab.policy.episodes.writer import EpisodeWriter
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from tactilab.robot.sim.demonstrator import Demonstrator
 

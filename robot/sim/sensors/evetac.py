@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..sensor_scene import GraspGeometry, SensorScene
-from .gelsight import near_band_weight, pad_pixel_grid_m, pad_view_center_z_m
+from tactilab.robot.sim.sensor_scene import GraspGeometry, SensorScene
+from tactilab.robot.sim.sensors.gelsight import near_band_weight, pad_pixel_grid_m, pad_view_center_z_m
 
 _ROUGHNESS = 0.6
 """Spatially random part of the sliding vibration relative to the common jolt."""

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..sensor_scene import GraspGeometry, SensorScene
+from tactilab.robot.sim.sensor_scene import GraspGeometry, SensorScene
 
 
 def pad_pixel_grid_m(

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..sensor_scene import GraspGeometry, PlateGeometry, SensorScene
-from .gelsight import noise_bank
+from tactilab.robot.sim.sensor_scene import GraspGeometry, PlateGeometry, SensorScene
+from tactilab.robot.sim.sensors.gelsight import noise_bank
 
 _SUB = 16  # fixed-point factor of cv2 drawing (shift = 4 bits): sub-pixel vertices
 _SHIFT = 4

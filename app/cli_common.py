@@ -1,0 +1,29 @@
+"""What every data command shares: the data-folder options and opening the catalog."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from tactilab.app.settings import Settings
+
+
+def open_data(args: argparse.Namespace):
+    """``(settings, sessions)`` of the data folder the options name; interrupted recordings are recovered first."""
+    from tactilab.backend.demos.catalog import recover_interrupted
+    from tactilab.backend.storage.db import init_db
+
+    settings = Settings.from_env(data_dir=args.data_dir, database_url=args.database_url)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    sessions = init_db(settings.resolved_database_url)
+    recovered = recover_interrupted(sessions, settings.data_dir)
+    if recovered:
+        print(f"recovered {len(recovered)} interrupted recording(s): demo {', '.join(map(str, recovered))} marked incomplete", file=sys.stderr)
+    return settings, sessions
+
+
+def add_data_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--data-dir``, ``--database-url`` and ``--json`` on ``parser``."""
+    parser.add_argument("--data-dir", default=None, help="data folder (default ./data or $TACTILAB_DATA_DIR)")
+    parser.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite in the data folder)")
+    parser.add_argument("--json", action="store_true", help="only the JSON line on stdout")

@@ -1,0 +1,107 @@
+"""The registry of exported policies the trial runner can load."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+from sqlalchemy import select
+from sqlalchemy.orm import sessionmaker
+
+from tactilab.backend.storage.models import PolicyRow, iso_utc
+
+SENSOR_ABBREVIATIONS = {"realsense": "RS", "gelsight": "GS", "evetac": "ET"}
+SENSOR_ORDER = tuple(SENSOR_ABBREVIATIONS)
+
+
+class UnknownPolicy(KeyError):
+    """No policy with that id / name (HTTP 404)."""
+
+
+def combo_label(sensors) -> str:
+    """``("gelsight", "realsense")`` → ``"RS+GS"`` (always in the order RS, GS, ET)."""
+    chosen = set(sensors)
+    return "+".join(SENSOR_ABBREVIATIONS[s] for s in SENSOR_ORDER if s in chosen)
+
+
+@dataclass(frozen=True)
+class PolicyInfo:
+    id: int
+    name: str
+    sensors: list
+    combo: str
+    preset: str
+    dataset: str | None
+    run_dir: str | None
+    export_dir: str
+    metrics: dict
+    created_at: str
+
+    @classmethod
+    def of(cls, row: PolicyRow) -> "PolicyInfo":
+        return cls(row.id, row.name, list(row.sensors), combo_label(row.sensors), row.preset, row.dataset,
+                   row.run_dir, row.export_dir, dict(row.metrics or {}), iso_utc(row.created_at))
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def register_policy(sessions: sessionmaker, export_dir: str | Path, name: str | None = None,
+                    run_dir: str | Path | None = None, dataset: str | None = None, metrics: dict | None = None) -> PolicyInfo:
+    """Add (or update, by name) the export in ``export_dir``; its manifest gives sensors and preset.
+
+    ValueError if the folder holds no valid export.
+    """
+    from tactilab.policy.runtime.onnx_policy import load_manifest
+
+    export_dir = Path(export_dir).resolve()
+    try:
+        manifest = load_manifest(export_dir)
+    except (OSError, ValueError, KeyError) as exc:
+        raise ValueError(f"{export_dir}: not a policy export ({exc})") from exc
+    sensors = list(manifest["sensors"])
+    preset = manifest["preset"]["name"]
+    name = name or f"{preset}-{combo_label(sensors)}-{export_dir.parent.name}"
+    with sessions() as session, session.begin():
+        row = session.scalars(select(PolicyRow).where(PolicyRow.name == name)).first()
+        if row is None:
+            row = PolicyRow(name=name, sensors=sensors, preset=preset, export_dir=str(export_dir))
+            session.add(row)
+        row.sensors, row.preset, row.export_dir = sensors, preset, str(export_dir)
+        row.run_dir = str(run_dir) if run_dir is not None else row.run_dir
+        row.dataset = dataset if dataset is not None else row.dataset
+        row.metrics = metrics if metrics is not None else (row.metrics or {})
+        session.flush()
+        return PolicyInfo.of(row)
+
+
+def list_policies(sessions: sessionmaker) -> list[PolicyInfo]:
+    with sessions() as session:
+        return [PolicyInfo.of(r) for r in session.scalars(select(PolicyRow).order_by(PolicyRow.id))]
+
+
+def get_policy(sessions: sessionmaker, policy_id: int) -> PolicyInfo:
+    with sessions() as session:
+        row = session.get(PolicyRow, policy_id)
+        if row is None:
+            raise UnknownPolicy(f"no policy {policy_id}")
+        return PolicyInfo.of(row)
+
+
+class PolicyCache:
+    """Loaded :class:`~tactilab.policy.runtime.OnnxPolicy` objects by export folder (loading costs ~0.3 s)."""
+
+    def __init__(self, threads: int = 2):
+        self.threads = threads
+        self._lock = threading.Lock()
+        self._loaded: dict[str, object] = {}
+
+    def get(self, export_dir: str):
+        from tactilab.policy.runtime.onnx_policy import OnnxPolicy
+
+        with self._lock:
+            policy = self._loaded.get(export_dir)
+            if policy is None:
+                policy = self._loaded[export_dir] = OnnxPolicy(export_dir, threads=self.threads)
+            return policy
