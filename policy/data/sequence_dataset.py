@@ -34,6 +34,7 @@ from tactilab.policy.data.normalize import ImageNormalizer, LowDimNormalizer, No
 from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec, preprocess_frames
 
 SENSORS = ("realsense", "gelsight", "evetac")
+"""Image modalities a policy may observe; every sensor combination is a non-empty subset."""
 
 
 def validate_sensors(sensors) -> tuple[str, ...]:
@@ -48,7 +49,8 @@ def validate_sensors(sensors) -> tuple[str, ...]:
     if len(set(combination)) != len(combination):
         raise ValueError(f"sensors: duplicate entries in {combination}")
     return combination
-"""Image modalities a policy may observe (SPEC §2 sensor combinations are subsets)."""
+
+
 ACTION_FIELDS = ("ee_pose", "target_pose")
 
 
@@ -138,6 +140,27 @@ def _edge_index(length: int, start: int, count: int) -> np.ndarray:
     return np.clip(t, 0, length - 1)
 
 
+@dataclass
+class _SampleRows:
+    """Per sample, rows of the stacked episode steps: observation (N, T_o), action (N, T_p),
+    and the sample's episode label and step (N,)."""
+
+    obs: np.ndarray
+    act: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+
+
+def _episode_labels(episodes: Sequence, episode_ids: Sequence[int] | None) -> list[int]:
+    """One label per episode (default 0 … len-1); ValueError when none are given or counts differ."""
+    ids = list(range(len(episodes))) if episode_ids is None else [int(i) for i in episode_ids]
+    if len(ids) != len(episodes):
+        raise ValueError("episode_ids must have one id per episode")
+    if not episodes:
+        raise ValueError("episodes: no episodes given")
+    return ids
+
+
 class SequenceDataset(Dataset):
     """Eq. 4.4 samples of a list of episodes (``EpisodeSource``), kept in memory.
 
@@ -158,90 +181,127 @@ class SequenceDataset(Dataset):
         seed: int = 0,
         episode_ids: Sequence[int] | None = None,
     ):
-        self.config = cfg = config or SequenceConfig()
+        self.config = config or SequenceConfig()
         self.train = bool(train)
         self.seed = int(seed)
-        ids = list(range(len(episodes))) if episode_ids is None else [int(i) for i in episode_ids]
-        if len(ids) != len(episodes):
-            raise ValueError("episode_ids must have one id per episode")
-        if not episodes:
-            raise ValueError("episodes: no episodes given")
-        frames = {m: [] for m in cfg.sensors}
+        rows = self._read_episodes(episodes, _episode_labels(episodes, episode_ids))
+        quat_reference = self._canonicalize_orientations(normalizers)
+        if self.config.relative_position:
+            rows.act = self._make_action_positions_relative(rows.obs, rows.act)
+        self.normalizers = normalizers if normalizers is not None else self._fit_normalizers(quat_reference)
+        self._check_normalizers()
+        self._index_normalized_samples(rows)
+        no_aug = AugmentParams(crop_scale=(1.0, 1.0))
+        self.augmenters = {m: ImageAugmenter(self.config.augment.get(m, no_aug)) for m in self.config.sensors}
+        self._gen: torch.Generator | None = None
+        self._gen_key = None
+
+    # --- construction steps ---------------------------------------------------------
+    def _read_episodes(self, episodes: Sequence, ids: list[int]) -> _SampleRows:
+        """Read, align and preprocess every episode; stack their steps; index each sample's rows.
+
+        Sets ``frames`` (uint8 image tensors per modality), ``raw_obs_ee_pose``, ``raw_action``
+        and ``tick_times_s``; returns the rows of the stacked steps each sample reads.
+        """
+        cfg = self.config
+        frames: dict[str, list[torch.Tensor]] = {m: [] for m in cfg.sensors}
         obs_low, act_low, obs_rows, act_rows, ep_col, step_col = [], [], [], [], [], []
         self.tick_times_s: list[np.ndarray] = []
         offset = 0
         for src, eid in zip(episodes, ids):
-            present = set(src.streams())
-            missing = [s for s in cfg.streams if s not in present]
-            if missing:
-                raise ValueError(f"episode {eid}: stream {missing[0]!r} missing (has {sorted(present)})")
-            al = align_episode(src, cfg.streams, cfg.f_ds_hz, cfg.rates_hz)
-            if cfg.trim_after_contact_s is not None:
-                al = _trim_after_contact(src, al, cfg.trim_after_contact_s, cfg.contact_force_n)
-            L = len(al)
-            if L == 0:
-                raise ValueError(f"episode {eid}: no tick at {cfg.f_ds_hz:g} Hz where every stream has a sample")
+            al = self._align(src, eid)
+            length = len(al)
             self.tick_times_s.append(al.tick_times_s)
-            ee = self._read_at(src, "proprio", "ee_pose", al.indices["proprio"])
-            act = ee if cfg.action_field == "ee_pose" else self._read_at(
-                src, "proprio", cfg.action_field, al.indices["proprio"]
-            )
+            ee, act = self._read_poses(src, al.indices["proprio"])
             obs_low.append(ee)
             act_low.append(act)
             for m in cfg.sensors:
                 raw = self._read_at(src, m, "frames", al.indices[m])
                 frames[m].append(torch.from_numpy(preprocess_frames(raw, cfg.image_specs[m])))
-            obs_rows.append(offset + _edge_index(L, 1 - cfg.obs_horizon, cfg.obs_horizon))
-            act_rows.append(offset + _edge_index(L, 1 - cfg.obs_horizon, cfg.pred_horizon))
-            ep_col.append(np.full(L, eid))
-            step_col.append(np.arange(L))
-            offset += L
+            obs_rows.append(offset + _edge_index(length, 1 - cfg.obs_horizon, cfg.obs_horizon))
+            act_rows.append(offset + _edge_index(length, 1 - cfg.obs_horizon, cfg.pred_horizon))
+            ep_col.append(np.full(length, eid))
+            step_col.append(np.arange(length))
+            offset += length
         self.frames: dict[str, torch.Tensor] = {m: torch.cat(v).contiguous() for m, v in frames.items()}
         self.raw_obs_ee_pose = np.concatenate(obs_low)
         self.raw_action = np.concatenate(act_low)
-        obs_rows_all = np.concatenate(obs_rows)
-        act_rows_all = np.concatenate(act_rows)
-        quat_ref = None
-        if cfg.canonical_quaternions:
-            quat_ref = normalizers.quat_reference if normalizers is not None else None
-            if quat_ref is None:  # the first observed orientation of the (train) data
-                q0 = self.raw_obs_ee_pose[0, 3:7]
-                quat_ref = (q0 / max(np.linalg.norm(q0), 1e-12)).tolist()
-            self.raw_obs_ee_pose = canonicalize_quaternions(self.raw_obs_ee_pose, quat_ref)
-            self.raw_action = canonicalize_quaternions(self.raw_action, quat_ref)
-        if cfg.relative_position:
-            # One (T_p, 7) action sequence per sample, positions minus the current EE position.
-            seq = self.raw_action[act_rows_all].copy()
-            seq[..., :3] -= self.raw_obs_ee_pose[obs_rows_all[:, -1], None, :3]
-            self.raw_action = seq.reshape(-1, seq.shape[-1])
-            act_rows_all = np.arange(len(self.raw_action)).reshape(seq.shape[:2])
-        if normalizers is None:
-            stats = dict(cfg.image_stats or {})
-            normalizers = Normalizers(
-                lowdim={
-                    "obs.ee_pose": LowDimNormalizer.fit(self.raw_obs_ee_pose),
-                    "action": LowDimNormalizer.fit(self.raw_action),
-                },
-                images={
-                    m: ImageNormalizer(*stats[m]) if m in stats else ImageNormalizer.fit(self.frames[m])
-                    for m in cfg.sensors
-                },
-                quat_reference=quat_ref,
-            )
-        self.normalizers = normalizers
-        self._check_normalizers()
-        lowdim = normalizers.lowdim
+        return _SampleRows(
+            np.concatenate(obs_rows), np.concatenate(act_rows), np.concatenate(ep_col), np.concatenate(step_col)
+        )
+
+    def _align(self, src, eid: int):
+        """The episode's ticks at ``f_ds_hz`` (trimmed after the last contact if configured)."""
+        cfg = self.config
+        present = set(src.streams())
+        missing = [s for s in cfg.streams if s not in present]
+        if missing:
+            raise ValueError(f"episode {eid}: stream {missing[0]!r} missing (has {sorted(present)})")
+        al = align_episode(src, cfg.streams, cfg.f_ds_hz, cfg.rates_hz)
+        if cfg.trim_after_contact_s is not None:
+            al = _trim_after_contact(src, al, cfg.trim_after_contact_s, cfg.contact_force_n)
+        if len(al) == 0:
+            raise ValueError(f"episode {eid}: no tick at {cfg.f_ds_hz:g} Hz where every stream has a sample")
+        return al
+
+    def _read_poses(self, src, proprio_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Observed EE poses and actions (each (L, 7)) at the downsampled proprio samples."""
+        ee = self._read_at(src, "proprio", "ee_pose", proprio_idx)
+        if self.config.action_field == "ee_pose":
+            return ee, ee
+        return ee, self._read_at(src, "proprio", self.config.action_field, proprio_idx)
+
+    def _canonicalize_orientations(self, normalizers: Normalizers | None) -> list[float] | None:
+        """Flip every quaternion into one hemisphere; the reference used (None when off).
+
+        The reference is the given normalisers' (a test set follows its train set), else the
+        first observed orientation of this (train) data.
+        """
+        if not self.config.canonical_quaternions:
+            return None
+        quat_ref = normalizers.quat_reference if normalizers is not None else None
+        if quat_ref is None:
+            q0 = self.raw_obs_ee_pose[0, 3:7]
+            quat_ref = (q0 / max(np.linalg.norm(q0), 1e-12)).tolist()
+        self.raw_obs_ee_pose = canonicalize_quaternions(self.raw_obs_ee_pose, quat_ref)
+        self.raw_action = canonicalize_quaternions(self.raw_action, quat_ref)
+        return quat_ref
+
+    def _make_action_positions_relative(self, obs_rows: np.ndarray, act_rows: np.ndarray) -> np.ndarray:
+        """One (T_p, 7) action sequence per sample, positions minus the current EE position (m).
+
+        Replaces ``raw_action`` by those sequences, stacked; returns their rows per sample.
+        """
+        seq = self.raw_action[act_rows].copy()
+        seq[..., :3] -= self.raw_obs_ee_pose[obs_rows[:, -1], None, :3]
+        self.raw_action = seq.reshape(-1, seq.shape[-1])
+        return np.arange(len(self.raw_action)).reshape(seq.shape[:2])
+
+    def _fit_normalizers(self, quat_reference: list[float] | None) -> Normalizers:
+        """Min-max statistics of poses and actions, per-channel image statistics (configured ones win)."""
+        stats = dict(self.config.image_stats or {})
+        return Normalizers(
+            lowdim={
+                "obs.ee_pose": LowDimNormalizer.fit(self.raw_obs_ee_pose),
+                "action": LowDimNormalizer.fit(self.raw_action),
+            },
+            images={
+                m: ImageNormalizer(*stats[m]) if m in stats else ImageNormalizer.fit(self.frames[m])
+                for m in self.config.sensors
+            },
+            quat_reference=quat_reference,
+        )
+
+    def _index_normalized_samples(self, rows: _SampleRows) -> None:
+        """Normalised low-dim tensors and the per-sample row indices ``__getitems__`` gathers from."""
+        lowdim = self.normalizers.lowdim
         self._obs_ee = torch.from_numpy(lowdim["obs.ee_pose"].normalize(self.raw_obs_ee_pose).astype(np.float32))
         self._act = torch.from_numpy(lowdim["action"].normalize(self.raw_action).astype(np.float32))
-        self._obs_rows = torch.from_numpy(obs_rows_all).long()
-        self._act_rows = torch.from_numpy(act_rows_all).long()
-        self._episode = torch.from_numpy(np.concatenate(ep_col)).long()
-        self._step = torch.from_numpy(np.concatenate(step_col)).long()
+        self._obs_rows = torch.from_numpy(rows.obs).long()
+        self._act_rows = torch.from_numpy(rows.act).long()
+        self._episode = torch.from_numpy(rows.episode).long()
+        self._step = torch.from_numpy(rows.step).long()
         self.episode_lengths = [len(t) for t in self.tick_times_s]
-        no_aug = AugmentParams(crop_scale=(1.0, 1.0))
-        self.augmenters = {m: ImageAugmenter(cfg.augment.get(m, no_aug)) for m in cfg.sensors}
-        self._gen: torch.Generator | None = None
-        self._gen_key = None
 
     @staticmethod
     def _read_at(src, stream: str, field: str, idx: np.ndarray) -> np.ndarray:

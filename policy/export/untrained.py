@@ -49,11 +49,11 @@ def tiny_policy(sensors=SENSORS, seed: int = 0, preset=TINY):
 
 def sim_home_pose() -> np.ndarray:
     """The EE start pose (7,) of a default :class:`tactilab.robot.sim.cell.SimWorkCell`."""
-    from tactilab.robot.sim.arm import rotation_to_quaternion
+    from tactilab.robot.rotations import rotation_to_quaternion_xyzw
     from tactilab.robot.sim.cell import SimCellConfig, hand_rotation
 
     cfg = SimCellConfig()
-    quat = rotation_to_quaternion(hand_rotation(math.radians(cfg.home_pitch_deg)))
+    quat = rotation_to_quaternion_xyzw(hand_rotation(math.radians(cfg.home_pitch_deg)))
     return np.concatenate([np.asarray(cfg.home_position_m, dtype=float), np.asarray(quat, dtype=float)])
 
 

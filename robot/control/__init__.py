@@ -3,7 +3,7 @@
 Poses are ``[x, y, z, qx, qy, qz, qw]`` (m, scalar-last unit quaternion).
 """
 
-from tactilab.robot.control.impedance import CartesianImpedanceController, ImpedanceConfig, rotation_to_quaternion
+from tactilab.robot.control.impedance import CartesianImpedanceController, ImpedanceConfig
 from tactilab.robot.control.interpolation import interpolate_chunk, slerp
 from tactilab.robot.control.safety import SafetyConfig, SafetyGuard
 from tactilab.robot.control.target_feed import TargetFeed
@@ -12,7 +12,6 @@ from tactilab.robot.control.trajectory_buffer import TrajectoryBuffer, Trajector
 __all__ = [
     "CartesianImpedanceController",
     "ImpedanceConfig",
-    "rotation_to_quaternion",
     "interpolate_chunk",
     "slerp",
     "SafetyConfig",

@@ -28,12 +28,13 @@ gives on the Panda).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ImpedanceConfig", "CartesianImpedanceController", "rotation_to_quaternion"]
+from tactilab.robot.rotations import rotation_to_quaternion_xyzw
+
+__all__ = ["ImpedanceConfig", "CartesianImpedanceController"]
 
 try:
     # numpy's own LAPACK gufunc behind np.linalg.solve, minus ~3 µs of argument
@@ -68,28 +69,6 @@ class ImpedanceConfig:
             raise ValueError("nullspace_stiffness must be non-negative")
         if not 0.0 < self.error_smoothing_eta <= 1.0:
             raise ValueError("error_smoothing_eta must lie in (0, 1]")
-
-
-def rotation_to_quaternion(rotation: np.ndarray) -> tuple[float, float, float, float]:
-    """Unit quaternion ``(x, y, z, w)`` of a 3×3 rotation matrix.
-
-    Shepperd's method (branch on the largest diagonal term) so the square root
-    never takes a near-zero argument; plain Python floats because for nine
-    numbers that is faster than numpy's per-call overhead.
-    """
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation.tolist()
-    trace = r00 + r11 + r22
-    if trace > 0.0:
-        s = 2.0 * math.sqrt(trace + 1.0)
-        return (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s, 0.25 * s
-    if r00 > r11 and r00 > r22:
-        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
-        return 0.25 * s, (r01 + r10) / s, (r02 + r20) / s, (r21 - r12) / s
-    if r11 > r22:
-        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
-        return (r01 + r10) / s, 0.25 * s, (r12 + r21) / s, (r02 - r20) / s
-    s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
-    return (r02 + r20) / s, (r12 + r21) / s, 0.25 * s, (r10 - r01) / s
 
 
 class CartesianImpedanceController:
@@ -144,7 +123,7 @@ class CartesianImpedanceController:
     def _raw_error_floats(position, rotation, target_position, target_quaternion) -> tuple[float, ...]:
         px, py, pz = position.tolist()
         tx, ty, tz = target_position.tolist()
-        x, y, z, w = rotation_to_quaternion(rotation)
+        x, y, z, w = rotation_to_quaternion_xyzw(rotation)
         dx, dy, dz, dw = target_quaternion.tolist()
         # Sign: the thesis writes -R Im(θ⁻¹θ_d) because libfranka's example
         # forms the error as x - x_d and then applies -K; we form x_d - x

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tactilab.robot.control import rotation_to_quaternion
 from tactilab.robot.interfaces import RobotMode, RobotState
+from tactilab.robot.rotations import rotation_to_quaternion_xyzw
 
 __all__ = ["pose_from_o_t_ee", "wrench_from_o_f_ext_hat_k", "robot_state_from_libfranka", "active_errors"]
 
@@ -31,7 +31,7 @@ def pose_from_o_t_ee(o_t_ee) -> np.ndarray:
     """
     m = np.asarray(o_t_ee, dtype=float).reshape(16)
     rotation = m[:12].reshape(3, 4)[:, :3].T
-    quat = rotation_to_quaternion(rotation)
+    quat = rotation_to_quaternion_xyzw(rotation)
     return np.array((m[12], m[13], m[14], *quat))
 
 

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from tactilab.robot.rotations import rotation_to_quaternion_xyzw
+
 TCP_FRAME = "panda_hand_tcp"
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
 
@@ -64,12 +66,6 @@ def load_panda(params: ArmParams = ArmParams()) -> tuple[pin.Model, pin.Geometry
     return model, visual, model.getFrameId(TCP_FRAME)
 
 
-def rotation_to_quaternion(rotation: np.ndarray) -> np.ndarray:
-    """3x3 rotation matrix → unit quaternion (x, y, z, w) with w >= 0."""
-    quat = pin.Quaternion(rotation).coeffs().copy()
-    return quat if quat[3] >= 0 else -quat
-
-
 def quaternion_to_rotation(quat_xyzw: np.ndarray) -> np.ndarray:
     """Unit quaternion (x, y, z, w) → 3x3 rotation matrix."""
     x, y, z, w = (float(v) for v in quat_xyzw)
@@ -80,7 +76,7 @@ def tcp_pose(model: pin.Model, data: pin.Data, frame_id: int, q: np.ndarray) -> 
     """TCP pose (7,) for joint positions ``q``."""
     pin.framesForwardKinematics(model, data, q)
     placement = data.oMf[frame_id]
-    return np.concatenate([placement.translation, rotation_to_quaternion(placement.rotation)])
+    return np.concatenate([placement.translation, rotation_to_quaternion_xyzw(placement.rotation)])
 
 
 def solve_ik(

@@ -129,7 +129,8 @@ class SimWorkCell(WorkCell):
         self.q = solve_ik(self.model, self.tcp_frame, np.array(config.home_position_m), self.home_rotation, HOME_SEED_Q)
         self.dq = np.zeros(self.model.nv)
         controller = CartesianImpedanceController(config.impedance, nullspace_target_q=self.q.copy())
-        self.robot = SimRobot(self, controller, config.safety)
+        joint_limits_rad = (self.model.lowerPositionLimit, self.model.upperPositionLimit)
+        self.robot = SimRobot(self, controller, config.safety, joint_limits_rad)
         self.match = MatchPhysics(config.match, config.plate, match_rng)
         self.perturbations = PerturbationSchedule.of(perturbations)
         self._subscribers: list[SampleCallback] = []
@@ -147,7 +148,7 @@ class SimWorkCell(WorkCell):
         self.blackout = False
         self._update_kinematics()
         self.robot.reset_target()
-        self.rig = SimSensorRig(self, self._sensor_seeds) if config.render_sensors else None
+        self.rig = SimSensorRig(self, config, self._sensor_seeds, self.publish) if config.render_sensors else None
         self.sensors = self.rig.sensors if self.rig else {}
 
     # --- WorkCell interface -------------------------------------------------

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tactilab.robot.sim.arm import rotation_to_quaternion
+from tactilab.robot.rotations import rotation_to_quaternion_xyzw
 from tactilab.robot.sim.cell import SimWorkCell, hand_rotation
 from tactilab.robot.control.interpolation import slerp
 
@@ -91,7 +91,7 @@ class Demonstrator:
         psi_normal_in = math.atan2(-self.normal[0], -self.normal[2])
         tilt = math.radians(u(p.attack_tilt_deg))
         self.rotation = hand_rotation(psi_normal_in + tilt + angle_est)
-        self.quat = rotation_to_quaternion(self.rotation)
+        self.quat = np.array(rotation_to_quaternion_xyzw(self.rotation))
         self.tip_offset_world = self.rotation @ cell.config.grasp.tip_offset_in_ee(angle_est, coverage_est)
         start = np.asarray(plate.center_m) + u(p.start_along_m) * self.stroke_dir
         start = start + p.start_across_std_m * rng.standard_normal() * plate.lateral

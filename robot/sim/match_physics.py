@@ -172,53 +172,84 @@ class MatchPhysics:
         if self.heat_j > 0.0:
             self.heat_j *= 1.0 - dt_s / p.heat_decay_time_s
         if gap >= 0.0 or self.broken:
-            self.grip_moment_n_m = 0.0
-            self.last = ContactResult()
-            return self.last
+            return self._no_contact()
         ax, ay, az = self._along
         bx, by, bz = self._across
         along = rx * ax + ry * ay + rz * az
         across = rx * bx + ry * by + rz * bz
         if along * along + across * across > self.plate.radius_m**2 or gap < -0.02:
             # Beside the disc, or far behind its surface (passed the edge): no contact.
-            self.grip_moment_n_m = 0.0
-            self.last = ContactResult()
-            return self.last
+            return self._no_contact()
         on_strip = abs(across) <= 0.5 * self.plate.strip_width_m and abs(along) <= 0.5 * self.plate.strip_length_m
-        vx, vy, vz = tip_velocity
-        vn = vx * nx + vy * ny + vz * nz
-        normal = max(0.0, -p.contact_stiffness_n_per_m * gap - p.contact_damping_n_s_per_m * vn)
-        tx, ty, tz = vx - vn * nx, vy - vn * ny, vz - vn * nz
-        speed = math.sqrt(tx * tx + ty * ty + tz * tz)
-        mu = p.friction_strip if on_strip else p.friction_plate
-        scale = -mu * normal / math.sqrt(speed * speed + p.friction_smoothing_m_per_s**2)
-        fx, fy, fz = normal * nx + scale * tx, normal * ny + scale * ty, normal * nz + scale * tz
-
-        ev = self.events
-        if ev.first_contact_t_s is None and normal > 0.05:
-            ev.first_contact_t_s = t_s
-        if on_strip and ev.first_strip_contact_t_s is None and normal > 0.05:
-            ev.first_strip_contact_t_s = t_s
-        ev.max_normal_force_n = max(ev.max_normal_force_n, normal)
-        if normal > 0.05:
-            if on_strip:
-                ev.strip_slide_m += speed * dt_s
-            else:
-                ev.off_strip_slide_m += speed * dt_s
+        force, normal, speed, mu = self._penalty_contact_force(gap, tip_velocity, on_strip)
+        self._record_contact(t_s, dt_s, normal, speed, on_strip)
         if (
             on_strip
             and not self.lit
             and p.ignition_force_min_n <= normal <= p.ignition_force_max_n
             and speed >= p.ignition_speed_min_m_per_s
         ):
-            ev.window_slide_m += speed * dt_s
-            self.heat_j += mu * normal * speed * dt_s
-            if self.heat_j >= self.ignition_work_j:
-                self.lit = True
-                ev.ignition_t_s = t_s
+            self._heat_towards_ignition(t_s, dt_s, mu, normal, speed)
+        self._load_grasp_and_stick(t_s, force, lever, pad_axis)
+        self.last = ContactResult(force, normal, speed, True, on_strip)
+        return self.last
 
-        # Moment of the tip force about the grasp edge, split into the in-plane
-        # part (rotates the match in the hand) and the bending the stick must carry.
+    def _no_contact(self) -> ContactResult:
+        self.grip_moment_n_m = 0.0
+        self.last = ContactResult()
+        return self.last
+
+    def _penalty_contact_force(
+        self, gap_m: float, tip_velocity: tuple[float, float, float], on_strip: bool
+    ) -> tuple[tuple[float, float, float], float, float, float]:
+        """Force on the tip (N, world) from a spring-damper normal and smoothed Coulomb friction.
+
+        Returns ``(force_n, normal_force_n, sliding_speed_m_per_s, friction_coefficient)``.
+        """
+        p = self.params
+        nx, ny, nz = self._normal
+        vx, vy, vz = tip_velocity
+        vn = vx * nx + vy * ny + vz * nz
+        normal = max(0.0, -p.contact_stiffness_n_per_m * gap_m - p.contact_damping_n_s_per_m * vn)
+        tx, ty, tz = vx - vn * nx, vy - vn * ny, vz - vn * nz
+        speed = math.sqrt(tx * tx + ty * ty + tz * tz)
+        mu = p.friction_strip if on_strip else p.friction_plate
+        scale = -mu * normal / math.sqrt(speed * speed + p.friction_smoothing_m_per_s**2)
+        force = (normal * nx + scale * tx, normal * ny + scale * ty, normal * nz + scale * tz)
+        return force, normal, speed, mu
+
+    def _record_contact(self, t_s: float, dt_s: float, normal_n: float, speed_m_per_s: float, on_strip: bool) -> None:
+        """First-contact times, peak force and sliding distance on and off the strip."""
+        ev = self.events
+        if ev.first_contact_t_s is None and normal_n > 0.05:
+            ev.first_contact_t_s = t_s
+        if on_strip and ev.first_strip_contact_t_s is None and normal_n > 0.05:
+            ev.first_strip_contact_t_s = t_s
+        ev.max_normal_force_n = max(ev.max_normal_force_n, normal_n)
+        if normal_n > 0.05:
+            if on_strip:
+                ev.strip_slide_m += speed_m_per_s * dt_s
+            else:
+                ev.off_strip_slide_m += speed_m_per_s * dt_s
+
+    def _heat_towards_ignition(self, t_s: float, dt_s: float, mu: float, normal_n: float, speed_m_per_s: float) -> None:
+        """Friction work inside the ignition window heats the head; enough of it lights the match."""
+        self.events.window_slide_m += speed_m_per_s * dt_s
+        self.heat_j += mu * normal_n * speed_m_per_s * dt_s
+        if self.heat_j >= self.ignition_work_j:
+            self.lit = True
+            self.events.ignition_t_s = t_s
+
+    def _load_grasp_and_stick(
+        self,
+        t_s: float,
+        force_n: tuple[float, float, float],
+        lever: tuple[float, float, float],
+        pad_axis: tuple[float, float, float],
+    ) -> None:
+        """Moment of the tip force about the grasp edge: the in-plane part rotates the match in
+        the hand (:attr:`grip_moment_n_m`); the whole bending moment breaks an unlit stick."""
+        fx, fy, fz = force_n
         lx, ly, lz = lever
         mx, my, mz = ly * fz - lz * fy, lz * fx - lx * fz, lx * fy - ly * fx
         px, py, pz = pad_axis
@@ -226,9 +257,7 @@ class MatchPhysics:
         bending = math.sqrt(mx * mx + my * my + mz * mz)
         if bending > self.break_moment_n_m and not self.lit:
             self.broken = True
-            ev.break_t_s = t_s
-        self.last = ContactResult((fx, fy, fz), normal, speed, True, on_strip)
-        return self.last
+            self.events.break_t_s = t_s
 
     def slip_rate_rad_per_s(self, coverage_m: float) -> float:
         """In-hand rotation rate from the current grasp moment (rad/s, about EE y)."""

@@ -3,31 +3,64 @@
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Callable
+from typing import Callable, Protocol
 
 import numpy as np
 
 from tactilab.robot.control import CartesianImpedanceController, SafetyConfig, SafetyGuard, TargetFeed, TrajectoryBuffer
 from tactilab.robot.interfaces import Robot, RobotMode, RobotState
-from tactilab.robot.sim.arm import rotation_to_quaternion
-
-if TYPE_CHECKING:
-    from tactilab.robot.sim.cell import SimWorkCell
+from tactilab.robot.rotations import rotation_to_quaternion_xyzw
 
 JOINT_LIMIT_CHECK_TICKS = 5
 """Joint limits are checked every 5 ms: a limit is a slow event and the check costs µs."""
 
 
+class ArmStateSource(Protocol):
+    """What the simulated robot reads from its cell each tick: the clock and the measured arm.
+
+    The simulated work cell satisfies it; the robot needs nothing else of the cell, so it
+    can be driven (and tested) by anything that integrates the arm.
+    """
+
+    tick: int
+    """Control ticks since the start (1 ms each at 1 kHz)."""
+    q: np.ndarray
+    """Joint positions (7,), rad."""
+    dq: np.ndarray
+    """Joint velocities (7,), rad/s."""
+    ee_position: np.ndarray
+    """TCP position (3,) in the base frame, m."""
+    ee_rotation: np.ndarray
+    """TCP orientation, 3×3 rotation matrix base ← TCP."""
+
+    def time_s(self) -> float:
+        """The cell's clock, s."""
+        ...
+
+
 class SimRobot(Robot):
-    """Impedance-controlled arm of a :class:`SimWorkCell`; same contract as a real Panda.
+    """Impedance-controlled arm of a simulated work cell; same contract as a real Panda.
 
     Targets pass through :class:`SafetyGuard` every tick (workspace box, step
     limits); the trajectory buffer, when it holds points, overrides the last
     directly commanded target — that is how policy chunks reach the arm.
+
+    Args:
+        arm: the clock and the measured arm state (the cell).
+        controller: the impedance controller that turns targets into torques.
+        safety: workspace box, step and force limits.
+        joint_limits_rad: ``(lower, upper)`` joint positions (7,) beyond which the robot stops.
     """
 
-    def __init__(self, cell: "SimWorkCell", controller: CartesianImpedanceController, safety: SafetyConfig):
-        self._cell = cell
+    def __init__(
+        self,
+        arm: ArmStateSource,
+        controller: CartesianImpedanceController,
+        safety: SafetyConfig,
+        joint_limits_rad: tuple[np.ndarray, np.ndarray],
+    ):
+        self._arm = arm
+        self._joint_lower_rad, self._joint_upper_rad = joint_limits_rad
         self.controller = controller
         self.guard = SafetyGuard(safety)
         self.trajectory = TrajectoryBuffer(max_points=4000)
@@ -42,8 +75,8 @@ class SimRobot(Robot):
         self.feed.reset(self.ee_pose())
 
     def ee_pose(self) -> np.ndarray:
-        cell = self._cell
-        return np.concatenate([cell.ee_position, rotation_to_quaternion(cell.ee_rotation)])
+        arm = self._arm
+        return np.concatenate([arm.ee_position, rotation_to_quaternion_xyzw(arm.ee_rotation)])
 
     @property
     def wrench_estimate(self) -> np.ndarray:
@@ -57,11 +90,11 @@ class SimRobot(Robot):
 
     # --- Robot interface ----------------------------------------------------
     def state(self) -> RobotState:
-        cell = self._cell
+        arm = self._arm
         return RobotState(
-            t_s=cell.time_s(),
-            q_rad=cell.q.copy(),
-            dq_rad_per_s=cell.dq.copy(),
+            t_s=arm.time_s(),
+            q_rad=arm.q.copy(),
+            dq_rad_per_s=arm.dq.copy(),
             ee_pose=self.ee_pose(),
             external_wrench=self._wrench_estimate.copy(),
             target_pose=self.feed.active.copy(),
@@ -133,10 +166,9 @@ class SimRobot(Robot):
         if self.guard.check_wrench(self._wrench_estimate):
             self._stop_holding()
             return
-        cell = self._cell
-        if cell.tick % JOINT_LIMIT_CHECK_TICKS == 0:
-            model = cell.model
-            if np.any(cell.q < model.lowerPositionLimit) or np.any(cell.q > model.upperPositionLimit):
+        arm = self._arm
+        if arm.tick % JOINT_LIMIT_CHECK_TICKS == 0:
+            if np.any(arm.q < self._joint_lower_rad) or np.any(arm.q > self._joint_upper_rad):
                 self.joint_limit_stop = True
                 self.guard.stopped = True
                 self.guard.stop_reason = "joint limit reached"

@@ -3,17 +3,53 @@ rendered from the cell state at their own recording rates."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import time
+from typing import Callable, Protocol
 
 import numpy as np
 
 from tactilab.robot.interfaces import Sensor, SensorFrame
-from tactilab.robot.sim.sensors import SimEvetac, SimGelSight, SimRealSense
+from tactilab.robot.sim.sensor_scene import GraspGeometry, PlateGeometry, SensorScene
+from tactilab.robot.sim.sensors import EvetacConfig, GelSightConfig, RealSenseConfig, SimEvetac, SimGelSight, SimRealSense
 
-if TYPE_CHECKING:
-    from tactilab.robot.sim.cell import SimWorkCell
+Publish = Callable[[str, float, object], None]
+"""``publish(stream, t_s, payload)``: hands a frame (or Evetac's raw events) to the cell's subscribers."""
+
+
+class SensorRigSettings(Protocol):
+    """The sensor models and the geometry they render (the cell's frozen config satisfies it)."""
+
+    @property
+    def gelsight(self) -> GelSightConfig: ...
+    @property
+    def evetac(self) -> EvetacConfig: ...
+    @property
+    def realsense(self) -> RealSenseConfig: ...
+    @property
+    def grasp(self) -> GraspGeometry: ...
+    @property
+    def plate(self) -> PlateGeometry: ...
+
+
+class SensedCell(Protocol):
+    """What the sensor rig reads from its cell: the clock, the scene and the TCP motion Evetac feels."""
+
+    ee_rotation: np.ndarray
+    """TCP orientation, 3×3 rotation matrix base ← TCP."""
+
+    @property
+    def ee_linear_velocity(self) -> np.ndarray:
+        """TCP linear velocity (3,) in the base frame, m/s."""
+        ...
+
+    def time_s(self) -> float:
+        """The cell's clock, s."""
+        ...
+
+    def sensor_scene(self) -> SensorScene:
+        """What the sensors see now."""
+        ...
+
 
 class SimSensor(Sensor):
     """One rendered stream; holds only the latest frame (recording subscribes to the cell)."""
@@ -34,12 +70,21 @@ class SimSensor(Sensor):
         self.frames += 1
         return self._latest
 
+
 class SimSensorRig:
     """Renders GelSight, Evetac and RealSense when each is due and publishes the frames."""
 
-    def __init__(self, cell: "SimWorkCell", seeds: list[np.random.SeedSequence]):
-        cfg = cell.config
+    def __init__(
+        self,
+        cell: SensedCell,
+        cfg: SensorRigSettings,
+        seeds: list[np.random.SeedSequence],
+        publish: Publish,
+    ):
+        """One generator per sensor from ``seeds`` (GelSight, Evetac, RealSense), so that
+        rendering one stream never changes another's noise."""
         self._cell = cell
+        self._publish_to_cell = publish
         gs_rng, et_rng, rs_rng = (np.random.default_rng(s) for s in seeds)
         self.gelsight = SimGelSight(cfg.gelsight, cfg.grasp, gs_rng)
         self.evetac = SimEvetac(cfg.evetac, cfg.grasp, et_rng)
@@ -66,7 +111,7 @@ class SimSensorRig:
         if self._held and t_s > 0.0:
             held, self._held = self._held, None
             for stream, when, payload in held:
-                self._cell.publish(stream, when, payload)
+                self._publish_to_cell(stream, when, payload)
         elif self._held is not None and t_s > 0.0:
             self._held = None
         if t_s + 1e-9 < self._earliest_due_s:
@@ -97,4 +142,4 @@ class SimSensorRig:
         if self._held is not None:
             self._held.append((stream, t_s, payload))
         else:
-            self._cell.publish(stream, t_s, payload)
+            self._publish_to_cell(stream, t_s, payload)
