@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from tactilab.robot.registry import build_workcell
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from tactilab.robot.sim.demonstrator import Demonstrator
 from tactilab.robot.sim.jostle import JostleConfig, jostle_pushes
@@ -75,7 +76,7 @@ def record_sim_demonstration(
     config = config or SimCellConfig()
     started = time.perf_counter()
     pushes = jostle_pushes(jostle, config.plate, seed) if jostle is not None else []
-    cell = SimWorkCell(config, pose, seed, perturbations=pushes)
+    cell: SimWorkCell = build_workcell("sim", config, pose=pose, seed=seed, perturbations=pushes)
     if on_cell is not None:
         on_cell(cell)
     specs = default_stream_specs(

@@ -56,7 +56,7 @@ THESIS_MEAN_SUCCESS = {
     "realsense+evetac": 0.34,
     "realsense": 0.17,
 }
-"""Real-robot mean success over the 18 poses, 20 trials each (thesis Fig. 6.1, SPEC §2)."""
+"""Real-robot mean success over the 18 poses, 20 trials each (thesis Fig. 6.1)."""
 
 PERTURBATIONS = ("force", "visual", "tactile")
 PERTURBATION_LABELS = {"force": "Force perturb.", "visual": "Visual perturb.", "tactile": "Tactile perturb."}

@@ -24,7 +24,7 @@ from tactilab.policy.episodes.format import default_stream_specs
 NOMINAL_RATES_HZ: dict[str, float] = {
     name: spec.rate_hz for name, spec in default_stream_specs().items() if spec.rate_hz > 0
 }
-"""Recording rates of SPEC §2 / thesis Table 4.1 (Hz): proprio 600, evetac 100, realsense 30, gelsight 18."""
+"""Recording rates of thesis Table 4.1 (Hz): proprio 600, evetac 100, realsense 30, gelsight 18."""
 
 DEFAULT_F_DS_HZ = 10.0
 """Default downsampling rate (Hz); must stay below the slowest used sensor (GelSight, 18 Hz)."""

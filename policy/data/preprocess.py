@@ -1,4 +1,4 @@
-"""Image preprocessing to the policy input shapes of SPEC §2 (thesis Table 5.3 / 5.5).
+"""Image preprocessing to the policy input shapes (thesis Tables 5.3 / 5.5).
 
 Recorded frames (H, W[, C]) uint8 become (C, H, W) uint8:
 

@@ -67,7 +67,8 @@ class SequenceConfig:
     ``image_stats``: modality → fixed per-channel (mean, std) in [0, 1] units used instead
     of fitted ones (eq. 4.6 allows configured values; e.g. Evetac, mostly flat grey, gets
     very small fitted stds).
-    ``rates_hz``: nominal stream rates overriding the recording rates of SPEC §2.
+    ``rates_hz``: nominal stream rates (Hz) overriding the recording rates (proprio 600, Evetac
+    100, RealSense 30, GelSight 18).
     ``relative_position``: action positions relative to the EE position of the current
     observation step (metres; orientations stay absolute). The min-max range of the
     motion within one horizon (a few cm) is far smaller than the workspace, so the same

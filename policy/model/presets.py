@@ -39,7 +39,7 @@ class PolicyPreset:
       tokens.
     Horizons (Table 5.2): ``obs_horizon`` T_o, ``pred_horizon`` T_p, ``action_horizon`` T_a.
     Diffusion (:mod:`.schedulers`): ``train_timesteps`` T; ``beta_start``/``beta_end`` the
-      clip range of the cosine-schedule betas (SPEC §2); ``clip_sample`` clip the predicted
+      clip range of the cosine-schedule betas (the thesis' β range, 1e-4 … 0.2); ``clip_sample`` clip the predicted
       x0 to the normalised action range [-1, 1] in each reverse step; ``inference_sampler``
       "ddpm" (thesis) or "ddim"; ``inference_steps`` reverse steps at inference (evenly spaced
       subset of the T train steps); ``ddim_eta`` DDIM stochasticity (0 = deterministic).

@@ -10,7 +10,7 @@ Cosine schedule (Nichol & Dhariwal 2021, "improved DDPM", s = 0.008)::
     α_t   = 1 − β_t,     ᾱ_t = ∏_{i≤t} α_i
 
 While no β is clipped, ᾱ_t = f((t+1)/T) / f(0) exactly (the product telescopes). The
-thesis' β range [1e-4, 0.2] is applied as this clip range (SPEC §2): with T = 100 the
+thesis' β range [1e-4, 0.2] is applied as this clip range: with T = 100 the
 cosine betas start at 6.3e-4 (the lower bound never binds) and pass 0.2 in the last 9
 steps (t ≥ 91), which caps them there: ᾱ_{T-1} ≈ 2.6e-3 instead of 0, i.e. x_{T-1} keeps
 a signal amplitude √ᾱ ≈ 0.05 — close enough to the N(0, I) that sampling starts from.

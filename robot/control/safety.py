@@ -1,6 +1,6 @@
 """Target filtering and contact-force stop between the policy and the controller.
 
-SPEC §6: the robot never gets a target outside its workspace box or a jump
+The robot never gets a target outside its workspace box or a jump
 larger than a configured step. Every intervention is counted; none is silent.
 Poses are ``[x, y, z, qx, qy, qz, qw]`` (m, scalar-last unit quaternion) in
 the robot base / world frame.

@@ -2,7 +2,7 @@
 
 The colour stream is requested as ``rgb8`` so frames are already RGB, and they are
 recorded at the camera's full size: the centre crop to the simulator's view is a
-preprocessing step (SPEC), not the driver's. ``pyrealsense2`` is imported only when
+preprocessing step of the policy (``ImageSpec.roi_hw``), not the driver's. ``pyrealsense2`` is imported only when
 the camera is started or probed, so this module imports anywhere.
 """
 

@@ -13,6 +13,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable
 
+from tactilab.robot.registry import build_workcell
 from tactilab.robot.sim.cell import THESIS_POSES, MatchPose, SimCellConfig, SimWorkCell
 from tactilab.robot.sim.demonstrator import Demonstrator
 
@@ -30,7 +31,7 @@ def run_demo(
     is called before the first tick (to subscribe to streams).
     """
     config = config or SimCellConfig()
-    cell = SimWorkCell(config, pose, seed)
+    cell: SimWorkCell = build_workcell("sim", config, pose=pose, seed=seed)
     demo = Demonstrator(cell)
     if observer is not None:
         observer(cell, demo)
@@ -47,10 +48,10 @@ def bench_sim(repeats: int = 3, pose: MatchPose = MatchPose(14.0, 10.0)) -> dict
     """
     with_sensors, physics_only, per_frame = [], [], collections.defaultdict(list)
     started = time.perf_counter()
-    SimWorkCell(SimCellConfig(), pose, 0)
+    build_workcell("sim", SimCellConfig(), pose=pose, seed=0)
     setup_ms = (time.perf_counter() - started) * 1e3
     started = time.perf_counter()
-    SimWorkCell(SimCellConfig(), pose, 1)
+    build_workcell("sim", SimCellConfig(), pose=pose, seed=1)
     warm_setup_ms = (time.perf_counter() - started) * 1e3
     for seed in range(repeats):
         cell, _, wall = run_demo(pose, seed, SimCellConfig(render_sensors=True))
