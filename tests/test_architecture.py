@@ -99,7 +99,7 @@ def import_cycles() -> list[list[str]]:
     modules = module_files()
     graph: dict[str, set[str]] = {m: set() for m in modules}
     for module, path in modules.items():
-        for target, _, top in imports_of(module, path, modules):
+        for target, _, _at_import_time in imports_of(module, path, modules):
             if target and target != module and not module.startswith(target + "."):
                 graph[module].add(target)
     index: dict[str, int] = {}
@@ -140,7 +140,7 @@ def import_cycles() -> list[list[str]]:
 def long_functions(limit_lines: int = 80) -> list[str]:
     """Functions longer than ``limit_lines`` lines in the packages (tests excluded)."""
     long = []
-    for module, path in module_files().items():
+    for path in module_files().values():
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 n = node.end_lineno - node.lineno + 1

@@ -7,11 +7,11 @@ import statistics
 import tempfile
 from pathlib import Path
 
-from tactilab.robot.sim.sim_bench import run_demo
-from tactilab.robot.sim.cell import MatchPose, SimCellConfig
 from tactilab.backend.demos.sim_demonstration import episode_attrs
 from tactilab.policy.episodes.format import default_stream_specs
 from tactilab.policy.episodes.writer import EpisodeWriter
+from tactilab.robot.sim.cell import MatchPose, SimCellConfig
+from tactilab.robot.sim.sim_bench import run_demo
 
 
 def bench_recording(repeats: int = 3, pose: MatchPose = MatchPose(14.0, 10.0)) -> dict:
@@ -27,13 +27,8 @@ def bench_recording(repeats: int = 3, pose: MatchPose = MatchPose(14.0, 10.0)) -
         for seed in range(repeats):
             cell, _, wall_plain = run_demo(pose, seed, config)
             path = Path(tmp) / f"{seed}.zarr"
-            writers = []
-
-            def attach(cell, _demo):
-                writer = EpisodeWriter(path, default_stream_specs(), episode_attrs(pose, seed, config))
-                writers.append(writer)
-                cell.subscribe(writer.append)
-
+            writers: list[EpisodeWriter] = []
+            attach = _recording_observer(path, episode_attrs(pose, seed, config), writers)
             recorded, _, wall_recording = run_demo(pose, seed, config, observer=attach)
             writers[0].close("complete")
             rtf_plain.append(cell.time_s() / wall_plain)
@@ -49,3 +44,15 @@ def bench_recording(repeats: int = 3, pose: MatchPose = MatchPose(14.0, 10.0)) -
         "demo_s": round(cell.time_s(), 2),
         "repeats": repeats,
     }
+
+
+def _recording_observer(path: Path, attrs: dict, writers: list[EpisodeWriter]):
+    """A ``run_demo`` observer that records every stream of the cell into ``path`` (the writer
+    is appended to ``writers`` so the caller can close it and read its size)."""
+
+    def attach(cell, _demo) -> None:
+        writer = EpisodeWriter(path, default_stream_specs(), attrs)
+        writers.append(writer)
+        cell.subscribe(writer.append)
+
+    return attach

@@ -14,12 +14,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from tactilab.policy.episodes.format import default_stream_specs
+from tactilab.policy.episodes.writer import EpisodeWriter
 from tactilab.robot.registry import build_workcell
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from tactilab.robot.sim.demonstrator import Demonstrator
 from tactilab.robot.sim.jostle import JostleConfig, jostle_pushes
-from tactilab.policy.episodes.format import default_stream_specs
-from tactilab.policy.episodes.writer import EpisodeWriter
 
 STEP_BLOCK_S = 0.05
 """Simulated time stepped between checks of stop requests and pacing (s)."""

@@ -160,12 +160,16 @@ def _connected_cameras(rs: ModuleType) -> list[dict[str, str]]:
     """Name, serial and USB type of every connected RealSense."""
     cameras = []
     for device in rs.context().query_devices():
-        def info(key: str) -> str:
-            field = getattr(rs.camera_info, key)
-            return str(device.get_info(field)) if device.supports(field) else ""
-        cameras.append({"name": info("name") or "RealSense", "serial": info("serial_number"),
-                        "usb": info("usb_type_descriptor")})
+        cameras.append({"name": _device_info(rs, device, "name") or "RealSense",
+                        "serial": _device_info(rs, device, "serial_number"),
+                        "usb": _device_info(rs, device, "usb_type_descriptor")})
     return cameras
+
+
+def _device_info(rs: ModuleType, device, key: str) -> str:
+    """One ``rs.camera_info`` field of ``device`` as text; empty when the camera does not report it."""
+    field = getattr(rs.camera_info, key)
+    return str(device.get_info(field)) if device.supports(field) else ""
 
 
 def _serial_missing(serial: str | None, cameras: list[dict[str, str]]) -> DeviceUnavailable:

@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tactilab.robot.control.interpolation import slerp
 from tactilab.robot.rotations import rotation_to_quaternion_xyzw
 from tactilab.robot.sim.cell import SimWorkCell, hand_rotation
-from tactilab.robot.control.interpolation import slerp
 
 
 @dataclass(frozen=True)
