@@ -1,0 +1,173 @@
+"""Draw the figures of docs/results.md from docs/results_data.json (or a study's own state file).
+
+    pip install "matplotlib>=3.8"            # or: pip install -e ".[docs]"
+    python docs/make_plots.py                 # writes docs/results_success.png, docs/results_stage_minutes.png
+    python docs/make_plots.py --study-json data/studies/thesis/study.json   # stage minutes of that study
+
+Only matplotlib and the standard library: the figures can be redrawn without installing tactilab.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no display
+import matplotlib.pyplot as plt  # noqa: E402
+
+DOCS = Path(__file__).resolve().parent
+Z_95 = 1.959963984540054
+"""Two-sided 95 % quantile of the standard normal distribution."""
+LABELS = {
+    "realsense+gelsight+evetac": "{RS, GS, ET}",
+    "realsense+gelsight": "{RS, GS}",
+    "realsense+evetac": "{RS, ET}",
+    "gelsight+evetac": "{GS, ET}",
+    "realsense": "{RS}",
+}
+
+
+def wilson_interval(successes: float, trials: int, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval ``(low, high)`` of a success rate, as fractions in [0, 1]."""
+    if trials <= 0:
+        raise ValueError("trials must be positive")
+    rate = successes / trials
+    denominator = 1.0 + z * z / trials
+    centre = (rate + z * z / (2 * trials)) / denominator
+    half = z * math.sqrt(rate * (1.0 - rate) / trials + z * z / (4 * trials * trials)) / denominator
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def successes_of(entry: dict, trials: int) -> int:
+    """Trials lit: the stored count, else the stored rate times ``trials`` rounded to a whole trial."""
+    return int(entry["lit"]) if "lit" in entry else round(entry["success"] * trials)
+
+
+def success_rows(data: dict) -> list[dict]:
+    """Per combination: label, ours (k, n, rate, interval) and the thesis' rate and interval."""
+    study, thesis = data["study"], data["thesis_real_robot"]
+    n, n_thesis = study["trials_per_combination"], thesis["trials_per_combination"]
+    rows = []
+    for combo in study["combinations"]:
+        k = successes_of(combo, n)
+        # The thesis gives rounded rates only; its interval is taken at that rate.
+        k_thesis = thesis["success"][combo["sensors"]] * n_thesis
+        rows.append(
+            {
+                "label": LABELS[combo["sensors"]],
+                "k": k,
+                "n": n,
+                "rate": k / n,
+                "ci": wilson_interval(k, n),
+                "thesis_rate": k_thesis / n_thesis,
+                "thesis_ci": wilson_interval(k_thesis, n_thesis),
+                "n_thesis": n_thesis,
+            }
+        )
+    return rows
+
+
+def plot_success(rows: list[dict], path: Path) -> None:
+    """Grouped bars: our simulated study beside the thesis' real robot, Wilson 95 % whiskers."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.0), dpi=120)
+    width = 0.38
+    xs = range(len(rows))
+    for offset, key, ci_key, colour, name in (
+        (-width / 2, "rate", "ci", "#4C72B0", f"tactilab simulator (n = {rows[0]['n']} each)"),
+        (width / 2, "thesis_rate", "thesis_ci", "#BBBBBB", f"thesis, real robot (n = {rows[0]['n_thesis']} each)"),
+    ):
+        heights = [100 * r[key] for r in rows]
+        low = [100 * (r[key] - r[ci_key][0]) for r in rows]
+        high = [100 * (r[ci_key][1] - r[key]) for r in rows]
+        ax.bar([x + offset for x in xs], heights, width, yerr=[low, high], capsize=3, color=colour, label=name)
+    for x, r in zip(xs, rows):
+        ax.annotate(f"{100 * r['rate']:.1f} %", (x - width / 2, 100 * r["ci"][1] + 1.5), ha="center", fontsize=8)
+    ax.set_xticks(list(xs), [r["label"] for r in rows])
+    ax.set_ylabel("success over 18 poses (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title("Success per sensor combination, Wilson 95 % intervals")
+    ax.legend(loc="upper right", fontsize=8, frameon=False)
+    ax.spines[["top", "right"]].set_visible(False)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def stage_minutes_from_study(study_json: Path) -> dict[str, dict[str, float]]:
+    """``{combination slug: {stage kind: minutes}}`` from a study's ``study.json`` (collection under ``all``)."""
+    stages = json.loads(study_json.read_text())["stages"]
+    minutes: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+    for key, stage in stages.items():
+        if "minutes" not in stage:
+            continue
+        kind, _, rest = key.partition(":")
+        combo = rest.split(":")[0] if rest else "all"
+        minutes[combo][kind] += float(stage["minutes"])
+    return {combo: dict(kinds) for combo, kinds in minutes.items()}
+
+
+def plot_stage_minutes_of_study(minutes: dict[str, dict[str, float]], path: Path) -> None:
+    """Stacked bars: minutes of each stage kind per combination, as the study recorded them."""
+    kinds = sorted({kind for kinds in minutes.values() for kind in kinds})
+    combos = list(minutes)
+    fig, ax = plt.subplots(figsize=(7.5, 4.0), dpi=120)
+    bottom = [0.0] * len(combos)
+    for kind in kinds:
+        values = [minutes[c].get(kind, 0.0) for c in combos]
+        ax.bar(combos, values, bottom=bottom, label=kind)
+        bottom = [b + v for b, v in zip(bottom, values)]
+    ax.set_ylabel("minutes")
+    ax.set_title(f"Stage minutes per combination (total {sum(bottom) / 60:.1f} h)")
+    ax.legend(fontsize=8, frameon=False)
+    ax.spines[["top", "right"]].set_visible(False)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_stage_minute_ranges(stage_minutes: dict, path: Path) -> None:
+    """Range bars (lowest to highest of the five combinations) of the stage minutes that were kept."""
+    ranges = stage_minutes["ranges_per_combination"]
+    fig, ax = plt.subplots(figsize=(7.5, 2.6), dpi=120)
+    for y, (low, high) in enumerate(ranges.values()):
+        ax.barh(y, high - low, left=low, height=0.5, color="#4C72B0")
+        ax.annotate(f"{low}–{high} min", (high + 1.5, y), va="center", fontsize=8)
+    ax.set_yticks(range(len(ranges)), list(ranges))
+    ax.set_xlabel("minutes per sensor combination (range over the five)")
+    ax.set_xlim(0, 110)
+    ax.set_title(f"Thesis study: stage minutes (whole study {stage_minutes['study_total_hours']} h, 2 cores)")
+    ax.spines[["top", "right"]].set_visible(False)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=DOCS / "results_data.json")
+    parser.add_argument("--study-json", type=Path, help="a study's state file: plot its recorded stage minutes")
+    parser.add_argument("--out", type=Path, default=DOCS)
+    args = parser.parse_args()
+    data = json.loads(args.data.read_text())
+    rows = success_rows(data)
+    plot_success(rows, args.out / "results_success.png")
+    if args.study_json is not None:
+        plot_stage_minutes_of_study(stage_minutes_from_study(args.study_json), args.out / "results_stage_minutes.png")
+    else:
+        plot_stage_minute_ranges(data["study"]["stage_minutes"], args.out / "results_stage_minutes.png")
+    for r in rows:
+        lo, hi = r["ci"]
+        tlo, thi = r["thesis_ci"]
+        print(
+            f"{r['label']:>14}  {r['k']:3d}/{r['n']}  {100 * r['rate']:5.1f} % [{100 * lo:.1f}, {100 * hi:.1f}]"
+            f"   thesis {100 * r['thesis_rate']:5.1f} % [{100 * tlo:.1f}, {100 * thi:.1f}]"
+        )
+
+
+if __name__ == "__main__":
+    main()
