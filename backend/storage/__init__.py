@@ -1,1 +1,3 @@
-"""tactilab.backend.storage: episode store (zarr) and metadata database (SQLAlchemy)."""
+"""tactilab.backend.storage: the metadata database (SQLAlchemy engine, sessions, ORM models).
+
+Episodes themselves (zarr) live in :mod:`tactilab.policy.episodes`."""
