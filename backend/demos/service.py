@@ -1,4 +1,4 @@
-"""Recording demonstrations from the dashboard: the recorder under the runtime's activity slot."""
+"""Recording demonstrations from the dashboard: the recorder under the cell supervisor's activity slot."""
 
 from __future__ import annotations
 
@@ -21,12 +21,12 @@ class UnknownDemo(KeyError):
 class DemoService:
     """Start a recording (it ends by itself when the expert is done, or on stop / e-stop)."""
 
-    def __init__(self, runtime: CellSupervisor, sessions: sessionmaker, data_dir: Path, realtime: bool = True):
-        self.runtime = runtime
+    def __init__(self, supervisor: CellSupervisor, sessions: sessionmaker, data_dir: Path, realtime: bool = True):
+        self.supervisor = supervisor
         self.sessions = sessions
         self.data_dir = Path(data_dir)
-        self.recorder = Recorder(self.data_dir, sessions, runtime.sim_config, realtime=realtime,
-                                 on_cell=runtime.show_cell, hardware=runtime.hardware)
+        self.recorder = Recorder(self.data_dir, sessions, supervisor.sim_config, realtime=realtime,
+                                 on_cell=supervisor.show_cell, hardware=supervisor.hardware)
         self._done = threading.Event()
         self._done.set()
         self.last: DemoSummary | None = None
@@ -34,11 +34,11 @@ class DemoService:
     def start(self, request: DemoRequest) -> int:
         validate_dataset_name(request.dataset)
         validate_pose_label(request.coverage_mm, request.angle_deg)
-        activity = self.runtime.claim("recording", "demo (starting)", stop=self._stop_quietly)
+        activity = self.supervisor.claim("recording", "demo (starting)", stop=self._stop_quietly)
         try:
             demo_id = self.recorder.start(request)
         except BaseException:
-            self.runtime.release(activity)
+            self.supervisor.release(activity)
             raise
         activity.ref = f"demo {demo_id}"
         self._done.clear()
@@ -54,7 +54,7 @@ class DemoService:
                 pass  # stopped / discarded by a request, or failed (the row says incomplete)
             finally:
                 self._done.set()
-                self.runtime.release(activity)
+                self.supervisor.release(activity)
 
         threading.Thread(target=watch, name=f"demo-watch-{demo_id}", daemon=True).start()
         return demo_id

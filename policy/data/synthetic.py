@@ -1,6 +1,6 @@
 """In-memory episodes: an ``EpisodeSource`` over numpy arrays, and a synthetic demo builder.
 
-Used by the loader benchmark (:mod:`.bench`) and the tests; real episodes come from the
+Used by the loader benchmark (:mod:`.loader_bench`) and the tests; real episodes come from the
 episode store, which implements the same protocol
 (:class:`tactilab.policy.episodes.format.EpisodeSource`).
 """
