@@ -139,5 +139,7 @@ def add_data_commands(sub) -> None:
     stats.set_defaults(func=cmd_dataset_stats)
 
     from tactilab.app.cli_export import add_export_commands
+    from tactilab.app.cli_rosbag import add_rosbag_commands
 
     add_export_commands(dataset_sub)
+    add_rosbag_commands(dataset_sub)

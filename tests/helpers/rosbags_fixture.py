@@ -93,10 +93,9 @@ def demo_messages(store, seconds: float = 0.5, *, stamps_back: bool = False, ski
 
     for k in range(int(seconds * 100)):
         t = T0_S + k * 0.01
-        if stamps_back and k == 10:
-            t -= 0.05
+        stamp = t - 0.05 if stamps_back and k == 10 else t  # logged in order, stamped out of order
         add("franka_state", "franka_msgs/msg/FrankaState", t, T["franka_msgs/msg/FrankaState"](
-            header=_header(store, t), O_T_EE=_o_t_ee(franka_pose(k)), O_F_ext_hat_K=np.arange(6.0) + k,
+            header=_header(store, stamp), O_T_EE=_o_t_ee(franka_pose(k)), O_F_ext_hat_K=np.arange(6.0) + k,
             q=np.full(7, 0.1 * k), dq=np.full(7, 0.01 * k)))
     for k in range(int(seconds * 20)):
         t = T0_S + k * 0.05
