@@ -41,7 +41,8 @@ def cmd_dataset_export_lerobot(args: argparse.Namespace) -> int:
             include_incomplete=args.include_incomplete,
             progress=progress,
             action=args.action.replace("-", "_"),
-            image_files=not args.no_image_files,
+            cameras=args.cameras,
+            vcodec=args.vcodec,
         )
     except ExportError as exc:
         for bar in bars:
@@ -62,17 +63,20 @@ def cmd_dataset_export_lerobot(args: argparse.Namespace) -> int:
 
 def add_export_commands(dataset_sub) -> None:
     """Register ``export-lerobot`` on the ``tactilab dataset`` subparsers."""
+    from tactilab.backend.export.lerobot_options import CAMERA_MODES, VIDEO_CODECS
+
     export = dataset_sub.add_parser(
         "export-lerobot",
-        help="write a dataset in LeRobot's v3.0 layout (parquet at f_ds, PNG images, meta/)",
+        help="write a dataset in LeRobot's v3.0 layout (parquet at --fps, cameras as video, meta/)",
         description="Write the dataset's complete demos in LeRobot's dataset v3.0 layout: one parquet row per "
-        "frame at --fps (aligned like the training sampler), images as PNG (embedded in the parquet and as "
-        "files), meta/info.json, meta/stats.json, meta/tasks.parquet and the episodes index. OUT must not "
+        "frame at --fps (aligned like the training sampler), cameras as AV1/H.264 video or PNG in the parquet, "
+        "meta/info.json, meta/stats.json, meta/tasks.parquet and the episodes index. OUT must not "
         "exist or be empty.",
     )
     export.add_argument("name", help="dataset name")
     export.add_argument("out", help="output folder (must not exist, or be empty)")
-    export.add_argument("--fps", type=float, default=10.0, help="frames per second f_ds, a whole number below 18 (default 10)")
+    export.add_argument("--fps", type=float, default=30.0,
+                        help="frames per second, a whole number 1-100 (default 30, the wrist camera's rate; slower sensors repeat frames)")
     export.add_argument("--include-incomplete", action="store_true", help="also export demos marked incomplete")
     export.add_argument(
         "--action",
@@ -80,7 +84,10 @@ def add_export_commands(dataset_sub) -> None:
         default="next-ee-pose",
         help="action of frame t: the TCP pose of frame t+1 (default) or the impedance target at t",
     )
-    export.add_argument("--no-image-files", action="store_true", help="do not also write the PNGs under OUT/images (the parquet embeds them)")
+    export.add_argument("--cameras", choices=list(CAMERA_MODES), default="video",
+                        help="video: GelSight and RealSense as MP4 video, Evetac as PNG (lossy video smears its events); "
+                        "all-video; image: every camera as PNG in the parquet (default video)")
+    export.add_argument("--vcodec", choices=list(VIDEO_CODECS), default="av1", help="video codec: av1 (SVT-AV1, LeRobot's default) or h264")
     add_data_arguments(export)
     export.set_defaults(func=cmd_dataset_export_lerobot)
 

@@ -1,4 +1,4 @@
-"""LeRobot v3.0 export on a real SQLite file and real recorded sim demos, read back with pyarrow."""
+"""LeRobot v3.0 export on a real SQLite file and real recorded sim demos, read back with pyarrow and PyAV."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 import pyarrow as pa
@@ -16,13 +17,16 @@ from sqlalchemy import select
 
 from tactilab.backend.demos.collection import collect
 from tactilab.backend.demos.catalog import get_or_create_dataset, list_demos
-from tactilab.backend.export.lerobot import ALIGN_STREAMS, IMAGE_FEATURES, TASK, ExportError, export_lerobot
+from tactilab.backend.export.lerobot import ALIGN_STREAMS, CAMERA_MODES, IMAGE_FEATURES, TASK, ExportError, export_lerobot
 from tactilab.backend.storage.db import default_database_url, init_db
 from tactilab.policy.episodes.writer import EpisodeReader
 from tactilab.backend.storage.models import DemoRow
 from tactilab.policy.data.downsample import align_episode
+from tactilab.policy.runtime.normalize import canonicalize_quaternion
 
-FPS = 10
+FPS = 30
+VIDEO_KEYS = [k for k, storage in CAMERA_MODES["video"].items() if storage == "video"]
+PNG_KEYS = [k for k in IMAGE_FEATURES if k not in VIDEO_KEYS]
 
 
 # ------------------------------------------------------------------ fixtures
@@ -65,6 +69,17 @@ def decode_png(data: bytes) -> np.ndarray:
     return np.ascontiguousarray(bgr[..., ::-1])
 
 
+def align(reader):
+    return align_episode(reader, ALIGN_STREAMS, FPS, repeat_slower_streams=True)
+
+
+def decode_video(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Every frame of an MP4 (RGB) and its presentation time (s), with PyAV."""
+    with av.open(str(path)) as container:
+        frames = [(f.to_ndarray(format="rgb24"), float(f.pts * f.time_base)) for f in container.decode(video=0)]
+    return np.stack([f for f, _ in frames]), np.array([t for _, t in frames])
+
+
 def episodes_by_demo(recorded) -> dict[int, EpisodeReader]:
     data_dir, sessions = recorded
     return {d.id: EpisodeReader(data_dir / d.episode_path) for d in list_demos(sessions, "tiny")}
@@ -79,14 +94,18 @@ def cli_command() -> list[str]:
 def test_layout_counts_and_keys_agree(exported):
     out, summary, calls = exported
     info = json.loads((out / "meta/info.json").read_text())
-    assert info["codebase_version"] == "v3.0" and info["fps"] == FPS
+    assert info["codebase_version"] == "v3.0" and info["fps"] == FPS == summary["fps"]
     assert info["total_episodes"] == 3 == summary["episodes"] and info["total_tasks"] == 1
     assert info["splits"] == {"train": "0:3"}
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-    assert info["video_path"] is None
+    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    lerobot_keys = {"codebase_version", "robot_type", "total_episodes", "total_frames", "total_tasks", "chunks_size",
+                    "data_files_size_in_mb", "video_files_size_in_mb", "fps", "splits", "data_path", "video_path", "features"}
+    assert set(info) == lerobot_keys  # nothing of our own (no image_path)
     assert (out / info["data_path"].format(chunk_index=0, file_index=0)).is_file()
     for name in ("meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet"):
         assert (out / name).is_file(), name
+    assert not (out / "images").exists()  # every image is stored once
 
     data = read_data(out)
     episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet")
@@ -94,17 +113,26 @@ def test_layout_counts_and_keys_agree(exported):
     assert info["total_frames"] == data.num_rows == int(lengths.sum()) == summary["frames"]
     assert column(episodes, "dataset_to_index")[-1] == data.num_rows
 
-    # keys and feature declarations match the parquet schema exactly
     features = info["features"]
-    assert data.column_names == list(features)
-    assert {"observation.state", "action", "observation.wrench", *IMAGE_FEATURES} <= set(features)
+    assert data.column_names == [k for k, ft in features.items() if ft["dtype"] != "video"]
+    assert {"observation.state", "action", "observation.wrench", "observation.joint_positions",
+            "observation.joint_velocities", *IMAGE_FEATURES} <= set(features)
     assert {"timestamp", "frame_index", "episode_index", "index", "task_index"} <= set(features)
     assert features["observation.state"]["names"] == ["x", "y", "z", "qx", "qy", "qz", "qw"]
-    assert features["observation.wrench"]["shape"] == [6]
+    assert features["observation.wrench"]["shape"] == [6] and features["observation.joint_positions"]["shape"] == [7]
     assert features["observation.images.gelsight"]["shape"] == [120, 160, 3]
     assert features["observation.images.evetac"]["shape"] == [120, 160, 3]
     assert features["observation.images.realsense"]["shape"] == [240, 320, 3]
+    for key in VIDEO_KEYS:
+        ft = features[key]
+        assert ft["dtype"] == "video" and ft["names"] == ["height", "width", "channels"]
+        assert ft["info"] == {"video.height": ft["shape"][0], "video.width": ft["shape"][1], "video.codec": "av1",
+                              "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": FPS,
+                              "video.channels": 3, "has_audio": False}
+        assert (out / info["video_path"].format(video_key=key, chunk_index=0, file_index=0)).is_file()
     for key, ft in features.items():
+        if ft["dtype"] == "video":
+            continue
         field = data.schema.field(key)
         if ft["dtype"] == "image":
             assert ft["names"] == ["height", "width", "channels"]
@@ -114,12 +142,6 @@ def test_layout_counts_and_keys_agree(exported):
         else:
             assert field.type.list_size == ft["shape"][0] and field.type.value_type == pa.from_numpy_dtype(np.dtype(ft["dtype"])), key
 
-    # one PNG per image feature and frame, under the LeRobot image path template
-    for key in IMAGE_FEATURES:
-        for ep, length in enumerate(lengths):
-            pngs = sorted((out / "images" / key / f"episode-{ep:06d}").glob("frame-*.png"))
-            assert len(pngs) == length and pngs[-1].name == f"frame-{length - 1:06d}.png"
-
     tasks = pq.read_table(out / "meta/tasks.parquet")
     assert tasks.column("task").to_pylist() == [TASK] and tasks.column("task_index").to_pylist() == [0]
     assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
@@ -128,7 +150,7 @@ def test_layout_counts_and_keys_agree(exported):
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")], "temporary folder left behind"
 
 
-def test_lengths_and_indices_follow_the_f_ds_alignment(exported, recorded):
+def test_lengths_and_indices_follow_the_alignment(exported, recorded):
     out, _, _ = exported
     readers = episodes_by_demo(recorded)
     episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet")
@@ -139,12 +161,15 @@ def test_lengths_and_indices_follow_the_f_ds_alignment(exported, recorded):
     assert column(episodes, "demo_id").tolist() == sorted(readers)  # demo id order
     start = 0
     for row in episodes.to_pylist():
-        alignment = align_episode(readers[row["demo_id"]], ALIGN_STREAMS, FPS)
+        alignment = align(readers[row["demo_id"]])
         length = row["length"]
-        assert length == len(alignment) > 30
+        assert length == len(alignment) > 90
         assert (row["dataset_from_index"], row["dataset_to_index"]) == (start, start + length)
         assert row["tasks"] == [TASK] and (row["data/chunk_index"], row["data/file_index"]) == (0, 0)
         assert row["t_first_frame_s"] == pytest.approx(alignment.tick_times_s[0])
+        for key in VIDEO_KEYS:  # episodes back to back in one video file per camera
+            assert row[f"videos/{key}/from_timestamp"] == pytest.approx(start / FPS)
+            assert row[f"videos/{key}/to_timestamp"] == pytest.approx((start + length) / FPS)
         rows = slice(start, start + length)
         assert np.array_equal(frame_index[rows], np.arange(length))  # restarts per episode
         assert np.all(episode_index[rows] == row["episode_index"])
@@ -153,37 +178,63 @@ def test_lengths_and_indices_follow_the_f_ds_alignment(exported, recorded):
     assert np.all(column(data, "task_index") == 0)
 
 
+def test_quaternions_share_one_hemisphere_and_stay_continuous(exported):
+    out, _, _ = exported
+    data = read_data(out)
+    reference = np.asarray(json.loads((out / "meta/tactilab_export.json").read_text())["quat_reference"])
+    state, action = column(data, "observation.state")[:, 3:], column(data, "action")[:, 3:]
+    episode = column(data, "episode_index")
+    assert np.all(state @ reference >= 0) and np.all(action @ reference >= 0)
+    assert np.all(np.sum(state * action, axis=1) > 0)  # never opposite hemispheres
+    same_episode = episode[1:] == episode[:-1]
+    assert np.all(np.sum(state[1:] * state[:-1], axis=1)[same_episode] > 0.9)  # no sign jump between frames
+
+
 def test_values_equal_what_the_episode_store_and_alignment_give(exported, recorded):
     out, _, _ = exported
     readers = episodes_by_demo(recorded)
+    info = json.loads((out / "meta/info.json").read_text())
+    reference = json.loads((out / "meta/tactilab_export.json").read_text())["quat_reference"]
     episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     data = read_data(out)
     state, action, wrench = column(data, "observation.state"), column(data, "action"), column(data, "observation.wrench")
+    videos = {key: decode_video(out / info["video_path"].format(video_key=key, chunk_index=0, file_index=0)) for key in VIDEO_KEYS}
     for row in (episodes[0], episodes[2]):
         reader = readers[row["demo_id"]]
-        alignment = align_episode(reader, ALIGN_STREAMS, FPS)
+        alignment = align(reader)
+        ip = alignment.indices["proprio"]
         rows = slice(row["dataset_from_index"], row["dataset_to_index"])
-        ee = reader.read("proprio", "ee_pose", alignment.indices["proprio"])
+        ee = canonicalize_quaternion(reader.read("proprio", "ee_pose", ip), reference)
         assert np.array_equal(state[rows], ee.astype(np.float32))
-        assert np.array_equal(wrench[rows], reader.read("proprio", "wrench", alignment.indices["proprio"]).astype(np.float32))
+        assert np.array_equal(wrench[rows], reader.read("proprio", "wrench", ip).astype(np.float32))
+        assert np.array_equal(column(data, "observation.joint_positions")[rows], reader.read("proprio", "q", ip).astype(np.float32))
+        assert np.array_equal(column(data, "observation.joint_velocities")[rows], reader.read("proprio", "dq", ip).astype(np.float32))
         # action: the pose of the next frame; the last one a pose reached one period later
         assert np.array_equal(action[rows][:-1], state[rows][1:])
         t_proprio = reader.timestamps("proprio")
         last = np.searchsorted(t_proprio, alignment.tick_times_s[-1] + 1.0 / FPS + 1e-6, side="right") - 1
-        assert last >= alignment.indices["proprio"][-1]
-        assert np.array_equal(action[rows][-1], reader.read("proprio", "ee_pose", np.array([last]))[0].astype(np.float32))
-        ep = row["episode_index"]
-        for key, stream in IMAGE_FEATURES.items():
-            images = data.column(key).combine_chunks()[rows]
-            for j in (0, row["length"] // 2, row["length"] - 1):
-                frame = reader.read(stream, "frames", alignment.indices[stream][j : j + 1])[0]
-                if frame.ndim == 2:  # Evetac: grayscale written as three equal channels
-                    frame = np.repeat(frame[..., None], 3, axis=-1)
-                file_png = (out / "images" / key / f"episode-{ep:06d}" / f"frame-{j:06d}.png").read_bytes()
-                embedded = images[j].as_py()
-                assert embedded["bytes"] == file_png
-                assert embedded["path"] == f"images/{key}/episode-{ep:06d}/frame-{j:06d}.png"
-                assert np.array_equal(decode_png(file_png), frame), (key, ep, j)
+        assert last >= ip[-1]
+        last_pose = canonicalize_quaternion(reader.read("proprio", "ee_pose", np.array([last])), reference)[0]
+        assert np.array_equal(action[rows][-1], last_pose.astype(np.float32))
+        _check_camera_frames(reader, alignment, row, data.column, videos)
+
+
+def _check_camera_frames(reader, alignment, row, data_column, videos):
+    rows = slice(row["dataset_from_index"], row["dataset_to_index"])
+    for key in PNG_KEYS:  # lossless: exactly the recorded frames
+        images = data_column(key).combine_chunks()[rows]
+        for j in (0, row["length"] // 2, row["length"] - 1):
+            frame = reader.read(IMAGE_FEATURES[key], "frames", alignment.indices[IMAGE_FEATURES[key]][j : j + 1])[0]
+            if frame.ndim == 2:  # Evetac: grayscale written as three equal channels
+                frame = np.repeat(frame[..., None], 3, axis=-1)
+            assert np.array_equal(decode_png(images[j].as_py()["bytes"]), frame), (key, j)
+    for key in VIDEO_KEYS:  # lossy AV1: the frame at from_timestamp + j / fps is close to the recorded one
+        frames, pts = videos[key]
+        first = int(round(row[f"videos/{key}/from_timestamp"] * FPS))
+        assert np.allclose(pts[first : first + row["length"]], row[f"videos/{key}/from_timestamp"] + np.arange(row["length"]) / FPS)
+        recorded = reader.read(IMAGE_FEATURES[key], "frames", alignment.indices[IMAGE_FEATURES[key]])
+        error = np.abs(frames[first : first + row["length"]].astype(np.int16) - recorded.astype(np.int16))
+        assert error.mean() < 3.0, (key, error.mean())
 
 
 def test_stats_are_consistent(exported):
@@ -198,7 +249,7 @@ def test_stats_are_consistent(exported):
         assert s["count"].tolist() == [summary["frames"]]
         assert np.all(s["min"] <= s["mean"] + 1e-9) and np.all(s["mean"] <= s["max"] + 1e-9), key
         assert np.all(s["min"] <= s["q50"]) and np.all(s["q50"] <= s["max"]) and np.all(s["std"] >= 0), key
-        if ft["dtype"] == "image":
+        if ft["dtype"] in ("image", "video"):
             assert s["mean"].shape == (3, 1, 1) and np.all((s["min"] >= 0) & (s["max"] <= 1)), key
         else:
             values = column(data, key).reshape(data.num_rows, -1).astype(np.float64)
@@ -206,8 +257,8 @@ def test_stats_are_consistent(exported):
             assert np.allclose(s["min"], values.min(axis=0)) and np.allclose(s["max"], values.max(axis=0)), key
             assert np.allclose(s["mean"], values.mean(axis=0), atol=1e-6), key
     # image statistics are those of the exported pixels, per channel, in [0, 1] units
-    gel = np.stack([decode_png(v["bytes"]) for v in data.column("observation.images.gelsight").to_pylist()])
-    s = stats["observation.images.gelsight"]
+    gel = np.stack([decode_png(v["bytes"]) for v in data.column("observation.images.evetac").to_pylist()])
+    s = stats["observation.images.evetac"]
     assert np.allclose(np.asarray(s["mean"]).reshape(3), gel.reshape(-1, 3).mean(axis=0) / 255.0, atol=1e-9)
     assert np.allclose(np.asarray(s["std"]).reshape(3), gel.reshape(-1, 3).std(axis=0) / 255.0, atol=1e-9)
     evetac = np.asarray(stats["observation.images.evetac"]["mean"]).reshape(3)
@@ -239,17 +290,24 @@ def test_incomplete_demos_only_on_request_and_data_files_roll_over(recorded, tmp
         last_id, row.status = row.id, "incomplete"
     (tmp_path / "two").mkdir()  # an existing empty folder is fine
     try:
-        two = export_lerobot(data_dir, sessions, "tiny", tmp_path / "two", image_files=False, action="target_pose")
+        two = export_lerobot(data_dir, sessions, "tiny", tmp_path / "two", fps=10, cameras="image", action="target_pose")
         assert two["episodes"] == 2 and last_id not in two["demo_ids"] and two["skipped"] == []
-        assert not (tmp_path / "two" / "images").exists()
+        assert not (tmp_path / "two" / "videos").exists() and two["video_files"] == 0
+        info_two = json.loads((tmp_path / "two/meta/info.json").read_text())
+        assert info_two["video_path"] is None and info_two["fps"] == 10
+        assert {ft["dtype"] for k, ft in info_two["features"].items() if k in IMAGE_FEATURES} == {"image"}
         first = pq.read_table(tmp_path / "two/meta/episodes/chunk-000/file-000.parquet").to_pylist()[0]
         reader = episodes_by_demo(recorded)[first["demo_id"]]
-        alignment = align_episode(reader, ALIGN_STREAMS, FPS)
-        target = reader.read("proprio", "target_pose", alignment.indices["proprio"]).astype(np.float32)
-        assert np.array_equal(column(read_data(tmp_path / "two"), "action")[: first["length"]], target)
+        alignment = align_episode(reader, ALIGN_STREAMS, 10)
+        reference = json.loads((tmp_path / "two/meta/tactilab_export.json").read_text())["quat_reference"]
+        target = canonicalize_quaternion(reader.read("proprio", "target_pose", alignment.indices["proprio"]), reference)
+        two_data = read_data(tmp_path / "two")
+        assert np.array_equal(column(two_data, "action")[: first["length"]], target.astype(np.float32))
+        gel = reader.read("gelsight", "frames", alignment.indices["gelsight"][:1])[0]
+        assert np.array_equal(decode_png(two_data.column("observation.images.gelsight")[0].as_py()["bytes"]), gel)
         # a tiny file size limit: one data file per episode, each episode pointing at its own
         three = export_lerobot(
-            data_dir, sessions, "tiny", tmp_path / "three", include_incomplete=True, image_files=False, data_files_size_in_mb=1
+            data_dir, sessions, "tiny", tmp_path / "three", fps=5, include_incomplete=True, data_files_size_in_mb=0.05
         )
     finally:
         with sessions() as session, session.begin():
@@ -275,8 +333,12 @@ def test_bad_requests_are_refused_and_nothing_is_written(recorded, tmp_path):
         export_lerobot(data_dir, sessions, "empty", tmp_path / "a")
     with pytest.raises(ExportError, match="whole number"):
         export_lerobot(data_dir, sessions, "tiny", tmp_path / "a", fps=12.5)
-    with pytest.raises(ExportError, match="below the slowest"):
-        export_lerobot(data_dir, sessions, "tiny", tmp_path / "a", fps=20)
+    with pytest.raises(ExportError, match="at most 100"):
+        export_lerobot(data_dir, sessions, "tiny", tmp_path / "a", fps=200)
+    with pytest.raises(ExportError, match="cameras must be"):
+        export_lerobot(data_dir, sessions, "tiny", tmp_path / "a", cameras="png")
+    with pytest.raises(ExportError, match="vcodec must be"):
+        export_lerobot(data_dir, sessions, "tiny", tmp_path / "a", vcodec="vp9")
     with pytest.raises(ExportError, match="action must be"):
         export_lerobot(data_dir, sessions, "tiny", tmp_path / "a", action="joints")
     assert sorted(p.name for p in tmp_path.iterdir()) == []
@@ -289,10 +351,13 @@ def test_cli_exports_with_a_json_line_and_refuses_occupied_or_unknown(recorded, 
     def run(*args: str) -> subprocess.CompletedProcess:
         return subprocess.run([*base, *args, "--data-dir", str(data_dir)], capture_output=True, text=True, timeout=180)
 
-    done = run("tiny", str(tmp_path / "cli_out"), "--fps", "10", "--json", "--no-image-files")
+    done = run("tiny", str(tmp_path / "cli_out"), "--fps", "5", "--json", "--vcodec", "h264", "--cameras", "all-video")
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout.strip().splitlines()[-1])
-    assert summary["episodes"] == 3 and summary["fps"] == 10 and summary["codebase_version"] == "v3.0"
+    assert summary["episodes"] == 3 and summary["fps"] == 5 and summary["codebase_version"] == "v3.0"
+    assert summary["video_files"] == 3 and summary["images"] == 0
+    with av.open(str(tmp_path / "cli_out/videos/observation.images.evetac/chunk-000/file-000.mp4")) as container:
+        assert container.streams.video[0].codec_context.name == "h264"
     assert json.loads((tmp_path / "cli_out/meta/info.json").read_text())["total_frames"] == summary["frames"]
 
     occupied = tmp_path / "occupied"

@@ -5,95 +5,127 @@ What is written under ``OUT``::
     meta/info.json                               schema (features), fps, totals, path templates, splits
     meta/stats.json                              per feature: min, max, mean, std, count, q01 … q99
     meta/tasks.parquet                           the one task, ``task`` (pandas index) → ``task_index``
-    meta/episodes/chunk-000/file-000.parquet     one row per episode: length, frame range, data file,
-                                                 tasks, per-episode stats, and our labels (see below)
+    meta/episodes/chunk-000/file-000.parquet     one row per episode: length, frame range, data and video
+                                                 files, tasks, per-episode stats, and our labels (see below)
     meta/tactilab_export.json                    provenance: source dataset, demo ids, definitions
-    data/chunk-CCC/file-FFF.parquet              one row per frame at f_ds, episodes back to back
+    data/chunk-CCC/file-FFF.parquet              one row per frame at ``fps``, episodes back to back
                                                  (one row group per episode; a new file once one
                                                  passes ``data_files_size_in_mb``)
-    images/<key>/episode-EEEEEE/frame-FFFFFF.png every image frame as a PNG file (unless
-                                                 ``image_files=False``: the parquet holds them too)
+    videos/<key>/chunk-CCC/file-FFF.mp4          camera features stored as video, episodes back to back
 
 Frames
 ------
-Each episode is aligned exactly as the training sampler aligns it with the full sensor set
-(:func:`tactilab.policy.data.downsample.align_episode` on proprio, GelSight, Evetac and
-RealSense at ``fps`` = f_ds): frame ``j`` is tick ``j`` of that grid and every stream
-contributes its latest sample at or before the tick.
+Frame ``j`` of an episode is tick ``j`` of a grid at ``fps`` anchored at the first proprio sample
+(:func:`tactilab.policy.data.downsample.align_episode` on proprio, GelSight, Evetac and RealSense);
+every stream contributes its latest sample at or before the tick, so a stream slower than ``fps``
+(GelSight, 18 Hz, under the default 30) repeats its frame.
 
 Features (``meta/info.json``)
 -----------------------------
-- ``observation.state`` float32 (7): the TCP pose ``[x, y, z, qx, qy, qz, qw]`` (m, unit
-  quaternion as recorded; no sign canonicalisation — the training pipeline does that itself).
-- ``action`` float32 (7): **the TCP pose of the next frame** (the pose at the tick one period
-  later; for the last frame the latest proprio sample at or before that time, so a pose the
-  arm did reach). LeRobot reads ``action[t]`` as the command issued at frame ``t``; with the
-  next pose, a LeRobot Diffusion Policy (actions from the first observation step on) learns
-  the pose trajectory of thesis eq. 4.4. ``action="target_pose"`` exports the impedance
-  target tracked at the frame instead.
-- ``observation.wrench`` float32 (6): estimated external wrench ``[fx, fy, fz, tx, ty, tz]``
-  (N, N·m).
-- ``observation.images.gelsight`` / ``.evetac`` / ``.realsense``: ``"image"`` features,
-  shape ``[height, width, 3]`` uint8 RGB. Evetac frames are grayscale; they are written as
-  RGB with three equal channels, because LeRobot's image tooling (statistics of shape
-  (3, 1, 1), RGB loading) expects three channels. In the data parquet each image column holds
-  the PNG bytes embedded (``struct<bytes, path>``, the Hugging Face ``Image`` storage that
-  LeRobot reads), and the same PNG is written under ``images/``.
-- ``timestamp`` float32 (s since the episode's first frame, ``frame_index / fps``),
-  ``frame_index`` (restarts at 0 per episode), ``episode_index``, ``index`` (global frame
-  index), ``task_index``: LeRobot's default features.
+- ``observation.state`` float32 (7): the TCP pose ``[x, y, z, qx, qy, qz, qw]`` (m, unit quaternion).
+- ``action`` float32 (7): **the TCP pose of the next frame** (for the last frame the latest proprio
+  sample at or before one period later, a pose the arm did reach); ``action="target_pose"``
+  exports the impedance target tracked at the frame instead.
+- Quaternions of state and action follow the policy's own rule: each is flipped into the
+  hemisphere of one reference (``q · ref ≥ 0``), the first exported frame's orientation, written to
+  ``meta/tactilab_export.json`` as ``quat_reference``. State and action then never lie in opposite
+  hemispheres and stay continuous within an episode (orientations here stay far within 180°).
+- ``observation.wrench`` float32 (6): estimated external wrench ``[fx, fy, fz, tx, ty, tz]`` (N, N·m).
+- ``observation.joint_positions`` / ``observation.joint_velocities`` float32 (7): q (rad), dq (rad/s).
+- ``observation.images.gelsight`` / ``.evetac`` / ``.realsense``, shape ``[height, width, 3]`` RGB:
+  ``"video"`` features (AV1 through SVT-AV1 by default, LeRobot's own choice; ``vcodec="h264"``
+  for x264) or ``"image"`` features (PNG bytes embedded in the parquet, the Hugging Face ``Image``
+  storage LeRobot reads), as ``cameras`` chooses (:data:`CAMERA_MODES`). Each frame is stored once.
+  Evetac frames are grayscale, written as RGB with three equal channels (LeRobot's image tooling
+  expects three).
+- ``timestamp`` float32 (``frame_index / fps``), ``frame_index``, ``episode_index``, ``index``,
+  ``task_index``: LeRobot's default features.
 
-Statistics follow LeRobot: images per channel in [0, 1] units with shape (3, 1, 1) (exact,
-from per-channel histograms of every exported frame), everything else per dimension; the
+Statistics follow LeRobot: images and videos per channel in [0, 1] units with shape (3, 1, 1)
+(exact, from per-channel histograms of the source frames), everything else per dimension; the
 standard deviation is the population one; ``count`` is the number of frames.
 
-Episodes parquet extras: ``demo_id``, ``status``, ``coverage_class_mm``,
-``angle_class_deg``, ``true_coverage_mm``, ``true_angle_deg``, ``outcome``, ``seed``,
-``duration_s``, ``plan_key``, ``operator_note``, ``t_first_frame_s`` (cell clock time of
-frame 0) — LeRobot ignores columns it does not know.
+Episodes parquet extras: ``demo_id``, ``status``, ``coverage_class_mm``, ``angle_class_deg``,
+``true_coverage_mm``, ``true_angle_deg``, ``outcome``, ``seed``, ``duration_s``, ``plan_key``,
+``operator_note``, ``t_first_frame_s`` (cell clock time of frame 0) — LeRobot ignores columns it
+does not know.
 
-Safety: the export is built in a hidden sibling folder and renamed to ``OUT`` at the end, so
-``OUT`` either receives a complete export or is left as it was; an ``OUT`` that exists and is
-not empty is refused before anything is read.
+Safety: the export is built in a hidden sibling folder and renamed to ``OUT`` at the end, so ``OUT``
+either receives a complete export or is left as it was; an ``OUT`` that exists and is not empty is
+refused before anything is read.
 """
 
 from __future__ import annotations
 
-import datetime as dt
-import json
 import os
 import shutil
 import time
 import uuid
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
-from tactilab.policy.data.downsample import TICK_TOLERANCE_S, Alignment, align_episode
 from tactilab.backend.demos.catalog import DemoSummary, list_demos
-from tactilab.policy.episodes.writer import EpisodeError, EpisodeReader
+from tactilab.backend.export.lerobot_layout import ACTIONS, ALIGN_STREAMS, CHUNKS_SIZE, CODEBASE_VERSION, DATA_FILES_SIZE_IN_MB, DEFAULT_FEATURES, IMAGE_FEATURES, IMAGE_STRUCT, LOWDIM_FEATURES, TASK, VIDEO_FILES_SIZE_IN_MB, ExportError, as_rgb, check_out_dir, checked_fps, encode_png, fixed_list, image_shape, parquet_features
+from tactilab.backend.export.lerobot_data_files import DataFiles
+from tactilab.backend.export.lerobot_meta import write_meta
+from tactilab.backend.export.lerobot_options import CAMERA_MODES, VIDEO_CODECS
+from tactilab.backend.export.lerobot_stats import array_stats, channel_histograms, histogram_stats
+from tactilab.backend.export.lerobot_video import VideoTrack, video_info
 from tactilab.backend.storage.models import DatasetRow, DemoStatus
-from tactilab.backend.export.lerobot_layout import ACTIONS, ALIGN_STREAMS, CHUNKS_SIZE, CODEBASE_VERSION, DATA_FILES_SIZE_IN_MB, DATA_PATH, DEFAULT_FEATURES, EPISODES_PATH, IMAGE_FEATURES, IMAGE_PATH, IMAGE_STRUCT, POSE_NAMES, PROVENANCE_PATH, ROBOT_TYPE, TASK, TASKS_PATH, VIDEO_FILES_SIZE_IN_MB, WRENCH_NAMES, ExportError, as_rgb, check_out_dir, data_schema, encode_png, fixed_list, checked_fps, image_shape, tasks_table
-from tactilab.backend.export.lerobot_stats import array_stats, channel_histograms, histogram_stats, jsonable
+from tactilab.policy.data.downsample import TICK_TOLERANCE_S, Alignment, align_episode
+from tactilab.policy.episodes.writer import EpisodeError, EpisodeReader
+from tactilab.policy.runtime.normalize import canonicalize_quaternion
 
-__all__ = ["export_lerobot", "ExportError", "ALIGN_STREAMS", "IMAGE_FEATURES", "TASK"]
+__all__ = ["export_lerobot", "ExportError", "ALIGN_STREAMS", "CAMERA_MODES", "IMAGE_FEATURES", "TASK", "VIDEO_CODECS"]
+
+DEFAULT_FPS = 30
+"""The wrist camera's rate: LeRobot datasets run at their cameras' rate."""
 
 
 @dataclass
 class _Planned:
-    """An episode to export: its demo row, open reader and f_ds alignment."""
+    """An episode to export: its demo row, open reader and alignment at ``fps``."""
 
     demo: DemoSummary
     reader: EpisodeReader
     alignment: Alignment
 
+
+@dataclass(frozen=True)
+class LeRobotExportConfig:
+    """How to export: frame rate (Hz), action, camera storage, video codec, file sizes (MB), PNG threads."""
+
+    fps: int = DEFAULT_FPS
+    action: str = "next_ee_pose"
+    cameras: str = "video"
+    vcodec: str = "av1"
+    data_files_size_in_mb: float = DATA_FILES_SIZE_IN_MB
+    video_files_size_in_mb: float = VIDEO_FILES_SIZE_IN_MB
+    workers: int = 1
+
+    @property
+    def camera_storage(self) -> dict[str, str]:
+        return CAMERA_MODES[self.cameras]
+
+
+@dataclass
+class _Accumulated:
+    """What the metadata needs, gathered episode by episode."""
+
+    episodes: list[dict] = field(default_factory=list)
+    lowdim: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    histograms: dict[str, np.ndarray] = field(default_factory=dict)
+    data_files: list[str] = field(default_factory=list)
+    video_files: list[str] = field(default_factory=list)
+    total_frames: int = 0
+    stats: dict = field(default_factory=dict)
 
 
 # ------------------------------------------------------------------ planning
@@ -129,7 +161,7 @@ def _plan(data_dir: Path, demos: list[DemoSummary], fps: int) -> tuple[list[_Pla
             missing = [s for s in ALIGN_STREAMS if s not in reader.streams()]
             if missing:
                 raise ValueError(f"stream {missing[0]!r} missing (has {sorted(reader.streams())})")
-            alignment = align_episode(reader, ALIGN_STREAMS, float(fps))
+            alignment = align_episode(reader, ALIGN_STREAMS, float(fps), repeat_slower_streams=True)
             if len(alignment) == 0:
                 raise ValueError(f"no tick at {fps} Hz where every stream has a sample")
         except (EpisodeError, ValueError, KeyError) as exc:
@@ -142,7 +174,7 @@ def _plan(data_dir: Path, demos: list[DemoSummary], fps: int) -> tuple[list[_Pla
     return planned, skipped
 
 
-def _features(planned: list[_Planned]) -> dict:
+def _camera_shapes(planned: list[_Planned]) -> dict[str, list[int]]:
     shapes = {key: image_shape(planned[0].reader, stream) for key, stream in IMAGE_FEATURES.items()}
     for p in planned[1:]:
         for key, stream in IMAGE_FEATURES.items():
@@ -152,15 +184,32 @@ def _features(planned: list[_Planned]) -> dict:
                     f"demo {p.demo.id}: {stream} frames are {other[:2]}, demo {planned[0].demo.id}'s {shapes[key][:2]}; "
                     "one LeRobot dataset needs one shape per camera"
                 )
-    features = {
-        "observation.state": {"dtype": "float32", "shape": [7], "names": list(POSE_NAMES)},
-        "action": {"dtype": "float32", "shape": [7], "names": list(POSE_NAMES)},
-        "observation.wrench": {"dtype": "float32", "shape": [6], "names": list(WRENCH_NAMES)},
-    }
-    for key in IMAGE_FEATURES:
-        features[key] = {"dtype": "image", "shape": shapes[key], "names": ["height", "width", "channels"]}
+    return shapes
+
+
+def _features(planned: list[_Planned], config: LeRobotExportConfig) -> dict:
+    shapes = _camera_shapes(planned)
+    features = {key: {"dtype": "float32", "shape": [len(names)], "names": list(names)} for key, (_, names) in LOWDIM_FEATURES.items()}
+    for key, storage in config.camera_storage.items():
+        features[key] = {"dtype": storage, "shape": shapes[key], "names": ["height", "width", "channels"]}
+        if storage == "video":
+            features[key]["info"] = video_info(shapes[key][0], shapes[key][1], config.fps, VIDEO_CODECS[config.vcodec])
     features.update({k: dict(v) for k, v in DEFAULT_FEATURES.items()})
     return features
+
+
+def _checked_config(fps, action, cameras, vcodec, data_files_size_in_mb, workers) -> LeRobotExportConfig:
+    fps_int = checked_fps(fps)
+    if action not in ACTIONS:
+        raise ExportError(f"action must be one of {', '.join(ACTIONS)}, got {action!r}")
+    if cameras not in CAMERA_MODES:
+        raise ExportError(f"cameras must be one of {', '.join(CAMERA_MODES)}, got {cameras!r}")
+    if vcodec not in VIDEO_CODECS:
+        raise ExportError(f"vcodec must be one of {', '.join(VIDEO_CODECS)}, got {vcodec!r}")
+    if not data_files_size_in_mb > 0:
+        raise ExportError(f"data_files_size_in_mb must be > 0, got {data_files_size_in_mb!r}")
+    n_workers = max(1, int(workers) if workers else min(8, os.cpu_count() or 1))
+    return LeRobotExportConfig(fps_int, action, cameras, vcodec, data_files_size_in_mb, VIDEO_FILES_SIZE_IN_MB, n_workers)
 
 
 # ------------------------------------------------------------------ export
@@ -169,293 +218,178 @@ def export_lerobot(
     sessions: sessionmaker,
     dataset: str,
     out_dir: Path,
-    fps: float = 10.0,
+    fps: float = DEFAULT_FPS,
     include_incomplete: bool = False,
     progress: Callable[[int, int, dict | None], None] | None = None,
     *,
     action: str = "next_ee_pose",
+    cameras: str = "video",
+    vcodec: str = "av1",
     data_files_size_in_mb: float = DATA_FILES_SIZE_IN_MB,
-    image_files: bool = True,
     workers: int | None = None,
 ) -> dict:
     """Write ``dataset`` to ``out_dir`` in LeRobot's v3.0 layout (see the module docstring).
 
     Exports the ``complete`` demos (and the ``incomplete`` ones with ``include_incomplete``;
     an incomplete demo without a single aligned frame is skipped and listed), ordered by demo
-    id, at ``fps`` frames per second (f_ds; a whole number below the slowest sensor's rate).
-    ``action``: ``"next_ee_pose"`` (default) or ``"target_pose"``.
+    id, at ``fps`` frames per second (a whole number, 1 … 100; default 30).
+    ``action``: ``"next_ee_pose"`` (default) or ``"target_pose"``. ``cameras``: ``"video"``
+    (GelSight and RealSense as video, Evetac as PNG; default), ``"all-video"`` or ``"image"``.
+    ``vcodec``: ``"av1"`` (SVT-AV1, default) or ``"h264"`` (x264).
     ``progress(done, total, info)`` is called once before the first episode
     (``info`` None) and after each episode (``info``: episode_index, demo_id, frames).
     ``data_files_size_in_mb``: size after which a new data parquet file is started.
-    ``image_files``: also write every PNG under ``images/`` (the parquet embeds them anyway).
     ``workers``: threads encoding PNGs (default: up to 8).
 
     Returns a summary (JSON-serialisable). Raises :class:`ExportError` for an unknown or
-    empty dataset, an output folder that exists and is not empty, a bad ``fps`` or
-    ``action``, or a complete demo that cannot be read; nothing is written to ``out_dir`` then.
+    empty dataset, an output folder that exists and is not empty, a bad argument, or a
+    complete demo that cannot be read; nothing is written to ``out_dir`` then.
     """
     started = time.perf_counter()
-    fps_int = checked_fps(fps)
-    if action not in ACTIONS:
-        raise ExportError(f"action must be one of {', '.join(ACTIONS)}, got {action!r}")
-    if not data_files_size_in_mb > 0:
-        raise ExportError(f"data_files_size_in_mb must be > 0, got {data_files_size_in_mb!r}")
+    config = _checked_config(fps, action, cameras, vcodec, data_files_size_in_mb, workers)
     out = Path(out_dir).expanduser().absolute()
     check_out_dir(out)
     demos = _select_demos(sessions, dataset, include_incomplete)
-    planned, skipped = _plan(Path(data_dir), demos, fps_int)
+    planned, skipped = _plan(Path(data_dir), demos, config.fps)
     if not planned:
         raise ExportError(f"dataset {dataset!r}: none of its {len(demos)} chosen demos has an exportable frame ({skipped[0]['reason']})")
-    features = _features(planned)
+    features = _features(planned, config)
+    quat_reference = _quat_reference(planned[0])
 
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.exporting-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
-    n_workers = max(1, int(workers) if workers else min(8, os.cpu_count() or 1))
     try:
-        with ThreadPoolExecutor(max_workers=n_workers, thread_name_prefix="lerobot-png") as pool:
-            result = _write_export(tmp, planned, features, fps_int, action, data_files_size_in_mb, image_files, pool, progress)
-        _write_meta(tmp, dataset, planned, skipped, features, fps_int, action, data_files_size_in_mb, image_files, result)
+        result = _write_export(tmp, planned, features, config, quat_reference, progress)
+        write_meta(tmp, dataset, planned, skipped, features, config, quat_reference, result)
         check_out_dir(out)  # still free? (someone may have written there meanwhile)
         os.rename(tmp, out)  # onto a missing or empty folder: atomic on POSIX
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    return _summary(dataset, out, planned, skipped, config, result, started)
+
+
+def _summary(dataset, out: Path, planned, skipped, config: LeRobotExportConfig, result: _Accumulated, started: float) -> dict:
     total_bytes = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    storage = config.camera_storage
     return {
         "dataset": dataset,
         "out_dir": str(out),
         "codebase_version": CODEBASE_VERSION,
-        "fps": fps_int,
-        "action": action,
+        "fps": config.fps,
+        "action": config.action,
+        "cameras": config.cameras,
         "episodes": len(planned),
-        "frames": result["total_frames"],
+        "frames": result.total_frames,
         "demo_ids": [p.demo.id for p in planned],
         "skipped": skipped,
-        "data_files": len(result["data_files"]),
-        "images": result["total_frames"] * len(IMAGE_FEATURES),
+        "data_files": len(result.data_files),
+        "video_files": len(result.video_files),
+        "images": result.total_frames * sum(1 for s in storage.values() if s == "image"),
+        "video_frames": result.total_frames * sum(1 for s in storage.values() if s == "video"),
         "mb": round(total_bytes / 1e6, 2),
         "wall_s": round(time.perf_counter() - started, 2),
     }
 
 
-def _write_export(
-    root: Path,
-    planned: list[_Planned],
-    features: dict,
-    fps: int,
-    action: str,
-    data_files_size_in_mb: float,
-    image_files: bool,
-    pool: ThreadPoolExecutor,
-    progress: Callable[[int, int, dict | None], None] | None,
-) -> dict:
-    """Data parquet files and PNGs, episode by episode; returns what the metadata needs."""
-    schema = data_schema(features)
-    limit_bytes = float(data_files_size_in_mb) * 1024 * 1024
-    chunk_index = file_index = 0
-    writer: pq.ParquetWriter | None = None
-    file_bytes = 0
-    data_files: list[str] = []
-    episodes: list[dict] = []
-    lowdim_all: dict[str, list[np.ndarray]] = {k: [] for k, ft in features.items() if ft["dtype"] != "image"}
-    hist_all = {key: np.zeros((3, 256), np.int64) for key in IMAGE_FEATURES}
-    total = len(planned)
+def _quat_reference(first: _Planned) -> list[float]:
+    """The hemisphere reference: the first exported frame's orientation, normalised."""
+    q0 = first.reader.read("proprio", "ee_pose", first.alignment.indices["proprio"][:1])[0, 3:7]
+    return (q0 / max(float(np.linalg.norm(q0)), 1e-12)).tolist()
+
+
+def _video_tracks(root: Path, features: dict, config: LeRobotExportConfig) -> dict[str, VideoTrack]:
+    codec = VIDEO_CODECS[config.vcodec]
+    return {
+        key: VideoTrack(root, key, config.fps, codec, (ft["shape"][1], ft["shape"][0]), CHUNKS_SIZE, config.video_files_size_in_mb)
+        for key, ft in features.items() if ft["dtype"] == "video"
+    }
+
+
+def _write_export(root: Path, planned: list[_Planned], features: dict, config: LeRobotExportConfig,
+                  quat_reference: list[float], progress) -> _Accumulated:
+    """Data parquet files and videos, episode by episode; returns what the metadata needs."""
+    acc = _Accumulated(lowdim={k: [] for k, ft in features.items() if ft["dtype"] not in ("image", "video")},
+                       histograms={key: np.zeros((3, 256), np.int64) for key in IMAGE_FEATURES})
+    data_files = DataFiles(root, features, config.data_files_size_in_mb)
+    tracks = _video_tracks(root, features, config)
     if progress:
-        progress(0, total, None)
-    global_index = 0
+        progress(0, len(planned), None)
     try:
-        for ep_index, p in enumerate(planned):
-            columns, ep_stats, raw = _episode_columns(root, ep_index, global_index, p, fps, action, image_files, pool)
-            table = pa.Table.from_arrays([columns[k] for k in features], schema=schema)
-            if writer is not None and file_bytes + table.nbytes > limit_bytes:
-                writer.close()
-                writer = None
-                file_index += 1
-                if file_index == CHUNKS_SIZE:
-                    chunk_index, file_index = chunk_index + 1, 0
-            if writer is None:
-                rel = DATA_PATH.format(chunk_index=chunk_index, file_index=file_index)
-                (root / rel).parent.mkdir(parents=True, exist_ok=True)
-                writer = pq.ParquetWriter(root / rel, schema, compression="snappy")
-                data_files.append(rel)
-                file_bytes = 0
-            writer.write_table(table, row_group_size=max(1, table.num_rows))
-            file_bytes += table.nbytes
-            length = table.num_rows
-            for key in lowdim_all:
-                lowdim_all[key].append(raw["lowdim"][key])
-            for key in IMAGE_FEATURES:
-                hist_all[key] += raw["hist"][key]
-            episodes.append(
-                {
-                    "episode_index": ep_index,
-                    "length": length,
-                    "dataset_from_index": global_index,
-                    "dataset_to_index": global_index + length,
-                    "data/chunk_index": chunk_index,
-                    "data/file_index": file_index,
-                    "stats": ep_stats,
-                    "t_first_frame_s": float(p.alignment.tick_times_s[0]),
-                }
-            )
-            global_index += length
-            if progress:
-                progress(ep_index + 1, total, {"episode_index": ep_index, "demo_id": p.demo.id, "frames": length})
+        with ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="lerobot-png") as pool:
+            for ep_index, p in enumerate(planned):
+                row = _export_episode(ep_index, p, features, config, quat_reference, acc, data_files, tracks, pool)
+                acc.episodes.append(row)
+                if progress:
+                    progress(ep_index + 1, len(planned), {"episode_index": ep_index, "demo_id": p.demo.id, "frames": row["length"]})
     finally:
-        if writer is not None:
-            writer.close()
-    stats = {key: array_stats(np.concatenate(v)) for key, v in lowdim_all.items()}
+        data_files.close()
+        for track in tracks.values():
+            track.close()
+    acc.data_files = data_files.files
+    acc.video_files = [f for track in tracks.values() for f in track.files]
+    stats = {key: array_stats(np.concatenate(v)) for key, v in acc.lowdim.items()}
     for key in IMAGE_FEATURES:
-        stats[key] = histogram_stats(hist_all[key], global_index)
-    return {"episodes": episodes, "stats": {k: stats[k] for k in features}, "total_frames": global_index, "data_files": data_files}
+        stats[key] = histogram_stats(acc.histograms[key], acc.total_frames)
+    acc.stats = {k: stats[k] for k in features}
+    return acc
 
 
-def _episode_columns(
-    root: Path,
-    ep_index: int,
-    global_from: int,
-    p: _Planned,
-    fps: int,
-    action: str,
-    image_files: bool,
-    pool: ThreadPoolExecutor,
-) -> tuple[dict[str, pa.Array], dict, dict]:
-    """Arrow columns of one episode, its statistics, and the raw values for the dataset statistics."""
+def _export_episode(ep_index: int, p: _Planned, features: dict, config: LeRobotExportConfig, quat_reference,
+                    acc: _Accumulated, data_files: DataFiles, tracks: dict[str, VideoTrack], pool) -> dict:
+    """One episode: its parquet rows, its video frames, its statistics; returns its episodes-index row."""
+    lowdim = _lowdim_values(p, ep_index, acc.total_frames, config, quat_reference)
+    columns = {key: fixed_list(v) if v.ndim == 2 else pa.array(v) for key, v in lowdim.items()}
+    ep_stats = {key: array_stats(v) for key, v in lowdim.items()}
+    video_columns: dict = {}
+    for key, stream in IMAGE_FEATURES.items():
+        frames = as_rgb(p.reader.read(stream, "frames", p.alignment.indices[stream]), stream)
+        if key in tracks:
+            video_columns.update(tracks[key].add_episode(frames))
+        else:
+            pngs = list(pool.map(encode_png, frames))
+            columns[key] = pa.StructArray.from_arrays([pa.array(pngs, pa.binary()), pa.nulls(len(pngs), pa.string())],
+                                                      fields=list(IMAGE_STRUCT))
+        hist = channel_histograms(frames)
+        acc.histograms[key] += hist
+        ep_stats[key] = histogram_stats(hist, len(frames))
+    table = pa.Table.from_arrays([columns[k] for k in parquet_features(features)], schema=data_files.schema)
+    chunk_index, file_index = data_files.write(table)
+    for key in acc.lowdim:
+        acc.lowdim[key].append(lowdim[key])
+    length = table.num_rows
+    row = {"episode_index": ep_index, "length": length, "dataset_from_index": acc.total_frames,
+           "dataset_to_index": acc.total_frames + length, "data/chunk_index": chunk_index, "data/file_index": file_index,
+           **video_columns, "stats": {k: ep_stats[k] for k in features}, "t_first_frame_s": float(p.alignment.tick_times_s[0])}
+    acc.total_frames += length
+    return row
+
+
+def _lowdim_values(p: _Planned, ep_index: int, global_from: int, config: LeRobotExportConfig, quat_reference) -> dict[str, np.ndarray]:
+    """Vector and index features of one episode (float32 vectors; quaternions in the reference's hemisphere)."""
     reader, al = p.reader, p.alignment
     length = len(al)
     ip = al.indices["proprio"]
-    state = reader.read("proprio", "ee_pose", ip)
-    wrench = reader.read("proprio", "wrench", ip)
-    if action == "next_ee_pose":
+    if config.action == "next_ee_pose":
         t_proprio = reader.timestamps("proprio")
-        t_next = al.tick_times_s[-1] + 1.0 / fps
+        t_next = al.tick_times_s[-1] + 1.0 / config.fps
         last = int(np.searchsorted(t_proprio, t_next + TICK_TOLERANCE_S, side="right")) - 1
-        act_idx = np.append(ip[1:], max(last, int(ip[-1])))
-        act = reader.read("proprio", "ee_pose", act_idx)
+        action = reader.read("proprio", "ee_pose", np.append(ip[1:], max(last, int(ip[-1]))))
     else:
-        act = reader.read("proprio", "target_pose", ip)
+        action = reader.read("proprio", "target_pose", ip)
+    values = {}
+    for key, (source, _) in LOWDIM_FEATURES.items():
+        vector = action if key == "action" else reader.read("proprio", source, ip)
+        if key in ("observation.state", "action"):
+            vector = canonicalize_quaternion(vector, quat_reference)
+        values[key] = vector.astype(np.float32)
     frame_index = np.arange(length, dtype=np.int64)
-    lowdim = {
-        "observation.state": state.astype(np.float32),
-        "action": act.astype(np.float32),
-        "observation.wrench": wrench.astype(np.float32),
-        "timestamp": (frame_index / float(fps)).astype(np.float32),
+    values.update({
+        "timestamp": (frame_index / float(config.fps)).astype(np.float32),
         "frame_index": frame_index,
         "episode_index": np.full(length, ep_index, np.int64),
         "index": global_from + frame_index,
         "task_index": np.zeros(length, np.int64),
-    }
-    columns: dict[str, pa.Array] = {}
-    for key in ("observation.state", "action", "observation.wrench"):
-        columns[key] = fixed_list(lowdim[key])
-    for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
-        columns[key] = pa.array(lowdim[key])
-    ep_stats = {key: array_stats(v) for key, v in lowdim.items()}
-    hists = {}
-    for key, stream in IMAGE_FEATURES.items():
-        frames = as_rgb(reader.read(stream, "frames", al.indices[stream]), stream)
-        rels = [IMAGE_PATH.format(image_key=key, episode_index=ep_index, frame_index=j) for j in range(length)]
-        if image_files:
-            (root / rels[0]).parent.mkdir(parents=True, exist_ok=True)
-        pngs = list(pool.map(encode_png, frames, [root / r if image_files else None for r in rels]))
-        columns[key] = pa.StructArray.from_arrays(
-            [pa.array(pngs, pa.binary()), pa.array(rels, pa.string())], fields=list(IMAGE_STRUCT)
-        )
-        hists[key] = channel_histograms(frames)
-        ep_stats[key] = histogram_stats(hists[key], length)
-    return columns, ep_stats, {"lowdim": lowdim, "hist": hists}
-
-
-def _write_meta(
-    root: Path,
-    dataset: str,
-    planned: list[_Planned],
-    skipped: list[dict],
-    features: dict,
-    fps: int,
-    action: str,
-    data_files_size_in_mb: float,
-    image_files: bool,
-    result: dict,
-) -> None:
-    meta = root / "meta"
-    meta.mkdir(exist_ok=True)
-    n = len(planned)
-
-    # episodes index
-    rows = result["episodes"]
-    cols: dict[str, pa.Array] = {
-        "episode_index": pa.array([r["episode_index"] for r in rows], pa.int64()),
-        "tasks": pa.array([[TASK] for _ in rows], pa.list_(pa.string())),
-        "length": pa.array([r["length"] for r in rows], pa.int64()),
-        "data/chunk_index": pa.array([r["data/chunk_index"] for r in rows], pa.int64()),
-        "data/file_index": pa.array([r["data/file_index"] for r in rows], pa.int64()),
-        "dataset_from_index": pa.array([r["dataset_from_index"] for r in rows], pa.int64()),
-        "dataset_to_index": pa.array([r["dataset_to_index"] for r in rows], pa.int64()),
-        "meta/episodes/chunk_index": pa.array([0] * n, pa.int64()),
-        "meta/episodes/file_index": pa.array([0] * n, pa.int64()),
-    }
-    demos = [p.demo for p in planned]
-    cols.update(
-        {
-            "demo_id": pa.array([d.id for d in demos], pa.int64()),
-            "status": pa.array([d.status for d in demos], pa.string()),
-            "coverage_class_mm": pa.array([d.coverage_class_mm for d in demos], pa.float64()),
-            "angle_class_deg": pa.array([d.angle_class_deg for d in demos], pa.float64()),
-            "true_coverage_mm": pa.array([d.true_coverage_mm for d in demos], pa.float64()),
-            "true_angle_deg": pa.array([d.true_angle_deg for d in demos], pa.float64()),
-            "outcome": pa.array([d.outcome for d in demos], pa.string()),
-            "seed": pa.array([d.seed for d in demos], pa.int64()),
-            "duration_s": pa.array([d.duration_s for d in demos], pa.float64()),
-            "plan_key": pa.array([d.plan_key for d in demos], pa.string()),
-            "operator_note": pa.array([d.operator_note for d in demos], pa.string()),
-            "t_first_frame_s": pa.array([r["t_first_frame_s"] for r in rows], pa.float64()),
-        }
-    )
-    for key in features:
-        for stat in rows[0]["stats"][key]:
-            cols[f"stats/{key}/{stat}"] = pa.array([r["stats"][key][stat].tolist() for r in rows])
-    episodes_path = root / EPISODES_PATH.format(chunk_index=0, file_index=0)
-    episodes_path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.table(cols), episodes_path, compression="snappy")
-
-    pq.write_table(tasks_table(), root / TASKS_PATH)
-    (meta / "stats.json").write_text(json.dumps(jsonable(result["stats"]), indent=2))
-
-    info = {
-        "codebase_version": CODEBASE_VERSION,
-        "robot_type": ROBOT_TYPE,
-        "total_episodes": n,
-        "total_frames": result["total_frames"],
-        "total_tasks": 1,
-        "chunks_size": CHUNKS_SIZE,
-        "data_files_size_in_mb": int(data_files_size_in_mb) if float(data_files_size_in_mb).is_integer() else data_files_size_in_mb,
-        "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB,
-        "fps": fps,
-        "splits": {"train": f"0:{n}"},
-        "data_path": DATA_PATH,
-        "video_path": None,
-        "image_path": IMAGE_PATH if image_files else None,
-        "features": features,
-    }
-    (meta / "info.json").write_text(json.dumps(info, indent=4))
-
-    provenance = {
-        "exporter": "tactilab.backend.export.lerobot",
-        "exported_at": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "source_dataset": dataset,
-        "fps": fps,
-        "aligned_streams": list(ALIGN_STREAMS),
-        "alignment": "frame j = tick j of a grid at fps anchored at the first proprio sample; each stream's latest sample at or before the tick",
-        "observation.state": "TCP pose [x, y, z (m), qx, qy, qz, qw] at the frame",
-        "action": (
-            "TCP pose of the next frame (last frame: latest proprio sample at or before one period later)"
-            if action == "next_ee_pose"
-            else "impedance target pose [x, y, z, qx, qy, qz, qw] tracked at the frame"
-        ),
-        "observation.images.evetac": "grayscale sensor; written as RGB with three equal channels",
-        "episodes": [{"episode_index": i, "demo_id": p.demo.id, "episode_path": p.demo.episode_path} for i, p in enumerate(planned)],
-        "skipped": skipped,
-    }
-    (meta / PROVENANCE_PATH.split("/", 1)[1]).write_text(json.dumps(provenance, indent=2))
+    })
+    return values

@@ -10,7 +10,6 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
-from tactilab.policy.data.downsample import check_f_ds
 from tactilab.policy.episodes.writer import EpisodeReader
 
 CODEBASE_VERSION = "v3.0"
@@ -22,11 +21,12 @@ CHUNKS_SIZE = 1000
 DATA_FILES_SIZE_IN_MB = 100
 """A data parquet file is closed once the next episode would take it past this size (MB)."""
 VIDEO_FILES_SIZE_IN_MB = 500
-"""Written to info.json for completeness; this exporter writes no videos."""
+"""A video file is closed once it passes this size (MB); the next episode starts a new one."""
+MAX_FPS = 100
+"""Frames per second above this would repeat every camera frame several times over."""
 
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-IMAGE_PATH = "images/{image_key}/episode-{episode_index:06d}/frame-{frame_index:06d}.png"
 TASKS_PATH = "meta/tasks.parquet"
 PROVENANCE_PATH = "meta/tactilab_export.json"
 
@@ -41,6 +41,15 @@ ALIGN_STREAMS = ("proprio", "gelsight", "evetac", "realsense")
 
 POSE_NAMES = ["x", "y", "z", "qx", "qy", "qz", "qw"]
 WRENCH_NAMES = ["fx", "fy", "fz", "tx", "ty", "tz"]
+JOINT_NAMES = [f"panda_joint{i}" for i in range(1, 8)]
+LOWDIM_FEATURES: dict[str, tuple[str, list[str]]] = {
+    "observation.state": ("ee_pose", POSE_NAMES),
+    "action": ("", POSE_NAMES),
+    "observation.wrench": ("wrench", WRENCH_NAMES),
+    "observation.joint_positions": ("q", JOINT_NAMES),
+    "observation.joint_velocities": ("dq", JOINT_NAMES),
+}
+"""Vector feature → the proprio field it comes from (the action is built, see :mod:`.lerobot`) and its names."""
 ACTIONS = ("next_ee_pose", "target_pose")
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 """Quantiles LeRobot keeps in its statistics."""
@@ -72,14 +81,22 @@ def hf_feature(feature: dict) -> dict:
     """The Hugging Face ``datasets`` feature (JSON) of a LeRobot feature, for the parquet metadata."""
     if feature["dtype"] == "image":
         return {"_type": "Image"}
+    if feature["dtype"] == "video":
+        return {"_type": "VideoFrame"}
     value = {"dtype": feature["dtype"], "_type": "Value"}
     if feature["shape"] == [1]:
         return value
     return {"feature": value, "length": feature["shape"][0], "_type": "Sequence"}
 
 
+def parquet_features(features: dict) -> dict:
+    """The features stored in the data parquet: all but the videos (those live in ``videos/``)."""
+    return {key: ft for key, ft in features.items() if ft["dtype"] != "video"}
+
+
 def data_schema(features: dict) -> pa.Schema:
     fields = []
+    features = parquet_features(features)
     for key, ft in features.items():
         if ft["dtype"] == "image":
             fields.append(pa.field(key, IMAGE_STRUCT))
@@ -109,15 +126,12 @@ def tasks_table() -> pa.Table:
     return pa.Table.from_arrays([pa.array([0], pa.int64()), pa.array([TASK], pa.string())], schema=schema)
 
 
-def encode_png(frame: np.ndarray, path: Path | None) -> bytes:
-    """PNG of an (H, W, 3) RGB frame, also written to ``path`` unless it is None."""
+def encode_png(frame: np.ndarray) -> bytes:
+    """PNG of an (H, W, 3) RGB frame."""
     ok, buf = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), PNG_PARAMS)
     if not ok:  # pragma: no cover - OpenCV fails only on invalid input
         raise ExportError(f"could not encode a {frame.shape} frame as PNG")
-    data = buf.tobytes()
-    if path is not None:
-        path.write_bytes(data)
-    return data
+    return buf.tobytes()
 
 
 def as_rgb(frames: np.ndarray, stream: str) -> np.ndarray:
@@ -149,7 +163,11 @@ def check_out_dir(out: Path) -> None:
 
 
 def checked_fps(fps: float) -> int:
-    """``fps`` as the whole number LeRobot stores, checked against the aligned streams (ExportError)."""
+    """``fps`` as the whole number LeRobot stores (ExportError unless 1 … MAX_FPS).
+
+    Streams slower than ``fps`` (GelSight at 18 Hz under the default 30) repeat their latest
+    frame, as a camera recorded at ``fps`` would show it.
+    """
     try:
         value = float(fps)
     except (TypeError, ValueError):
@@ -157,8 +175,6 @@ def checked_fps(fps: float) -> int:
     rounded = int(round(value)) if np.isfinite(value) else 0
     if rounded <= 0 or abs(value - rounded) > 1e-9:
         raise ExportError(f"fps must be a positive whole number of frames per second (LeRobot stores an integer fps), got {fps!r}")
-    try:
-        check_f_ds(rounded, ALIGN_STREAMS)
-    except ValueError as exc:
-        raise ExportError(f"fps: {exc}") from None
+    if rounded > MAX_FPS:
+        raise ExportError(f"fps must be at most {MAX_FPS}, got {fps!r}")
     return rounded

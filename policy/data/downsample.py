@@ -85,6 +85,8 @@ def align_streams(
     rates_hz: Mapping[str, float] | None = None,
     t_anchor_s: float | None = None,
     tolerance_s: float = TICK_TOLERANCE_S,
+    *,
+    repeat_slower_streams: bool = False,
 ) -> Alignment:
     """Downsample streams to ``f_ds_hz`` by time stamp.
 
@@ -102,10 +104,17 @@ def align_streams(
         first sample. Ticks are ``t_anchor_s + k / f_ds_hz``.
     tolerance_s:
         slack for float rounding of tick times (s).
+    repeat_slower_streams:
+        allow ``f_ds_hz`` above a stream's rate: that stream's latest sample is then repeated
+        on several ticks (exports at a camera's rate do that; training never does).
     """
     if not timestamps:
         raise ValueError("timestamps: no streams to align")
-    check_f_ds(f_ds_hz, list(timestamps), rates_hz)
+    if repeat_slower_streams:
+        if not (np.isfinite(float(f_ds_hz)) and float(f_ds_hz) > 0):
+            raise ValueError(f"f_ds_hz must be a positive number of Hz, got {f_ds_hz!r}")
+    else:
+        check_f_ds(f_ds_hz, list(timestamps), rates_hz)
     ts = {}
     for name, t in timestamps.items():
         t = np.asarray(t, dtype=np.float64).reshape(-1)
@@ -114,7 +123,7 @@ def align_streams(
         if np.any(np.diff(t) < 0):
             raise ValueError(f"timestamps: stream {name!r} is not sorted in time")
         measured = _measured_rate_hz(t)
-        if measured is not None and f_ds_hz >= measured * (1.0 - 1e-3):
+        if not repeat_slower_streams and measured is not None and f_ds_hz >= measured * (1.0 - 1e-3):
             raise ValueError(
                 f"f_ds_hz={f_ds_hz:g} Hz must be below the slowest used stream's rate "
                 f"({name}: measured {measured:.3g} Hz)"
@@ -144,9 +153,12 @@ def align_episode(
     streams: Sequence[str],
     f_ds_hz: float = DEFAULT_F_DS_HZ,
     rates_hz: Mapping[str, float] | None = None,
+    *,
+    repeat_slower_streams: bool = False,
 ) -> Alignment:
     """:func:`align_streams` on ``source.timestamps(s)`` of the given streams of an ``EpisodeSource``.
 
     Only the named streams are touched.
     """
-    return align_streams({s: source.timestamps(s) for s in streams}, f_ds_hz, rates_hz)
+    return align_streams({s: source.timestamps(s) for s in streams}, f_ds_hz, rates_hz,
+                         repeat_slower_streams=repeat_slower_streams)
