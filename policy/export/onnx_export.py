@@ -52,6 +52,7 @@ from typing import Any, Callable, Mapping, Sequence
 import torch
 
 from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec
+from tactilab.policy.runtime.manifest_format import format_fields
 from tactilab.policy.runtime.onnx_policy import OnnxPolicy, step_coefficient_row
 from tactilab.policy.runtime.sessions import MANIFEST_FILE, MANIFEST_FORMAT
 from tactilab.policy.export.graphs import CONDITIONS, DenoiserGraph, EncoderGraph, export_graph, opset_of, to_fp16, to_int8
@@ -342,6 +343,7 @@ def export_policy(
             "num_parameters": policy.num_parameters(),
             "source": source,
         }
+        manifest.update(format_fields(manifest["image_specs"]))
         _write_json(tmp / MANIFEST_FILE, manifest)
 
         say("parity check (fp32)")

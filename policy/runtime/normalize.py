@@ -7,6 +7,8 @@ from typing import Mapping
 
 import numpy as np
 
+from tactilab.policy.runtime.manifest_format import interpolation_flag
+
 def canonicalize_quaternion(pose: np.ndarray, reference) -> np.ndarray:
     """(…, 7) poses with each quaternion flipped into the hemisphere of ``reference``
     (``q · ref ≥ 0``) — numpy twin of ``sequence_dataset.canonicalize_quaternions``."""
@@ -59,5 +61,5 @@ def image_spec_from_dict(modality: str, d: Mapping):
         out_hw=tuple(int(v) for v in d["out_hw"]),
         roi_hw=None if d.get("roi_hw") is None else tuple(int(v) for v in d["roi_hw"]),
         roi_offset=tuple(int(v) for v in d.get("roi_offset", (0, 0))),
-        interpolation=int(d["interpolation"]),
+        interpolation=interpolation_flag(d["interpolation"]),
     )
