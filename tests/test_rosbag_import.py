@@ -84,7 +84,7 @@ def _check_events(reader):
         ("missing_topic", "topic /camera/color/image_raw (realsense) is not in the bag"),
         ("wrong_type", "bad.bag: topic /cartesian_impedance_example_controller/equilibrium_pose (impedance_target) is "
                        "sensor_msgs/msg/Image, expected geometry_msgs/msg/PoseStamped"),
-        ("no_messages", "topic /dv/events (evetac) has no messages"),
+        ("no_messages", "topic /capture_node/events (evetac) has no messages"),
         ("stamps_back", "goes back"),
         ("no_label", "no label in"),
     ],

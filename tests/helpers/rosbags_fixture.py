@@ -36,7 +36,7 @@ TOPICS = {
     "franka_state": "/franka_state_controller/franka_states",
     "impedance_target": "/cartesian_impedance_example_controller/equilibrium_pose",
     "gelsight": "/gelsight/image_raw",
-    "evetac": "/dv/events",
+    "evetac": "/capture_node/events",
     "realsense": "/camera/color/image_raw",
 }
 T0_S = 1_700_000_000.25
