@@ -87,9 +87,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         bar.close()
     summary = {"state": "finished", **summary}
     if not args.json:
+        from tactilab.policy.train.runlog import counted
+
         final = summary.get("final") or {}
         print(
-            f"trained {summary['epochs']} epochs ({summary['steps']} steps) in {summary['wall_s']} s; "
+            f"trained {counted(summary['epochs'], 'epoch')} ({counted(summary['steps'], 'step')}) in {summary['wall_s']} s; "
             f"best epoch {summary['best_epoch']}: {summary['best_path']}; last test error "
             f"{final.get('test_action_err_mm')} mm / {final.get('test_action_err_deg')}°"
         )

@@ -15,7 +15,7 @@ from tactilab.backend.cell.hardware_link import HardwareUnavailable, SimulatorOn
 from tactilab.backend.demos.recorder import NoRecording
 from tactilab.backend.cell.supervisor import ActivityConflict, EStopped
 from tactilab.backend.study.lock import StudyRunning
-from tactilab.app.routers import analysis, datasets, demos, jobs, pages, perturbations, policies, robot, stream, studies, trials
+from tactilab.app.routers import analysis, datasets, demos, jobs, pages, perturbations, policies, pose_recovery_status, robot, rosbag_import, stream, studies, trials
 from tactilab.app.security import load_or_create_token
 from tactilab.app.services import Services
 from tactilab.app.settings import Settings
@@ -54,7 +54,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     def health() -> dict:
         return {"status": "ok", "robot_backend": settings.robot_backend}
 
-    for module in (robot, datasets, demos, jobs, policies, trials, perturbations, analysis, studies, stream, pages):
+    for module in (robot, datasets, rosbag_import, demos, jobs, policies, trials, perturbations, analysis, pose_recovery_status, studies, stream, pages):
         app.include_router(module.router)
     app.mount("/static/vendor", StaticFiles(directory=plotly_js_dir()), name="vendor")
     app.mount("/static", StaticFiles(directory=pages.FRONTEND_DIR / "static"), name="static")

@@ -196,7 +196,14 @@ def test_live_streams_all_three_sensors_and_estop_latches_and_resets(server, con
 
 
 # --- Demos -----------------------------------------------------------------------------------------
-def test_demos_record_updates_the_pose_grid_and_replays(server, context):
+CLIPPED_BUTTONS_JS = """() => {
+  const wrap = document.querySelector('#list-panel .table-wrap').getBoundingClientRect();
+  return Array.from(document.querySelectorAll('#demo-table tbody button')).map((b) => [b.textContent, b.getBoundingClientRect()])
+    .filter(([, r]) => r.left < wrap.left - 0.5 || r.right > wrap.right + 0.5).map(([t, r]) => `${t}: ${r.left}-${r.right} outside ${wrap.left}-${wrap.right}`);
+}"""
+
+
+def test_demos_record_updates_the_pose_grid_and_replays(server, context, tmp_path):
     tab = open_tab(context, server.url + "/demos")
     page = tab.page
     cell = page.locator('#pose-grid td.cell[data-coverage="21"][data-angle="-10"]')
@@ -221,6 +228,14 @@ def test_demos_record_updates_the_pose_grid_and_replays(server, context):
     row = page.locator("#demo-table tbody tr[data-status=complete]").first
     expect(row).to_be_visible()
     expect(row).to_contain_text("21 mm, -10°")
+    expect(page.locator("#list-panel h2")).to_have_text("Recorded demos")
+    expect(page.locator("#list-dataset")).to_have_text("demos")
+    expect(page.locator("#dataset-summary")).to_contain_text(re.compile(r"^\d+ complete demos? ·"))
+    for width in (1280, 1440):  # every row's buttons inside the list, not clipped by its scroll box
+        page.set_viewport_size({"width": width, "height": 900})
+        clipped = page.evaluate(CLIPPED_BUTTONS_JS)
+        assert clipped == [], (width, clipped)
+    page.set_viewport_size(VIEWPORT)
 
     row.locator("button[data-action=replay]").click()
     expect(page.locator("#replay-panel")).to_be_visible()
@@ -235,6 +250,23 @@ def test_demos_record_updates_the_pose_grid_and_replays(server, context):
     page.click("#replay3d-btn")  # no 3D view in this server: said so, not silently
     expect(page.locator(".msg-warn").first).to_contain_text("no 3D view")
     tab.screenshot("demos")
+
+    # ROS bags in from the page: a bad path is a 422 naming the field, a good bag a new demo
+    from helpers.rosbags_fixture import write_ros1_bag
+
+    bag = write_ros1_bag(tmp_path / "demo_001.bag", seconds=0.2)
+    topics = Path(__file__).parent.parent / "examples" / "thesis_rosbag_topics.toml"
+    page.fill("#dataset", "ros-page")
+    page.fill("#import-topics", str(topics))
+    tab.allow(r"status of 422", r"/import-rosbag$")
+    page.fill("#import-bags", str(tmp_path / "demo_003.bag"))
+    page.click("#import-btn")
+    expect(page.locator(".msg-error").first).to_contain_text("bags")
+    page.fill("#import-bags", str(bag))
+    page.click("#import-btn")
+    expect(page.locator("#import-status")).to_contain_text("imported demo")
+    expect(page.locator("#demo-table tbody tr[data-status=complete]")).to_have_count(1)
+    expect(page.locator("#demo-table tbody tr").first).to_contain_text("14 mm, 10°")
     tab.assert_no_console_errors()
 
 
@@ -253,6 +285,7 @@ def test_training_job_runs_to_finished_with_curves_and_exports(server, context, 
     expect(row).to_have_attribute("data-state", re.compile("starting|running|finished"))
     expect(row).to_have_attribute("data-state", "finished", timeout=120_000)
     expect(row.locator(".progress")).to_have_attribute("data-progress", "1.000")
+    expect(row.locator("td.job-msg")).to_have_text(re.compile(r"^finished: (1 epoch|\d+ epochs), (1 step|\d+ steps), best epoch"))
     expect(page.locator("#curves.js-plotly-plot")).to_be_visible(timeout=10_000)
     expect(page.locator("#curves")).to_have_attribute("data-epochs", re.compile(r"^[1-9]"))
     expect(page.locator("#curves-summary")).to_contain_text("train")
@@ -343,9 +376,16 @@ def test_results_heatmap_cell_follows_a_logged_outcome(server, context, fast_tri
 
 
 # --- Analysis --------------------------------------------------------------------------------------
+EVENT_MARKERS_JS = """() => {
+  const el = document.getElementById('fig-resp');
+  const labels = Array.from(el.querySelectorAll('g.annotation')).map((g) => {
+    const r = g.getBoundingClientRect(); return {text: g.textContent, left: r.left, right: r.right, top: r.top, bottom: r.bottom}; });
+  return {range: el._fullLayout.xaxis.range, shapes: (el.layout.shapes || []).map((s) => s.x0), labels};
+}"""
+
+
 def test_analysis_responsiveness_and_pose_recovery_render(server, context, fast_trial, policy):
     tab = open_tab(context, server.url + f"/analysis?trial={fast_trial['id']}&policy={policy['id']}")
-    tab.allow(r"status of 404", r"/api/analysis/pose-recovery/")  # "not computed yet" is a 404 by design
     page = tab.page
     expect(page.locator("#resp-trial")).to_have_value(str(fast_trial["id"]))
     expect(page.locator("#fig-resp.js-plotly-plot")).to_be_visible(timeout=20_000)
@@ -353,6 +393,14 @@ def test_analysis_responsiveness_and_pose_recovery_render(server, context, fast_
     names = page.evaluate("() => document.getElementById('fig-resp').data.map(t => t.name)")
     assert len(names) >= 3, names  # λ of each of the three modalities
     expect(page.locator("#resp-info")).to_contain_text(f"trial {fast_trial['id']}")
+    markers = page.evaluate(EVENT_MARKERS_JS)
+    assert markers["shapes"], markers  # at least the end of the trial
+    lo, hi = markers["range"]
+    assert all(lo <= x <= hi for x in markers["shapes"]), markers  # on the time axis
+    boxes = markers["labels"]
+    overlapping = [(a["text"], b["text"]) for i, a in enumerate(boxes) for b in boxes[i + 1:]
+                   if a["left"] < b["right"] and b["left"] < a["right"] and a["top"] < b["bottom"] and b["top"] < a["bottom"]]
+    assert overlapping == [], overlapping
 
     expect(page.locator("#pose-policy")).to_have_value(str(policy["id"]))
     expect(page.locator("#fig-pose")).to_contain_text("not computed yet")

@@ -39,6 +39,29 @@ def _clean(values) -> list:
 
 
 # --- (e) Fig. 6.4: temporal responsiveness ------------------------------------------------
+EVENT_LABEL_STEP_PX = 16
+"""Vertical distance of the stacked event labels above the first row (px): one line of text."""
+
+
+def _add_event_markers(fig, events: Mapping) -> list[tuple[str, float]]:
+    """Dotted lines through every row at each event, labelled above the plot one label per line
+    (in time order, so that close events do not print over each other); returns (name, time) drawn."""
+    marked = sorted(((name, when) for name in EVENT_STYLES if (when := _event_time(events, name)) is not None), key=lambda e: e[1])
+    for k, (name, when) in enumerate(marked):
+        label, color = EVENT_STYLES[name]
+        # One shape in paper y spans every row: the rows share (match) the first x axis.
+        fig.add_shape(type="line", xref="x", yref="paper", x0=when, x1=when, y0=0, y1=1,
+                      line={"color": color, "dash": "dot", "width": 1.5})
+        # Above the subplot titles: 22 px clears the first row's title, then one line per label.
+        fig.add_annotation(x=when, xref="x", y=1.0, yref="paper", yanchor="bottom", yshift=22 + EVENT_LABEL_STEP_PX * k,
+                           text=f"{label} {when:.2f} s", showarrow=False, font={"color": color, "size": 11},
+                           name=f"event-{name}")
+        # An invisible trace gives the event a legend entry.
+        fig.add_trace(go.Scatter(x=[None], y=[None], mode="lines", name=f"{label} ({when:.2f} s)",
+                                 line={"color": color, "dash": "dot"}), row=1, col=1)
+    return marked
+
+
 def responsiveness_figure(t_s, lambdas: Mapping[str, Sequence[float]], events: Mapping | None = None,
                           title: str | None = None) -> dict:
     """λ per modality vs time (Fig. 6.4): one row per sensor (Evetac, GelSight, RealSense
@@ -65,21 +88,15 @@ def responsiveness_figure(t_s, lambdas: Mapping[str, Sequence[float]], events: M
                                  hovertemplate=label + " t=%{x:.2f} s λ=%{y:.3g}<extra></extra>"),
                       row=i, col=1)
         fig.update_yaxes(title_text="λ", rangemode="tozero", row=i, col=1)
-    for name, (label, color) in EVENT_STYLES.items():
-        when = _event_time(events or {}, name)
-        if when is None:
-            continue
-        # One shape in paper y spans every row: the rows share (match) the first x axis.
-        fig.add_shape(type="line", xref="x", yref="paper", x0=when, x1=when, y0=0, y1=1,
-                      line={"color": color, "dash": "dot", "width": 1.5})
-        fig.add_annotation(x=when, xref="x", y=1.0, yref="paper", yanchor="bottom", text=label,
-                           showarrow=False, font={"color": color, "size": 11})
-        # An invisible trace gives the event a legend entry.
-        fig.add_trace(go.Scatter(x=[None], y=[None], mode="lines", name=f"{label} ({when:.2f} s)",
-                                 line={"color": color, "dash": "dot"}), row=1, col=1)
+    times = [v for v in t if v is not None]
+    marked = _add_event_markers(fig, events or {})
+    span = [min(times + [w for _, w in marked]), max(times + [w for _, w in marked])] if times or marked else [0.0, 1.0]
+    pad = 0.02 * max(span[1] - span[0], 1e-3)
+    # The axis covers the data and every marker: an event after the last inference (the end) stays visible.
+    fig.update_xaxes(range=[span[0] - pad, span[1] + pad])
     fig.update_xaxes(title_text="time (s)", row=rows, col=1)
     fig.update_layout(title={"text": title or "Temporal responsiveness λ"}, plot_bgcolor="white",
-                      height=max(300, 180 * rows + 120), margin={"t": 90})
+                      height=max(300, 180 * rows + 140), margin={"t": 90 + 16 * len(marked)})
     return _to_dict(fig)
 
 

@@ -1,6 +1,6 @@
 // Analysis: temporal responsiveness of a trial (Fig 6.4) and match-pose recovery of a policy (Fig 6.5).
 
-import { $, ApiError, drawFigure, fmt, get, guard, h, mountChrome, notify, post, SENSOR_LABELS } from "./common.js";
+import { $, drawFigure, fmt, get, guard, h, mountChrome, notify, post, SENSOR_LABELS } from "./common.js";
 
 mountChrome();
 const params = new URLSearchParams(location.search);
@@ -77,15 +77,17 @@ async function loadPose() {
   $("#pose-scores").replaceChildren();
   if (!id) { placeholder(el, "no policy — export a training job first"); return; }
   try {
-    const res = await get(`/api/analysis/pose-recovery/${id}?${poseQuery()}`, { quiet: true });
-    showPose(res);
-    $("#pose-info").textContent = `policy ${id}: stored result`;
-  } catch (exc) {
-    if (exc instanceof ApiError && exc.status === 404) {
+    // ask first: fetching a result that is not there would be a 404 in the console
+    const status = await get(`/api/analysis/pose-recovery/${id}/status?${poseQuery()}`, { quiet: true });
+    if (!status.computed) {
       placeholder(el, `not computed yet for policy ${id} with these settings — press Compute`);
       $("#pose-info").textContent = "";
       return;
     }
+    const res = await get(`/api/analysis/pose-recovery/${id}?${poseQuery()}`, { quiet: true });
+    showPose(res);
+    $("#pose-info").textContent = `policy ${id}: stored result`;
+  } catch (exc) {
     notify(`pose recovery of policy ${id}: ${exc.message}`);
   }
 }

@@ -69,9 +69,10 @@ function renderGrid(stats) {
   $("#grid").replaceChildren(table);
   const s = $("#dataset-summary");
   if (!stats) { s.textContent = `no dataset “${dataset()}” yet — the first demo creates it`; return; }
-  const by = Object.entries(stats.by_status || {}).map(([k, v]) => `${v} ${k}`).join(", ") || "none";
+  // the complete ones are counted first; the other statuses only when there are any
+  const others = Object.entries(stats.by_status || {}).filter(([k, v]) => k !== "complete" && v > 0).map(([k, v]) => `${v} ${k}`);
   const d = stats.duration_s || {};
-  s.textContent = `${stats.complete} complete (${by}) · demonstrator success ${stats.success_rate === null ? "—" : Math.round(100 * stats.success_rate) + "%"}` +
+  s.textContent = `${stats.complete} complete ${stats.complete === 1 ? "demo" : "demos"}${others.length ? ` (also ${others.join(", ")})` : ""} · demonstrator success ${stats.success_rate === null ? "—" : Math.round(100 * stats.success_rate) + "%"}` +
     ` · duration mean ${fmt(d.mean, 1)} s (${fmt(d.min, 1)}–${fmt(d.max, 1)}), total ${fmt(d.total, 0)} s`;
 }
 
@@ -92,7 +93,7 @@ async function loadDemos() {
   const rows = demos.filter((d) => showDiscarded || d.status !== "discarded").reverse();
   const tbody = $("#demo-table tbody");
   if (!rows.length) {
-    tbody.replaceChildren(h("tr", {}, h("td", { colspan: 10, class: "muted" }, "no demos yet")));
+    tbody.replaceChildren(h("tr", {}, h("td", { colspan: 9, class: "muted" }, "no demos yet")));
     return;
   }
   tbody.replaceChildren(...rows.map((d) => {
@@ -100,15 +101,16 @@ async function loadDemos() {
     const playable = d.status === "complete" || d.status === "incomplete";
     return h("tr", { dataset: { demoId: d.id, status: d.status }, class: replayId === d.id ? "selected" : null },
       h("td", { class: "num" }, d.id),
-      h("td", {}, `${fmt(d.coverage_class_mm, 0)} mm, ${fmt(d.angle_class_deg, 0)}°`),
-      h("td", { class: "muted" }, d.true_coverage_mm === null ? "—" : `${fmt(d.true_coverage_mm, 1)} mm, ${fmt(d.true_angle_deg, 1)}°`),
+      h("td", {}, `${fmt(d.coverage_class_mm, 0)} mm, ${fmt(d.angle_class_deg, 0)}°`,
+        h("span", { class: "sub muted", title: "the true in-hand pose" },
+          d.true_coverage_mm === null ? "true pose —" : `true ${fmt(d.true_coverage_mm, 1)} mm, ${fmt(d.true_angle_deg, 1)}°`)),
       h("td", {}, badge(d.status)),
       h("td", {}, d.outcome ? badge(d.outcome) : "—"),
       h("td", { class: "num" }, fmt(d.duration_s, 2, "s")),
       h("td", { class: "num" }, SENSORS.map((s) => fc[s] ?? "—").join(" / ")),
       h("td", { class: "num" }, d.seed ?? "—"),
       h("td", { class: "muted" }, timeOf(d.created_at)),
-      h("td", {}, h("div", { class: "row" },
+      h("td", { class: "actions" }, h("div", { class: "row" },
         playable ? actionButton("Replay", () => openReplay(d.id), { class: "small", dataset: { action: "replay" } }) : null,
         playable ? actionButton("3D", () => replay3d(d.id), { class: "small", title: "replay in the 3D view" }) : null,
         d.status !== "discarded" && d.status !== "recording"
@@ -188,6 +190,22 @@ $("#record-form").addEventListener("submit", guard(async (ev) => {
     $("#record-btn").disabled = false;
     throw exc;
   }
+}));
+$("#import-form").addEventListener("submit", guard(async (ev) => {
+  ev.preventDefault();
+  const bags = $("#import-bags").value.split("\n").map((b) => b.trim()).filter(Boolean);
+  const name = dataset();
+  $("#import-btn").disabled = true;
+  $("#import-status").textContent = `checking ${bags.length} bag(s)…`;
+  try {
+    const res = await post(`/api/datasets/${encodeURIComponent(name)}/import-rosbag`, { bags, topics: $("#import-topics").value.trim() });
+    $("#import-status").textContent = `imported demo ${res.imported.join(", ")}`;
+    info(`${res.imported.length} bag(s) imported into ${res.dataset}`);
+    await refreshAll();
+  } catch (exc) {
+    $("#import-status").textContent = "";
+    throw exc;
+  } finally { $("#import-btn").disabled = false; }
 }));
 $("#stop-btn").addEventListener("click", guard(async () => {
   await post("/api/demos/stop", onHardware ? { outcome: $("#demo-outcome").value } : undefined);

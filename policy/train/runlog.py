@@ -31,6 +31,11 @@ from typing import Any, BinaryIO, Callable
 
 from tactilab.robot.processes import pid_alive
 
+
+def counted(n: int, noun: str) -> str:
+    """``"1 epoch"``, ``"3 epochs"``: a count with its noun in the right number (status messages)."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
 STATES = ("starting", "running", "finished", "failed", "cancelled")
 METRICS_FILE = "metrics.jsonl"
 STATUS_FILE = "status.json"

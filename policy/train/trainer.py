@@ -354,7 +354,8 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
         if dist.is_main:
             runlog.write_status(run_dir, state, global_step / total_steps, message, epoch=epoch, epochs=n_epochs, step=global_step, total_steps=total_steps)
 
-    status("running", f"epoch {start_epoch}/{n_epochs} done, step {global_step}/{total_steps}", start_epoch)
+    first = f"starting epoch {start_epoch + 1}/{n_epochs}" if start_epoch < n_epochs else f"epoch {start_epoch}/{n_epochs} done"
+    status("running", f"{first}, step {global_step}/{total_steps}", start_epoch)
     cancel_file = run_dir / runlog.CANCEL_FILE
 
     def move(batch: dict) -> dict:
@@ -494,6 +495,6 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
         "param_checksum": float(sum(p.detach().double().abs().sum() for p in policy.parameters())),
     }
     if dist.is_main:
-        runlog.write_status(run_dir, "finished", 1.0, f"finished: {final_epoch} epochs, {global_step} steps, best epoch {best['epoch']}", epoch=final_epoch, epochs=n_epochs, step=global_step, total_steps=total_steps)
+        runlog.write_status(run_dir, "finished", 1.0, f"finished: {runlog.counted(final_epoch, 'epoch')}, {runlog.counted(global_step, 'step')}, best epoch {best['epoch']}", epoch=final_epoch, epochs=n_epochs, step=global_step, total_steps=total_steps)
     emit({"kind": "end", **summary})
     return summary
