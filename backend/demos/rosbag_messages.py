@@ -22,6 +22,7 @@ POSE_STAMPED_TYPE = "geometry_msgs/msg/PoseStamped"
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
 DV_EVENTS_TYPE = "dv_ros_msgs/msg/EventArray"
+DV_ROS2_EVENTS_TYPE = "dv_ros2_msgs/msg/EventArray"
 DVS_EVENTS_TYPE = "dvs_msgs/msg/EventArray"
 
 _IMAGE_CHANNELS = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
@@ -86,7 +87,7 @@ def compressed_image_sample(msg) -> tuple[float, np.ndarray]:
 
 
 def event_array_sample(msg) -> tuple[float, dict]:
-    """``dv_ros_msgs/EventArray`` or ``dvs_msgs/EventArray`` → events (t s, x, y px, p ±1) and the sensor size."""
+    """``dv_ros_msgs`` / ``dv_ros2_msgs`` / ``dvs_msgs`` ``EventArray`` → events (t s, x, y px, p ±1) and the sensor size."""
     events = np.empty(len(msg.events), EVENT_DTYPE)
     for i, event in enumerate(msg.events):
         events[i] = (float(event.ts.sec) + 1e-9 * float(event.ts.nanosec), event.x, event.y, 1 if event.polarity else -1)
@@ -98,6 +99,6 @@ CONVERTERS: dict[str, dict[str, Converter]] = {
     "impedance_target": {POSE_STAMPED_TYPE: pose_stamped_sample},
     "gelsight": {IMAGE_TYPE: image_sample, COMPRESSED_IMAGE_TYPE: compressed_image_sample},
     "realsense": {IMAGE_TYPE: image_sample, COMPRESSED_IMAGE_TYPE: compressed_image_sample},
-    "evetac": {DV_EVENTS_TYPE: event_array_sample, DVS_EVENTS_TYPE: event_array_sample},
+    "evetac": {DV_EVENTS_TYPE: event_array_sample, DV_ROS2_EVENTS_TYPE: event_array_sample, DVS_EVENTS_TYPE: event_array_sample},
 }
 """Stream of the topic map → the message types it accepts and how each becomes a sample."""

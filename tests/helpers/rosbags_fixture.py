@@ -111,7 +111,7 @@ def demo_messages(store, seconds: float = 0.5, *, stamps_back: bool = False, ski
     for k in range(int(seconds * 30)):
         t = T0_S + 0.001 + k / 30
         rgb = np.zeros((48, 64, 3), np.uint8)
-        rgb[..., 0], rgb[..., 1], rgb[..., 2] = k, 2 * k, 3
+        rgb[..., 0], rgb[..., 1], rgb[..., 2] = k % 256, 2 * k % 256, 3
         add("realsense", "sensor_msgs/msg/Image", t, image_msg(store, t, rgb, "rgb8"))
     Event = T["dv_ros_msgs/msg/Event"]
     for k in range(int(seconds * 50)):
