@@ -304,6 +304,13 @@ def test_analysis_figures():
     np.testing.assert_allclose(lines[0]["y"], lam["evetac"])
     xs = sorted(s["x0"] for s in fig["layout"]["shapes"])
     assert xs == [2.0, 3.1]  # no marker for a missing event
+    # events close together and one after the last λ sample: all on the axis, labels on separate lines
+    fig = _is_figure(responsiveness_figure(t, lam, {"first_contact": 4.9, "ignition": 4.95, "end": 6.5}))
+    lo, hi = fig["layout"]["xaxis"]["range"]
+    assert lo <= 0.0 and hi >= 6.5
+    labels = [a for a in fig["layout"]["annotations"] if a.get("name", "").startswith("event-")]
+    assert [a["text"].split(" ")[0] for a in labels] == ["initial", "match", "finished"]
+    assert len({a["yshift"] for a in labels}) == 3
 
     m = np.array([[1.0, 0.2], [0.2, 1.0]])
     fig = _is_figure(pose_similarity_heatmap(m, ["S,-20", "S,-10"], sensors="gelsight"))
