@@ -173,8 +173,8 @@ def scan_bags(paths: list[Path], topic_map: TopicMap, dataset: str) -> list[BagS
     duplicate = next((n for n in names if names.count(n) > 1), None)
     if duplicate is not None:
         raise BagError(f"bags: {duplicate} is given twice")
-    labels = [topic_map.label_for(Path(p)) for p in paths]  # every label first: a missing one is cheap to find
-    del labels
+    for path in paths:  # every label first: a missing one is found before any bag is read
+        topic_map.label_for(Path(path))
     scans = [scan_bag(Path(p), topic_map) for p in paths]
     for scan in scans:
         _check_sensor_binning(scan, topic_map)

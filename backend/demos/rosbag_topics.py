@@ -141,6 +141,11 @@ def _topics(section, path: Path) -> dict[str, str]:
     for key, topic in section.items():
         if not isinstance(topic, str) or not topic.startswith("/") or len(topic) > 256:
             raise TopicMapError(f"{path}: topics.{key} must be a ROS topic name starting with '/', got {topic!r}")
+    seen: dict[str, str] = {}
+    for key, topic in section.items():
+        if topic in seen:
+            raise TopicMapError(f"{path}: topics.{key} and topics.{seen[topic]} name the same topic {topic}")
+        seen[topic] = key
     return dict(section)
 
 
