@@ -16,9 +16,12 @@ from tactilab.backend.demos.recorder import NoRecording
 from tactilab.backend.cell.supervisor import ActivityConflict, EStopped
 from tactilab.backend.study.lock import StudyRunning
 from tactilab.app.routers import analysis, datasets, demos, jobs, pages, perturbations, policies, robot, stream, studies, trials
+from tactilab.app.routers import campaign_resume, outcome_log
 from tactilab.app.security import load_or_create_token
 from tactilab.app.services import Services
 from tactilab.app.settings import Settings
+from tactilab.app.load_shed import LoadShedMiddleware
+from tactilab.app.stop_path import StopPathMiddleware
 
 
 def plotly_js_dir() -> Path:
@@ -54,11 +57,14 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     def health() -> dict:
         return {"status": "ok", "robot_backend": settings.robot_backend}
 
-    for module in (robot, datasets, demos, jobs, policies, trials, perturbations, analysis, studies, stream, pages):
+    for module in (robot, datasets, demos, jobs, policies, trials, campaign_resume, outcome_log, perturbations, analysis, studies,
+                   stream, pages):
         app.include_router(module.router)
     app.mount("/static/vendor", StaticFiles(directory=plotly_js_dir()), name="vendor")
     app.mount("/static", StaticFiles(directory=pages.FRONTEND_DIR / "static"), name="static")
     _add_error_handlers(app)
+    app.add_middleware(LoadShedMiddleware, max_in_flight=settings.max_in_flight)
+    app.add_middleware(StopPathMiddleware)  # outermost of ours: the e-stop passes nothing else
     return app
 
 

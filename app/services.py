@@ -11,11 +11,13 @@ from sqlalchemy.orm import Session, sessionmaker
 from tactilab.backend.demos.service import DemoService
 from tactilab.backend.demos.catalog import recover_interrupted
 from tactilab.backend.cell.hardware_link import HardwareLink
+from tactilab.backend.cell.latch import LatchFile
 from tactilab.backend.training.jobs import JobService
 from tactilab.backend.training.policies import PolicyCache
 from tactilab.backend.cell.supervisor import CellSupervisor
-from tactilab.backend.storage.db import init_db
+from tactilab.backend.storage.db import checkpoint_and_truncate, init_db
 from tactilab.backend.study.service import StudyService
+from tactilab.backend.trials.recovery import recover_interrupted_trials
 from tactilab.backend.trials.service import TrialService
 from tactilab.robot.registry import workcell_entry
 from tactilab.app.settings import Settings
@@ -59,7 +61,9 @@ class Services:
         data_dir.mkdir(parents=True, exist_ok=True)
         sessions = init_db(settings.resolved_database_url, background_checkpoint=True)
         recover_interrupted(sessions, data_dir)
-        runtime = CellSupervisor(idle_cell=settings.idle_cell, hardware=hardware_link(settings))
+        recover_interrupted_trials(sessions)
+        runtime = CellSupervisor(idle_cell=settings.idle_cell, hardware=hardware_link(settings),
+                                 latch_file=LatchFile.in_data_dir(data_dir))
         return cls(
             settings=settings,
             sessions=sessions,
@@ -99,6 +103,7 @@ class Services:
         self.runtime.close()
         if self.live_view is not None:
             self.live_view.stop()
+        checkpoint_and_truncate(self.sessions)
 
 
 def get_services(request: Request) -> Services:

@@ -13,7 +13,8 @@ class Settings:
 
     Environment variables: ``TACTILAB_DATA_DIR``, ``TACTILAB_HOST``,
     ``TACTILAB_PORT``, ``TACTILAB_VISER_PORT``, ``TACTILAB_ROBOT_BACKEND``,
-    ``TACTILAB_DATABASE_URL``, ``TACTILAB_OPERATOR_TOKEN``, ``TACTILAB_HARDWARE_CONFIG``.
+    ``TACTILAB_DATABASE_URL``, ``TACTILAB_OPERATOR_TOKEN``, ``TACTILAB_HARDWARE_CONFIG``,
+    ``TACTILAB_MAX_IN_FLIGHT``.
     """
 
     data_dir: Path = Path("data")
@@ -34,6 +35,8 @@ class Settings:
     """Start the viser view (tests that do not need it turn it off)."""
     idle_cell: bool = True
     """Step a simulated cell in real time while idle so the live page shows the sensors."""
+    max_in_flight: int = 32
+    """Requests served at once; beyond it the API answers 503 + Retry-After (the e-stop is never shed)."""
 
     @property
     def resolved_database_url(self) -> str:
@@ -59,13 +62,14 @@ class Settings:
             "viser_port": os.environ.get("TACTILAB_VISER_PORT"),
             "operator_token": os.environ.get("TACTILAB_OPERATOR_TOKEN"),
             "hardware_config": os.environ.get("TACTILAB_HARDWARE_CONFIG"),
+            "max_in_flight": os.environ.get("TACTILAB_MAX_IN_FLIGHT"),
         }
         values = {k: v for k, v in env.items() if v is not None}
         values.update({k: v for k, v in overrides.items() if v is not None})
         for key in ("data_dir", "hardware_config"):
             if key in values:
                 values[key] = Path(values[key])
-        for key in ("port", "viser_port"):
+        for key in ("port", "viser_port", "max_in_flight"):
             if key in values:
                 values[key] = int(values[key])
         return cls(**values)

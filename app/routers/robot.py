@@ -27,8 +27,10 @@ def backends() -> dict:
 
 
 @router.post("/estop", dependencies=[Depends(require_operator)])
-def estop(runtime: CellSupervisor = Depends(get_runtime)) -> dict:
-    """Stop motion now (the robot holds its pose) and end the running activity; latched."""
+async def estop(runtime: CellSupervisor = Depends(get_runtime)) -> dict:
+    """Stop motion now (the robot holds its pose) and end the running activity; latched, also across a restart.
+
+    Served by ``app/stop_path.py`` ahead of everything else; this route documents it."""
     return runtime.estop("operator e-stop")
 
 

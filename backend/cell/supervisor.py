@@ -7,9 +7,12 @@ live views show (:attr:`CellSupervisor.live`) and carries the e-stop.
 
 E-stop: :meth:`CellSupervisor.estop` puts the robot of the live cell into ``STOPPED`` (it
 holds its pose from the next control tick: :meth:`SimRobot.estop`) before anything else,
-then asks the running activity to end. The robot stays stopped until :meth:`reset`.
-Because the call only flips the robot's mode, it works while inference is stuck or a
-training job loads the cores.
+flips the in-memory latch, persists it (:class:`~.latch.LatchFile`), and only then asks the
+running activity to end — on a thread of its own, because ending a recording joins threads
+and writes the database, which must never hold up the caller (the server's event loop).
+The robot stays stopped until :meth:`reset`, also across a restart: a persisted latch is
+restored when the supervisor is built. Because the call only flips memory and renames one
+small file, it works while inference is stuck or a training job loads the cores.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from typing import Callable
 from tactilab.robot.interfaces import WorkCell
 from tactilab.robot.sim.cell import SimCellConfig, SimWorkCell
 from tactilab.backend.cell.hardware_link import HardwareLink, HardwareSource
+from tactilab.backend.cell.latch import LatchFile
 from tactilab.backend.views.live_sources import CellSource, LiveSource
 
 
@@ -59,14 +63,20 @@ class CellSupervisor:
     live page shows the sensors (off in tests that do not need it).
     ``hardware``: the link to a real cell; when given, activities run on it (no idle cell,
     the live views always show it).
+    ``latch_file``: where the e-stop latch is persisted; a latch found there is restored.
     """
 
-    def __init__(self, sim_config: SimCellConfig | None = None, idle_cell: bool = True, hardware: HardwareLink | None = None):
+    def __init__(self, sim_config: SimCellConfig | None = None, idle_cell: bool = True, hardware: HardwareLink | None = None,
+                 latch_file: LatchFile | None = None):
         self.sim_config = sim_config or SimCellConfig()
         self.hardware = hardware
         self._lock = threading.Lock()
         self._activity: Activity | None = None
-        self._estop_reason: str | None = None
+        self.latch_file = latch_file
+        restored = latch_file.read() if latch_file is not None else None
+        self._estop_reason: str | None = None if restored is None else f"{restored.get('reason') or 'e-stop'} (latched before a restart)"
+        self.latch_restored = restored is not None
+        """True when the latch came from the file written by an earlier process."""
         self._live: LiveSource | None = None
         self._idle_enabled = idle_cell
         self._idle_stop = threading.Event()
@@ -138,7 +148,17 @@ class CellSupervisor:
 
     # --- e-stop ----------------------------------------------------------------------------
     def estop(self, reason: str = "operator e-stop") -> dict:
-        """Stop motion now and end the running activity; latched until :meth:`reset`."""
+        """Stop motion now and end the running activity; latched until :meth:`reset`.
+
+        Returns once the robot holds and the latch is set and persisted; the activity ends
+        moments later on its own thread (:meth:`latch`, :meth:`end_activity_soon`)."""
+        activity = self.latch(reason)
+        self.end_activity_soon(activity)
+        return self.status()
+
+    def latch(self, reason: str) -> Activity | None:
+        """The part of the e-stop nothing may delay: robot to ``STOPPED``, latch set, latch file
+        renamed into place. Memory and one small file only; returns the activity to end."""
         live = self._live
         if live is not None:
             live.estop(reason)  # first: the robot holds from the next tick
@@ -146,14 +166,31 @@ class CellSupervisor:
             self._estop_reason = reason
             self.estop_count += 1
             activity = self._activity
-        if activity is not None and activity.stop is not None:
-            activity.stop()
-        return self.status()
+        if self.latch_file is not None:
+            try:
+                self.latch_file.write_latched(reason)
+            except OSError:  # a full or read-only disk must not undo the stop; the latch holds in memory
+                pass
+        return activity
+
+    def end_activity_soon(self, activity: Activity | None) -> None:
+        """Ask ``activity`` to end and make the latch durable, on a short-lived thread of its own."""
+
+        def finish() -> None:
+            if activity is not None and activity.stop is not None:
+                activity.stop()
+            if self.latch_file is not None:
+                self.latch_file.sync()
+
+        threading.Thread(target=finish, name="estop-finish", daemon=True).start()
 
     def reset(self) -> dict:
         """Clear the e-stop (the robot comes back in impedance mode holding its pose)."""
         with self._lock:
             self._estop_reason = None
+            self.latch_restored = False
+        if self.latch_file is not None:
+            self.latch_file.clear()
         live = self._live
         if live is not None:
             live.reset()
@@ -167,7 +204,8 @@ class CellSupervisor:
         live = self._live
         return {
             "activity": self.activity,
-            "estop": {"latched": self._estop_reason is not None, "reason": self._estop_reason, "count": self.estop_count},
+            "estop": {"latched": self._estop_reason is not None, "reason": self._estop_reason, "count": self.estop_count,
+                      "restored": self.latch_restored},
             "robot": live.state() if live is not None else None,
             "hardware": self.hardware.status() if self.hardware is not None else None,
         }

@@ -37,6 +37,8 @@ def make_engine(url: str, background_checkpoint: bool = False) -> Engine:
             # was the API's latency tail; only a power cut can lose the last commits.
             cursor.execute("PRAGMA synchronous=NORMAL")
             cursor.execute("PRAGMA foreign_keys=ON")
+            # A WAL that was checkpointed to its end is cut back to this size when writing restarts.
+            cursor.execute(f"PRAGMA journal_size_limit={WAL_LIMIT_BYTES}")
             if background_checkpoint:
                 cursor.execute("PRAGMA wal_autocheckpoint=0")
             cursor.close()
@@ -46,17 +48,51 @@ def make_engine(url: str, background_checkpoint: bool = False) -> Engine:
     return engine
 
 
+WAL_LIMIT_BYTES = 16 * 2**20
+"""Above this size the background checkpointer truncates the WAL (it grows while readers never pause)."""
+TRUNCATE_WAIT_MS = 200
+"""How long a periodic truncating checkpoint may hold writers back before it gives up until the next period."""
+
+
+def wal_path(engine: Engine) -> Path | None:
+    """The WAL file of a SQLite file database, else None."""
+    database = engine.url.database if engine.url.get_backend_name() == "sqlite" else None
+    return Path(database + "-wal") if database and database != ":memory:" else None
+
+
+def checkpoint_and_truncate(sessions_or_engine, wait_ms: int = 30_000) -> bool:
+    """Copy the WAL into the database and cut it to zero bytes (clean shutdown; the checkpointer
+    when the WAL is large). Returns True when the WAL was fully checkpointed."""
+    engine = sessions_or_engine if isinstance(sessions_or_engine, Engine) else sessions_or_engine.kw["bind"]
+    if engine.url.get_backend_name() != "sqlite":
+        return True
+    with engine.connect() as connection:
+        connection.exec_driver_sql(f"PRAGMA busy_timeout={int(wait_ms)}")
+        try:
+            busy, _log, _done = connection.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)").one()
+        finally:
+            connection.exec_driver_sql("PRAGMA busy_timeout=30000")
+    return busy == 0
+
+
 def _start_checkpointer(engine: Engine, period_s: float = 1.0) -> None:
     import threading
     import weakref
 
     ref = weakref.ref(engine)
+    wal = wal_path(engine)
+
+    def checkpoint(eng: Engine) -> None:
+        if wal is not None and wal.exists() and wal.stat().st_size > WAL_LIMIT_BYTES:
+            checkpoint_and_truncate(eng, TRUNCATE_WAIT_MS)
+            return
+        with eng.connect() as connection:
+            connection.exec_driver_sql("PRAGMA wal_checkpoint(PASSIVE)")
 
     def run() -> None:
         while (eng := ref()) is not None:
             try:
-                with eng.connect() as connection:
-                    connection.exec_driver_sql("PRAGMA wal_checkpoint(PASSIVE)")
+                checkpoint(eng)
             except Exception:  # a busy or closed database: try again next period
                 pass
             del eng

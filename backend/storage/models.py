@@ -115,6 +115,10 @@ class CampaignRow(Base):
     name: Mapped[str] = mapped_column(String(128), default="")
     plan: Mapped[dict] = mapped_column(JSON, default=dict)
     state: Mapped[str] = mapped_column(String(16), default="running")
+    """``running``, ``complete``, ``cancelled``, ``stopped`` (e-stop), ``failed``, or ``interrupted``
+    (its process died; resumable like ``cancelled`` and ``stopped``)."""
+    owner_pid: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    """Process running it while ``running``; start-up recovery interrupts it once that process is gone."""
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
@@ -147,8 +151,24 @@ class TrialRow(Base):
     perturbation_kind: Mapped[str | None] = mapped_column(String(16), nullable=True)
     artifact_path: Mapped[str | None] = mapped_column(String(512), nullable=True)
     plan_key: Mapped[str | None] = mapped_column(String(64), nullable=True, index=True)
+    owner_pid: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    """Process running it while ``running`` (``interrupted`` once that process is gone)."""
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     perturbations: Mapped[list["PerturbationRow"]] = relationship(back_populates="trial", cascade="all, delete-orphan")
+
+
+class OutcomeLogRow(Base):
+    """One operator verdict on a trial, never changed or deleted; the trial's effective
+    operator outcome is its latest row (highest id), mirrored in ``TrialRow.operator_outcome``."""
+
+    __tablename__ = "outcome_log"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id"), index=True)
+    outcome: Mapped[str] = mapped_column(String(32))
+    note: Mapped[str] = mapped_column(Text, default="")
+    source: Mapped[str] = mapped_column(String(32), default="api")
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
 class PerturbationRow(Base):

@@ -167,6 +167,16 @@ class CampaignWorkers:
         except queue.Empty:
             return None
 
+    def terminate(self) -> None:
+        """End every worker now (SIGTERM), without waiting for the trial in flight."""
+        for p in self.procs:
+            if p.is_alive():
+                p.terminate()
+        for p in self.procs:
+            p.join(2.0)
+            if p.is_alive():
+                p.kill()
+
     def close(self, timeout_s: float = 10.0) -> None:
         for _ in self.procs:
             self.jobs.put(None)

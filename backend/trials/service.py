@@ -2,7 +2,9 @@
 
 Both claim the robot runtime, so nothing else runs meanwhile (409). Every trial is a row
 before it starts (``running``) and is finished with its outcome and arrays; a trial cut
-short by e-stop or cancel is stored as ``stopped`` and counts in no tally.
+short by e-stop or cancel is stored as ``stopped`` and counts in no tally. A campaign's
+trials are created as they are scheduled (:mod:`.campaign_run`); an interrupted, cancelled
+or stopped campaign can be resumed, running only its missing trials.
 """
 
 from __future__ import annotations
@@ -18,11 +20,11 @@ from tactilab.robot.sim.cell import MatchPose, THESIS_POSES
 from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
 from tactilab.backend.demos.catalog import validate_pose_label
 from tactilab.backend.cell.hardware_link import SimulatorOnly
-from tactilab.backend.views.live_sources import FeedSource
 from tactilab.backend.training.policies import PolicyCache, get_policy
 from tactilab.backend.cell.supervisor import CellSupervisor
 from tactilab.backend.trials import store
-from tactilab.backend.trials.campaign import STANDARD_PERTURBATIONS, CampaignWorkers
+from tactilab.backend.trials.campaign import STANDARD_PERTURBATIONS
+from tactilab.backend.trials.campaign_run import CampaignRun, campaign_pose_list, check_campaign_limits, missing_slots, plan_slots
 from tactilab.backend.trials.hardware_rollout import run_policy_trial_on_cell
 from tactilab.backend.trials.rollout import RolloutConfig, run_policy_trial
 
@@ -68,7 +70,7 @@ class TrialService:
         self.policies = policies or PolicyCache()
         self.rollout = rollout or RolloutConfig()
         self._live: _Live | None = None
-        self._campaign: dict | None = None
+        self._campaign: CampaignRun | None = None
         self._lock = threading.Lock()
         self.view = None
         """The 3D view (``set_predicted``) that shows each new chunk of a live trial."""
@@ -105,14 +107,17 @@ class TrialService:
                 shown[0] = last
                 self.view.set_predicted(last.actions[:, :3])
 
+        def stopped() -> bool:  # the latch itself, not only the activity's stop: that one is set a moment later
+            return live.stop.is_set() or self.runtime.estopped
+
         def run() -> None:
             try:
                 pose = MatchPose(request.coverage_mm, request.angle_deg)
                 if self.runtime.on_hardware:
                     rec = run_policy_trial_on_cell(policy, self.runtime.hardware_cell(), pose, seed, self.rollout,
-                                                   stop=live.stop.is_set, on_progress=on_progress)
+                                                   stop=stopped, on_progress=on_progress)
                 else:
-                    rec = run_policy_trial(policy, pose, seed, request.perturbations, self.rollout, stop=live.stop.is_set,
+                    rec = run_policy_trial(policy, pose, seed, request.perturbations, self.rollout, stop=stopped,
                                            on_cell=on_cell, on_progress=on_progress, realtime=realtime)
                 rel = store.save_artifact(self.data_dir, live.trial_id, rec.arrays())
                 store.finish_trial(self.sessions, live.trial_id, rec.summary(), rel)
@@ -148,115 +153,113 @@ class TrialService:
         """Log a perturbation; on the live simulated trial it is also applied (from ``start_s``, default now).
 
         On hardware the operator performs the perturbation; it is logged (``applied`` False: the
-        software did not apply it) at the given time, default now on the trial's clock."""
-        store.get_trial(self.sessions, trial_id)  # 404 first
+        software did not apply it) at the given time, default now on the trial's clock. A trial
+        that is not running has no "now": a perturbation logged on it needs its ``start_s``, at
+        most the trial's end (ValueError naming ``start`` otherwise)."""
+        trial = store.get_trial(self.sessions, trial_id)  # 404 first
         if kind not in store.PERTURBATION_KINDS:
             raise ValueError(f"type must be one of {', '.join(store.PERTURBATION_KINDS)}, got {kind!r}")
         with self._lock:
             live = self._live if self._live is not None and self._live.trial_id == trial_id else None
-        applied = False
-        if live is not None and self.runtime.on_hardware:
-            live = None
-        if live is not None:
-            with self._lock:
-                cell = live.cell
-                now = cell.time_s() if cell is not None else 0.0
-                start_s = now if start_s is None else max(start_s, now)
-                p = Perturbation(PerturbationKind(kind), duration_s=duration_s, magnitude=magnitude, at_s=start_s)
-                if cell is not None:
-                    cell.perturbations.add(p)
-                else:  # the trial is still building its cell
-                    live.pending.append(p)
-            applied = True
-        return store.log_perturbation(self.sessions, trial_id, kind, 0.0 if start_s is None else start_s, duration_s,
-                                      magnitude, source=source, applied=applied)
+        if live is None:
+            start_s = _after_the_fact_start(trial, start_s)
+            return store.log_perturbation(self.sessions, trial_id, kind, start_s, duration_s, magnitude, source=source)
+        if self.runtime.on_hardware:
+            activity = self.runtime.activity or {}
+            now = float(activity.get("progress", {}).get("t_s", 0.0))
+            return store.log_perturbation(self.sessions, trial_id, kind, now if start_s is None else start_s, duration_s,
+                                          magnitude, source=source)
+        with self._lock:
+            cell = live.cell
+            now = cell.time_s() if cell is not None else 0.0
+            start_s = now if start_s is None else max(start_s, now)
+            p = Perturbation(PerturbationKind(kind), duration_s=duration_s, magnitude=magnitude, at_s=start_s)
+            if cell is not None:
+                cell.perturbations.add(p)
+            else:  # the trial is still building its cell
+                live.pending.append(p)
+        return store.log_perturbation(self.sessions, trial_id, kind, start_s, duration_s, magnitude, source=source,
+                                      applied=True)
 
     # --- campaigns ----------------------------------------------------------------------------
     def start_campaign(self, request: CampaignRequest) -> int:
         """Run policy × poses × N trials in worker processes; returns the campaign id."""
         if self.runtime.on_hardware:
             raise SimulatorOnly("campaigns run in the simulator; on hardware run trials one at a time (POST /api/trials)")
+        check_campaign_limits(len(request.poses), request.trials_per_pose)
         for pose in request.poses:
             validate_pose_label(pose.coverage_mm, pose.angle_deg)
         if request.perturbation is not None and request.perturbation not in STANDARD_PERTURBATIONS:
             raise ValueError(f"perturbation must be one of {', '.join(STANDARD_PERTURBATIONS)}, got {request.perturbation!r}")
-        if request.trials_per_pose < 1:
-            raise ValueError("trials_per_pose must be >= 1")
         info = get_policy(self.sessions, request.policy_id)
-        state = {"cancel": threading.Event(), "done": threading.Event(), "id": None, "total": 0, "finished": 0, "successes": 0}
-        activity = self.runtime.claim("campaign", "campaign (starting)", stop=state["cancel"].set)
+        cancel = threading.Event()
+        activity = self.runtime.claim("campaign", "campaign (starting)", stop=cancel.set)
         try:
-            plan = {"poses": [[p.coverage_mm, p.angle_deg] for p in request.poses], "trials_per_pose": request.trials_per_pose,
-                    "perturbation": request.perturbation, "seed": request.seed}
+            plan = {"poses": campaign_pose_list(request.poses), "trials_per_pose": request.trials_per_pose,
+                    "perturbation": request.perturbation, "seed": request.seed, "workers": request.workers}
             campaign_id = store.create_campaign(self.sessions, request.policy_id, plan, request.name)
         except BaseException:
             self.runtime.release(activity)
             raise
-        state["id"] = campaign_id
-        activity.ref = f"campaign {campaign_id}"
-        jobs = [(p.coverage_mm, p.angle_deg, request.seed + 1000 * k + i) for k in range(request.trials_per_pose)
-                for i, p in enumerate(request.poses)]
-        state["total"] = len(jobs)
-        activity.progress.update(campaign_id=campaign_id, total=len(jobs), finished=0, successes=0)
+        slots = plan_slots(plan["poses"], request.trials_per_pose, request.seed)
+        return self._launch(CampaignRun(self.runtime, self.sessions, self.data_dir, self.rollout, info.export_dir,
+                                        request.policy_id, campaign_id, request.perturbation, slots, request.workers,
+                                        activity, cancel=cancel))
 
-        def run() -> None:
-            feed = FeedSource()
-            workers = None
-            final = "complete"
-            try:
-                workers = CampaignWorkers(info.export_dir, self.data_dir, request.workers, self.rollout)
-                feed.estop_flag = workers.estop_flag
-                self.runtime.show(feed)
-                for c, a, seed in jobs:
-                    tid = store.create_trial(self.sessions, request.policy_id, c, a, seed, campaign_id, request.perturbation)
-                    workers.submit(tid, c, a, seed, request.perturbation)
+    def resume_campaign(self, campaign_id: int, workers: int | None = None) -> dict:
+        """Run the missing trials of a campaign that is not running (interrupted, cancelled, stopped, failed).
 
-                def poll() -> None:
-                    nonlocal final
-                    if state["cancel"].is_set():
-                        workers.cancel_flag.value = 1
-                        final = "cancelled"
-                    if self.runtime.estopped:
-                        workers.estop_flag.value = 1
-                    item = workers.next_feed()
-                    if item is not None:
-                        feed.update(item[1], item[2])
+        Returns ``{"id", "missing"}``; KeyError for an unknown campaign, ValueError when it is
+        running or already complete."""
+        campaign = store.get_campaign(self.sessions, campaign_id)
+        if campaign["state"] in ("running", "complete"):
+            raise ValueError(f"campaign {campaign_id} is {campaign['state']}; only a campaign that did not finish can be resumed")
+        plan = campaign["plan"]
+        slots = missing_slots(self.sessions, campaign_id, plan_slots(plan["poses"], plan["trials_per_pose"], plan["seed"]))
+        info = get_policy(self.sessions, campaign["policy_id"])
+        cancel = threading.Event()
+        activity = self.runtime.claim("campaign", f"campaign {campaign_id}", stop=cancel.set)
+        store.set_campaign_state(self.sessions, campaign_id, "running")
+        self._launch(CampaignRun(self.runtime, self.sessions, self.data_dir, self.rollout, info.export_dir, campaign["policy_id"],
+                                 campaign_id, plan.get("perturbation"), slots, workers or int(plan.get("workers", 2)),
+                                 activity, cancel=cancel))
+        return {"id": campaign_id, "missing": len(slots)}
 
-                def counted(kind: str, row: dict | None) -> None:
-                    if kind != "skipped":
-                        state["finished"] += 1
-                    state["successes"] += bool(row and row["success"])
-                    activity.progress.update(finished=state["finished"], successes=state["successes"])
+    def _launch(self, run: CampaignRun) -> int:
+        run.activity.ref = f"campaign {run.campaign_id}"
+        run.activity.progress.update(campaign_id=run.campaign_id, total=run.total, finished=0, successes=0)
 
-                workers.record_results(self.sessions, poll, counted, timeout_s=0.02)
-            except Exception as exc:
-                final = f"failed: {type(exc).__name__}: {exc}"
-            finally:
-                if workers is not None:
-                    workers.close()
-                store.set_campaign_state(self.sessions, campaign_id, final.split(":")[0])  # complete / cancelled / failed
-                state["final"] = final
-                state["done"].set()
-                with self._lock:
+        def forget() -> None:
+            with self._lock:
+                if self._campaign is run:
                     self._campaign = None
-                self.runtime.show(None)
-                self.runtime.release(activity)
 
         with self._lock:
-            self._campaign = state
-        threading.Thread(target=run, name=f"campaign-{campaign_id}", daemon=True).start()
-        return campaign_id
+            self._campaign = run
+        threading.Thread(target=run.run, args=(forget,), name=f"campaign-{run.campaign_id}", daemon=True).start()
+        return run.campaign_id
 
     def wait_campaign(self, timeout_s: float | None = None) -> dict | None:
         with self._lock:
-            state = self._campaign
-        if state is None:
+            run = self._campaign
+        if run is None:
             return None
-        state["done"].wait(timeout_s)
-        return {k: state.get(k) for k in ("id", "total", "finished", "successes", "final")}
+        run.done.wait(timeout_s)
+        return run.summary()
 
     def cancel_campaign(self) -> None:
         with self._lock:
-            state = self._campaign
-        if state is not None:
-            state["cancel"].set()
+            run = self._campaign
+        if run is not None:
+            run.cancel.set()
+
+
+def _after_the_fact_start(trial: dict, start_s: float | None) -> float:
+    """The start of a perturbation logged on a trial that is not running: given, and within the trial."""
+    end_s = (trial.get("events") or {}).get("end_t_s")
+    if start_s is None:
+        ended = f"ended at {end_s:.2f} s" if end_s is not None else f"is {trial['status']}"
+        raise ValueError(f"start: trial {trial['id']} {ended}; give the time the perturbation began (s on the trial's clock)")
+    if end_s is not None and start_s > end_s:
+        raise ValueError(f"start: {start_s:g} s is after trial {trial['id']} ended ({end_s:.2f} s)")
+    return start_s

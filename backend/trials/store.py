@@ -6,6 +6,7 @@ Each function is one transaction: a bad request raises before anything is writte
 from __future__ import annotations
 
 import io
+import math
 import os
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from tactilab.robot.sim.outcome import FAILURE_MODES
 from tactilab.robot.sim.perturbation import PerturbationKind
 from tactilab.backend.demos.catalog import validate_pose_label
 from tactilab.backend.training.policies import UnknownPolicy
-from tactilab.backend.storage.models import CampaignRow, PerturbationRow, PolicyRow, TrialRow, iso_utc
+from tactilab.backend.storage.models import CampaignRow, OutcomeLogRow, PerturbationRow, PolicyRow, TrialRow, iso_utc
 
 OPERATOR_OUTCOMES = ("success",) + tuple(o.value for o in FAILURE_MODES)
 """What an operator can log: success or one failure mode."""
@@ -57,7 +58,8 @@ def create_trial(sessions: sessionmaker, policy_id: int, coverage_mm: float, ang
         if session.get(PolicyRow, policy_id) is None:
             raise UnknownPolicy(f"no policy {policy_id}")
         row = TrialRow(policy_id=policy_id, campaign_id=campaign_id, coverage_class_mm=coverage_mm,
-                       angle_class_deg=angle_deg, seed=seed, perturbation_kind=perturbation_kind, plan_key=plan_key)
+                       angle_class_deg=angle_deg, seed=seed, perturbation_kind=perturbation_kind, plan_key=plan_key,
+                       owner_pid=os.getpid())
         session.add(row)
         session.flush()
         return row.id
@@ -117,11 +119,12 @@ def finish_trial(sessions: sessionmaker, trial_id: int, summary: dict, artifact_
         return trial_dict(row)
 
 
-def fail_trial(sessions: sessionmaker, trial_id: int, message: str) -> None:
+def fail_trial(sessions: sessionmaker, trial_id: int, message: str, status: str = "failed") -> None:
+    """End a trial that produced no outcome (``failed``, or ``cancelled`` before it ran); ``message`` joins its note."""
     with sessions() as session, session.begin():
         row = session.get(TrialRow, trial_id)
         if row is not None:
-            row.status = "failed"
+            row.status = status
             row.operator_note = (row.operator_note + "\n" if row.operator_note else "") + message
 
 
@@ -144,26 +147,52 @@ def list_trials(sessions: sessionmaker, policy_id: int | None = None, campaign_i
         return [trial_dict(r, with_perturbations=False) for r in session.scalars(q)]
 
 
-def log_outcome(sessions: sessionmaker, trial_id: int, outcome: str, note: str = "") -> dict:
-    """The operator's verdict; it overrides the automatic one in every tally."""
+def log_outcome(sessions: sessionmaker, trial_id: int, outcome: str, note: str = "", source: str = "api") -> dict:
+    """Append the operator's verdict to the trial's outcome log; the latest verdict is the trial's
+    effective operator outcome and overrides the automatic one in every tally.
+
+    Returns the trial (with the effective outcome) and ``logged``: the row just appended."""
     if outcome not in OPERATOR_OUTCOMES:
         raise ValueError(f"outcome must be one of {', '.join(OPERATOR_OUTCOMES)}, got {outcome!r}")
     with sessions() as session, session.begin():
         row = session.get(TrialRow, trial_id)
         if row is None:
             raise UnknownTrial(f"no trial {trial_id}")
-        row.operator_outcome = outcome
-        row.success = outcome == "success"
-        if note:
-            row.operator_note = note
+        entry = OutcomeLogRow(trial_id=trial_id, outcome=outcome, note=note, source=source)
+        session.add(entry)
         session.flush()
-        return trial_dict(row, with_perturbations=False)
+        # The write lock is held from the insert to the commit, so the highest id is the latest verdict.
+        latest = session.scalars(select(OutcomeLogRow).where(OutcomeLogRow.trial_id == trial_id)
+                                 .order_by(OutcomeLogRow.id.desc()).limit(1)).one()
+        row.operator_outcome = latest.outcome
+        row.success = latest.outcome == "success"
+        if latest.note:
+            row.operator_note = latest.note
+        session.flush()
+        return trial_dict(row, with_perturbations=False) | {"logged": outcome_entry_dict(entry)}
+
+
+def outcome_entry_dict(entry: OutcomeLogRow) -> dict:
+    return {"id": entry.id, "trial_id": entry.trial_id, "outcome": entry.outcome, "note": entry.note,
+            "source": entry.source, "at": iso_utc(entry.created_at)}
+
+
+def outcome_log(sessions: sessionmaker, trial_id: int) -> list[dict]:
+    """Every verdict logged on the trial, oldest first (404 for an unknown trial)."""
+    with sessions() as session:
+        if session.get(TrialRow, trial_id) is None:
+            raise UnknownTrial(f"no trial {trial_id}")
+        rows = session.scalars(select(OutcomeLogRow).where(OutcomeLogRow.trial_id == trial_id).order_by(OutcomeLogRow.id))
+        return [outcome_entry_dict(r) for r in rows]
 
 
 def log_perturbation(sessions: sessionmaker, trial_id: int, kind: str, start_s: float, duration_s: float,
                      magnitude: float, source: str = "api", applied: bool = False) -> dict:
+    """Store a perturbation at ``start_s`` s of the trial's clock (finite, ≥ 0)."""
     if kind not in PERTURBATION_KINDS:
         raise ValueError(f"type must be one of {', '.join(PERTURBATION_KINDS)}, got {kind!r}")
+    if not (math.isfinite(start_s) and start_s >= 0.0):
+        raise ValueError(f"start must be a finite time >= 0 s on the trial's clock, got {start_s!r}")
     with sessions() as session, session.begin():
         row = session.get(TrialRow, trial_id)
         if row is None:
@@ -197,23 +226,49 @@ def create_campaign(sessions: sessionmaker, policy_id: int, plan: dict, name: st
     with sessions() as session, session.begin():
         if session.get(PolicyRow, policy_id) is None:
             raise UnknownPolicy(f"no policy {policy_id}")
-        row = CampaignRow(policy_id=policy_id, plan=plan, name=name)
+        row = CampaignRow(policy_id=policy_id, plan=plan, name=name, owner_pid=os.getpid())
         session.add(row)
         session.flush()
         return row.id
 
 
 def set_campaign_state(sessions: sessionmaker, campaign_id: int, state: str) -> None:
+    """``running`` takes ownership for this process; any other state ends it."""
     with sessions() as session, session.begin():
         row = session.get(CampaignRow, campaign_id)
         if row is not None:
             row.state = state
+            row.owner_pid = os.getpid() if state == "running" else None
+
+
+def campaign_dict(row: CampaignRow, done: int, complete: int) -> dict:
+    plan = row.plan or {}
+    return {"id": row.id, "policy_id": row.policy_id, "name": row.name, "plan": plan, "state": row.state,
+            "trials_done": done, "trials_complete": complete,
+            "trials_planned": len(plan.get("poses", [])) * int(plan.get("trials_per_pose", 0)),
+            "resumable": row.state not in ("running", "complete"), "created_at": iso_utc(row.created_at)}
+
+
+def _campaign_counts(session, where=()) -> tuple[dict, dict]:
+    done = dict(session.execute(select(TrialRow.campaign_id, func.count()).where(TrialRow.status != "running", *where)
+                                .group_by(TrialRow.campaign_id)).all())
+    complete = dict(session.execute(select(TrialRow.campaign_id, func.count(func.distinct(TrialRow.plan_key)))
+                                    .where(TrialRow.status == "complete", *where).group_by(TrialRow.campaign_id)).all())
+    return done, complete
 
 
 def list_campaigns(sessions: sessionmaker) -> list[dict]:
+    """Every campaign, newest first, with how many of its planned trials are done and complete."""
     with sessions() as session:
         rows = session.scalars(select(CampaignRow).order_by(CampaignRow.id.desc())).all()
-        done = dict(session.execute(select(TrialRow.campaign_id, func.count()).where(TrialRow.status != "running")
-                                    .group_by(TrialRow.campaign_id)).all())
-        return [{"id": r.id, "policy_id": r.policy_id, "name": r.name, "plan": r.plan, "state": r.state,
-                 "trials_done": int(done.get(r.id, 0)), "created_at": iso_utc(r.created_at)} for r in rows]
+        done, complete = _campaign_counts(session)
+        return [campaign_dict(r, int(done.get(r.id, 0)), int(complete.get(r.id, 0))) for r in rows]
+
+
+def get_campaign(sessions: sessionmaker, campaign_id: int) -> dict:
+    with sessions() as session:
+        row = session.get(CampaignRow, campaign_id)
+        if row is None:
+            raise KeyError(f"no campaign {campaign_id}")
+        done, complete = _campaign_counts(session, (TrialRow.campaign_id == campaign_id,))
+        return campaign_dict(row, int(done.get(row.id, 0)), int(complete.get(row.id, 0)))
