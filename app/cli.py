@@ -128,6 +128,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
         result = bench_api(duration_s=args.duration, rate_hz=args.rate, workers=args.campaign_workers,
                            export_dir=args.policy, progress=say, campaign=not args.no_campaign,
                            windows=args.repeats)
+    elif args.what == "faults":
+        from tactilab.app.faults_bench import bench_faults
+
+        def say(msg: str) -> None:
+            if not args.json or sys.stderr.isatty():
+                print(f"  {msg}", file=sys.stderr, flush=True)
+
+        result = bench_faults(progress=say, flood_s=args.duration, export_dir=args.policy)
     else:  # argparse restricts choices; kept for clarity
         raise AssertionError(args.what)
     if not args.json:
@@ -172,12 +180,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_doctor_command(sub)
 
     bench = sub.add_parser("bench", help="benchmarks; --json prints one JSON object on the last line")
-    bench.add_argument("what", choices=["sim", "demonstrator", "dataset", "train", "inference", "api"])
+    bench.add_argument("what", choices=["sim", "demonstrator", "dataset", "train", "inference", "api", "faults"])
     bench.add_argument("--json", action="store_true")
     bench.add_argument("--repeats", type=int, default=3, help="sim/dataset: repeats for the median; api: load windows")
     bench.add_argument("--seeds", type=int, default=20, help="demonstrator: seeds per pose")
     bench.add_argument("--workers", type=int, default=2, help="demonstrator: worker processes")
-    bench.add_argument("--duration", type=float, default=10.0, help="api: seconds of load")
+    bench.add_argument("--duration", type=float, default=10.0, help="api: seconds of load; faults: seconds of the GET flood")
     bench.add_argument("--rate", type=float, default=200.0, help="api: requests per second (half state reads, half outcome posts)")
     bench.add_argument("--campaign-workers", type=int, default=1, help="api: trial worker processes of the background campaign")
     bench.add_argument("--no-campaign", action="store_true", help="api: the same load on an idle server (the baseline)")

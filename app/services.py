@@ -110,7 +110,7 @@ def get_services(request: Request) -> Services:
     return request.app.state.services
 
 
-def get_runtime(request: Request) -> CellSupervisor:
+async def get_runtime(request: Request) -> CellSupervisor:
     return request.app.state.services.runtime
 
 

@@ -4,9 +4,9 @@ The plan (poses × trials per pose) is a list of numbered slots; slot ``j`` alwa
 same pose and seed, and its trial carries ``plan_key = "campaign:<id>:<j>"``, so a resumed
 campaign knows which slots are still missing. Only a small window of trials exists ahead
 of the workers (:data:`WINDOW_PER_WORKER` each): a campaign of any size starts at once, and
-a cancel or an e-stop ends it within a poll (20 ms) — the trials not yet run are marked
-(``cancelled`` / ``stopped``) in one statement, the workers, whose robots already hold
-(shared e-stop flag), are ended rather than waited for.
+a cancel or an e-stop ends it within a poll (20 ms): the workers, whose robots already hold
+(shared e-stop flag), are ended rather than waited for, and the trials not run to their end
+are marked (``cancelled`` / ``stopped``) with the campaign's state in one transaction.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from sqlalchemy.orm import sessionmaker
 
 from tactilab.robot.sim.cell import MatchPose
 from tactilab.backend.cell.supervisor import Activity, CellSupervisor
-from tactilab.backend.storage.models import TrialRow
+from tactilab.backend.storage.models import CampaignRow, TrialRow
 from tactilab.backend.trials import store
 from tactilab.backend.trials.campaign import CampaignWorkers
 from tactilab.backend.trials.rollout import RolloutConfig
@@ -173,21 +173,22 @@ class CampaignRun:
         self.activity.progress.update(finished=self.finished, successes=self.successes)
 
     def _end(self, final: str) -> None:
-        """Mark what never ran, store the state, end the workers, give the robot back."""
-        unrun = list(self._queued)
-        if unrun:
-            status = "stopped" if final == "stopped" else "cancelled" if final == "cancelled" else "interrupted"
-            with self.sessions() as session, session.begin():
-                session.execute(update(TrialRow).where(TrialRow.id.in_(unrun), TrialRow.status == "running")
-                                .values(status=status, owner_pid=None))
-        store.set_campaign_state(self.sessions, self.campaign_id, final.split(":")[0])
-        self.final = final
+        """End the workers, store what never ran and the campaign's state (one transaction), give the robot back."""
         if self._pool is not None:
             if final == "complete":
                 self._pool.close()
             else:  # the robots hold (e-stop flag) or no trial is wanted any more: do not wait for them
                 self._pool.terminate()
         self.runtime.show(None)
+        unrun = list(self._queued)
+        status = "stopped" if final == "stopped" else "cancelled" if final == "cancelled" else "interrupted"
+        with self.sessions() as session, session.begin():
+            for start in range(0, len(unrun), 500):
+                session.execute(update(TrialRow).where(TrialRow.id.in_(unrun[start:start + 500]), TrialRow.status == "running")
+                                .values(status=status, owner_pid=None))
+            session.execute(update(CampaignRow).where(CampaignRow.id == self.campaign_id)
+                            .values(state=final.split(":")[0], owner_pid=None))
+        self.final = final
         self.runtime.release(self.activity)
         self.done.set()
 
