@@ -5,43 +5,26 @@ campaign of a tiny exported policy in worker processes; meanwhile a loopback cli
 ``GET /api/robot/state`` and ``POST /api/trials/{id}/outcome`` open-loop at ``rate_hz``
 (each request starts on schedule, whether or not earlier ones returned) and one WebSocket
 client per sensor counts the JPEG frames it receives. Afterwards every acknowledged outcome
-post is checked in the database (``lost_rows``: acknowledged but not stored).
+post is looked up in its trial's append-only outcome log (``lost_rows``: acknowledged but not
+logged). ``capacity_rps``: the highest rate of a sweep at which p99 ≤ 50 ms and at most 1 %
+of the requests were shed (503), on the machine it runs on.
 """
 
 from __future__ import annotations
 
 import asyncio
-import os
-import socket
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from tactilab.app.bench_server import ServerProcess, cpu_model
+
 SENSORS = ("realsense", "gelsight", "evetac")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_up(base: str, timeout_s: float = 60.0) -> None:
-    import httpx
-
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{base}/api/health", timeout=1.0).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError("server did not come up")
+CAPACITY_P99_MS = 50.0
+CAPACITY_MAX_SHED = 0.01
+CAPACITY_RATES = (50.0, 100.0, 150.0, 200.0, 300.0, 400.0)
 
 
 async def _load(base: str, token: str, trial_ids: list[int], rate_hz: float, duration_s: float) -> dict:
@@ -51,7 +34,8 @@ async def _load(base: str, token: str, trial_ids: list[int], rate_hz: float, dur
     headers = {"Authorization": f"Bearer {token}"}
     lat = {"get_state": [], "post_outcome": []}
     errors = {"get_state": 0, "post_outcome": 0}
-    acked: dict[int, str] = {}
+    shed = {"get_state": 0, "post_outcome": 0}
+    acked: list[tuple[int, int, str]] = []
     frames = {s: 0 for s in SENSORS}
     stop = asyncio.Event()
 
@@ -84,9 +68,11 @@ async def _load(base: str, token: str, trial_ids: list[int], rate_hz: float, dur
                 r = await client.post(f"/api/trials/{tid}/outcome", json={"outcome": "success" if k % 3 else "weak_strike", "note": note},
                                       headers=headers)
                 if r.status_code == 200:
-                    acked[tid] = note
+                    acked.append((tid, r.json()["logged"]["id"], note))
             if r.status_code == 200:
                 lat[kind].append((time.perf_counter() - t0) * 1e3)
+            elif r.status_code == 503:  # shed: answered at once, counted apart from errors
+                shed[kind] += 1
             else:
                 errors[kind] += 1
 
@@ -103,22 +89,113 @@ async def _load(base: str, token: str, trial_ids: list[int], rate_hz: float, dur
         fps = {s: (frames[s] - start_frames[s]) / elapsed for s in SENSORS}
         stop.set()
         await asyncio.gather(*watchers, return_exceptions=True)
-        stored = {}
-        for tid in acked:
-            r = await client.get(f"/api/trials/{tid}")
-            stored[tid] = r.json().get("operator_note") if r.status_code == 200 else None
-    lost = sum(1 for tid, note in acked.items() if stored.get(tid) != note)
-    return {"lat": lat, "errors": errors, "elapsed_s": elapsed, "requests": n, "fps": fps, "lost_rows": lost,
-            "acked_trials": len(acked)}
+        logged = set()
+        for tid in {a[0] for a in acked}:
+            r = await client.get(f"/api/trials/{tid}/outcomes")
+            logged |= {(tid, e["id"], e["note"]) for e in r.json()} if r.status_code == 200 else set()
+    lost = sum(1 for a in acked if a not in logged)
+    return {"lat": lat, "errors": errors, "shed": shed, "elapsed_s": elapsed, "requests": n, "fps": fps, "lost_rows": lost,
+            "acked_posts": len(acked)}
 
 
-def bench_api(duration_s: float = 10.0, rate_hz: float = 200.0, workers: int = 1, export_dir: str | None = None,
-              progress=None, campaign: bool = True, windows: int = 3) -> dict:
+def _start_load_target(server: ServerProcess, export_dir: str, workers: int, campaign: bool, say) -> tuple[int, list[int]]:
+    """Register the policy and start the background campaign (or, for the baseline, make a few
+    trial rows and cancel); returns the campaign id and its trial ids once the feed flows."""
+    import httpx
+
+    base, headers = server.base, server.headers
+    pid = httpx.post(f"{base}/api/policies", json={"export_dir": export_dir, "name": "bench"}, headers=headers).json()["id"]
+    r = httpx.post(f"{base}/api/campaigns", headers=headers, timeout=30.0,
+                   json={"policy_id": pid, "trials_per_pose": 20, "workers": workers if campaign else 1, "name": "bench"})
+    r.raise_for_status()
+    campaign_id = r.json()["id"]
+
+    def trial_ids() -> list[int]:
+        return [t["id"] for t in httpx.get(f"{base}/api/trials", params={"campaign_id": campaign_id, "limit": 5000}).json()]
+
+    deadline = time.monotonic() + 60
+    while not trial_ids() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if not campaign:  # baseline: the idle cell streams; the trial rows stay, the campaign ends
+        httpx.post(f"{base}/api/campaigns/cancel", headers=headers)
+    say("waiting for the live feed" if campaign else "waiting for the idle cell")
+    while time.monotonic() < deadline:
+        state = httpx.get(f"{base}/api/robot/state").json()
+        busy = state["activity"] is not None and state["activity"]["kind"] == "campaign"
+        if state.get("robot") is not None and busy == campaign:
+            break
+        time.sleep(0.2)
+    return campaign_id, trial_ids()
+
+
+def _run_windows(server: ServerProcess, trial_ids: list[int], rate_hz: float, duration_s: float, windows: int) -> list[dict]:
+    import gc
+
+    gc.disable()  # the load generator's own collector pauses would read as server latency
+    try:
+        return [asyncio.run(_load(server.base, server.token, trial_ids, rate_hz, duration_s)) for _ in range(max(1, windows))]
+    finally:
+        gc.enable()
+
+
+def _pct(values, q):
+    return round(float(np.percentile(values, q)), 2) if values else None
+
+
+def _med(values):
+    return round(float(np.median(values)), 2)
+
+
+def _window_p99(out: dict) -> float | None:
+    both = out["lat"]["get_state"] + out["lat"]["post_outcome"]
+    return _pct(both, 99)
+
+
+def capacity_sweep(server: ServerProcess, trial_ids: list[int], rates: tuple[float, ...], duration_s: float, say) -> dict:
+    """One window per rate, lowest first; ``capacity_rps``: the highest rate whose p99 (both
+    kinds) is ≤ 50 ms with ≤ 1 % shed, before the first rate that misses (None if the lowest does)."""
+    capacity, sweep = None, []
+    for rate in sorted(rates):
+        say(f"capacity: {rate:g} requests/s")
+        out = _run_windows(server, trial_ids, rate, duration_s, 1)[0]
+        p99 = _window_p99(out)
+        shed = sum(out["shed"].values()) / max(1, out["requests"])
+        sweep.append({"rate_hz": rate, "p99_ms": p99, "shed_fraction": round(shed, 4)})
+        if p99 is None or p99 > CAPACITY_P99_MS or shed > CAPACITY_MAX_SHED or sum(out["errors"].values()):
+            break
+        capacity = rate
+    return {"capacity_rps": capacity, "capacity_sweep": sweep}
+
+
+def _summary(outs: list[dict]) -> dict:
+    p99 = {k: [_pct(o["lat"][k], 99) for o in outs] for k in ("get_state", "post_outcome")}
+    fps = {s: _med([o["fps"][s] for o in outs]) for s in SENSORS}
+    return {
+        "p99_ms_get_state": _med(p99["get_state"]),
+        "p99_ms_post_outcome": _med(p99["post_outcome"]),
+        "p99_ms_get_state_worst_window": max(p99["get_state"]),
+        "p99_ms_post_outcome_worst_window": max(p99["post_outcome"]),
+        "p50_ms_get_state": _med([_pct(o["lat"]["get_state"], 50) for o in outs]),
+        "p50_ms_post_outcome": _med([_pct(o["lat"]["post_outcome"], 50) for o in outs]),
+        "requests_per_s": _med([o["requests"] / o["elapsed_s"] for o in outs]),
+        "errors": {k: sum(o["errors"][k] for o in outs) for k in ("get_state", "post_outcome")},
+        "shed": {k: sum(o["shed"][k] for o in outs) for k in ("get_state", "post_outcome")},
+        "lost_rows": sum(o["lost_rows"] for o in outs),
+        "acknowledged_posts_checked": sum(o["acked_posts"] for o in outs),
+        "stream_fps": fps,
+        "stream_fps_min": min(fps.values()),
+        "windows": len(outs),
+    }
+
+
+def bench_api(duration_s: float = 10.0, rate_hz: float = 100.0, workers: int = 1, export_dir: str | None = None,
+              progress=None, campaign: bool = True, windows: int = 3, capacity_rates: tuple[float, ...] = CAPACITY_RATES) -> dict:
     """Run the benchmark; returns the JSON-ready result (see the module docstring).
 
     The load runs in ``windows`` windows of ``duration_s`` against the same server and
     campaign; the p99s reported are the medians over the windows (the shared machine has
-    stalls of its own now and then), the worst window is reported beside them.
+    stalls of its own now and then), the worst window is reported beside them. Then the
+    capacity sweep runs one window of ``duration_s`` per rate of ``capacity_rates`` (empty: none).
     """
     import httpx
 
@@ -129,76 +206,13 @@ def bench_api(duration_s: float = 10.0, rate_hz: float = 200.0, workers: int = 1
 
         say("exporting a tiny policy")
         export_dir = str(cached_export(work / "export")[0])
-    port, token = free_port(), "bench-token"
-    base = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
-    server = subprocess.Popen([sys.executable, "-m", "tactilab.app.cli", "serve", "--port", str(port), "--data-dir", str(work / "data"),
-                               "--token", token, "--no-viser"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        _wait_up(base)
-        headers = {"Authorization": f"Bearer {token}"}
-        pid = httpx.post(f"{base}/api/policies", json={"export_dir": export_dir, "name": "bench"}, headers=headers).json()["id"]
-        if campaign:
-            r = httpx.post(f"{base}/api/campaigns", headers=headers, timeout=30.0,
-                           json={"policy_id": pid, "trials_per_pose": 20, "workers": workers, "name": "bench"})
-            r.raise_for_status()
-            campaign_id = r.json()["id"]
-            say("campaign started; waiting for its workers' first frames")
-        else:  # baseline: the idle cell streams, trial rows come from one short campaign cancelled at once
-            r = httpx.post(f"{base}/api/campaigns", headers=headers, timeout=30.0,
-                           json={"policy_id": pid, "trials_per_pose": 20, "workers": 1, "name": "rows"})
-            campaign_id = r.json()["id"]
-            httpx.post(f"{base}/api/campaigns/cancel", headers=headers)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            state = httpx.get(f"{base}/api/robot/state").json()
-            busy = state["activity"] is not None and state["activity"]["kind"] == "campaign"
-            if state.get("robot") is not None and busy == campaign:
-                break
-            time.sleep(0.2)
-        trial_ids = [t["id"] for t in httpx.get(f"{base}/api/trials", params={"campaign_id": campaign_id, "limit": 5000}).json()]
+    with ServerProcess(work / "data") as server:
+        campaign_id, trial_ids = _start_load_target(server, str(export_dir), workers, campaign, say)
         say(f"load: {rate_hz:g} requests/s for {duration_s:g} s + 3 WebSocket streams")
-        import gc
-
-        gc.disable()  # the load generator's own collector pauses would read as server latency
-        try:
-            outs = [asyncio.run(_load(base, token, trial_ids, rate_hz, duration_s)) for _ in range(max(1, windows))]
-        finally:
-            gc.enable()
-        done = sum(1 for t in httpx.get(f"{base}/api/trials", params={"campaign_id": campaign_id, "limit": 5000}).json()
+        outs = _run_windows(server, trial_ids, rate_hz, duration_s, windows)
+        capacity = capacity_sweep(server, trial_ids, capacity_rates, duration_s, say) if capacity_rates else {}
+        done = sum(1 for t in httpx.get(f"{server.base}/api/trials", params={"campaign_id": campaign_id, "limit": 5000}).json()
                    if t["status"] != "running")
-        httpx.post(f"{base}/api/campaigns/cancel", headers=headers)
-    finally:
-        server.terminate()
-        try:
-            server.wait(15)
-        except subprocess.TimeoutExpired:
-            server.kill()
-
-    def pct(v, q):
-        return round(float(np.percentile(v, q)), 2) if v else None
-
-    def med(values):
-        return round(float(np.median(values)), 2)
-
-    p99 = {k: [pct(o["lat"][k], 99) for o in outs] for k in ("get_state", "post_outcome")}
-    fps = {s: med([o["fps"][s] for o in outs]) for s in SENSORS}
-    return {
-        "p99_ms_get_state": med(p99["get_state"]),
-        "p99_ms_post_outcome": med(p99["post_outcome"]),
-        "p99_ms_get_state_worst_window": max(p99["get_state"]),
-        "p99_ms_post_outcome_worst_window": max(p99["post_outcome"]),
-        "p50_ms_get_state": med([pct(o["lat"]["get_state"], 50) for o in outs]),
-        "p50_ms_post_outcome": med([pct(o["lat"]["post_outcome"], 50) for o in outs]),
-        "requests_per_s": med([o["requests"] / o["elapsed_s"] for o in outs]),
-        "errors": {k: sum(o["errors"][k] for o in outs) for k in ("get_state", "post_outcome")},
-        "lost_rows": sum(o["lost_rows"] for o in outs),
-        "acknowledged_posts_checked": sum(o["acked_trials"] for o in outs),
-        "stream_fps": fps,
-        "stream_fps_min": min(fps.values()),
-        "windows": len(outs),
-        "campaign_trials_done": done,
-        "campaign_workers": workers if campaign else 0,
-        "duration_s": duration_s,
-    }
-
+        httpx.post(f"{server.base}/api/campaigns/cancel", headers=server.headers)
+    return {**_summary(outs), "rate_hz": rate_hz, **capacity, "campaign_trials_done": done,
+            "campaign_workers": workers if campaign else 0, "duration_s": duration_s, "cpu": cpu_model()}

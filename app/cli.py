@@ -127,7 +127,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         result = bench_api(duration_s=args.duration, rate_hz=args.rate, workers=args.campaign_workers,
                            export_dir=args.policy, progress=say, campaign=not args.no_campaign,
-                           windows=args.repeats)
+                           windows=args.repeats, capacity_rates=tuple(float(r) for r in args.capacity_rates.split(",") if r))
     elif args.what == "faults":
         from tactilab.app.faults_bench import bench_faults
 
@@ -186,7 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--seeds", type=int, default=20, help="demonstrator: seeds per pose")
     bench.add_argument("--workers", type=int, default=2, help="demonstrator: worker processes")
     bench.add_argument("--duration", type=float, default=10.0, help="api: seconds of load; faults: seconds of the GET flood")
-    bench.add_argument("--rate", type=float, default=200.0, help="api: requests per second (half state reads, half outcome posts)")
+    bench.add_argument("--rate", type=float, default=100.0, help="api: requests per second (half state reads, half outcome posts)")
+    bench.add_argument("--capacity-rates", default="50,100,150,200,300,400",
+                       help="api: rates (requests/s) of the capacity sweep, comma-separated; empty: no sweep")
     bench.add_argument("--campaign-workers", type=int, default=1, help="api: trial worker processes of the background campaign")
     bench.add_argument("--no-campaign", action="store_true", help="api: the same load on an idle server (the baseline)")
     bench.add_argument("--policy", default=None, help="api: export folder to run (default: a tiny untrained export)")

@@ -28,28 +28,7 @@ import time
 from pathlib import Path
 
 from tactilab.app.bench_http import RawConnection, flood
-from tactilab.app.bench_server import ServerProcess
-
-
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), printed beside absolute figures."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown"
-
-
-def register_policy(server: ServerProcess, export_dir: str, name: str = "bench") -> int:
-    import httpx
-
-    r = httpx.post(f"{server.base}/api/policies", json={"export_dir": str(export_dir), "name": name}, headers=server.headers)
-    r.raise_for_status()
-    return r.json()["id"]
+from tactilab.app.bench_server import ServerProcess, cpu_model, register_policy
 
 
 def timed_estop(conn: RawConnection, headers: dict) -> float:

@@ -8,7 +8,7 @@ import asyncio
 import time
 from pathlib import Path
 
-from tactilab.app.bench_server import ServerProcess
+from tactilab.app.bench_server import ServerProcess, register_policy
 
 
 def wait_for(predicate, timeout_s: float, what: str, period_s: float = 0.05):
@@ -63,8 +63,6 @@ def kill_mid_recording(server: ServerProcess) -> None:
 def measure_restarts(data_dir: Path, export_dir: str, posts: int = 1000, progress=None) -> dict:
     """Kill -9 mid-campaign, mid-recording and latched, restarting after each; then the outcome log."""
     import httpx
-
-    from tactilab.app.faults_bench import register_policy
 
     say = progress or (lambda _m: None)
     server = ServerProcess(data_dir).start()
