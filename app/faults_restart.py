@@ -33,7 +33,8 @@ def running_rows(server: ServerProcess) -> dict:
 
 
 def kill_mid_campaign(server: ServerProcess, policy_id: int, trials_per_pose: int = 2) -> int:
-    """Start a campaign, wait for its first finished trial, SIGKILL the server; returns the campaign id."""
+    """Start a campaign of the 18 thesis poses × ``trials_per_pose``, wait for its first finished
+    trial, SIGKILL the server (and its workers); returns the campaign id."""
     import httpx
 
     r = httpx.post(f"{server.base}/api/campaigns", headers=server.headers, timeout=30.0,
