@@ -435,3 +435,25 @@ def test_hardware_live_streams_and_a_kinesthetic_demo_labelled_by_the_operator(h
     assert [(d["status"], d["outcome"], d["dataset"]) for d in demos] == [("complete", "broken", "lab")]
     tab.screenshot("demos_hardware")
     tab.assert_no_console_errors()
+
+
+def test_trials_page_lists_an_interrupted_campaign_and_resumes_it(server, context, policy):
+    from tactilab.backend.storage.models import CampaignRow
+
+    with server.services.sessions() as session, session.begin():
+        row = CampaignRow(policy_id=policy["id"], name="crashed", state="interrupted",
+                          plan={"poses": [[7.0, -20.0]], "trials_per_pose": 1, "perturbation": None, "seed": 0, "workers": 1})
+        session.add(row)
+        session.flush()
+        cid = row.id
+    tab = open_tab(context, server.url + "/trials")
+    page = tab.page
+    page.click("#campaign-box summary")
+    entry = page.locator(f".unfinished-campaign[data-campaign-id='{cid}']")
+    expect(entry).to_have_attribute("data-state", "interrupted")
+    expect(entry).to_contain_text("0/1 trials complete")
+    entry.locator(".resume-campaign-btn").click()
+    expect(page.locator(".msg-info").first).to_contain_text(f"campaign {cid} resumed: 1 missing")
+    expect(entry).to_have_count(0)  # running again: no longer listed as unfinished
+    assert server.api("GET", "/api/campaigns").json()[0]["state"] in ("running", "complete")
+    tab.assert_no_console_errors()

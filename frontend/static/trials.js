@@ -58,6 +58,20 @@ $("#campaign-form").addEventListener("submit", guard(async (ev) => {
 }));
 $("#cancel-campaign-btn").addEventListener("click", guard(async () => { await post("/api/campaigns/cancel"); info("campaign cancel requested"); }));
 
+// Campaigns that did not finish (interrupted by a crash, cancelled, e-stopped): resume runs only their missing trials.
+async function loadUnfinished() {
+  const rows = (await get("/api/campaigns")).filter((c) => c.resumable);
+  const box = $("#unfinished-campaigns");
+  box.replaceChildren(...(rows.length ? [h("h3", {}, "Campaigns that did not finish")] : []), ...rows.map((c) => h("div", {
+    class: "row unfinished-campaign", dataset: { campaignId: c.id, state: c.state } },
+  badge(c.state), h("span", {}, `campaign ${c.id}${c.name ? ` “${c.name}”` : ""}: ${c.trials_complete}/${c.trials_planned} trials complete`),
+  actionButton("Resume", async () => {
+    const res = await post(`/api/campaigns/${c.id}/resume`);
+    info(`campaign ${c.id} resumed: ${res.missing} missing trials`);
+    await loadUnfinished();
+  }, { class: "needs-robot resume-campaign-btn" }))));
+}
+
 // --- the selected trial --------------------------------------------------------------------
 function renderTrial() {
   const t = trialData;
@@ -197,15 +211,17 @@ on("activity", (state) => {
     if (a && a.kind === "trial" && a.progress && a.progress.trial_id && a.progress.trial_id !== currentTrial) background(selectTrial(a.progress.trial_id));
     background(loadRecent());
     background(refreshTrial());
+    background(loadUnfinished());
   }
 });
 
 $("#reload-policies").addEventListener("click", guard(loadPolicies));
 guard(async () => {
-  await Promise.all([loadPolicies(), loadRecent()]);
+  await Promise.all([loadPolicies(), loadRecent(), loadUnfinished()]);
   const fromUrl = Number(params.get("trial"));
   if (fromUrl) await selectTrial(fromUrl);
 })();
 every(1000, async () => { if (trialData && trialData.status === "running") await refreshTrial(); });
 every(3000, async () => { if (live.activity) await loadRecent(); });
 every(15000, loadRecent);
+every(5000, loadUnfinished);
