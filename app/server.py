@@ -21,6 +21,7 @@ from tactilab.app.security import load_or_create_token
 from tactilab.app.services import Services
 from tactilab.app.settings import Settings
 from tactilab.app.load_shed import LoadShedMiddleware
+from tactilab.app.state_read import StateReadMiddleware
 from tactilab.app.stop_path import StopPathMiddleware
 
 
@@ -64,6 +65,7 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     app.mount("/static", StaticFiles(directory=pages.FRONTEND_DIR / "static"), name="static")
     _add_error_handlers(app)
     app.add_middleware(LoadShedMiddleware, max_in_flight=settings.max_in_flight)
+    app.add_middleware(StateReadMiddleware)
     app.add_middleware(StopPathMiddleware)  # outermost of ours: the e-stop passes nothing else
     return app
 
