@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fastapi import Request
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from tactilab.backend.demos.service import DemoService
@@ -103,7 +104,10 @@ class Services:
         self.runtime.close()
         if self.live_view is not None:
             self.live_view.stop()
-        checkpoint_and_truncate(self.sessions)
+        try:
+            checkpoint_and_truncate(self.sessions)  # a clean shutdown leaves no WAL behind
+        except OperationalError:  # the database went away (a removed data folder): nothing to shrink
+            pass
 
 
 def get_services(request: Request) -> Services:
