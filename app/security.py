@@ -1,8 +1,14 @@
-"""The operator token: mutating calls need ``Authorization: Bearer <token>``; reads are open.
+"""Who may do what: mutating calls need ``Authorization: Bearer <token>``; reads are open.
 
-The bundled pages work without copying the token: pages served to a loopback client carry
-it in a ``<meta name="tactilab-token">`` tag (the server binds 127.0.0.1 unless told
-otherwise, so only programs on this machine see it).
+The bundled pages work without copying the token: a page carries it in a
+``<meta name="tactilab-token">`` tag only when both the client and the ``Host`` header are this
+machine's loopback address with this server's port. A page a browser fetched under another
+name (DNS rebinding: ``attacker.example`` resolving to 127.0.0.1) gets no token.
+
+A mutating request that carries an ``Origin`` header (every browser ``fetch`` does) must come
+from this server's own origin, else 403: another site open in the operator's browser cannot
+drive the robot even if it learned the token. Requests without ``Origin`` (scripts, curl) are
+judged by the token alone. See ``docs/security.md``.
 """
 
 from __future__ import annotations
@@ -36,17 +42,80 @@ def load_or_create_token(data_dir: Path, configured: str | None = None) -> str:
     return token
 
 
-def is_loopback(request: Request) -> bool:
-    host = request.client.host if request.client else ""
+LOOPBACK_NAMES = ("localhost",)
+
+
+def _is_loopback_name(host: str) -> bool:
+    if host in LOOPBACK_NAMES:
+        return True
     try:
-        return ipaddress.ip_address(host).is_loopback
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
-        return host in ("localhost", "testclient")
+        return False
+
+
+def is_loopback(request: Request) -> bool:
+    """The client connects from this machine."""
+    host = request.client.host if request.client else ""
+    return _is_loopback_name(host) or host == "testclient"
+
+
+def _split_host(value: str) -> tuple[str, int | None]:
+    """``"127.0.0.1:8000"`` → ``("127.0.0.1", 8000)``; ``"[::1]:80"`` → ``("::1", 80)``; port None if absent or bad."""
+    host, sep, port = value.rpartition(":")
+    if not sep or host.endswith(":") or (host.startswith("[") and not host.endswith("]")):
+        return value.strip("[]").lower(), None  # no port, or a bare IPv6 address
+    try:
+        return host.strip("[]").lower(), int(port)
+    except ValueError:
+        return host.strip("[]").lower(), None
+
+
+def server_port(request: Request) -> int | None:
+    """The port this connection reached (the server's own, also when it was started on port 0)."""
+    server = request.scope.get("server")
+    return int(server[1]) if server and server[1] is not None else None
+
+
+def host_is_this_loopback_server(request: Request) -> bool:
+    """The ``Host`` header names a loopback address with the port this server listens on."""
+    host, port = _split_host(request.headers.get("host", ""))
+    return _is_loopback_name(host) and port is not None and port == server_port(request)
+
+
+def may_receive_token(request: Request) -> bool:
+    """Pages carry the operator token only to a loopback client that asked this server by its loopback name."""
+    return is_loopback(request) and host_is_this_loopback_server(request)
+
+
+def origin_allowed(request: Request) -> bool:
+    """No ``Origin`` (not a browser), or one naming this server: its loopback address, or a trusted origin."""
+    origin = request.headers.get("origin")
+    if origin is None:
+        return True
+    scheme, sep, rest = origin.partition("://")
+    if not sep or scheme not in ("http", "https"):
+        return False
+    settings = request.app.state.settings
+    if origin.rstrip("/") in settings.trusted_origins:
+        return True
+    host, port = _split_host(rest.rstrip("/"))
+    named_host = _is_loopback_name(host) or host == settings.host.lower()
+    return named_host and port is not None and port == server_port(request)
 
 
 def require_operator(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
-    """Dependency of every mutating route: 401 without the right bearer token."""
+    """Dependency of every mutating route: 403 for a browser request from another origin, 401 without the token."""
+    if not origin_allowed(request):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "cross-origin request refused: open the dashboard from this server")
     token = request.app.state.operator_token
     if credentials is None or not secrets.compare_digest(credentials.credentials, token):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "operator token required: Authorization: Bearer <token>",
                             headers={"WWW-Authenticate": "Bearer"})
+
+
+def operator_only(*statuses: int) -> dict:
+    """Keyword arguments of a mutating route: :func:`require_operator`, and its 401 / 403 and ``statuses`` in OpenAPI."""
+    from tactilab.app.errors import error_responses
+
+    return {"dependencies": [Depends(require_operator)], "responses": error_responses(401, 403, *statuses)}

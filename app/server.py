@@ -1,4 +1,4 @@
-"""The FastAPI application: one router per resource, pages, static files, error mapping."""
+"""The FastAPI application: one router per resource, pages, static files, error mapping, input limits."""
 
 from __future__ import annotations
 
@@ -6,19 +6,20 @@ import gc
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
-from tactilab.backend.demos.catalog import UnknownPoseLabel
-from tactilab.backend.cell.hardware_link import HardwareUnavailable, SimulatorOnly
-from tactilab.backend.demos.recorder import NoRecording
-from tactilab.backend.cell.supervisor import ActivityConflict, EStopped
-from tactilab.backend.study.lock import StudyRunning
+from tactilab.app.errors import install_error_handlers
+from tactilab.app.limits import BodySizeLimit
+from tactilab.app.responses import Health
 from tactilab.app.routers import analysis, datasets, demos, jobs, pages, perturbations, policies, robot, stream, studies, trials
 from tactilab.app.security import load_or_create_token
 from tactilab.app.services import Services
 from tactilab.app.settings import Settings
+
+ROUTERS = (robot, datasets, demos, jobs, policies, trials, perturbations, analysis, studies, stream, pages)
+DESCRIPTION = ("Operator API for learning tactile skills: demos, training jobs, trials, analysis. "
+               "Mutating calls need `Authorization: Bearer <operator token>`.")
 
 
 def plotly_js_dir() -> Path:
@@ -27,83 +28,35 @@ def plotly_js_dir() -> Path:
     return Path(plotly.__file__).parent / "package_data"
 
 
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    app.state.services.start()
+    # Everything built so far lives as long as the server: keep it out of the collector's
+    # full passes, which otherwise stall requests for tens of ms under load.
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        app.state.services.close()
+
+
 def create_app(settings: Settings | None = None, services: Services | None = None, realtime: bool = True) -> FastAPI:
     """Build the app for ``settings`` (defaults from the environment); ``services`` to swap them in tests."""
     settings = settings or Settings.from_env()
-
-    @asynccontextmanager
-    async def lifespan(app: FastAPI):
-        app.state.services.start()
-        # Everything built so far lives as long as the server: keep it out of the collector's
-        # full passes, which otherwise stall requests for tens of ms under load.
-        gc.collect()
-        gc.freeze()
-        try:
-            yield
-        finally:
-            app.state.services.close()
-
-    app = FastAPI(title="tactilab", version="0.1.0", lifespan=lifespan,
-                  description="Operator API for learning tactile skills: demos, training jobs, trials, analysis. "
-                              "Mutating calls need `Authorization: Bearer <operator token>`.")
+    app = FastAPI(title="tactilab", version="0.1.0", lifespan=lifespan, description=DESCRIPTION)
     app.state.settings = settings
     app.state.services = services or Services.build(settings, realtime=realtime)
     app.state.operator_token = load_or_create_token(settings.data_dir, settings.operator_token)
 
-    @app.get("/api/health", tags=["robot"])
+    @app.get("/api/health", tags=["robot"], response_model=Health)
     def health() -> dict:
         return {"status": "ok", "robot_backend": settings.robot_backend}
 
-    for module in (robot, datasets, demos, jobs, policies, trials, perturbations, analysis, studies, stream, pages):
+    for module in ROUTERS:
         app.include_router(module.router)
     app.mount("/static/vendor", StaticFiles(directory=plotly_js_dir()), name="vendor")
     app.mount("/static", StaticFiles(directory=pages.FRONTEND_DIR / "static"), name="static")
-    _add_error_handlers(app)
+    install_error_handlers(app)
+    app.add_middleware(BodySizeLimit, max_body_bytes=settings.max_body_bytes)
     return app
-
-
-def _error(status: int, message: str, **extra) -> JSONResponse:
-    return JSONResponse({"detail": message, **extra}, status_code=status)
-
-
-def _add_error_handlers(app: FastAPI) -> None:
-    @app.exception_handler(ActivityConflict)
-    async def conflict(_r: Request, exc: ActivityConflict):
-        return _error(409, str(exc), running=exc.running)
-
-    @app.exception_handler(EStopped)
-    async def estopped(_r: Request, exc: EStopped):
-        return _error(409, str(exc))
-
-    @app.exception_handler(HardwareUnavailable)
-    async def hardware_unavailable(_r: Request, exc: HardwareUnavailable):
-        return _error(503, str(exc))
-
-    @app.exception_handler(SimulatorOnly)
-    async def simulator_only(_r: Request, exc: SimulatorOnly):
-        return _error(409, str(exc))
-
-    @app.exception_handler(StudyRunning)
-    async def study_running(_r: Request, exc: StudyRunning):
-        return _error(409, str(exc))
-
-    @app.exception_handler(NoRecording)
-    async def no_recording(_r: Request, exc: NoRecording):
-        return _error(409, str(exc))
-
-    @app.exception_handler(UnknownPoseLabel)
-    async def bad_pose(_r: Request, exc: UnknownPoseLabel):
-        field = "coverage_mm" if "coverage" in str(exc) else "angle_deg"
-        return JSONResponse({"detail": [{"loc": ["body", field], "msg": str(exc), "type": "value_error"}]}, status_code=422)
-
-    @app.exception_handler(KeyError)
-    async def not_found(_r: Request, exc: KeyError):
-        return _error(404, exc.args[0] if exc.args else "not found")
-
-    @app.exception_handler(ValueError)
-    async def bad_value(_r: Request, exc: ValueError):
-        return JSONResponse({"detail": [{"loc": ["body"], "msg": str(exc), "type": "value_error"}]}, status_code=422)
-
-    @app.exception_handler(FileNotFoundError)
-    async def missing_file(_r: Request, exc: FileNotFoundError):
-        return _error(404, str(exc))

@@ -1,21 +1,30 @@
-"""The services one server process runs, built once at start-up and reached through ``Depends``."""
+"""The services one server process runs, built once at start-up and reached through ``Depends``.
+
+Routers name what they need by type — ``trials: TrialsDep`` — and never touch the database:
+each service owns its sessions.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
-from fastapi import Request
+from fastapi import Depends, Request
 from sqlalchemy.orm import Session, sessionmaker
 
+from tactilab.backend.analysis.service import AnalysisService
+from tactilab.backend.demos.datasets import DatasetService
+from tactilab.backend.demos.replay import DemoReplay
 from tactilab.backend.demos.service import DemoService
 from tactilab.backend.demos.catalog import recover_interrupted
 from tactilab.backend.cell.hardware_link import HardwareLink
 from tactilab.backend.training.jobs import JobService
-from tactilab.backend.training.policies import PolicyCache
+from tactilab.backend.training.policies import PolicyCache, PolicyRegistry
 from tactilab.backend.cell.supervisor import CellSupervisor
 from tactilab.backend.storage.db import init_db
 from tactilab.backend.study.service import StudyService
+from tactilab.backend.trials.records import TrialRecords
 from tactilab.backend.trials.service import TrialService
 from tactilab.robot.registry import workcell_entry
 from tactilab.app.settings import Settings
@@ -46,8 +55,12 @@ class Services:
     jobs: JobService
     trials: TrialService
     studies: StudyService
+    datasets: DatasetService
+    policies: PolicyRegistry
+    records: TrialRecords
+    analysis: AnalysisService
+    replay: DemoReplay
     live_view: object | None = None
-    analysis_cache: dict = field(default_factory=dict)
 
     @classmethod
     def build(cls, settings: Settings, realtime: bool = True) -> "Services":
@@ -60,14 +73,20 @@ class Services:
         sessions = init_db(settings.resolved_database_url, background_checkpoint=True)
         recover_interrupted(sessions, data_dir)
         runtime = CellSupervisor(idle_cell=settings.idle_cell, hardware=hardware_link(settings))
+        demos = DemoService(runtime, sessions, data_dir, realtime=realtime)
         return cls(
             settings=settings,
             sessions=sessions,
             runtime=runtime,
-            demos=DemoService(runtime, sessions, data_dir, realtime=realtime),
+            demos=demos,
             jobs=JobService(sessions, data_dir, settings.database_url),
             trials=TrialService(runtime, sessions, data_dir, PolicyCache()),
-            studies=StudyService(data_dir, settings.database_url),
+            studies=StudyService(data_dir, settings.database_url, sessions),
+            datasets=DatasetService(sessions),
+            policies=PolicyRegistry(sessions),
+            records=TrialRecords(sessions, data_dir),
+            analysis=AnalysisService(sessions, data_dir),
+            replay=DemoReplay(demos),
         )
 
     def start(self) -> None:
@@ -113,6 +132,10 @@ def get_demos(request: Request) -> DemoService:
     return request.app.state.services.demos
 
 
+def get_replay(request: Request) -> DemoReplay:
+    return request.app.state.services.replay
+
+
 def get_jobs(request: Request) -> JobService:
     return request.app.state.services.jobs
 
@@ -121,5 +144,39 @@ def get_trials(request: Request) -> TrialService:
     return request.app.state.services.trials
 
 
-def get_sessions(request: Request) -> sessionmaker:
-    return request.app.state.services.sessions
+def get_records(request: Request) -> TrialRecords:
+    return request.app.state.services.records
+
+
+def get_datasets(request: Request) -> DatasetService:
+    return request.app.state.services.datasets
+
+
+def get_policies(request: Request) -> PolicyRegistry:
+    return request.app.state.services.policies
+
+
+def get_analysis(request: Request) -> AnalysisService:
+    return request.app.state.services.analysis
+
+
+def get_studies(request: Request) -> StudyService:
+    return request.app.state.services.studies
+
+
+def get_live_view(request: Request) -> object | None:
+    return request.app.state.services.live_view
+
+
+ServicesDep = Annotated[Services, Depends(get_services)]
+RuntimeDep = Annotated[CellSupervisor, Depends(get_runtime)]
+DemosDep = Annotated[DemoService, Depends(get_demos)]
+ReplayDep = Annotated[DemoReplay, Depends(get_replay)]
+JobsDep = Annotated[JobService, Depends(get_jobs)]
+TrialsDep = Annotated[TrialService, Depends(get_trials)]
+RecordsDep = Annotated[TrialRecords, Depends(get_records)]
+DatasetsDep = Annotated[DatasetService, Depends(get_datasets)]
+PoliciesDep = Annotated[PolicyRegistry, Depends(get_policies)]
+AnalysisDep = Annotated[AnalysisService, Depends(get_analysis)]
+StudiesDep = Annotated[StudyService, Depends(get_studies)]
+LiveViewDep = Annotated[object | None, Depends(get_live_view)]

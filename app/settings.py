@@ -13,7 +13,8 @@ class Settings:
 
     Environment variables: ``TACTILAB_DATA_DIR``, ``TACTILAB_HOST``,
     ``TACTILAB_PORT``, ``TACTILAB_VISER_PORT``, ``TACTILAB_ROBOT_BACKEND``,
-    ``TACTILAB_DATABASE_URL``, ``TACTILAB_OPERATOR_TOKEN``, ``TACTILAB_HARDWARE_CONFIG``.
+    ``TACTILAB_DATABASE_URL``, ``TACTILAB_OPERATOR_TOKEN``, ``TACTILAB_HARDWARE_CONFIG``,
+    ``TACTILAB_MAX_BODY_BYTES``, ``TACTILAB_TRUSTED_ORIGINS`` (comma-separated).
     """
 
     data_dir: Path = Path("data")
@@ -34,6 +35,10 @@ class Settings:
     """Start the viser view (tests that do not need it turn it off)."""
     idle_cell: bool = True
     """Step a simulated cell in real time while idle so the live page shows the sensors."""
+    max_body_bytes: int = 1024 * 1024
+    """Largest request body in bytes; a larger one is answered 413 before it is parsed."""
+    trusted_origins: tuple[str, ...] = ()
+    """Browser origins (``http://host:port``) besides this server's own that may send mutating requests."""
 
     @property
     def resolved_database_url(self) -> str:
@@ -59,13 +64,17 @@ class Settings:
             "viser_port": os.environ.get("TACTILAB_VISER_PORT"),
             "operator_token": os.environ.get("TACTILAB_OPERATOR_TOKEN"),
             "hardware_config": os.environ.get("TACTILAB_HARDWARE_CONFIG"),
+            "max_body_bytes": os.environ.get("TACTILAB_MAX_BODY_BYTES"),
+            "trusted_origins": os.environ.get("TACTILAB_TRUSTED_ORIGINS"),
         }
         values = {k: v for k, v in env.items() if v is not None}
         values.update({k: v for k, v in overrides.items() if v is not None})
         for key in ("data_dir", "hardware_config"):
             if key in values:
                 values[key] = Path(values[key])
-        for key in ("port", "viser_port"):
+        for key in ("port", "viser_port", "max_body_bytes"):
             if key in values:
                 values[key] = int(values[key])
+        if isinstance(values.get("trusted_origins"), str):
+            values["trusted_origins"] = tuple(o.strip().rstrip("/") for o in values["trusted_origins"].split(",") if o.strip())
         return cls(**values)

@@ -2,24 +2,23 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
-from sqlalchemy import select
+from fastapi import APIRouter
 
-from tactilab.backend.demos.catalog import dataset_stats
-from tactilab.backend.storage.models import DatasetRow
-from tactilab.app.services import get_sessions
+from tactilab.app.errors import error_responses
+from tactilab.app.limits import NamePath
+from tactilab.app.responses import DatasetStats
+from tactilab.app.services import DatasetsDep
 
 router = APIRouter(prefix="/api/datasets", tags=["datasets"])
 
 
-@router.get("")
-def list_datasets(sessions=Depends(get_sessions)) -> list[dict]:
-    with sessions() as session:
-        names = [r.name for r in session.scalars(select(DatasetRow).order_by(DatasetRow.name))]
-    return [dataset_stats(sessions, n) for n in names]
+@router.get("", response_model=list[DatasetStats])
+def list_datasets(datasets: DatasetsDep) -> list[dict]:
+    """Every dataset with its count grid."""
+    return datasets.list()
 
 
-@router.get("/{name}")
-def get_dataset(name: str, sessions=Depends(get_sessions)) -> dict:
+@router.get("/{name}", response_model=DatasetStats, responses=error_responses(404))
+def get_dataset(name: NamePath, datasets: DatasetsDep) -> dict:
     """Counts per pose (3 × 6 grid), outcomes, frames; 404 for an unknown dataset."""
-    return dataset_stats(sessions, name)
+    return datasets.get(name)

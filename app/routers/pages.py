@@ -1,4 +1,4 @@
-"""The bundled web pages (static HTML + ES modules), with the operator token for loopback clients."""
+"""The bundled web pages (static HTML + ES modules), with the operator token for this machine's browser only."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse, RedirectResponse
 
-from tactilab.app.security import is_loopback
+from tactilab.app.security import may_receive_token
 
 FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
 PAGES = ("live", "demos", "training", "trials", "results", "analysis", "study")
@@ -28,7 +28,7 @@ def render_page(request: Request, page: str) -> str:
     view = services.live_view
     if view is not None:
         meta.append(f'<meta name="tactilab-viser-port" content="{view.port}">')
-    if is_loopback(request):
+    if may_receive_token(request):  # loopback client that asked for this server by its loopback address
         meta.append(f'<meta name="tactilab-token" content="{html.escape(request.app.state.operator_token)}">')
     return text.replace("<head>", "<head>\n" + "\n".join(meta), 1)
 

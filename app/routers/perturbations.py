@@ -2,32 +2,34 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
-from sqlalchemy import select
+from typing import Annotated
 
-from tactilab.backend.storage.models import PerturbationRow
-from tactilab.backend.trials import store
-from tactilab.backend.trials.service import TrialService
+from fastapi import APIRouter, Query
+
+from tactilab.app.errors import error_responses
+from tactilab.app.limits import IdPath
+from tactilab.app.responses import Perturbation
 from tactilab.app.schemas import PerturbationIn
-from tactilab.app.security import require_operator
-from tactilab.app.services import get_sessions, get_trials
+from tactilab.app.security import operator_only
+from tactilab.app.services import RecordsDep, TrialsDep
+from tactilab.backend.trials.records import MAX_PAGE
 
 router = APIRouter(prefix="/api", tags=["perturbations"])
 
 
-@router.post("/trials/{trial_id}/perturbations", status_code=201, dependencies=[Depends(require_operator)])
-def add_perturbation(trial_id: int, body: PerturbationIn, trials: TrialService = Depends(get_trials)) -> dict:
+@router.post("/trials/{trial_id}/perturbations", status_code=201, response_model=Perturbation,
+             **operator_only(404, 409, 413))
+def add_perturbation(trial_id: IdPath, body: PerturbationIn, trials: TrialsDep) -> dict:
     """Log a perturbation of a trial; during a live simulated trial it is also applied (``applied``)."""
     return trials.apply_perturbation(trial_id, body.type, body.start, body.duration, body.magnitude)
 
 
-@router.get("/trials/{trial_id}/perturbations")
-def trial_perturbations(trial_id: int, sessions=Depends(get_sessions)) -> list[dict]:
-    return store.get_trial(sessions, trial_id)["perturbations"]
+@router.get("/trials/{trial_id}/perturbations", response_model=list[Perturbation], responses=error_responses(404))
+def trial_perturbations(trial_id: IdPath, records: RecordsDep) -> list[dict]:
+    return records.perturbations(trial_id)
 
 
-@router.get("/perturbations")
-def all_perturbations(limit: int = 500, sessions=Depends(get_sessions)) -> list[dict]:
-    with sessions() as session:
-        rows = session.scalars(select(PerturbationRow).order_by(PerturbationRow.id.desc()).limit(min(max(limit, 1), 5000)))
-        return [store.perturbation_dict(p) for p in rows]
+@router.get("/perturbations", response_model=list[Perturbation])
+def all_perturbations(records: RecordsDep, limit: Annotated[int, Query(ge=1, le=MAX_PAGE)] = 500) -> list[dict]:
+    """The newest logged perturbations of all trials, newest first."""
+    return records.recent_perturbations(limit)

@@ -2,27 +2,29 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter
 
-from tactilab.backend.training.policies import get_policy, list_policies, register_policy
+from tactilab.app.errors import error_responses
+from tactilab.app.limits import IdPath
+from tactilab.app.responses import Policy
 from tactilab.app.schemas import PolicyRegister
-from tactilab.app.security import require_operator
-from tactilab.app.services import get_sessions
+from tactilab.app.security import operator_only
+from tactilab.app.services import PoliciesDep
 
 router = APIRouter(prefix="/api/policies", tags=["policies"])
 
 
-@router.get("")
-def all_policies(sessions=Depends(get_sessions)) -> list[dict]:
-    return [p.as_dict() for p in list_policies(sessions)]
+@router.get("", response_model=list[Policy])
+def all_policies(policies: PoliciesDep) -> list[dict]:
+    return [p.as_dict() for p in policies.list()]
 
 
-@router.post("", status_code=201, dependencies=[Depends(require_operator)])
-def add_policy(body: PolicyRegister, sessions=Depends(get_sessions)) -> dict:
-    """Register an export folder (``tactilab export`` output) as a policy."""
-    return register_policy(sessions, body.export_dir, name=body.name).as_dict()
+@router.post("", status_code=201, response_model=Policy, **operator_only(409, 413))
+def add_policy(body: PolicyRegister, policies: PoliciesDep) -> dict:
+    """Register an export folder (``tactilab export`` output) as a policy (409: another policy owns the folder)."""
+    return policies.register(body.export_dir, name=body.name).as_dict()
 
 
-@router.get("/{policy_id}")
-def one_policy(policy_id: int, sessions=Depends(get_sessions)) -> dict:
-    return get_policy(sessions, policy_id).as_dict()
+@router.get("/{policy_id}", response_model=Policy, responses=error_responses(404))
+def one_policy(policy_id: IdPath, policies: PoliciesDep) -> dict:
+    return policies.get(policy_id).as_dict()

@@ -52,7 +52,8 @@ async def state_stream(websocket: WebSocket) -> None:
         return
 
 
-@router.get("/events")
+@router.get("/events", response_class=StreamingResponse,
+            responses={200: {"content": {"text/event-stream": {}}, "description": "an endless event stream"}})
 async def events(request: Request) -> StreamingResponse:
     """Server-sent events: ``activity`` (what runs, its progress, the e-stop) and ``jobs`` (training progress)."""
     services = request.app.state.services

@@ -2,43 +2,35 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
-from pydantic import BaseModel, ConfigDict, Field
+from fastapi import APIRouter
 
-from tactilab.backend.study.plan import STUDY_PLANS
-from tactilab.backend.study.report import build_report
-from tactilab.app.security import require_operator
-from tactilab.app.services import Services, get_services
+from tactilab.app.errors import error_responses
+from tactilab.app.limits import NamePath
+from tactilab.app.responses import Study, StudyReport
+from tactilab.app.schemas import StudyStart
+from tactilab.app.security import operator_only
+from tactilab.app.services import StudiesDep
 
 router = APIRouter(prefix="/api/studies", tags=["studies"])
 
 
-class StudyStart(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    plan: str = Field(default="thesis", pattern="^(thesis|tiny)$")
-    name: str | None = Field(default=None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-    workers: int | None = Field(default=None, ge=1, le=32)
+@router.get("", response_model=list[Study])
+def list_studies(studies: StudiesDep) -> list[dict]:
+    return studies.list()
 
 
-@router.get("")
-def list_studies(services: Services = Depends(get_services)) -> list[dict]:
-    return services.studies.list()
-
-
-@router.post("", status_code=202, dependencies=[Depends(require_operator)])
-def start_study(body: StudyStart, services: Services = Depends(get_services)) -> dict:
+@router.post("", status_code=202, response_model=Study, **operator_only(409, 413))
+def start_study(body: StudyStart, studies: StudiesDep) -> dict:
     """Start (or resume) a study in a background process; finished stages are not redone."""
-    return services.studies.start(body.plan, body.name, body.workers)
+    return studies.start(body.plan, body.name, body.workers)
 
 
-@router.get("/{name}")
-def get_study(name: str, services: Services = Depends(get_services)) -> dict:
-    return services.studies.get(name)
+@router.get("/{name}", response_model=Study, responses=error_responses(404))
+def get_study(name: NamePath, studies: StudiesDep) -> dict:
+    return studies.get(name)
 
 
-@router.get("/{name}/report")
-def study_report(name: str, services: Services = Depends(get_services)) -> dict:
+@router.get("/{name}/report", response_model=StudyReport, responses=error_responses(404))
+def study_report(name: NamePath, studies: StudiesDep) -> dict:
     """Fig 6.1–6.5 and Table 6.1 from the study's trials, beside the thesis numbers, and stage times."""
-    info = services.studies.get(name)
-    plan = STUDY_PLANS.get(info["plan"] or "thesis", STUDY_PLANS["thesis"])
-    return build_report(services.settings.data_dir, services.sessions, plan, name)
+    return studies.report(name)

@@ -2,21 +2,26 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from typing import Annotated
 
-from tactilab.backend.trials import store
-from tactilab.backend.trials.service import CampaignRequest, TrialRequest, TrialService
+from fastapi import APIRouter, Query
+
+from tactilab.app.errors import error_responses
+from tactilab.app.limits import IdPath, IdQuery
+from tactilab.app.responses import Accepted, Campaign, Cancelling, Stopping, Tally, Trial
+from tactilab.app.schemas import CampaignStart, OutcomeIn, TrialStart
+from tactilab.app.security import operator_only
+from tactilab.app.services import RecordsDep, TrialsDep
+from tactilab.backend.trials.records import MAX_PAGE
+from tactilab.backend.trials.service import CampaignRequest, TrialRequest
 from tactilab.robot.sim.cell import THESIS_POSES, MatchPose
 from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
-from tactilab.app.schemas import Accepted, CampaignStart, OutcomeIn, TrialStart
-from tactilab.app.security import require_operator
-from tactilab.app.services import get_sessions, get_trials
 
 router = APIRouter(prefix="/api", tags=["trials"])
 
 
-@router.post("/trials", status_code=202, response_model=Accepted, dependencies=[Depends(require_operator)])
-def start_trial(body: TrialStart, trials: TrialService = Depends(get_trials)) -> Accepted:
+@router.post("/trials", status_code=202, response_model=Accepted, **operator_only(404, 409, 413, 503))
+def start_trial(body: TrialStart, trials: TrialsDep) -> Accepted:
     """Run one trial live (real time) on the simulator; optional perturbations at trial times."""
     schedule = tuple(Perturbation(PerturbationKind(p.type), duration_s=p.duration, magnitude=p.magnitude, at_s=p.start or 0.0)
                      for p in body.perturbations)
@@ -24,37 +29,38 @@ def start_trial(body: TrialStart, trials: TrialService = Depends(get_trials)) ->
     return Accepted(id=trial_id, status="running")
 
 
-@router.post("/trials/stop", dependencies=[Depends(require_operator)])
-def stop_trial(trials: TrialService = Depends(get_trials)) -> dict:
+@router.post("/trials/stop", response_model=Stopping, **operator_only(413))
+def stop_trial(trials: TrialsDep) -> dict:
     trials.stop_trial()
     return {"stopping": True}
 
 
-@router.get("/trials")
-def list_trials(policy_id: int | None = None, campaign_id: int | None = None, limit: int = 200, offset: int = 0,
-                sessions=Depends(get_sessions)) -> list[dict]:
-    return store.list_trials(sessions, policy_id, campaign_id, min(max(limit, 1), 5000), max(offset, 0))
+@router.get("/trials", response_model=list[Trial])
+def list_trials(records: RecordsDep, policy_id: IdQuery = None, campaign_id: IdQuery = None,
+                limit: Annotated[int, Query(ge=1, le=MAX_PAGE)] = 200,
+                offset: Annotated[int, Query(ge=0, le=2**62)] = 0) -> list[dict]:
+    return records.list(policy_id, campaign_id, limit, offset)
 
 
-@router.get("/trials/{trial_id}")
-def get_trial(trial_id: int, sessions=Depends(get_sessions)) -> dict:
-    return store.get_trial(sessions, trial_id)
+@router.get("/trials/{trial_id}", response_model=Trial, responses=error_responses(404))
+def get_trial(trial_id: IdPath, records: RecordsDep) -> dict:
+    return records.get(trial_id)
 
 
-@router.post("/trials/{trial_id}/outcome", dependencies=[Depends(require_operator)])
-def post_outcome(trial_id: int, body: OutcomeIn, sessions=Depends(get_sessions)) -> dict:
+@router.post("/trials/{trial_id}/outcome", response_model=Trial, **operator_only(404, 413))
+def post_outcome(trial_id: IdPath, body: OutcomeIn, records: RecordsDep) -> dict:
     """The operator's verdict (success or a failure mode); it overrides the automatic one."""
-    return store.log_outcome(sessions, trial_id, body.outcome, body.note)
+    return records.log_outcome(trial_id, body.outcome, body.note)
 
 
-@router.get("/tallies")
-def tallies(campaign_id: int | None = None, sessions=Depends(get_sessions)) -> list[dict]:
+@router.get("/tallies", response_model=list[Tally])
+def tallies(records: RecordsDep, campaign_id: IdQuery = None) -> list[dict]:
     """Success per policy × pose (× perturbation type) over decided trials."""
-    return store.tallies(sessions, campaign_id)
+    return records.tallies(campaign_id)
 
 
-@router.post("/campaigns", status_code=202, response_model=Accepted, dependencies=[Depends(require_operator)])
-def start_campaign(body: CampaignStart, trials: TrialService = Depends(get_trials)) -> Accepted:
+@router.post("/campaigns", status_code=202, response_model=Accepted, **operator_only(404, 409, 413))
+def start_campaign(body: CampaignStart, trials: TrialsDep) -> Accepted:
     """Policy × poses × N trials in worker processes, as fast as the CPU allows."""
     poses = tuple(MatchPose(p.coverage_mm, p.angle_deg) for p in body.poses) if body.poses else THESIS_POSES
     cid = trials.start_campaign(CampaignRequest(body.policy_id, poses, body.trials_per_pose, body.perturbation, body.seed,
@@ -62,12 +68,12 @@ def start_campaign(body: CampaignStart, trials: TrialService = Depends(get_trial
     return Accepted(id=cid, status="running")
 
 
-@router.post("/campaigns/cancel", dependencies=[Depends(require_operator)])
-def cancel_campaign(trials: TrialService = Depends(get_trials)) -> dict:
+@router.post("/campaigns/cancel", response_model=Cancelling, **operator_only(413))
+def cancel_campaign(trials: TrialsDep) -> dict:
     trials.cancel_campaign()
     return {"cancelling": True}
 
 
-@router.get("/campaigns")
-def list_campaigns(sessions=Depends(get_sessions)) -> list[dict]:
-    return store.list_campaigns(sessions)
+@router.get("/campaigns", response_model=list[Campaign])
+def list_campaigns(records: RecordsDep) -> list[dict]:
+    return records.campaigns()

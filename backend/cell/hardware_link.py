@@ -12,17 +12,18 @@ from __future__ import annotations
 import threading
 from typing import Any
 
+from tactilab.backend.errors import Conflict, Unavailable
 from tactilab.robot.drivers.errors import DeviceUnavailable
 from tactilab.robot.interfaces import WorkCell
 from tactilab.robot.registry import build_workcell
 from tactilab.backend.views.live_sources import CellSource
 
 
-class HardwareUnavailable(RuntimeError):
+class HardwareUnavailable(Unavailable):
     """The real cell is not connected (HTTP 503); the message is the driver's one line."""
 
 
-class SimulatorOnly(RuntimeError):
+class SimulatorOnly(Conflict):
     """The request needs the simulator (a campaign, a study) but the server drives hardware (HTTP 409)."""
 
 

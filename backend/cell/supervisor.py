@@ -19,22 +19,24 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+from tactilab.backend.errors import Conflict
 from tactilab.robot.interfaces import WorkCell
 from tactilab.robot.sim.cell import SimCellConfig, SimWorkCell
 from tactilab.backend.cell.hardware_link import HardwareLink, HardwareSource
 from tactilab.backend.views.live_sources import CellSource, LiveSource
 
 
-class ActivityConflict(RuntimeError):
+class ActivityConflict(Conflict):
     """The robot is busy; ``running`` describes the activity (for the 409 body)."""
 
     def __init__(self, running: dict):
         ref = running.get("ref") or running["kind"]
-        super().__init__(f"the robot is busy: {ref}" if ref.startswith(running["kind"]) else f"the robot is busy: {running['kind']} {ref}")
+        super().__init__(f"the robot is busy: {ref}" if ref.startswith(running["kind"]) else f"the robot is busy: {running['kind']} {ref}",
+                         running=running)
         self.running = running
 
 
-class EStopped(RuntimeError):
+class EStopped(Conflict):
     """The e-stop is latched; reset it before starting anything."""
 
 

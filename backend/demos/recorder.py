@@ -16,6 +16,7 @@ from pathlib import Path
 
 from sqlalchemy.orm import sessionmaker
 
+from tactilab.backend.errors import Conflict
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from tactilab.backend.demos.catalog import DemoSummary, episode_relpath, get_or_create_dataset, validate_pose_label
 from tactilab.backend.demos.sim_demonstration import DemoOutcome, record_sim_demonstration
@@ -23,11 +24,11 @@ from tactilab.backend.demos.teaching_demonstration import record_teaching_demons
 from tactilab.backend.storage.models import DemoRow, DemoStatus
 
 
-class RecordingInProgress(RuntimeError):
+class RecordingInProgress(Conflict):
     """A second recording was requested while one is running (HTTP 409)."""
 
 
-class NoRecording(RuntimeError):
+class NoRecording(Conflict):
     """stop/discard without an active recording."""
 
 

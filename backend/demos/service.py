@@ -8,13 +8,14 @@ from pathlib import Path
 
 from sqlalchemy.orm import sessionmaker
 
+from tactilab.backend.errors import Conflict, NotFound
 from tactilab.backend.demos.catalog import DemoSummary, list_demos, validate_dataset_name, validate_pose_label
 from tactilab.backend.demos.recorder import DemoRequest, NoRecording, Recorder
 from tactilab.backend.cell.supervisor import CellSupervisor
 from tactilab.backend.storage.models import DemoRow, DemoStatus
 
 
-class UnknownDemo(KeyError):
+class UnknownDemo(NotFound):
     """No demo with that id (HTTP 404)."""
 
 
@@ -90,7 +91,7 @@ class DemoService:
             if row is None:
                 raise UnknownDemo(f"no demo {demo_id}")
             if row.status == DemoStatus.RECORDING.value:
-                raise ValueError(f"demo {demo_id} is still being recorded by another process")
+                raise Conflict(f"demo {demo_id} is still being recorded by another process")
             shutil.rmtree(self.data_dir / row.episode_path, ignore_errors=True)
             row.status = DemoStatus.DISCARDED.value
             session.flush()

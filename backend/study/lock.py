@@ -13,10 +13,12 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
+from tactilab.backend.errors import Conflict
+
 LOCK_NAME = "study.lock"
 
 
-class StudyRunning(RuntimeError):
+class StudyRunning(Conflict):
     """That study is already running in another process (HTTP 409; the CLI exits 3)."""
 
 

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tactilab.backend.errors import Invalid, NotFound
+from tactilab.backend.naming import checked_name, is_safe_name
 from tactilab.backend.study.lock import StudyRunning, running_holder
 from tactilab.backend.study.plan import STUDY_PLANS
 from tactilab.backend.study.stages import stage_keys
@@ -16,18 +18,21 @@ __all__ = ["StudyRunning", "StudyService"]
 
 
 class StudyService:
-    def __init__(self, data_dir: Path, database_url: str | None = None):
+    def __init__(self, data_dir: Path, database_url: str | None = None, sessions=None):
         self.data_dir = Path(data_dir)
         self.database_url = database_url
+        self.sessions = sessions
+        """The server's database sessions, for reports (the study process opens its own)."""
         self._procs: dict[str, subprocess.Popen] = {}
 
     def folder(self, name: str) -> Path:
-        return self.data_dir / "studies" / name
+        """The study's folder; Invalid unless ``name`` is a safe folder name."""
+        return self.data_dir / "studies" / checked_name(name, "name")
 
     def start(self, plan: str, name: str | None = None, workers: int | None = None) -> dict:
         """Start (or resume) a study; ValueError for an unknown plan, StudyRunning if it runs."""
         if plan not in STUDY_PLANS:
-            raise ValueError(f"plan must be one of {', '.join(STUDY_PLANS)}, got {plan!r}")
+            raise Invalid(f"plan must be one of {', '.join(STUDY_PLANS)}, got {plan!r}", field="plan")
         name = name or plan
         proc = self._procs.get(name)
         if proc is not None and proc.poll() is None:
@@ -51,7 +56,7 @@ class StudyService:
         folder = self.folder(name)
         state_path = folder / "study.json"
         if not folder.is_dir():
-            raise KeyError(f"no study {name!r}")
+            raise NotFound(f"no study {name!r}")
         state = json.loads(state_path.read_text()) if state_path.exists() else {"stages": {}, "plan": {}}
         proc = self._procs.get(name)
         plan = STUDY_PLANS.get(state.get("plan", {}).get("name"))
@@ -70,6 +75,14 @@ class StudyService:
             "current": begun[-1] if begun else (pending[0] if pending else None),
         }
 
+    def report(self, name: str) -> dict:
+        """Fig 6.1–6.5 and Table 6.1 from the study's trials, beside the thesis numbers; NotFound for no such study."""
+        from tactilab.backend.study.report import build_report
+
+        info = self.get(name)
+        plan = STUDY_PLANS.get(info["plan"] or "thesis", STUDY_PLANS["thesis"])
+        return build_report(self.data_dir, self.sessions, plan, name)
+
     def list(self) -> list[dict]:
         root = self.data_dir / "studies"
-        return [self.get(p.name) for p in sorted(root.iterdir()) if p.is_dir()] if root.is_dir() else []
+        return [self.get(p.name) for p in sorted(root.iterdir()) if p.is_dir() and is_safe_name(p.name)] if root.is_dir() else []

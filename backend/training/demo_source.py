@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from tactilab.backend.errors import NotFound
 from tactilab.backend.demos.catalog import list_demos
 from tactilab.backend.storage.db import default_database_url, init_db
 from tactilab.policy.data.recorded import RecordedDemo
@@ -13,7 +14,7 @@ def training_demos(data_dir: Path | str, dataset: str, database_url: str | None 
     """The ``complete`` demos of ``dataset`` under ``data_dir``; KeyError naming it if there is none or no data folder."""
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
-        raise KeyError(f"dataset {dataset!r} not found: data folder {str(data_dir)!r} does not exist")
+        raise NotFound(f"dataset {dataset!r} not found: data folder {str(data_dir)!r} does not exist")
     sessions = init_db(database_url or default_database_url(data_dir))
     demos = [
         RecordedDemo(d.id, d.coverage_class_mm, d.angle_class_deg, data_dir / d.episode_path)
@@ -21,7 +22,7 @@ def training_demos(data_dir: Path | str, dataset: str, database_url: str | None 
         if d.status == "complete"
     ]
     if not demos:
-        raise KeyError(f"dataset {dataset!r} not found (no complete demos in {str(data_dir)!r})")
+        raise NotFound(f"dataset {dataset!r} not found (no complete demos in {str(data_dir)!r})")
     return demos
 
 

@@ -17,11 +17,13 @@ from pathlib import Path
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
+from tactilab.backend.errors import Conflict, Gone, Invalid, NotFound
+from tactilab.backend.naming import checked_name
 from tactilab.backend.training.policies import combo_label, register_policy
-from tactilab.backend.storage.models import JobRow, iso_utc
+from tactilab.backend.storage.models import JobRow, PolicyRow, iso_utc
 
 
-class UnknownJob(KeyError):
+class UnknownJob(NotFound):
     """No job with that id (HTTP 404)."""
 
 
@@ -35,13 +37,20 @@ class JobService:
 
     def start_training(self, dataset: str, sensors: list[str], preset: str = "cpu", epochs: int | None = None,
                        max_steps: int | None = None, seed: int = 0, preset_overrides: dict | None = None) -> dict:
-        """Validate and start a training job; ValueError / KeyError (no dataset) before anything runs."""
+        """Validate and start a training job; Invalid / NotFound (no dataset) before anything runs.
+
+        The dataset name is checked as a folder name: the run folder is named after it.
+        """
         from tactilab.backend.training.worker import start_job
         from tactilab.policy.train.config import TrainConfig
 
-        config = TrainConfig(dataset=dataset, sensors=tuple(sensors), preset=preset, epochs=epochs, max_steps=max_steps,
-                             seed=seed, preset_overrides=dict(preset_overrides or {}), data_dir=str(self.data_dir),
-                             database_url=self.database_url)
+        checked_name(dataset, "dataset")
+        try:
+            config = TrainConfig(dataset=dataset, sensors=tuple(sensors), preset=preset, epochs=epochs, max_steps=max_steps,
+                                 seed=seed, preset_overrides=dict(preset_overrides or {}), data_dir=str(self.data_dir),
+                                 database_url=self.database_url)
+        except (ValueError, TypeError) as exc:  # the training config's own checks, before any process starts
+            raise Invalid(str(exc)) from None
         import dataclasses
 
         from tactilab.policy.model.presets import get_preset
@@ -49,7 +58,7 @@ class JobService:
         try:  # unknown preset / field → ValueError now, not in the child
             dataclasses.replace(get_preset(preset), **config.preset_overrides)
         except TypeError as exc:
-            raise ValueError(f"preset_overrides: {exc}") from None
+            raise Invalid(f"preset_overrides: {exc}", field="preset_overrides") from None
         job = start_job(config)
         with self.sessions() as session, session.begin():
             row = JobRow(kind="train", run_dir=str(job.run_dir), config=config.to_dict())
@@ -62,17 +71,22 @@ class JobService:
         from tactilab.policy.train.config import resume_config
 
         row = self._row(job_id)
+        run_dir = self._run_folder(row)
         status = self.status(row.run_dir)
         if status and status.get("state") == "running":
-            raise ValueError(f"job {job_id} is running")
-        start_job(resume_config(row.run_dir), resume=True)
+            raise Conflict(f"job {job_id} is running")
+        try:
+            config = resume_config(run_dir)
+        except ValueError as exc:  # no config.json: the run never started or its files were removed
+            raise Gone(f"job {job_id}: {exc}") from None
+        start_job(config, resume=True)
         return self.get(job_id)
 
     def cancel(self, job_id: int) -> dict:
         from tactilab.policy.train.runlog import request_cancel
 
         row = self._row(job_id)
-        request_cancel(Path(row.run_dir))
+        request_cancel(self._run_folder(row))
         return self.get(job_id)
 
     @staticmethod
@@ -100,6 +114,14 @@ class JobService:
                 raise UnknownJob(f"no job {job_id}")
             return row
 
+    @staticmethod
+    def _run_folder(row: JobRow) -> Path:
+        """The job's run folder; Gone if it was deleted."""
+        run_dir = Path(row.run_dir)
+        if not run_dir.is_dir():
+            raise Gone(f"job {row.id}: its run folder {run_dir} was deleted")
+        return run_dir
+
     def _job_dict(self, row: JobRow) -> dict:
         cfg = row.config or {}
         with self._lock:
@@ -113,18 +135,26 @@ class JobService:
 
     # --- export -------------------------------------------------------------------------------
     def export(self, job_id: int, name: str | None = None, wait: bool = False) -> dict:
-        """Export the run's best checkpoint to ONNX and register it as a policy (in the background)."""
+        """Export the run's best checkpoint to ONNX and register it as a policy (in the background).
+
+        The policy ``name`` (default ``<preset>-<sensors>-job<id>``, numbered if taken) is also its
+        folder, ``<run>/exports/<name>``: each policy owns its folder, and an explicit name that a
+        policy or folder already has is refused (Conflict) instead of overwriting files in use.
+        """
         row = self._row(job_id)
-        run_dir = Path(row.run_dir)
+        run_dir = self._run_folder(row)
+        if name is not None:
+            checked_name(name, "name")
         if not (run_dir / "best.pt").exists():
-            raise ValueError(f"job {job_id} has no checkpoint yet")
+            raise Conflict(f"job {job_id} has no checkpoint yet")
+        name, out_dir = self._export_target(row, name)
         with self._lock:
             if self._exports.get(job_id, {}).get("state") == "running":
-                raise ValueError(f"job {job_id} is already being exported")
+                raise Conflict(f"job {job_id} is already being exported")
             state = self._exports[job_id] = {"state": "running", "message": "exporting"}
 
         def run() -> None:
-            cmd = [sys.executable, "-m", "tactilab.app.cli", "export", str(run_dir), "--json"]
+            cmd = [sys.executable, "-m", "tactilab.app.cli", "export", str(run_dir), "--out", str(out_dir), "--json"]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
                 state.update(state="failed", message=(proc.stderr.strip().splitlines() or ["export failed"])[-1])
@@ -139,8 +169,8 @@ class JobService:
                 metrics = {k: best[-1].get(k) for k in ("epoch", "test_action_err_mm", "test_action_err_deg")} if best else {}
             except Exception:  # metrics are informative only
                 pass
-            info = register_policy(self.sessions, summary["out_dir"], name=name or f"{cfg.get('preset')}-{combo_label(summary['sensors'])}-job{job_id}",
-                                   run_dir=run_dir, dataset=cfg.get("dataset"), metrics=metrics)
+            info = register_policy(self.sessions, summary["out_dir"], name=name, run_dir=run_dir, dataset=cfg.get("dataset"),
+                                   metrics=metrics)
             with self.sessions() as session, session.begin():
                 session.get(JobRow, job_id).policy_id = info.id
             state.update(state="finished", message=f"policy {info.id} ({info.name})", policy_id=info.id)
@@ -150,3 +180,22 @@ class JobService:
         if wait:
             thread.join()
         return self.get(job_id)
+
+    def _export_target(self, row: JobRow, name: str | None) -> tuple[str, Path]:
+        """The policy name and export folder of a new export of ``row``; Conflict if an explicit name is taken."""
+        cfg = row.config or {}
+        exports = Path(row.run_dir) / "exports"
+        if name is not None:
+            if self._name_taken(name) or (exports / name).exists():
+                raise Conflict(f"a policy or export folder named {name!r} exists; its files may be in use, choose another name")
+            return name, exports / name
+        base = f"{cfg.get('preset')}-{combo_label(cfg.get('sensors') or [])}-job{row.id}"
+        for n in range(1, 10_000):
+            candidate = base if n == 1 else f"{base}-v{n}"
+            if not self._name_taken(candidate) and not (exports / candidate).exists():
+                return candidate, exports / candidate
+        raise Conflict(f"job {row.id} has too many exports; pass a name")
+
+    def _name_taken(self, name: str) -> bool:
+        with self.sessions() as session:
+            return session.scalars(select(PolicyRow.id).where(PolicyRow.name == name)).first() is not None

@@ -9,13 +9,14 @@ from pathlib import Path
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
+from tactilab.backend.errors import Conflict, Invalid, NotFound
 from tactilab.backend.storage.models import PolicyRow, iso_utc
 
 SENSOR_ABBREVIATIONS = {"realsense": "RS", "gelsight": "GS", "evetac": "ET"}
 SENSOR_ORDER = tuple(SENSOR_ABBREVIATIONS)
 
 
-class UnknownPolicy(KeyError):
+class UnknownPolicy(NotFound):
     """No policy with that id / name (HTTP 404)."""
 
 
@@ -51,7 +52,8 @@ def register_policy(sessions: sessionmaker, export_dir: str | Path, name: str | 
                     run_dir: str | Path | None = None, dataset: str | None = None, metrics: dict | None = None) -> PolicyInfo:
     """Add (or update, by name) the export in ``export_dir``; its manifest gives sensors and preset.
 
-    ValueError if the folder holds no valid export.
+    Invalid if the folder holds no valid export; Conflict if another policy owns the folder
+    (each policy owns its export folder, so re-exporting one never changes another's files).
     """
     from tactilab.policy.runtime.onnx_policy import load_manifest
 
@@ -59,11 +61,15 @@ def register_policy(sessions: sessionmaker, export_dir: str | Path, name: str | 
     try:
         manifest = load_manifest(export_dir)
     except (OSError, ValueError, KeyError) as exc:
-        raise ValueError(f"{export_dir}: not a policy export ({exc})") from exc
+        raise Invalid(f"{export_dir}: not a policy export ({exc})", field="export_dir") from exc
     sensors = list(manifest["sensors"])
     preset = manifest["preset"]["name"]
     name = name or f"{preset}-{combo_label(sensors)}-{export_dir.parent.name}"
     with sessions() as session, session.begin():
+        owner = session.scalars(select(PolicyRow).where(PolicyRow.export_dir == str(export_dir), PolicyRow.name != name)).first()
+        if owner is not None:
+            raise Conflict(f"export folder {export_dir} belongs to policy {owner.id} ({owner.name!r}); "
+                           "register it under that name or export again to a new folder")
         row = session.scalars(select(PolicyRow).where(PolicyRow.name == name)).first()
         if row is None:
             row = PolicyRow(name=name, sensors=sensors, preset=preset, export_dir=str(export_dir))
@@ -87,6 +93,29 @@ def get_policy(sessions: sessionmaker, policy_id: int) -> PolicyInfo:
         if row is None:
             raise UnknownPolicy(f"no policy {policy_id}")
         return PolicyInfo.of(row)
+
+
+def policy_owning(sessions: sessionmaker, export_dir: str | Path) -> PolicyInfo | None:
+    """The policy registered with ``export_dir``, if any."""
+    with sessions() as session:
+        row = session.scalars(select(PolicyRow).where(PolicyRow.export_dir == str(Path(export_dir).resolve()))).first()
+        return PolicyInfo.of(row) if row is not None else None
+
+
+class PolicyRegistry:
+    """The exported policies in ``sessions``: list, one by id, register an export folder."""
+
+    def __init__(self, sessions: sessionmaker):
+        self.sessions = sessions
+
+    def list(self) -> list[PolicyInfo]:
+        return list_policies(self.sessions)
+
+    def get(self, policy_id: int) -> PolicyInfo:
+        return get_policy(self.sessions, policy_id)
+
+    def register(self, export_dir: str | Path, name: str | None = None) -> PolicyInfo:
+        return register_policy(self.sessions, export_dir, name=name)
 
 
 class PolicyCache:

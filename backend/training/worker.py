@@ -26,6 +26,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from tactilab.backend.errors import Conflict
 from tactilab.policy.train import runlog
 
 
@@ -78,7 +79,7 @@ def start_job(config, resume: bool = False, env: dict | None = None) -> TrainJob
     if not resume:
         demos_for(config)
         if (Path(config.run_dir) / "latest.pt").exists():
-            raise ValueError(f"run folder {config.run_dir!r} already holds a run; resume it instead")
+            raise Conflict(f"run folder {config.run_dir!r} already holds a run; resume it instead")
     run_dir = Path(config.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "tactilab.backend.training.worker", "--config-json", json.dumps(config.to_dict())]

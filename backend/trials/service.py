@@ -14,6 +14,7 @@ from pathlib import Path
 
 from sqlalchemy.orm import sessionmaker
 
+from tactilab.backend.errors import Invalid
 from tactilab.robot.sim.cell import MatchPose, THESIS_POSES
 from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
 from tactilab.backend.demos.catalog import validate_pose_label
@@ -151,7 +152,7 @@ class TrialService:
         software did not apply it) at the given time, default now on the trial's clock."""
         store.get_trial(self.sessions, trial_id)  # 404 first
         if kind not in store.PERTURBATION_KINDS:
-            raise ValueError(f"type must be one of {', '.join(store.PERTURBATION_KINDS)}, got {kind!r}")
+            raise Invalid(f"type must be one of {', '.join(store.PERTURBATION_KINDS)}, got {kind!r}", field="type")
         with self._lock:
             live = self._live if self._live is not None and self._live.trial_id == trial_id else None
         applied = False
@@ -179,9 +180,10 @@ class TrialService:
         for pose in request.poses:
             validate_pose_label(pose.coverage_mm, pose.angle_deg)
         if request.perturbation is not None and request.perturbation not in STANDARD_PERTURBATIONS:
-            raise ValueError(f"perturbation must be one of {', '.join(STANDARD_PERTURBATIONS)}, got {request.perturbation!r}")
+            raise Invalid(f"perturbation must be one of {', '.join(STANDARD_PERTURBATIONS)}, got {request.perturbation!r}",
+                          field="perturbation")
         if request.trials_per_pose < 1:
-            raise ValueError("trials_per_pose must be >= 1")
+            raise Invalid("trials_per_pose must be >= 1", field="trials_per_pose")
         info = get_policy(self.sessions, request.policy_id)
         state = {"cancel": threading.Event(), "done": threading.Event(), "id": None, "total": 0, "finished": 0, "successes": 0}
         activity = self.runtime.claim("campaign", "campaign (starting)", stop=state["cancel"].set)

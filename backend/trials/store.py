@@ -13,6 +13,7 @@ import numpy as np
 from sqlalchemy import case, func, select
 from sqlalchemy.orm import sessionmaker
 
+from tactilab.backend.errors import Invalid, NotFound
 from tactilab.robot.sim.outcome import FAILURE_MODES
 from tactilab.robot.sim.perturbation import PerturbationKind
 from tactilab.backend.demos.catalog import validate_pose_label
@@ -24,7 +25,7 @@ OPERATOR_OUTCOMES = ("success",) + tuple(o.value for o in FAILURE_MODES)
 PERTURBATION_KINDS = tuple(k.value for k in PerturbationKind)
 
 
-class UnknownTrial(KeyError):
+class UnknownTrial(NotFound):
     """No trial with that id (HTTP 404)."""
 
 
@@ -84,7 +85,7 @@ def load_artifact(data_dir: Path, sessions: sessionmaker, trial_id: int) -> dict
             raise UnknownTrial(f"no trial {trial_id}")
         rel = row.artifact_path
     if rel is None:
-        raise FileNotFoundError(f"trial {trial_id} has no stored arrays")
+        raise NotFound(f"trial {trial_id} has no stored arrays")
     with np.load(Path(data_dir) / rel) as z:
         return {k: z[k] for k in z.files}
 
@@ -147,7 +148,7 @@ def list_trials(sessions: sessionmaker, policy_id: int | None = None, campaign_i
 def log_outcome(sessions: sessionmaker, trial_id: int, outcome: str, note: str = "") -> dict:
     """The operator's verdict; it overrides the automatic one in every tally."""
     if outcome not in OPERATOR_OUTCOMES:
-        raise ValueError(f"outcome must be one of {', '.join(OPERATOR_OUTCOMES)}, got {outcome!r}")
+        raise Invalid(f"outcome must be one of {', '.join(OPERATOR_OUTCOMES)}, got {outcome!r}", field="outcome")
     with sessions() as session, session.begin():
         row = session.get(TrialRow, trial_id)
         if row is None:
@@ -163,7 +164,7 @@ def log_outcome(sessions: sessionmaker, trial_id: int, outcome: str, note: str =
 def log_perturbation(sessions: sessionmaker, trial_id: int, kind: str, start_s: float, duration_s: float,
                      magnitude: float, source: str = "api", applied: bool = False) -> dict:
     if kind not in PERTURBATION_KINDS:
-        raise ValueError(f"type must be one of {', '.join(PERTURBATION_KINDS)}, got {kind!r}")
+        raise Invalid(f"type must be one of {', '.join(PERTURBATION_KINDS)}, got {kind!r}", field="type")
     with sessions() as session, session.begin():
         row = session.get(TrialRow, trial_id)
         if row is None:
