@@ -42,6 +42,7 @@ class ErrorOut(BaseModel):
 
 
 ERROR_DESCRIPTIONS = {
+    400: "the body is not text JSON (e.g. not UTF-8)",
     401: "operator token missing or wrong",
     403: "a browser request from another origin",
     404: "no such resource",

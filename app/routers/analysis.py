@@ -49,7 +49,7 @@ def cached_pose_recovery(policy_id: IdPath, analysis: AnalysisDep,
     return analysis.cached_pose_recovery(policy_id, seed, n_pca)
 
 
-@router.post("/pose-recovery/{policy_id}", response_model=PoseRecovery, **operator_only(404, 410, 413))
+@router.post("/pose-recovery/{policy_id}", response_model=PoseRecovery, **operator_only(400, 404, 410, 413))
 def compute_pose_recovery(policy_id: IdPath, analysis: AnalysisDep, body: PoseRecoveryIn | None = None) -> dict:
     """Hold the robot at home with the match at each of the 18 poses, encode the latest frames,
     compare poses by cosine similarity (eq. 5.3–5.5, Fig 6.5); cached."""

@@ -30,7 +30,7 @@ def active_recording(demos: DemosDep) -> dict:
     return {"active": demos.active}
 
 
-@router.post("", status_code=202, response_model=Accepted, **operator_only(409, 413, 503))
+@router.post("", status_code=202, response_model=Accepted, **operator_only(400, 409, 413, 503))
 def start_recording(body: DemoStart, demos: DemosDep) -> Accepted:
     """Record one demonstration at the labelled pose: the simulator's expert performs it, or, on
     hardware, the robot goes into teaching mode and the operator guides it until stop."""
@@ -38,7 +38,7 @@ def start_recording(body: DemoStart, demos: DemosDep) -> Accepted:
     return Accepted(id=demo_id, status="recording")
 
 
-@router.post("/stop", response_model=Demo, **operator_only(409, 413))
+@router.post("/stop", response_model=Demo, **operator_only(400, 409, 413))
 def stop_recording(demos: DemosDep, body: DemoStop | None = None) -> dict:
     """End the recording (kept); on hardware ``outcome`` is the operator's label of the demonstration."""
     return demos.stop(body.outcome if body is not None else None).as_dict()

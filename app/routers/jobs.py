@@ -19,7 +19,7 @@ def list_jobs(jobs: JobsDep) -> list[dict]:
     return jobs.list()
 
 
-@router.post("", status_code=202, response_model=Job, **operator_only(404, 409, 413))
+@router.post("", status_code=202, response_model=Job, **operator_only(400, 404, 409, 413))
 def start_job(body: TrainStart, jobs: JobsDep) -> dict:
     """Train a policy for one sensor combination as a background process (404: no such dataset)."""
     return jobs.start_training(body.dataset, list(body.sensors), body.preset, body.epochs, body.max_steps, body.seed,
@@ -48,7 +48,7 @@ def resume_job(job_id: IdPath, jobs: JobsDep) -> dict:
     return jobs.resume(job_id)
 
 
-@router.post("/{job_id}/export", status_code=202, response_model=Job, **operator_only(404, 409, 413))
+@router.post("/{job_id}/export", status_code=202, response_model=Job, **operator_only(400, 404, 409, 410, 413))
 def export_job(job_id: IdPath, jobs: JobsDep, body: ExportStart | None = None) -> dict:
     """Export the best checkpoint to ONNX (parity-checked) into the policy's own folder and register it."""
     return jobs.export(job_id, name=body.name if body else None)

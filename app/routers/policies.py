@@ -19,7 +19,7 @@ def all_policies(policies: PoliciesDep) -> list[dict]:
     return [p.as_dict() for p in policies.list()]
 
 
-@router.post("", status_code=201, response_model=Policy, **operator_only(409, 413))
+@router.post("", status_code=201, response_model=Policy, **operator_only(400, 409, 413))
 def add_policy(body: PolicyRegister, policies: PoliciesDep) -> dict:
     """Register an export folder (``tactilab export`` output) as a policy (409: another policy owns the folder)."""
     return policies.register(body.export_dir, name=body.name).as_dict()

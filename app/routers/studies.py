@@ -19,7 +19,7 @@ def list_studies(studies: StudiesDep) -> list[dict]:
     return studies.list()
 
 
-@router.post("", status_code=202, response_model=Study, **operator_only(409, 413))
+@router.post("", status_code=202, response_model=Study, **operator_only(400, 409, 413))
 def start_study(body: StudyStart, studies: StudiesDep) -> dict:
     """Start (or resume) a study in a background process; finished stages are not redone."""
     return studies.start(body.plan, body.name, body.workers)
