@@ -4,7 +4,8 @@ Every operation of ``/openapi.json`` gets ``max_examples`` generated requests (v
 with ``negative``, invalid ones) with the operator token; each response is checked:
 
 - ``fuzz_server_errors``: responses with a 5xx status (a bug, or an undeclared failure);
-- ``fuzz_schema_violations``: a status, content type or body the schema does not declare.
+- ``fuzz_schema_violations``: a status, content type, header or body the schema does not
+  declare, or a request the schema forbids answered with success.
 
 Fixed ``seed`` and no example database, so two runs send the same requests. Operations that
 would never return (the event stream) or would start long work the fuzzer cannot wait for
@@ -58,14 +59,18 @@ class FuzzReport:
 
 
 def _checks():
+    """Server errors, and everything that makes a reply differ from the schema (or accept what it forbids)."""
     from schemathesis.checks import not_a_server_error
     from schemathesis.specs.openapi.checks import (
         content_type_conformance,
+        negative_data_rejection,
+        response_headers_conformance,
         response_schema_conformance,
         status_code_conformance,
     )
 
-    return [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
+    return [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
+            response_schema_conformance, negative_data_rejection]
 
 
 def _failure_kind(failure) -> str:

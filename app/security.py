@@ -17,6 +17,7 @@ import ipaddress
 import os
 import secrets
 from pathlib import Path
+from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -104,7 +105,7 @@ def origin_allowed(request: Request) -> bool:
     return named_host and port is not None and port == server_port(request)
 
 
-def require_operator(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> None:
+def require_operator(request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
     """Dependency of every mutating route: 403 for a browser request from another origin, 401 without the token."""
     if not origin_allowed(request):
         raise HTTPException(status.HTTP_403_FORBIDDEN, "cross-origin request refused: open the dashboard from this server")

@@ -1,7 +1,8 @@
 // Shared by every page: header (nav, activity, e-stop), message area, API calls, live events.
 //
-// The operator token comes from <meta name="tactilab-token"> (the server adds it for loopback
-// clients); without it the operator can paste one (kept in this browser's localStorage).
+// The operator token comes from <meta name="tactilab-token"> (the server adds it when this
+// machine's browser opened the page at a loopback address, see docs/security.md); without it
+// the operator can paste one (kept in this browser's localStorage).
 
 export const PAGES = [
   ["live", "Live"], ["demos", "Demos"], ["training", "Training"],
@@ -131,7 +132,7 @@ export function describeError(status, data) {
     if (!text.includes(what)) text += ` (running: ${r.kind}${r.ref ? " " + r.ref : ""})`;
   }
   if (status === 401) {
-    text += meta("tactilab-token") ? "" : " — this page got no operator token (not a loopback client): use “token” in the header";
+    text += meta("tactilab-token") ? "" : " — this page got no operator token (open it at http://127.0.0.1 on the server's machine, or use “token” in the header)";
   }
   return text;
 }
