@@ -7,28 +7,12 @@ the gone paths are reached.
 
 from __future__ import annotations
 
-import time
-
 from tactilab.app.api_fuzz import fuzz_live_server
+from tactilab.app.api_fuzz_bench import record_tiny_dataset
 from web_server import running_server
 
 EXAMPLES_PER_OPERATION = 6
 SEED = 20261218
-
-
-def wait_idle(server, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while server.api("GET", "/api/robot/state").json()["activity"] is not None:
-        assert time.monotonic() < deadline, "still busy"
-        time.sleep(0.1)
-
-
-def record_tiny_dataset(server) -> None:
-    for seed in (3, 4):
-        r = server.api("POST", "/api/demos", json={"dataset": "tiny", "coverage_mm": 14, "angle_deg": 10, "seed": seed})
-        assert r.status_code == 202, r.text
-        wait_idle(server)
-    assert server.api("POST", "/api/demos/2/discard").status_code == 200
 
 
 def assert_clean(report: dict) -> None:
@@ -41,5 +25,5 @@ def test_fuzzing_finds_no_server_error_and_no_schema_violation(tmp_path):
     with running_server(tmp_path / "empty", idle_cell=False) as server:
         assert_clean(fuzz_live_server(server.url, server.token, seed=SEED, max_examples=EXAMPLES_PER_OPERATION))
     with running_server(tmp_path / "tiny", idle_cell=False) as server:
-        record_tiny_dataset(server)
+        record_tiny_dataset(server.url, server.token)
         assert_clean(fuzz_live_server(server.url, server.token, seed=SEED, max_examples=EXAMPLES_PER_OPERATION))
