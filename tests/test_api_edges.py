@@ -83,6 +83,9 @@ def test_non_finite_numbers_and_oversized_lists_are_refused(client):
     r = client.post("/api/jobs", json={"dataset": "d", "sensors": ["gelsight"],
                                        "preset_overrides": {f"f{i}": 1 for i in range(100)}}, headers=AUTH)
     assert r.status_code == 422 and "preset_overrides" in fields_of(r)
+    for overrides in ({"dropout": "abc"}, {"no_such_field": 1}, {"encoder_width": 1.5}):  # would fail in the job
+        r = client.post("/api/jobs", json={"dataset": "d", "sensors": ["gelsight"], "preset_overrides": overrides}, headers=AUTH)
+        assert r.status_code == 422, (overrides, r.text)
 
 
 def test_a_422_quotes_only_an_excerpt_of_the_input(client):
@@ -139,7 +142,7 @@ def test_unsafe_names_are_refused_and_each_policy_owns_its_export_folder(client,
     assert client.post(f"/api/jobs/{job_id}/cancel", headers=AUTH).status_code == 410
 
 
-def test_a_discarded_demo_and_deleted_trial_arrays_are_gone_not_500(client, export_dir):
+def test_a_discarded_demo_and_deleted_files_are_gone_not_500(client, export_dir, tmp_path):
     r = client.post("/api/demos", json={"dataset": "d1", "coverage_mm": 14, "angle_deg": 10, "seed": 3}, headers=AUTH)
     demo_id = r.json()["id"]
     wait_idle(client)
@@ -159,6 +162,17 @@ def test_a_discarded_demo_and_deleted_trial_arrays_are_gone_not_500(client, expo
     for npz in (client.app.state.services.settings.data_dir / "trials").glob("*.npz"):
         npz.unlink()
     assert client.get(f"/api/analysis/responsiveness/{tid}").status_code == 410
+    # A policy whose export folder was deleted after it was registered: refused before any row.
+    doomed = tmp_path / "doomed-export"
+    shutil.copytree(export_dir, doomed)
+    gone_id = client.post("/api/policies", json={"export_dir": str(doomed), "name": "doomed"}, headers=AUTH).json()["id"]
+    shutil.rmtree(doomed)
+    pose = {"coverage_mm": 14, "angle_deg": 10}
+    assert client.post("/api/trials", json={"policy_id": gone_id, **pose}, headers=AUTH).status_code == 410
+    assert client.post("/api/campaigns", json={"policy_id": gone_id, "poses": [pose], "trials_per_pose": 1},
+                       headers=AUTH).status_code == 410
+    assert client.post(f"/api/analysis/pose-recovery/{gone_id}", headers=AUTH).status_code == 410
+    assert len(client.get("/api/trials").json()) == 1 and client.get("/api/campaigns").json() == []
 
 
 def test_internal_errors_are_500_not_client_errors(client):

@@ -20,7 +20,7 @@ from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
 router = APIRouter(prefix="/api", tags=["trials"])
 
 
-@router.post("/trials", status_code=202, response_model=Accepted, **operator_only(400, 404, 409, 413, 503))
+@router.post("/trials", status_code=202, response_model=Accepted, **operator_only(400, 404, 409, 410, 413, 503))
 def start_trial(body: TrialStart, trials: TrialsDep) -> Accepted:
     """Run one trial live (real time) on the simulator; optional perturbations at trial times."""
     schedule = tuple(Perturbation(PerturbationKind(p.type), duration_s=p.duration, magnitude=p.magnitude, at_s=p.start or 0.0)
@@ -59,7 +59,7 @@ def tallies(records: RecordsDep, campaign_id: IdQuery = None) -> list[dict]:
     return records.tallies(campaign_id)
 
 
-@router.post("/campaigns", status_code=202, response_model=Accepted, **operator_only(400, 404, 409, 413))
+@router.post("/campaigns", status_code=202, response_model=Accepted, **operator_only(400, 404, 409, 410, 413))
 def start_campaign(body: CampaignStart, trials: TrialsDep) -> Accepted:
     """Policy × poses × N trials in worker processes, as fast as the CPU allows."""
     poses = tuple(MatchPose(p.coverage_mm, p.angle_deg) for p in body.poses) if body.poses else THESIS_POSES

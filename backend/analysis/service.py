@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy.orm import sessionmaker
 
-from tactilab.backend.errors import Conflict, Gone, NotFound
+from tactilab.backend.errors import Conflict, NotFound
 from tactilab.backend.storage.models import AnalysisCacheRow
-from tactilab.backend.training.policies import get_policy
+from tactilab.backend.training.policies import get_policy, require_export
 from tactilab.backend.trials.records import TrialRecords
 from tactilab.backend.views import figures_analysis
 from tactilab.backend.views.results import results_by_combination, results_figures
@@ -64,9 +64,7 @@ class AnalysisService:
         """Hold the match at each thesis pose, encode the frames, compare poses by cosine similarity; cached."""
         from tactilab.backend.analysis.pose_latents import collect_pose_latents
 
-        policy = get_policy(self.sessions, policy_id)
-        if not Path(policy.export_dir, "manifest.json").is_file():
-            raise Gone(f"policy {policy_id}: its export folder {policy.export_dir} was deleted")
+        policy = require_export(get_policy(self.sessions, policy_id))
         result = collect_pose_latents(policy.export_dir, seed=seed, n_pca=n_pca)
         value = _jsonable({
             "policy": policy.as_dict(),

@@ -49,7 +49,9 @@ class JobService:
             config = TrainConfig(dataset=dataset, sensors=tuple(sensors), preset=preset, epochs=epochs, max_steps=max_steps,
                                  seed=seed, preset_overrides=dict(preset_overrides or {}), data_dir=str(self.data_dir),
                                  database_url=self.database_url)
-        except (ValueError, TypeError) as exc:  # the training config's own checks, before any process starts
+        except TypeError as exc:  # e.g. a text where the preset has a number
+            raise Invalid(f"preset_overrides: a value of the wrong type ({exc})", field="preset_overrides") from None
+        except ValueError as exc:  # the training config's own checks, before any process starts
             raise Invalid(str(exc)) from None
         import dataclasses
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
-from tactilab.backend.errors import Conflict, Invalid, NotFound
+from tactilab.backend.errors import Conflict, Gone, Invalid, NotFound
 from tactilab.backend.storage.models import PolicyRow, iso_utc
 
 SENSOR_ABBREVIATIONS = {"realsense": "RS", "gelsight": "GS", "evetac": "ET"}
@@ -95,6 +95,13 @@ def get_policy(sessions: sessionmaker, policy_id: int) -> PolicyInfo:
         return PolicyInfo.of(row)
 
 
+def require_export(info: PolicyInfo) -> PolicyInfo:
+    """``info`` if its export folder still holds a manifest; Gone if the folder was deleted or emptied."""
+    if not (Path(info.export_dir) / "manifest.json").is_file():
+        raise Gone(f"policy {info.id} ({info.name!r}): its export folder {info.export_dir} was deleted")
+    return info
+
+
 def policy_owning(sessions: sessionmaker, export_dir: str | Path) -> PolicyInfo | None:
     """The policy registered with ``export_dir``, if any."""
     with sessions() as session:
@@ -132,5 +139,9 @@ class PolicyCache:
         with self._lock:
             policy = self._loaded.get(export_dir)
             if policy is None:
-                policy = self._loaded[export_dir] = OnnxPolicy(export_dir, threads=self.threads)
+                try:
+                    policy = OnnxPolicy(export_dir, threads=self.threads)
+                except (OSError, ValueError) as exc:  # deleted or overwritten since it was registered
+                    raise Gone(f"the policy export {export_dir} can no longer be loaded ({exc})") from exc
+                self._loaded[export_dir] = policy
             return policy

@@ -20,7 +20,7 @@ from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
 from tactilab.backend.demos.catalog import validate_pose_label
 from tactilab.backend.cell.hardware_link import SimulatorOnly
 from tactilab.backend.views.live_sources import FeedSource
-from tactilab.backend.training.policies import PolicyCache, get_policy
+from tactilab.backend.training.policies import PolicyCache, get_policy, require_export
 from tactilab.backend.cell.supervisor import CellSupervisor
 from tactilab.backend.trials import store
 from tactilab.backend.trials.campaign import STANDARD_PERTURBATIONS, CampaignWorkers
@@ -184,7 +184,7 @@ class TrialService:
                           field="perturbation")
         if request.trials_per_pose < 1:
             raise Invalid("trials_per_pose must be >= 1", field="trials_per_pose")
-        info = get_policy(self.sessions, request.policy_id)
+        info = require_export(get_policy(self.sessions, request.policy_id))
         state = {"cancel": threading.Event(), "done": threading.Event(), "id": None, "total": 0, "finished": 0, "successes": 0}
         activity = self.runtime.claim("campaign", "campaign (starting)", stop=state["cancel"].set)
         try:
