@@ -76,7 +76,7 @@ def excerpt(value: object) -> str:
 def domain_error_reply(exc: DomainError) -> JSONResponse:
     status = status_of(exc)
     if isinstance(exc, Invalid):
-        loc = ["body", exc.field] if exc.field else ["body"]
+        loc = [exc.location, exc.field] if exc.field else [exc.location]
         return JSONResponse({"detail": [{"loc": loc, "msg": str(exc), "type": "value_error"}]}, status_code=status)
     details = exc.details if isinstance(exc, Conflict) else {}
     return JSONResponse({"detail": str(exc), **details}, status_code=status)

@@ -33,11 +33,15 @@ class Gone(NotFound):
 
 
 class Invalid(DomainError, ValueError):
-    """A value the client sent is not acceptable (HTTP 422); ``field`` names it when known."""
+    """A value the client sent is not acceptable (HTTP 422); ``field`` names it when known.
 
-    def __init__(self, message: str, field: str | None = None):
+    ``location``: where the field was sent (``body``, ``query`` or ``path``), as in the 422's ``loc``.
+    """
+
+    def __init__(self, message: str, field: str | None = None, location: str = "body"):
         super().__init__(message)
         self.field = field
+        self.location = location
 
 
 class Conflict(DomainError, RuntimeError):

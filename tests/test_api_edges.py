@@ -70,6 +70,8 @@ def test_integers_beyond_int64_are_422_in_paths_queries_and_bodies(client):
     for path, body, field in posts:
         r = client.post(path, json=body, headers=AUTH)
         assert r.status_code == 422 and field in fields_of(r), (path, r.text)
+    r = client.get("/api/analysis/results?policy_ids=1,%C2%B2")  # a superscript two is a digit to str.isdigit
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "policy_ids"]
     assert client.get("/api/trials").json() == [] and client.get("/api/jobs").json() == []
 
 

@@ -23,8 +23,9 @@ def parse_policy_ids(text: str | None) -> set[int] | None:
     if not text:
         return None
     parts = [v.strip() for v in text.split(",") if v.strip()]
-    if len(parts) > MAX_POLICY_IDS or not all(v.isdigit() and 1 <= int(v) <= INT64_MAX for v in parts):
-        raise Invalid(f"policy_ids: up to {MAX_POLICY_IDS} comma-separated ids from 1 to {INT64_MAX}", field="policy_ids")
+    if len(parts) > MAX_POLICY_IDS or not all(v.isascii() and v.isdigit() and 1 <= int(v) <= INT64_MAX for v in parts):
+        raise Invalid(f"policy_ids: up to {MAX_POLICY_IDS} comma-separated ids from 1 to {INT64_MAX}", field="policy_ids",
+                      location="query")
     return {int(v) for v in parts}
 
 
