@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends
+from starlette.requests import HTTPConnection
 from sqlalchemy.orm import Session, sessionmaker
 
 from tactilab.backend.analysis.service import AnalysisService
@@ -120,51 +121,52 @@ class Services:
             self.live_view.stop()
 
 
-def get_services(request: Request) -> Services:
+# HTTPConnection: the same getters serve HTTP routes and WebSockets.
+def get_services(request: HTTPConnection) -> Services:
     return request.app.state.services
 
 
-def get_runtime(request: Request) -> CellSupervisor:
+def get_runtime(request: HTTPConnection) -> CellSupervisor:
     return request.app.state.services.runtime
 
 
-def get_demos(request: Request) -> DemoService:
+def get_demos(request: HTTPConnection) -> DemoService:
     return request.app.state.services.demos
 
 
-def get_replay(request: Request) -> DemoReplay:
+def get_replay(request: HTTPConnection) -> DemoReplay:
     return request.app.state.services.replay
 
 
-def get_jobs(request: Request) -> JobService:
+def get_jobs(request: HTTPConnection) -> JobService:
     return request.app.state.services.jobs
 
 
-def get_trials(request: Request) -> TrialService:
+def get_trials(request: HTTPConnection) -> TrialService:
     return request.app.state.services.trials
 
 
-def get_records(request: Request) -> TrialRecords:
+def get_records(request: HTTPConnection) -> TrialRecords:
     return request.app.state.services.records
 
 
-def get_datasets(request: Request) -> DatasetService:
+def get_datasets(request: HTTPConnection) -> DatasetService:
     return request.app.state.services.datasets
 
 
-def get_policies(request: Request) -> PolicyRegistry:
+def get_policies(request: HTTPConnection) -> PolicyRegistry:
     return request.app.state.services.policies
 
 
-def get_analysis(request: Request) -> AnalysisService:
+def get_analysis(request: HTTPConnection) -> AnalysisService:
     return request.app.state.services.analysis
 
 
-def get_studies(request: Request) -> StudyService:
+def get_studies(request: HTTPConnection) -> StudyService:
     return request.app.state.services.studies
 
 
-def get_live_view(request: Request) -> object | None:
+def get_live_view(request: HTTPConnection) -> object | None:
     return request.app.state.services.live_view
 
 

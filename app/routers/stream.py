@@ -8,6 +8,7 @@ import json
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import StreamingResponse
 
+from tactilab.app.services import JobsDep, RuntimeDep
 from tactilab.backend.views.live_sources import SENSOR_NAMES
 
 router = APIRouter(prefix="/api/stream", tags=["stream"])
@@ -16,7 +17,7 @@ STATE_HZ = 20.0
 
 
 @router.websocket("/sensors/{sensor}")
-async def sensor_stream(websocket: WebSocket, sensor: str) -> None:
+async def sensor_stream(websocket: WebSocket, sensor: str, runtime: RuntimeDep) -> None:
     """Binary JPEG messages of ``sensor``'s newest frame, each frame once, at most 30 per second.
 
     The latest frame wins: a slow client skips frames instead of queueing them.
@@ -25,7 +26,6 @@ async def sensor_stream(websocket: WebSocket, sensor: str) -> None:
         await websocket.close(code=4404, reason=f"unknown sensor {sensor!r}")
         return
     await websocket.accept()
-    runtime = websocket.app.state.services.runtime
     last_key = None
     try:
         while True:
@@ -40,10 +40,9 @@ async def sensor_stream(websocket: WebSocket, sensor: str) -> None:
 
 
 @router.websocket("/state")
-async def state_stream(websocket: WebSocket) -> None:
+async def state_stream(websocket: WebSocket, runtime: RuntimeDep) -> None:
     """JSON robot state + activity + e-stop, 20 times a second."""
     await websocket.accept()
-    runtime = websocket.app.state.services.runtime
     try:
         while True:
             await websocket.send_text(json.dumps(runtime.status()))
@@ -54,19 +53,18 @@ async def state_stream(websocket: WebSocket) -> None:
 
 @router.get("/events", response_class=StreamingResponse,
             responses={200: {"content": {"text/event-stream": {}}, "description": "an endless event stream"}})
-async def events(request: Request) -> StreamingResponse:
+async def events(request: Request, runtime: RuntimeDep, jobs: JobsDep) -> StreamingResponse:
     """Server-sent events: ``activity`` (what runs, its progress, the e-stop) and ``jobs`` (training progress)."""
-    services = request.app.state.services
 
     async def gen():
         last: dict[str, str] = {}
         ticks = 0
         while not await request.is_disconnected():
-            status = services.runtime.status()
+            status = runtime.status()
             payloads = {"activity": {"activity": status["activity"], "estop": status["estop"]}}
             if ticks % 4 == 0:
                 payloads["jobs"] = [{"id": j["id"], "status": j["status"], "export": j["export"], "policy_id": j["policy_id"]}
-                                    for j in await asyncio.to_thread(services.jobs.list)]
+                                    for j in await asyncio.to_thread(jobs.list)]
             for name, payload in payloads.items():
                 text = json.dumps(payload, default=str)
                 if last.get(name) != text:
