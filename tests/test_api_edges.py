@@ -205,3 +205,22 @@ def test_trusted_origins_setting_admits_another_origin(tmp_path):
     with make_client(tmp_path, trusted_origins=("http://cell-pc.lab:8000",)) as client:
         assert client.post("/api/robot/reset", headers={**AUTH, "Origin": "http://cell-pc.lab:8000"}).status_code == 200
         assert client.post("/api/robot/reset", headers={**AUTH, "Origin": "http://other.lab:8000"}).status_code == 403
+
+
+def test_openapi_declares_a_typed_reply_and_the_errors_of_every_operation(client):
+    spec = client.get("/openapi.json").json()
+    untyped, undeclared = [], []
+    for path, methods in spec["paths"].items():
+        for method, op in methods.items():
+            label = f"{method.upper()} {path}"
+            success = next(v for k, v in op["responses"].items() if k.startswith("2"))
+            content = success.get("content", {})
+            schema = content.get("application/json", {}).get("schema")
+            if schema in (None, {}) and not ({"image/jpeg", "text/event-stream"} & set(content)):
+                untyped.append(label)
+            if method == "post" and not {"401", "403", "413"} <= set(op["responses"]):
+                undeclared.append(label)
+            if "{" in path and not {"404", "422"} <= set(op["responses"]):
+                undeclared.append(label)
+    assert len(spec["paths"]) >= 35
+    assert untyped == [] and undeclared == [], (untyped, undeclared)
