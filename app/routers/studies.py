@@ -30,7 +30,7 @@ def get_study(name: NamePath, studies: StudiesDep) -> dict:
     return studies.get(name)
 
 
-@router.get("/{name}/report", response_model=StudyReport, responses=error_responses(404))
+@router.get("/{name}/report", response_model=StudyReport, responses=error_responses(404, 410))
 def study_report(name: NamePath, studies: StudiesDep) -> dict:
     """Fig 6.1–6.5 and Table 6.1 from the study's trials, beside the thesis numbers, and stage times."""
     return studies.report(name)

@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tactilab.backend.errors import Invalid, NotFound
+from tactilab.backend.errors import Gone, Invalid, NotFound
 from tactilab.backend.naming import checked_name, is_safe_name
 from tactilab.backend.study.lock import StudyRunning, running_holder
 from tactilab.backend.study.plan import STUDY_PLANS
@@ -81,7 +81,10 @@ class StudyService:
 
         info = self.get(name)
         plan = STUDY_PLANS.get(info["plan"] or "thesis", STUDY_PLANS["thesis"])
-        return build_report(self.data_dir, self.sessions, plan, name)
+        try:
+            return build_report(self.data_dir, self.sessions, plan, name)
+        except FileNotFoundError as exc:  # a trial's arrays the report reads were deleted
+            raise Gone(f"study {name!r}: a file its report needs was deleted ({exc.filename})") from exc
 
     def list(self) -> list[dict]:
         root = self.data_dir / "studies"
