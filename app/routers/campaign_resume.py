@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Path
+from fastapi import APIRouter
 
-from tactilab.backend.trials.service import TrialService
-from tactilab.app.security import require_operator
-from tactilab.app.services import get_trials
+from tactilab.app.limits import IdPath
+from tactilab.app.responses import CampaignResumed
+from tactilab.app.security import operator_only
+from tactilab.app.services import TrialsDep
 
 router = APIRouter(prefix="/api", tags=["trials"])
 
 
-@router.post("/campaigns/{campaign_id}/resume", status_code=202, dependencies=[Depends(require_operator)])
-def resume_campaign(campaign_id: int = Path(ge=1, le=2**63 - 1), trials: TrialService = Depends(get_trials)) -> dict:
+@router.post("/campaigns/{campaign_id}/resume", status_code=202, response_model=CampaignResumed,
+             **operator_only(404, 409, 410, 413))
+def resume_campaign(campaign_id: IdPath, trials: TrialsDep) -> dict:
     """Run the trials an interrupted, cancelled or stopped campaign is missing (409 while anything runs)."""
     return trials.resume_campaign(campaign_id) | {"status": "running"}

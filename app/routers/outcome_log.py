@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Path
+from fastapi import APIRouter
 
-from tactilab.backend.trials import store
-from tactilab.app.services import get_sessions
+from tactilab.app.errors import error_responses
+from tactilab.app.limits import IdPath
+from tactilab.app.responses import OutcomeEntry
+from tactilab.app.services import RecordsDep
 
 router = APIRouter(prefix="/api", tags=["trials"])
 
 
-@router.get("/trials/{trial_id}/outcomes")
-def outcome_log(trial_id: int = Path(ge=1, le=2**63 - 1), sessions=Depends(get_sessions)) -> list[dict]:
+@router.get("/trials/{trial_id}/outcomes", response_model=list[OutcomeEntry], responses=error_responses(404))
+def outcome_log(trial_id: IdPath, records: RecordsDep) -> list[dict]:
     """Every operator verdict on the trial (time, outcome, note, source); the last one is in effect."""
-    return store.outcome_log(sessions, trial_id)
+    return records.outcome_log(trial_id)

@@ -2,21 +2,21 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from typing import Annotated
 
-from tactilab.app.routers.analysis import cached_pose_recovery
-from tactilab.app.services import get_sessions
-from tactilab.backend.training.policies import get_policy
+from fastapi import APIRouter, Query
+
+from tactilab.app.errors import error_responses
+from tactilab.app.limits import MAX_SEED, IdPath
+from tactilab.app.responses import PoseRecoveryStatus
+from tactilab.app.services import AnalysisDep
 
 router = APIRouter(prefix="/api/analysis", tags=["analysis"])
 
 
-@router.get("/pose-recovery/{policy_id}/status")
-def pose_recovery_status(policy_id: int, seed: int = 0, n_pca: int = 1, sessions=Depends(get_sessions)) -> dict:
-    """``{"computed": bool}`` for these settings; 404 only for an unknown policy."""
-    get_policy(sessions, policy_id)
-    try:
-        cached_pose_recovery(policy_id, seed, n_pca, sessions)
-    except KeyError:
-        return {"policy_id": policy_id, "computed": False}
-    return {"policy_id": policy_id, "computed": True}
+@router.get("/pose-recovery/{policy_id}/status", response_model=PoseRecoveryStatus, responses=error_responses(404))
+def pose_recovery_status(policy_id: IdPath, analysis: AnalysisDep,
+                         seed: Annotated[int, Query(ge=0, le=MAX_SEED)] = 0,
+                         n_pca: Annotated[int, Query(ge=1, le=16)] = 1) -> dict:
+    """``computed``: whether these settings are cached; 404 only for an unknown policy."""
+    return {"policy_id": policy_id, "computed": analysis.pose_recovery_computed(policy_id, seed, n_pca)}

@@ -5,11 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, HTTPException
+from fastapi import APIRouter
 from pydantic import BaseModel, Field, StringConstraints
 
-from tactilab.app.security import require_operator
-from tactilab.app.services import Services, get_services
+from tactilab.app.limits import NamePath
+from tactilab.app.security import operator_only
+from tactilab.app.services import ServicesDep
+from tactilab.backend.errors import Invalid
 from tactilab.backend.demos.rosbag_import import MAX_BAGS, BagError, import_rosbags
 from tactilab.backend.demos.rosbag_topics import TopicMapError, load_topic_map
 
@@ -32,12 +34,12 @@ class RosbagImportOut(BaseModel):
     imported: list[int]
 
 
-def _unprocessable(field: str, message: str) -> HTTPException:
-    return HTTPException(422, detail=[{"loc": ["body", field], "msg": message, "type": "value_error"}])
+def _unprocessable(field: str, message: str) -> Invalid:
+    return Invalid(message, field=field)
 
 
-@router.post("/{name}/import-rosbag", status_code=201, response_model=RosbagImportOut, dependencies=[Depends(require_operator)])
-def import_rosbag(name: str, body: RosbagImportIn, services: Services = Depends(get_services)) -> RosbagImportOut:
+@router.post("/{name}/import-rosbag", status_code=201, response_model=RosbagImportOut, **operator_only(409, 413))
+def import_rosbag(name: NamePath, body: RosbagImportIn, services: ServicesDep) -> RosbagImportOut:
     """Import each bag as a demo of dataset ``name``; every bag is checked first (422 naming the field, nothing written)."""
     try:
         topic_map = load_topic_map(Path(body.topics))

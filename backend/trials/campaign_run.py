@@ -18,6 +18,8 @@ from pathlib import Path
 from sqlalchemy import select, update
 from sqlalchemy.orm import sessionmaker
 
+from tactilab.backend.errors import Invalid
+
 from tactilab.robot.sim.cell import MatchPose
 from tactilab.backend.cell.supervisor import Activity, CellSupervisor
 from tactilab.backend.storage.models import CampaignRow, TrialRow
@@ -63,13 +65,14 @@ def missing_slots(sessions: sessionmaker, campaign_id: int, slots: list[Slot]) -
 def check_campaign_limits(poses: int, trials_per_pose: int) -> None:
     """ValueError naming the limit a campaign request exceeds."""
     if trials_per_pose < 1:
-        raise ValueError("trials_per_pose must be >= 1")
+        raise Invalid("trials_per_pose must be >= 1", field="trials_per_pose")
     if poses > MAX_CAMPAIGN_POSES:
-        raise ValueError(f"poses: at most {MAX_CAMPAIGN_POSES} per campaign, got {poses}")
+        raise Invalid(f"poses: at most {MAX_CAMPAIGN_POSES} per campaign, got {poses}", field="poses")
     if trials_per_pose > MAX_TRIALS_PER_POSE:
-        raise ValueError(f"trials_per_pose: at most {MAX_TRIALS_PER_POSE}, got {trials_per_pose}")
+        raise Invalid(f"trials_per_pose: at most {MAX_TRIALS_PER_POSE}, got {trials_per_pose}", field="trials_per_pose")
     if poses * trials_per_pose > MAX_CAMPAIGN_TRIALS:
-        raise ValueError(f"poses × trials_per_pose: at most {MAX_CAMPAIGN_TRIALS} trials per campaign, got {poses * trials_per_pose}")
+        raise Invalid(f"poses × trials_per_pose: at most {MAX_CAMPAIGN_TRIALS} trials per campaign, got {poses * trials_per_pose}",
+                      field="trials_per_pose")
 
 
 @dataclass

@@ -16,11 +16,12 @@ from pathlib import Path
 
 from sqlalchemy.orm import sessionmaker
 
+from tactilab.backend.errors import Conflict, Invalid
 from tactilab.robot.sim.cell import MatchPose, THESIS_POSES
 from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
 from tactilab.backend.demos.catalog import validate_pose_label
 from tactilab.backend.cell.hardware_link import SimulatorOnly
-from tactilab.backend.training.policies import PolicyCache, get_policy
+from tactilab.backend.training.policies import PolicyCache, get_policy, require_export
 from tactilab.backend.cell.supervisor import CellSupervisor
 from tactilab.backend.trials import store
 from tactilab.backend.trials.campaign import STANDARD_PERTURBATIONS
@@ -158,7 +159,7 @@ class TrialService:
         most the trial's end (ValueError naming ``start`` otherwise)."""
         trial = store.get_trial(self.sessions, trial_id)  # 404 first
         if kind not in store.PERTURBATION_KINDS:
-            raise ValueError(f"type must be one of {', '.join(store.PERTURBATION_KINDS)}, got {kind!r}")
+            raise Invalid(f"type must be one of {', '.join(store.PERTURBATION_KINDS)}, got {kind!r}", field="type")
         with self._lock:
             live = self._live if self._live is not None and self._live.trial_id == trial_id else None
         if live is None:
@@ -190,8 +191,11 @@ class TrialService:
         for pose in request.poses:
             validate_pose_label(pose.coverage_mm, pose.angle_deg)
         if request.perturbation is not None and request.perturbation not in STANDARD_PERTURBATIONS:
-            raise ValueError(f"perturbation must be one of {', '.join(STANDARD_PERTURBATIONS)}, got {request.perturbation!r}")
-        info = get_policy(self.sessions, request.policy_id)
+            raise Invalid(f"perturbation must be one of {', '.join(STANDARD_PERTURBATIONS)}, got {request.perturbation!r}",
+                          field="perturbation")
+        if request.trials_per_pose < 1:
+            raise Invalid("trials_per_pose must be >= 1", field="trials_per_pose")
+        info = require_export(get_policy(self.sessions, request.policy_id))
         cancel = threading.Event()
         activity = self.runtime.claim("campaign", "campaign (starting)", stop=cancel.set)
         try:
@@ -209,14 +213,14 @@ class TrialService:
     def resume_campaign(self, campaign_id: int, workers: int | None = None) -> dict:
         """Run the missing trials of a campaign that is not running (interrupted, cancelled, stopped, failed).
 
-        Returns ``{"id", "missing"}``; KeyError for an unknown campaign, ValueError when it is
+        Returns ``{"id", "missing"}``; NotFound for an unknown campaign, Conflict when it is
         running or already complete."""
         campaign = store.get_campaign(self.sessions, campaign_id)
         if campaign["state"] in ("running", "complete"):
-            raise ValueError(f"campaign {campaign_id} is {campaign['state']}; only a campaign that did not finish can be resumed")
+            raise Conflict(f"campaign {campaign_id} is {campaign['state']}; only a campaign that did not finish can be resumed")
         plan = campaign["plan"]
         slots = missing_slots(self.sessions, campaign_id, plan_slots(plan["poses"], plan["trials_per_pose"], plan["seed"]))
-        info = get_policy(self.sessions, campaign["policy_id"])
+        info = require_export(get_policy(self.sessions, campaign["policy_id"]))
         cancel = threading.Event()
         activity = self.runtime.claim("campaign", f"campaign {campaign_id}", stop=cancel.set)
         store.set_campaign_state(self.sessions, campaign_id, "running")
@@ -259,7 +263,7 @@ def _after_the_fact_start(trial: dict, start_s: float | None) -> float:
     end_s = (trial.get("events") or {}).get("end_t_s")
     if start_s is None:
         ended = f"ended at {end_s:.2f} s" if end_s is not None else f"is {trial['status']}"
-        raise ValueError(f"start: trial {trial['id']} {ended}; give the time the perturbation began (s on the trial's clock)")
+        raise Invalid(f"start: trial {trial['id']} {ended}; give the time the perturbation began (s on the trial's clock)", field="start")
     if end_s is not None and start_s > end_s:
-        raise ValueError(f"start: {start_s:g} s is after trial {trial['id']} ended ({end_s:.2f} s)")
+        raise Invalid(f"start: {start_s:g} s is after trial {trial['id']} ended ({end_s:.2f} s)", field="start")
     return start_s

@@ -14,6 +14,7 @@ import numpy as np
 from sqlalchemy import case, func, select
 from sqlalchemy.orm import sessionmaker
 
+from tactilab.backend.errors import Invalid, NotFound
 from tactilab.robot.sim.outcome import FAILURE_MODES
 from tactilab.robot.sim.perturbation import PerturbationKind
 from tactilab.backend.demos.catalog import validate_pose_label
@@ -25,7 +26,7 @@ OPERATOR_OUTCOMES = ("success",) + tuple(o.value for o in FAILURE_MODES)
 PERTURBATION_KINDS = tuple(k.value for k in PerturbationKind)
 
 
-class UnknownTrial(KeyError):
+class UnknownTrial(NotFound):
     """No trial with that id (HTTP 404)."""
 
 
@@ -86,7 +87,7 @@ def load_artifact(data_dir: Path, sessions: sessionmaker, trial_id: int) -> dict
             raise UnknownTrial(f"no trial {trial_id}")
         rel = row.artifact_path
     if rel is None:
-        raise FileNotFoundError(f"trial {trial_id} has no stored arrays")
+        raise NotFound(f"trial {trial_id} has no stored arrays")
     with np.load(Path(data_dir) / rel) as z:
         return {k: z[k] for k in z.files}
 
@@ -153,7 +154,7 @@ def log_outcome(sessions: sessionmaker, trial_id: int, outcome: str, note: str =
 
     Returns the trial (with the effective outcome) and ``logged``: the row just appended."""
     if outcome not in OPERATOR_OUTCOMES:
-        raise ValueError(f"outcome must be one of {', '.join(OPERATOR_OUTCOMES)}, got {outcome!r}")
+        raise Invalid(f"outcome must be one of {', '.join(OPERATOR_OUTCOMES)}, got {outcome!r}", field="outcome")
     with sessions() as session, session.begin():
         row = session.get(TrialRow, trial_id)
         if row is None:
@@ -190,9 +191,9 @@ def log_perturbation(sessions: sessionmaker, trial_id: int, kind: str, start_s: 
                      magnitude: float, source: str = "api", applied: bool = False) -> dict:
     """Store a perturbation at ``start_s`` s of the trial's clock (finite, ≥ 0)."""
     if kind not in PERTURBATION_KINDS:
-        raise ValueError(f"type must be one of {', '.join(PERTURBATION_KINDS)}, got {kind!r}")
+        raise Invalid(f"type must be one of {', '.join(PERTURBATION_KINDS)}, got {kind!r}", field="type")
     if not (math.isfinite(start_s) and start_s >= 0.0):
-        raise ValueError(f"start must be a finite time >= 0 s on the trial's clock, got {start_s!r}")
+        raise Invalid(f"start must be a finite time >= 0 s on the trial's clock, got {start_s!r}", field="start")
     with sessions() as session, session.begin():
         row = session.get(TrialRow, trial_id)
         if row is None:
@@ -269,6 +270,6 @@ def get_campaign(sessions: sessionmaker, campaign_id: int) -> dict:
     with sessions() as session:
         row = session.get(CampaignRow, campaign_id)
         if row is None:
-            raise KeyError(f"no campaign {campaign_id}")
+            raise NotFound(f"no campaign {campaign_id}")
         done, complete = _campaign_counts(session, (TrialRow.campaign_id == campaign_id,))
         return campaign_dict(row, int(done.get(row.id, 0)), int(complete.get(row.id, 0)))
