@@ -17,6 +17,8 @@ simulator, a tiny exported policy):
 - ``latch_survives_restart``: e-stop, ``kill -9``, restart: still latched.
 - ``lost_outcomes``: ``posts`` concurrent outcome posts, several per trial; every
   acknowledged one must be in the trial's outcome log (shed ones, 503, are retried).
+- ``fuzz_server_errors``, ``fuzz_schema_violations``: schemathesis against fresh servers
+  (:mod:`tactilab.app.api_fuzz_bench`: an empty data folder, then a tiny dataset; seed 0).
 """
 
 from __future__ import annotations
@@ -147,8 +149,11 @@ def measure_big_body(server: ServerProcess, body_mb: float = 10.0, upload_s: flo
 
 
 def bench_faults(progress=None, flood_s: float = 10.0, estops: int = 20, connections: int = 64, trials_per_pose: int = 200,
-                 body_mb: float = 10.0, posts: int = 1000, export_dir: str | None = None) -> dict:
-    """Run every fault scenario (module docstring); returns the JSON-ready figures."""
+                 body_mb: float = 10.0, posts: int = 1000, export_dir: str | None = None, fuzz_examples: int = 10) -> dict:
+    """Run every fault scenario (module docstring); returns the JSON-ready figures.
+
+    ``fuzz_examples``: schemathesis examples per operation (0 skips the fuzzing).
+    """
     from tactilab.app.faults_restart import measure_restarts
 
     say = progress or (lambda _m: None)
@@ -168,5 +173,10 @@ def bench_faults(progress=None, flood_s: float = 10.0, estops: int = 20, connect
         say(f"e-stops while a {body_mb:g} MB body is posted")
         result.update(measure_big_body(server, body_mb))
     result.update(measure_restarts(work / "restarts", export_dir, posts, progress=say))
-    # The schemathesis figures (fuzz_server_errors, fuzz_schema_violations, app/api_fuzz.py) join the result here.
+    if fuzz_examples > 0:
+        from tactilab.app.api_fuzz_bench import bench_fuzz
+
+        say(f"schemathesis: {fuzz_examples} examples per operation, empty data folder and a tiny dataset")
+        fuzz = bench_fuzz(seed=0, max_examples=fuzz_examples)
+        result.update({k: fuzz[k] for k in ("fuzz_server_errors", "fuzz_schema_violations", "fuzz_operations", "fuzz_requests")})
     return result

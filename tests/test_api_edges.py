@@ -192,13 +192,18 @@ def test_token_only_for_this_servers_loopback_host_and_origin_checked(client):
     for host in ("attacker.example:8765", "attacker.example", "127.0.0.1:9999", "localhost.attacker.example:8765"):
         assert 'name="tactilab-token"' not in client.get("/live", headers={"Host": host}).text, host
     assert 'name="tactilab-token"' in client.get("/live", headers={"Host": "localhost:8765"}).text
+    reset = "/api/robot/reset"
+    assert client.post(reset, headers={**AUTH, "Origin": "http://attacker.example"}).status_code == 403
+    assert client.post(reset, headers={**AUTH, "Origin": "http://127.0.0.1:9999"}).status_code == 403
+    assert client.post(reset, headers={**AUTH, "Origin": "null"}).status_code == 403
+    assert client.post(reset, headers={**AUTH, "Origin": BASE}).status_code == 200
+    assert client.post(reset, headers=AUTH).status_code == 200  # a script: no Origin, the token decides
+    assert client.post(reset, headers={"Origin": BASE}).status_code == 401
+    # The e-stop is answered ahead of every check but the token: a stop is never refused for its Origin.
     estop = "/api/robot/estop"
-    assert client.post(estop, headers={**AUTH, "Origin": "http://attacker.example"}).status_code == 403
-    assert client.post(estop, headers={**AUTH, "Origin": "http://127.0.0.1:9999"}).status_code == 403
-    assert client.post(estop, headers={**AUTH, "Origin": "null"}).status_code == 403
-    assert client.post(estop, headers={**AUTH, "Origin": BASE}).status_code == 200
-    assert client.post("/api/robot/reset", headers=AUTH).status_code == 200  # a script: no Origin, the token decides
+    assert client.post(estop, headers={**AUTH, "Origin": "http://attacker.example"}).status_code == 200
     assert client.post(estop, headers={"Origin": BASE}).status_code == 401
+    assert client.post(reset, headers=AUTH).status_code == 200
 
 
 def test_trusted_origins_setting_admits_another_origin(tmp_path):
