@@ -11,13 +11,13 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from tactilab.backend.trials.campaign_run import MAX_CAMPAIGN_POSES, MAX_TRIALS_PER_POSE
 from tactilab.app.limits import INT64_MAX, MAX_SEED
 from tactilab.backend.naming import MAX_NAME_CHARS, SAFE_NAME_PATTERN
 from tactilab.robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM
 
 MAX_NOTE_CHARS = 2000
 MAX_PATH_CHARS = 4096
-MAX_CAMPAIGN_POSES = 18 * 20
 """A campaign lists each thesis pose at most a few times over; more is a mistake, not a plan."""
 MAX_PRESET_OVERRIDES = 32
 
@@ -122,7 +122,7 @@ class CampaignStart(_Strict):
     policy_id: int = Field(ge=1, le=INT64_MAX)
     poses: list[PoseLabel] | None = Field(default=None, min_length=1, max_length=MAX_CAMPAIGN_POSES,
                                           description="default: the 18 thesis poses")
-    trials_per_pose: int = Field(default=20, ge=1, le=1000)
+    trials_per_pose: int = Field(default=20, ge=1, le=MAX_TRIALS_PER_POSE)
     perturbation: PerturbationType | None = None
     seed: int = Field(default=0, ge=0, le=MAX_SEED)
     workers: int = Field(default=2, ge=1, le=32)

@@ -80,7 +80,7 @@ def test_non_finite_numbers_and_oversized_lists_are_refused(client):
     raw = '{"type": "force", "start": 1e309, "duration": 1.0}'
     r = client.post("/api/trials/1/perturbations", content=raw, headers={**AUTH, "Content-Type": "application/json"})
     assert r.status_code == 422 and "start" in fields_of(r), r.text
-    r = client.post("/api/campaigns", json={"policy_id": 1, "poses": [{"coverage_mm": 14, "angle_deg": 0}] * 1000}, headers=AUTH)
+    r = client.post("/api/campaigns", json={"policy_id": 1, "poses": [{"coverage_mm": 14, "angle_deg": 0}] * 1001}, headers=AUTH)
     assert r.status_code == 422 and "poses" in fields_of(r)
     r = client.post("/api/jobs", json={"dataset": "d", "sensors": ["gelsight"],
                                        "preset_overrides": {f"f{i}": 1 for i in range(100)}}, headers=AUTH)

@@ -88,7 +88,9 @@ def test_estop_at_the_start_of_a_big_campaign_ends_it_and_limits_are_refused(tmp
     with TestClient(app) as client:
         pid = client.post("/api/policies", json={"export_dir": export_dir, "name": "tiny"}, headers=AUTH).json()["id"]
         r = client.post("/api/campaigns", headers=AUTH, json={"policy_id": pid, "poses": TWO_POSES * 501, "trials_per_pose": 1})
-        assert r.status_code == 422 and "poses: at most 1000" in r.text
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "poses"] and "at most 1000" in r.text
+        r = client.post("/api/campaigns", headers=AUTH, json={"policy_id": pid, "poses": TWO_POSES * 100, "trials_per_pose": 600})
+        assert r.status_code == 422 and "poses × trials_per_pose: at most 100000" in r.text
         assert client.get("/api/campaigns").json() == []  # refused before anything was written
         r = client.post("/api/campaigns", headers=AUTH, json={"policy_id": pid, "trials_per_pose": 200, "workers": 2})
         assert r.status_code == 202
