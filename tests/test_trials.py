@@ -164,3 +164,31 @@ def test_standard_perturbations_happen_in_the_approach():
         assert standard_perturbation(kind, seed=3) == p  # reproducible per trial seed
     visual = [standard_perturbation("visual", s).duration_s for s in range(20)]
     assert 1.0 <= min(visual) and max(visual) <= 3.0  # RealSense blocked 1–3 s (SPEC §2)
+
+
+@pytest.mark.parametrize("latency_s", [0.1, 0.25])
+def test_chunks_in_flight_reach_the_robot_when_the_latency_is_an_inference_period_or_more(policy, latency_s):
+    """Each chunk is commanded ``latency_s`` after its inference, also when the next inference
+    comes first (f_ds = 10 Hz: a period of 0.1 s); none is replaced while still in flight."""
+    config = RolloutConfig(time_limit_s=1.0, latency_s=latency_s)
+    rec = run_policy_trial(policy, MatchPose(14.0, 10.0), seed=5, config=config)
+    arriving = rec.t_s[rec.t_s + latency_s < 1.0 - 1e-9]
+    assert len(rec.t_s) == 10 and len(rec.commanded_t_s) == len(arriving) > 0
+    assert np.allclose(rec.commanded_t_s, arriving + latency_s)
+    assert rec.summary()["chunks_commanded"] == len(arriving)
+    still = run_policy_trial(policy, MatchPose(14.0, 10.0), seed=5, config=RolloutConfig(time_limit_s=1.0))
+    assert np.allclose(still.commanded_t_s, still.t_s)
+    # The late chunks move the arm differently from the chunks of the cell that waits for the policy.
+    assert not np.allclose(rec.executed[-1], still.executed[-1], atol=1e-7)
+
+
+def test_the_newest_arrived_chunk_supersedes_older_ones_in_flight():
+    from tactilab.backend.trials.rollout import ChunksInFlight
+
+    queue = ChunksInFlight()
+    queue.send(100, np.full((3, 7), 1.0))
+    queue.send(150, np.full((3, 7), 2.0))
+    queue.send(200, np.full((3, 7), 3.0))
+    assert queue.arrived(99) is None and len(queue) == 3
+    assert queue.arrived(160)[0, 0] == 2.0 and len(queue) == 1
+    assert queue.arrived(200)[0, 0] == 3.0 and queue.arrived(10_000) is None

@@ -87,6 +87,7 @@ def run_policy_trial_on_cell(
                 points = interpolate_chunk(actions[1:], policy.f_ds_hz, control_rate_hz, start_pose=start_pose)
                 late = int((cell.time_s() - now) * control_rate_hz)
                 robot.command_trajectory(points[min(late, len(points) - 1):], replace=True)
+                log.commanded(cell.time_s() - t0)
             step += 1
         if on_progress is not None:
             on_progress(cell, last)

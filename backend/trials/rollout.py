@@ -5,8 +5,9 @@ does on hardware: every ``1/f_ds`` s of simulated time it observes (latest frame
 its sensors + the EE pose), infers a chunk, interpolates it to 1 kHz from the target being
 tracked and replaces the trajectory buffer — the latest chunk wins. Simulated time stands
 still while the policy infers unless ``latency_s`` is given (then the chunk reaches the
-robot that much simulated time later, its first points skipped as the async runner does),
-so results do not depend on how loaded the machine is.
+robot that much simulated time later, its first points skipped as the async runner does;
+chunks still in flight queue, each commanded at its own arrival), so results do not depend
+on how loaded the machine is.
 
 A trial ends when its outcome is decided — ``settle_after_lit_s`` after ignition, at a
 break or a safety stop — or when the tip has left the plate for ``retreat_s`` after having
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
@@ -91,6 +93,8 @@ class TrialRecording:
     timing_ms: dict[str, np.ndarray]
     executed_t_s: np.ndarray
     executed: np.ndarray
+    commanded_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(K,) when each chunk reached the robot (the inference time + the simulated latency)."""
     perturbations: list[dict] = field(default_factory=list)
     wall_s: float = 0.0
     stopped_early: bool = False
@@ -107,6 +111,7 @@ class TrialRecording:
             "true_coverage_mm": self.true_coverage_mm,
             "true_angle_deg": self.true_angle_deg,
             "inferences": int(len(self.t_s)),
+            "chunks_commanded": int(len(self.commanded_t_s)),
             "median_timing_ms": med,
             "wall_s": self.wall_s,
             "stopped_early": self.stopped_early,
@@ -120,6 +125,7 @@ class TrialRecording:
             "predicted": self.predicted.astype(np.float32),
             "executed_t_s": self.executed_t_s,
             "executed": self.executed.astype(np.float32),
+            "commanded_t_s": self.commanded_t_s,
         }
         out.update({f"latent_{s}": v.astype(np.float32) for s, v in self.latents.items()})
         out.update({f"timing_{k}": v for k, v in self.timing_ms.items()})
@@ -138,6 +144,11 @@ class RolloutLog:
         self.timing: dict[str, list[float]] = {}
         self.exec_t: list[float] = []
         self.executed: list[np.ndarray] = []
+        self.commanded_t: list[float] = []
+
+    def commanded(self, t_s: float) -> None:
+        """A chunk reached the robot at ``t_s`` (its inference time + the latency)."""
+        self.commanded_t.append(t_s)
 
     def executed_at(self, t_s: float, ee_pose: np.ndarray) -> None:
         """The EE pose (7,) at ``t_s`` (once per f_ds step)."""
@@ -165,6 +176,7 @@ class RolloutLog:
             timing_ms={k: np.asarray(v, dtype=np.float64) for k, v in self.timing.items()},
             executed_t_s=np.asarray(self.exec_t, dtype=np.float64),
             executed=np.asarray(self.executed, dtype=np.float64).reshape(-1, 7),
+            commanded_t_s=np.asarray(self.commanded_t, dtype=np.float64),
             perturbations=list(perturbations or []),
             wall_s=wall_s,
             stopped_early=stopped_early,
@@ -182,6 +194,125 @@ def cell_observation(cell: WorkCell, sensors: Iterable[str], ee_pose: np.ndarray
         obs[s] = frame.data
     obs["ee_pose"] = cell.robot.state().ee_pose if ee_pose is None else ee_pose
     return obs
+
+
+class ChunksInFlight:
+    """Chunks the policy has sent that have not reached the robot yet, oldest first.
+
+    With a simulated latency each chunk arrives ``latency_ticks`` after its observation. When
+    the latency is one inference period or more, several chunks are on their way at once; each
+    is commanded at its own arrival tick, as on the robot, instead of the next inference
+    replacing a chunk that was never commanded.
+    """
+
+    def __init__(self) -> None:
+        self._queue: deque[tuple[int, np.ndarray]] = deque()
+
+    def __len__(self) -> int:
+        return len(self._queue)
+
+    def send(self, arrival_tick: int, points: np.ndarray) -> None:
+        """Queue ``points`` (control-rate poses, (M, 7)) to reach the robot at ``arrival_tick``."""
+        self._queue.append((int(arrival_tick), points))
+
+    def arrived(self, tick: int) -> np.ndarray | None:
+        """The newest chunk whose arrival tick has come (older arrived ones are superseded), or None."""
+        latest = None
+        while self._queue and self._queue[0][0] <= tick:
+            latest = self._queue.popleft()[1]
+        return latest
+
+
+@dataclass
+class _TrialClock:
+    """The control-tick counts of a trial (from the cell's control rate and the policy's f_ds)."""
+
+    period_ticks: int
+    latency_ticks: int
+    limit_ticks: int
+    block_ticks: int
+    rate_hz: float
+
+    @classmethod
+    def of(cls, cell: SimWorkCell, policy, config: RolloutConfig) -> "_TrialClock":
+        rate_hz = cell.config.arm.control_rate_hz
+        return cls(
+            period_ticks=int(round(rate_hz / policy.f_ds_hz)),
+            latency_ticks=int(round(config.latency_s * rate_hz)),
+            limit_ticks=int(round(config.time_limit_s * rate_hz)),
+            block_ticks=max(1, int(round(config.step_block_s * rate_hz))),
+            rate_hz=rate_hz,
+        )
+
+
+class _PolicyDriver:
+    """Observes, infers and sends chunks on the f_ds ticks of a simulated trial."""
+
+    def __init__(self, policy, cell: SimWorkCell, clock: _TrialClock, config: RolloutConfig, seed: int, log: RolloutLog):
+        self.policy, self.cell, self.clock, self.config, self.log = policy, cell, clock, config, log
+        self.noise = inference_rng(seed, config)
+        self.ensemble = ChunkEnsemble(config.ensemble_decay) if config.ensemble_decay is not None else None
+        self.in_flight = ChunksInFlight()
+        self.last = None
+
+    def on_tick(self) -> None:
+        """On an f_ds tick observe and maybe infer; then command the newest chunk that has arrived."""
+        cell, clock = self.cell, self.clock
+        if cell.tick % clock.period_ticks == 0:
+            self._observe_and_infer()
+        points = self.in_flight.arrived(cell.tick)
+        if points is not None:
+            cell.robot.command_trajectory(points, replace=True)
+            self.log.commanded(cell.time_s())
+
+    def _observe_and_infer(self) -> None:
+        cell = self.cell
+        ee_pose = cell.robot.ee_pose()
+        self.log.executed_at(cell.time_s(), ee_pose)
+        obs = cell_observation(cell, self.policy.sensors, ee_pose)
+        if obs is None:
+            return
+        self.policy.observe(obs)
+        step = cell.tick // self.clock.period_ticks
+        if step % self.config.replan_steps == 0:
+            self._infer(step)
+
+    def _infer(self, step: int) -> None:
+        cell, clock, policy = self.cell, self.clock, self.policy
+        self.last = policy.infer(rng=self.noise())
+        self.log.inferred(cell.time_s(), self.last)
+        actions = self.ensemble.follow(step, self.last.actions) if self.ensemble is not None else self.last.actions
+        # actions[0] is the pose for now: the chunk is followed from actions[1], one period on.
+        points = interpolate_chunk(actions[1:], policy.f_ds_hz, clock.rate_hz, start_pose=cell.robot.active_target)
+        # The points whose time passes while the chunk is in flight are skipped, as the async runner does.
+        skipped = min(clock.latency_ticks, len(points) - 1)
+        self.in_flight.send(cell.tick + clock.latency_ticks, points[skipped:])
+
+
+class _TrialEnd:
+    """When a simulated trial is over: decided (lit + settle, broken, safety stop) or stroke done."""
+
+    def __init__(self, config: RolloutConfig, clock: _TrialClock):
+        self.settle_ticks = int(config.settle_after_lit_s * clock.rate_hz)
+        self.retreat_ticks = config.retreat_s * clock.rate_hz
+        self.last_contact_tick: int | None = None
+        self.decided_tick: int | None = None
+
+    def reached(self, cell: SimWorkCell) -> bool:
+        """Check after a cell step; True ends the trial (sets ``cell.finished`` when the stroke is over)."""
+        match = cell.match
+        if match.last.in_contact:
+            self.last_contact_tick = cell.tick
+        if self.decided_tick is None and (match.broken or cell.robot.guard.stopped):
+            return True
+        if self.decided_tick is None and match.events.ignition_t_s is not None:
+            self.decided_tick = cell.tick + self.settle_ticks
+        if self.decided_tick is not None and cell.tick >= self.decided_tick:
+            return True
+        if self.last_contact_tick is not None and cell.tick - self.last_contact_tick >= self.retreat_ticks:
+            cell.finished = True
+            return True
+        return False
 
 
 def run_policy_trial(
@@ -209,70 +340,32 @@ def run_policy_trial(
     cell = SimWorkCell(cell_config, pose, seed, perturbations=perturbations, grasp_error=config.grasp_error)
     if on_cell is not None:
         on_cell(cell)
-    noise = inference_rng(seed, config)
     policy.reset()
-    period_ticks = int(round(cell.config.arm.control_rate_hz / policy.f_ds_hz))
-    latency_ticks = int(round(config.latency_s * cell.config.arm.control_rate_hz))
-    sensors = tuple(policy.sensors)
-
-    log = RolloutLog(sensors)
-    horizon = getattr(policy, "action_horizon", 8)
-    ensemble = ChunkEnsemble(config.ensemble_decay) if config.ensemble_decay is not None else None
-    pending: tuple[int, np.ndarray] | None = None  # (tick it arrives, points)
-    last = None
-    last_contact_tick = None
-    decided_tick = None
+    clock = _TrialClock.of(cell, policy, config)
+    log = RolloutLog(policy.sensors)
+    driver = _PolicyDriver(policy, cell, clock, config, seed, log)
+    end = _TrialEnd(config, clock)
     stopped_early = False
-    limit_ticks = int(round(config.time_limit_s * cell.config.arm.control_rate_hz))
-    block_ticks = max(1, int(round(config.step_block_s * cell.config.arm.control_rate_hz)))
 
-    while cell.tick < limit_ticks:
+    while cell.tick < clock.limit_ticks:
         if stop is not None and stop():  # every tick: an e-stop holds the robot from the next one
             cell.robot.estop("stopped")
             stopped_early = True
             break
-        if cell.tick % block_ticks == 0:
+        if cell.tick % clock.block_ticks == 0:
             if on_progress is not None:
-                on_progress(cell, last)
+                on_progress(cell, driver.last)
             if realtime:
                 ahead = cell.time_s() - (time.perf_counter() - started)
                 if ahead > 0:
                     time.sleep(ahead)
-        if cell.tick % period_ticks == 0:
-            ee_pose = cell.robot.ee_pose()
-            log.executed_at(cell.time_s(), ee_pose)
-            obs = cell_observation(cell, sensors, ee_pose)
-            step = cell.tick // period_ticks
-            if obs is not None:
-                policy.observe(obs)
-            if obs is not None and step % config.replan_steps == 0:
-                last = policy.infer(rng=noise())
-                log.inferred(cell.time_s(), last)
-                start = cell.robot.active_target
-                actions = ensemble.follow(step, last.actions) if ensemble is not None else last.actions
-                # actions[0] is the pose for now: the chunk is followed from actions[1], one period on.
-                points = interpolate_chunk(actions[1:], policy.f_ds_hz, cell.config.arm.control_rate_hz, start_pose=start)
-                pending = (cell.tick + latency_ticks, points[min(latency_ticks, len(points) - 1):])
-        if pending is not None and cell.tick >= pending[0]:
-            cell.robot.command_trajectory(pending[1], replace=True)
-            pending = None
+        driver.on_tick()
         cell.step()
-
-        match = cell.match
-        if match.last.in_contact:
-            last_contact_tick = cell.tick
-        if decided_tick is None and (match.broken or cell.robot.guard.stopped):
-            break
-        if decided_tick is None and match.events.ignition_t_s is not None:
-            decided_tick = cell.tick + int(config.settle_after_lit_s * cell.config.arm.control_rate_hz)
-        if decided_tick is not None and cell.tick >= decided_tick:
-            break
-        if last_contact_tick is not None and cell.tick - last_contact_tick >= config.retreat_s * cell.config.arm.control_rate_hz:
-            cell.finished = True
+        if end.reached(cell):
             break
 
     if not stopped_early and stop is not None and stop():  # the e-stop reached the robot before the check above
         stopped_early = True
     return log.recording(cell.result(), cell.true_coverage_m * 1e3, math.degrees(cell.true_angle_rad),
-                         horizon, perturbations=cell.perturbations.log(),
+                         getattr(policy, "action_horizon", 8), perturbations=cell.perturbations.log(),
                          wall_s=time.perf_counter() - started, stopped_early=stopped_early)
