@@ -17,6 +17,14 @@ def cmd_study(args: argparse.Namespace) -> int:
     plan = STUDY_PLANS[args.plan]
     if args.workers is not None:
         plan = dataclasses.replace(plan, workers=args.workers)
+    try:
+        if args.seeds is not None:
+            plan = dataclasses.replace(plan, seeds=args.seeds)
+        if args.head is not None:
+            plan = dataclasses.replace(plan, head=args.head)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     sessions = init_db(settings.resolved_database_url)
     name = args.name or plan.name
@@ -25,7 +33,8 @@ def cmd_study(args: argparse.Namespace) -> int:
 
         report = build_report(settings.data_dir, sessions, plan, name, with_figures=False)
         if not args.json:
-            for key in ("success_by_combo", "robustness", "eval_trials_per_hour", "stage_minutes", "ranking", "targets"):
+            for key in ("success_by_combo", "success_ci95", "success_by_seed", "success_at_latency", "train_minutes",
+                        "robustness", "eval_trials_per_hour", "stage_minutes", "ranking", "targets"):
                 print(f"{key}: {json.dumps(report[key], default=str)}")
         print(json.dumps(report, default=str))
         return 0
@@ -72,5 +81,10 @@ def add_study_commands(sub) -> None:
     study.add_argument("--only", action="append", metavar="COMBO", default=None,
                        help="work on this combination only this time (slug as in the report, e.g. RS-GS; repeatable); "
                             "collect runs first, the others wait for a later run")
+    study.add_argument("--seeds", type=int, default=None, metavar="N",
+                       help="train and evaluate each combination with N seeds (1..16; default: the plan's, 1); "
+                            "the report pools them and gives each seed's rate")
+    study.add_argument("--head", choices=["ddpm", "flow"], default=None,
+                       help="action head of every policy (default: the preset's)")
     study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     study.set_defaults(func=cmd_study)

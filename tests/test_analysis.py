@@ -260,6 +260,24 @@ def test_mean_success_bars_include_the_thesis_values():
     assert sim["marker"]["color"][labels.index("{GelSight, Evetac}")] == COMBINATION_COLORS["gelsight+evetac"]
 
 
+def test_mean_success_bars_show_zero_bars_and_wilson_error_bars():
+    from tactilab.backend.analysis.intervals import wilson_interval
+    from tactilab.backend.views.figures import mean_success_bars, marginal_success_bars
+    from tactilab.backend.views.figures_intervals import ZERO_BAR_HEIGHT
+
+    fig = _is_figure(mean_success_bars({"realsense": {"successes": 0, "n": 40}, "gelsight+evetac": {"successes": 30, "n": 40}},
+                                       include_thesis=False))
+    (sim,) = fig["data"]
+    rs, ge = sim["x"].index("{RealSense}"), sim["x"].index("{GelSight, Evetac}")
+    assert sim["y"][rs] == ZERO_BAR_HEIGHT > 0 and sim["text"][rs] == "0%"  # drawn, and still read as 0 %
+    low, high = wilson_interval(30, 40)
+    assert sim["error_y"]["array"][ge] == pytest.approx(high - 0.75) and sim["error_y"]["arrayminus"][ge] == pytest.approx(0.75 - low)
+    assert sim["error_y"]["arrayminus"][rs] == 0.0 and sim["error_y"]["array"][rs] == pytest.approx(wilson_interval(0, 40)[1])
+    assert "n=40" in sim["customdata"][ge][1] and "95 % CI" in sim["customdata"][ge][1]
+    marg = marginal_success_bars({"realsense": [{"coverage_mm": 7, "angle_deg": 0, "success": False}]})
+    assert marg["data"][0]["y"][2] == ZERO_BAR_HEIGHT  # the 0° column of a combination that never lit
+
+
 def test_robustness_table():
     from tactilab.backend.views.figures import robustness_table
 
@@ -345,3 +363,33 @@ def test_ranking_explanation_names_the_outcome_gaps_and_the_sensor_cues():
     pairs = [(e["higher"], e["lower"]) for e in explain_ranking(ranking, success, trials, outcomes, thesis_reversed)]
     assert ("realsense+evetac", "realsense") in pairs and len(pairs) == 3
     assert explain_ranking(["realsense"], {"realsense": 0.3}, {"realsense": 10}, {"realsense": {"lit": 3}}, thesis) == []
+
+
+def test_wilson_interval_matches_published_values():
+    from tactilab.backend.analysis.intervals import interval_text, rate_with_interval, seed_spread, wilson_interval
+
+    # Newcombe (1998), Table I, Wilson score method: 81/263 → 0.2553–0.3662; 15/148 → 0.0624–0.1605;
+    # 0/20 → 0–0.1611; 1/29 → 0.0061–0.1718.
+    for (k, n), expected in {(81, 263): (0.2553, 0.3662), (15, 148): (0.0624, 0.1605),
+                             (0, 20): (0.0, 0.1611), (1, 29): (0.0061, 0.1718)}.items():
+        np.testing.assert_allclose(wilson_interval(k, n), expected, atol=1e-4)
+    assert wilson_interval(0, 0) is None and rate_with_interval(0, 0)["ci95"] is None
+    assert wilson_interval(20, 20)[1] == 1.0 and interval_text(224, 360) == "62% [57–67%], n=360"
+    with pytest.raises(ValueError):
+        wilson_interval(5, 4)
+    assert seed_spread([0.73, 0.59, None]) == {"mean": 0.66, "sd": 0.099, "min": 0.59, "max": 0.73, "seeds": 2}
+
+
+def test_ranking_with_overlapping_seeds_is_within_noise():
+    from tactilab.backend.study.explain import explain_ranking
+
+    outcomes = {"realsense+gelsight": {"lit": 260, "weak_strike": 100}, "realsense+evetac": {"lit": 215, "weak_strike": 145}}
+    trials = {k: 360 for k in outcomes}
+    success = {k: v["lit"] / 360 for k, v in outcomes.items()}
+    by_seed = {"realsense+gelsight": [0.60, 0.79], "realsense+evetac": [0.55, 0.64]}
+    (pair,) = explain_ranking(list(outcomes), success, trials, outcomes, {}, by_seed)
+    assert pair["z"] > 2 and pair["seeds_agree"] is False and pair["within_noise"]
+    assert "the seeds overlap" in pair["text"] and "seeds 60% / 79%" in pair["text"] and "n=360" in pair["text"]
+    by_seed["realsense+evetac"] = [0.55, 0.58]
+    (pair,) = explain_ranking(list(outcomes), success, trials, outcomes, {}, by_seed)
+    assert pair["seeds_agree"] and not pair["within_noise"]

@@ -128,7 +128,8 @@ def test_trial_outcome_perturbation_and_tallies(client, export_dir):
     assert r.status_code == 201 and r.json()["applied"] is False
     assert len(client.get(f"/api/trials/{tid}/perturbations").json()) == 2
     tallies = client.get("/api/tallies").json()
-    assert tallies == [{"policy_id": pid, "perturbation": None, "coverage_mm": 14.0, "angle_deg": 10.0, "n": 1, "successes": 1, "rate": 1.0}]
+    assert tallies == [{"policy_id": pid, "perturbation": None, "coverage_mm": 14.0, "angle_deg": 10.0, "n": 1, "successes": 1, "rate": 1.0,
+                        "ci95": [0.2065, 1.0]}]  # Wilson 95 % of 1 of 1
     results = client.get("/api/analysis/results").json()
     grid = results["combos"]["realsense+gelsight+evetac"]["grid"]
     assert grid["rates"][1][3] == 1.0  # Middle coverage, +10°

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -66,10 +67,12 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     partial = json.loads(state_path.read_text())["stages"]
     assert partial["pose_recovery:GS-ET"]["done"] and not any(k.endswith(":RS") or ":RS:" in k for k in partial)
 
-    res = subprocess.run(study_cmd(data_dir, "--json"), env=env, capture_output=True, text=True, timeout=400)
+    # The rest, now with a second training seed per combination.
+    res = subprocess.run(study_cmd(data_dir, "--json", "--seeds", "2"), env=env, capture_output=True, text=True, timeout=400)
     assert res.returncode == 0, res.stderr[-3000:]
     after = json.loads(state_path.read_text())["stages"]
-    assert sorted(after) == sorted(stage_keys(STUDY_PLANS["tiny"]))  # the page's order names every stage the runner ran
+    two_seeds = dataclasses.replace(STUDY_PLANS["tiny"], seeds=2)
+    assert sorted(after) == sorted(stage_keys(two_seeds))  # the page's order names every stage the runner ran
     for key in ("collect", "train:GS-ET", "export:GS-ET"):  # finished stages are not redone
         assert after[key]["started_at"] == before[key]["started_at"] and after[key].get("resumed", 0) == 0, key
     assert after["eval:GS-ET"]["resumed"] == 1 and after["eval:GS-ET"]["trials"] == 4
@@ -78,11 +81,22 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     with sessions() as session:
         keys = [r.plan_key for r in session.query(TrialRow).filter(TrialRow.status == "complete")]
         interrupted = session.query(TrialRow).filter_by(status="failed").count()
-    assert len(keys) == len(set(keys)) == 2 * (4 + 3 * 2)  # every trial once, no duplicates
+    # every trial once, no duplicates: per combination 4 evaluation trials per seed, 4 at the policy's latency, 3 × 2 perturbed
+    assert len(keys) == len(set(keys)) == 2 * (2 * 4 + 4 + 3 * 2)
     assert interrupted >= 1  # the trials in flight at the kill
 
-    report = build_report(data_dir, sessions, STUDY_PLANS["tiny"])
+    report = build_report(data_dir, sessions, STUDY_PLANS["tiny"])  # the seed count comes from the study's state
     assert set(report["success_by_combo"]) == {"gelsight+evetac", "realsense"}
+    assert report["seeds"] == 2 and report["trials_by_combo"] == {"gelsight+evetac": 8, "realsense": 8}
+    for combo in ("gelsight+evetac", "realsense"):
+        pooled = report["success_pooled"][combo]
+        assert pooled["n"] == 8 and report["success_ci95"][combo] == pooled["ci95"]
+        assert 0.0 <= pooled["ci95"][0] <= pooled["rate"] <= pooled["ci95"][1] <= 1.0
+        assert len(report["success_by_seed"][combo]) == 2 and report["success_seed_spread"][combo]["seeds"] == 2
+        assert len(report["train_minutes"][combo]) == 2 and all(m > 0 for m in report["train_minutes"][combo])
+        latency = report["success_at_latency"][combo]
+        assert latency["latency_ms"] > 0 and latency["at_latency"]["n"] == latency["zero_latency"]["n"] == 4
+    assert all("n=" in e["text"] for e in report["ranking"]["explanation"])
     assert all(len(g) == 3 and len(g[0]) == 6 for g in report["success_grid"].values())
     assert all(report["robustness"][c][k]["n"] == 2 for c in report["robustness"] for k in ("force", "visual", "tactile"))
     assert report["eval_trials_per_hour"] > 0 and report["stage_minutes"]["collect"] > 0
@@ -92,7 +106,8 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     printed = subprocess.run(study_cmd(data_dir, "--json")[:3] + ["study", "report", "--plan", "tiny", "--data-dir", str(data_dir), "--json"],
                              env=env, capture_output=True, text=True, timeout=60)
     last = json.loads(printed.stdout.strip().splitlines()[-1])
-    assert {"success_by_combo", "success_grid", "robustness", "eval_trials_per_hour", "stage_minutes"} <= set(last)
+    assert {"success_by_combo", "success_grid", "robustness", "eval_trials_per_hour", "stage_minutes", "success_ci95",
+            "seeds", "success_by_seed", "success_at_latency", "train_minutes"} <= set(last)
 
 
 def test_stage_minutes_count_running_time_only(tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends
 
+from tactilab.backend.analysis.intervals import rate_with_interval
 from tactilab.backend.trials import store
 from tactilab.backend.trials.service import CampaignRequest, TrialRequest, TrialService
 from tactilab.robot.sim.cell import THESIS_POSES, MatchPose
@@ -50,7 +51,7 @@ def post_outcome(trial_id: int, body: OutcomeIn, sessions=Depends(get_sessions))
 @router.get("/tallies")
 def tallies(campaign_id: int | None = None, sessions=Depends(get_sessions)) -> list[dict]:
     """Success per policy × pose (× perturbation type) over decided trials."""
-    return store.tallies(sessions, campaign_id)
+    return [{**row, "ci95": rate_with_interval(row["successes"], row["n"])["ci95"]} for row in store.tallies(sessions, campaign_id)]
 
 
 @router.post("/campaigns", status_code=202, response_model=Accepted, dependencies=[Depends(require_operator)])

@@ -56,6 +56,18 @@ class StudyPlan:
     rollout_options: dict = field(default_factory=dict)
     """Further :class:`~tactilab.backend.trials.rollout.RolloutConfig` fields of every trial
     (e.g. ``ensemble_decay``)."""
+    seeds: int = 1
+    """Training runs per combination (seeds 0..seeds−1), each evaluated on the full pose grid:
+    one training run is not a result (three runs of one recipe lit 59–73 %)."""
+    head: str | None = None
+    """Action head of every policy (``"ddpm"`` or ``"flow"``, see the presets); None: the preset's."""
+    latency_eval: bool = True
+    """Run the evaluation trials of the seed-0 policy again with its own measured inference
+    latency (the chunk arrives that late, its first points skipped), beside zero latency."""
+
+    def __post_init__(self):
+        if int(self.seeds) != self.seeds or not 1 <= self.seeds <= 16:
+            raise ValueError(f"seeds must be an integer 1..16, got {self.seeds!r}")
 
     def as_dict(self) -> dict:
         return {
@@ -67,7 +79,12 @@ class StudyPlan:
             "train_max_steps": self.train_max_steps, "preset_overrides": dict(self.preset_overrides),
             "trial_time_limit_s": self.trial_time_limit_s, "workers": self.workers,
             "train_options": dict(self.train_options), "rollout_options": dict(self.rollout_options),
+            "seeds": self.seeds, "head": self.head, "latency_eval": self.latency_eval,
         }
+
+    def train_overrides(self) -> dict:
+        """The preset fields every training run of the study changes (``preset_overrides`` + ``head``)."""
+        return {**self.preset_overrides, **({"head": self.head} if self.head else {})}
 
 
 THESIS_TRAIN_EPOCHS = 80

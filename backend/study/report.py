@@ -15,12 +15,26 @@ from tactilab.backend.trials.store import load_artifact
 from tactilab.backend.study.explain import explain_ranking
 from tactilab.backend.study.plan import StudyPlan
 from tactilab.backend.study.stages import ComboStages
+from tactilab.backend.study.statistics import seed_statistics
+from tactilab.backend.analysis.intervals import rate_with_interval
 
 
 def _trials(sessions: sessionmaker, study: str, stage: str) -> list[TrialRow]:
     with sessions() as session:
         return list(session.scalars(select(TrialRow).where(TrialRow.plan_key.like(f"study:{study}:{stage}:%"),
                                                            TrialRow.status == "complete")))
+
+
+def _rows_cache(sessions: sessionmaker, study: str):
+    """stage key → its complete trial rows, each stage read once per report."""
+    cache: dict[str, list[TrialRow]] = {}
+
+    def rows_of(stage: str) -> list[TrialRow]:
+        if stage not in cache:
+            cache[stage] = _trials(sessions, study, stage)
+        return cache[stage]
+
+    return rows_of
 
 
 def _ranking(values: dict[str, float | None]) -> list[str]:
@@ -30,7 +44,9 @@ def _ranking(values: dict[str, float | None]) -> list[str]:
 def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str | None = None,
                  with_figures: bool = True) -> dict:
     """Report dict with the keys of the issue (``success_by_combo``, ``success_grid``, ``robustness``,
-    ``eval_trials_per_hour``, ``stage_minutes``) plus the thesis numbers, how the evaluation
+    ``eval_trials_per_hour``, ``stage_minutes``), the uncertainty of every rate (``success_ci95``,
+    ``seeds``, ``success_by_seed``, ``success_seed_spread``, ``success_pooled``, ``success_at_latency``,
+    ``train_minutes``: :func:`~.statistics.seed_statistics`; rates pool every seed's trials) plus the thesis numbers, how the evaluation
     trials ended per combination (``outcomes_by_combo``: why one combination beats another), λ
     and pose recovery. ``stage_minutes`` counts the time each stage ran, summed over the runs that
     worked on it (a stage resumed in a later session does not count the pause)."""
@@ -38,12 +54,14 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
     folder = Path(data_dir) / "studies" / name
     state = json.loads((folder / "study.json").read_text()) if (folder / "study.json").exists() else {"stages": {}}
     stages = state["stages"]
+    seeds = max(int(state.get("plan", {}).get("seeds", 1)), plan.seeds)
+    rows_of = _rows_cache(sessions, name)
     success_by_combo, success_grid, robustness, trials_per_hour, n_by_combo, outcomes = {}, {}, {}, [], {}, {}
     eval_rows: dict[str, list[TrialRow]] = {}
     eval_records: dict[str, list[dict]] = {}
     for sensors in plan.combinations:
         key, stage = figures.combination_key(sensors), ComboStages.of(sensors)
-        rows = _trials(sessions, name, stage.eval)
+        rows = [r for seed in range(seeds) for r in rows_of(ComboStages.of(sensors, seed).eval)]
         eval_rows[key] = rows
         records = eval_records[key] = [{"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg,
                                         "success": bool(r.success)} for r in rows]
@@ -54,9 +72,9 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
             success_by_combo[key] = figures.marginals(records)["mean"]
         robustness[key] = {}
         for kind in plan.perturbations:
-            rrows = _trials(sessions, name, stage.robust(kind))
-            robustness[key][kind] = {"success_rate": (sum(bool(r.success) for r in rrows) / len(rrows)) if rrows else None,
-                                     "n": len(rrows)}
+            rrows = rows_of(stage.robust(kind))
+            wins = rate_with_interval(sum(bool(r.success) for r in rrows), len(rrows))
+            robustness[key][kind] = {"success_rate": wins["rate"], "n": wins["n"], "ci95": wins["ci95"]}
         rate = stages.get(stage.eval, {}).get("trials_per_hour")
         if rate:
             trials_per_hour.append(rate)
@@ -64,11 +82,13 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
     measured_rank = _ranking(success_by_combo)
     thesis_rank = _ranking({k: v for k, v in figures.THESIS_MEAN_SUCCESS.items() if k in success_by_combo})
     vision_only = success_by_combo.get("realsense")
+    stats = seed_statistics(plan, seeds, stages, rows_of)
     report = {
         "study": name,
         "plan": plan.as_dict(),
         "success_by_combo": success_by_combo,
         "trials_by_combo": n_by_combo,
+        **stats,
         "success_grid": success_grid,
         "outcomes_by_combo": outcomes,
         "robustness": robustness,
@@ -78,7 +98,7 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
         "thesis": {"success_by_combo": figures.THESIS_MEAN_SUCCESS, "robustness": figures.THESIS_ROBUSTNESS},
         "ranking": {"measured": measured_rank, "thesis": thesis_rank, "same_as_thesis": measured_rank == thesis_rank,
                     "explanation": explain_ranking(measured_rank, success_by_combo, n_by_combo, outcomes,
-                                                   figures.THESIS_MEAN_SUCCESS)},
+                                                   figures.THESIS_MEAN_SUCCESS, stats["success_by_seed"])},
         "targets": {
             "full_sensor_success_ge_0_6": (success_by_combo.get(full) or 0.0) >= 0.6 if full in success_by_combo else None,
             "tactile_beats_vision_only": (all((v or 0.0) > vision_only for k, v in success_by_combo.items() if k != "realsense")
@@ -90,7 +110,8 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
     report["responsiveness"] = _responsiveness(data_dir, sessions, eval_rows.get(full, []), with_figures)
     if with_figures:
         report["figures"] = {
-            "mean_success": figures.mean_success_bars(success_by_combo),
+            "mean_success": figures.mean_success_bars({k: {"successes": v["successes"], "n": v["n"]}
+                                                       for k, v in stats["success_pooled"].items() if v["n"]}),
             "heatmaps": {k: figures.success_heatmap(records, sensors=k) for k, records in eval_records.items() if records},
             "marginals": figures.marginal_success_bars({k: r for k, r in eval_records.items() if r}) if any(eval_records.values()) else None,
             "outcomes": figures.outcome_bars({k: v for k, v in outcomes.items() if v}) if any(outcomes.values()) else None,

@@ -17,6 +17,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Iterator
 
+import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
@@ -139,73 +140,107 @@ def run_study(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str
 def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str, combinations, progress: Progress | None,
                 database_url: str | None) -> dict:
     state = StudyState(data_dir / "studies" / name, plan)
-    dataset = f"study-{name}"
+    # A later run with more seeds extends the study; the report reads how many were asked for here.
+    state.data["plan"]["seeds"] = max(int(state.data["plan"].get("seeds", 1)), plan.seeds)
+    state.save()
+    study = _StudyRun(data_dir, sessions, plan, name, state, progress, database_url)
     _mark_interrupted(sessions, name)
 
     def collect_stage(_st):
         from tactilab.backend.demos.collection import collect
 
-        summary = collect(data_dir, sessions, dataset, plan.collection_plan, resume=True, workers=plan.workers)
-        return {"dataset": dataset, "recorded": summary["recorded"], "total": summary["total"]}
+        summary = collect(data_dir, sessions, study.dataset, plan.collection_plan, resume=True, workers=plan.workers)
+        return {"dataset": study.dataset, "recorded": summary["recorded"], "total": summary["total"]}
 
     _stage(state, "collect", progress, collect_stage)
-
     for sensors in combinations:
-        slug = combo_slug(sensors)
-        keys = ComboStages(slug)
-        run_dir = state.folder / "runs" / slug
+        for seed in range(plan.seeds):
+            study.combination(tuple(sensors), seed)
+    return state.data
 
-        def train_stage(_st, sensors=sensors, run_dir=run_dir):
-            from tactilab.policy.train.trainer import TrainConfig, train
-            from tactilab.backend.training.demo_source import demos_for
 
-            config = TrainConfig(dataset=dataset, sensors=tuple(sensors), preset=plan.preset, epochs=plan.train_epochs,
-                                 max_steps=plan.train_max_steps, split=plan.train_split, data_dir=str(data_dir),
-                                 database_url=database_url, run_dir=str(run_dir), preset_overrides=dict(plan.preset_overrides),
-                                 **plan.train_options)
-            resume = (run_dir / "latest.pt").exists()
+class _StudyRun:
+    """The stages of one combination and training seed: train → export → evaluate (→ at its own
+    latency → robustness → pose recovery, seed 0 only)."""
 
-            def report(event: dict) -> None:
-                if progress and event.get("kind") == "epoch":
-                    progress("epoch", {"stage": keys.train, **{k: event.get(k) for k in ("epoch", "epochs", "train_loss", "test_action_err_mm")}})
+    def __init__(self, data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str, state: StudyState,
+                 progress: Progress | None, database_url: str | None):
+        self.data_dir, self.sessions, self.plan, self.name = data_dir, sessions, plan, name
+        self.state, self.progress, self.database_url = state, progress, database_url
+        self.dataset = f"study-{name}"
 
-            summary = train(config, report, demos=demos_for(config), resume=resume)
-            final = summary.get("final") or {}
-            return {"run_dir": str(run_dir), "best_epoch": summary.get("best_epoch"), "epochs": summary.get("epochs"),
-                    "steps": summary.get("steps"), "train_wall_s": summary.get("wall_s"),
-                    "test_action_err_mm": final.get("test_action_err_mm"), "test_action_err_deg": final.get("test_action_err_deg")}
-
-        _stage(state, keys.train, progress, train_stage)
-
-        def export_stage(_st, sensors=sensors, run_dir=run_dir, slug=slug):
-            from tactilab.policy.export import export_policy
-
-            out = run_dir / "onnx"
-            export_policy(run_dir / "best.pt", out_dir=out)
-            info = register_policy(sessions, out, name=f"study-{name}-{slug}", run_dir=run_dir, dataset=dataset)
-            return {"policy_id": info.id, "export_dir": str(out)}
-
-        exported = _stage(state, keys.export, progress, export_stage)
+    def combination(self, sensors: tuple[str, ...], seed: int) -> None:
+        keys = ComboStages.of(sensors, seed)
+        run_dir = self.state.folder / "runs" / keys.tag
+        _stage(self.state, keys.train, self.progress, lambda _st: self._train(sensors, seed, run_dir, keys))
+        exported = _stage(self.state, keys.export, self.progress, lambda _st: self._export(run_dir, keys))
         policy_id, export_dir = exported["policy_id"], exported["export_dir"]
-
+        plan = self.plan
         jobs = [(p, 1000 * k + i, None) for k in range(plan.eval_trials_per_pose) for i, p in enumerate(plan.eval_poses)]
-        _stage(state, keys.eval, progress,
-               lambda st, jobs=jobs, pid=policy_id, ed=export_dir, key=keys.eval: _run_trials(
-                   data_dir, sessions, plan, name, key, pid, ed, jobs, progress))
+        evaluated = _stage(self.state, keys.eval, self.progress, lambda _st: self._trials(keys.eval, policy_id, export_dir, jobs))
+        if seed:
+            return
+        if plan.latency_eval:
+            latency_ms = evaluated.get("median_inference_ms") or self._median_inference_ms(keys.eval)
+            _stage(self.state, keys.eval_latency, self.progress, lambda _st: {
+                **self._trials(keys.eval_latency, policy_id, export_dir, jobs, latency_s=latency_ms / 1e3),
+                "latency_ms": latency_ms})
         for kind in plan.perturbations:
             rjobs = [(plan.eval_poses[k % len(plan.eval_poses)], 500_000 + k, kind) for k in range(plan.robustness_trials)]
-            _stage(state, keys.robust(kind), progress,
-                   lambda st, rjobs=rjobs, pid=policy_id, ed=export_dir, key=keys.robust(kind): _run_trials(
-                       data_dir, sessions, plan, name, key, pid, ed, rjobs, progress))
+            _stage(self.state, keys.robust(kind), self.progress,
+                   lambda _st, rjobs=rjobs, key=keys.robust(kind): self._trials(key, policy_id, export_dir, rjobs))
         if plan.pose_recovery:
-            def pose_stage(_st, ed=export_dir):
-                from tactilab.backend.analysis import collect_pose_latents
+            _stage(self.state, keys.pose_recovery, self.progress, lambda _st: _pose_recovery(export_dir))
 
-                result = collect_pose_latents(ed, seed=0)
-                return {"labels": result.labels, "similarity": result.similarity.round(4).tolist()}
+    def _train(self, sensors: tuple[str, ...], seed: int, run_dir: Path, keys: ComboStages) -> dict:
+        from tactilab.policy.train.trainer import TrainConfig, train
+        from tactilab.backend.training.demo_source import demos_for
 
-            _stage(state, keys.pose_recovery, progress, pose_stage)
-    return state.data
+        plan = self.plan
+        config = TrainConfig(dataset=self.dataset, sensors=sensors, preset=plan.preset, epochs=plan.train_epochs,
+                             max_steps=plan.train_max_steps, split=plan.train_split, data_dir=str(self.data_dir),
+                             database_url=self.database_url, run_dir=str(run_dir), preset_overrides=plan.train_overrides(),
+                             seed=seed, **plan.train_options)
+        resume = (run_dir / "latest.pt").exists()
+
+        def report(event: dict) -> None:
+            if self.progress and event.get("kind") == "epoch":
+                self.progress("epoch", {"stage": keys.train, **{k: event.get(k) for k in ("epoch", "epochs", "train_loss", "test_action_err_mm")}})
+
+        summary = train(config, report, demos=demos_for(config), resume=resume)
+        final = summary.get("final") or {}
+        return {"run_dir": str(run_dir), "seed": seed, "best_epoch": summary.get("best_epoch"), "epochs": summary.get("epochs"),
+                "steps": summary.get("steps"), "train_wall_s": summary.get("wall_s"),
+                "test_action_err_mm": final.get("test_action_err_mm"), "test_action_err_deg": final.get("test_action_err_deg")}
+
+    def _export(self, run_dir: Path, keys: ComboStages) -> dict:
+        from tactilab.policy.export import export_policy
+
+        out = run_dir / "onnx"
+        export_policy(run_dir / "best.pt", out_dir=out)
+        info = register_policy(self.sessions, out, name=f"study-{self.name}-{keys.tag}", run_dir=run_dir, dataset=self.dataset)
+        return {"policy_id": info.id, "export_dir": str(out)}
+
+    def _trials(self, stage: str, policy_id: int, export_dir: str, jobs, latency_s: float = 0.0) -> dict:
+        out = _run_trials(self.data_dir, self.sessions, self.plan, self.name, stage, policy_id, export_dir, jobs,
+                          self.progress, latency_s=latency_s)
+        return {**out, "median_inference_ms": self._median_inference_ms(stage)}
+
+    def _median_inference_ms(self, stage: str) -> float | None:
+        """Median over the stage's trials of each trial's median inference time (observation to chunk), ms:
+        the policy's own latency on this machine, measured while the trials ran."""
+        with self.sessions() as session:
+            rows = session.scalars(select(TrialRow).where(TrialRow.plan_key.like(f"study:{self.name}:{stage}:%"),
+                                                          TrialRow.status == "complete")).all()
+            totals = [float(t) for r in rows if (t := ((r.timing or {}).get("median_ms") or {}).get("total")) is not None]
+        return round(float(np.median(totals)), 3) if totals else None
+
+
+def _pose_recovery(export_dir: str) -> dict:
+    from tactilab.backend.analysis import collect_pose_latents
+
+    result = collect_pose_latents(export_dir, seed=0)
+    return {"labels": result.labels, "similarity": result.similarity.round(4).tolist()}
 
 
 def _chosen_combinations(plan: StudyPlan, only: tuple[str, ...] | None) -> tuple[tuple[str, ...], ...]:
@@ -230,8 +265,10 @@ def _mark_interrupted(sessions: sessionmaker, study: str) -> None:
 
 
 def _run_trials(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, study: str, stage: str, policy_id: int,
-                export_dir: str, jobs: list[tuple[MatchPose, int, str | None]], progress: Progress | None) -> dict:
-    """Run the trials of ``stage`` that have no finished row; returns counts and the rate."""
+                export_dir: str, jobs: list[tuple[MatchPose, int, str | None]], progress: Progress | None,
+                latency_s: float = 0.0) -> dict:
+    """Run the trials of ``stage`` that have no finished row (with ``latency_s`` of simulated
+    inference latency); returns counts and the rate."""
     prefix = f"study:{study}:{stage}:"
     with sessions() as session:
         finished = set(session.scalars(select(TrialRow.plan_key).where(TrialRow.plan_key.like(prefix + "%"),
@@ -239,7 +276,7 @@ def _run_trials(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, study: 
     todo = [(i, job) for i, job in enumerate(jobs) if _plan_key(study, stage, i) not in finished]
     started = time.perf_counter()
     if todo:
-        rollout = replace(RolloutConfig(), time_limit_s=plan.trial_time_limit_s, **plan.rollout_options)
+        rollout = replace(RolloutConfig(), time_limit_s=plan.trial_time_limit_s, **{**plan.rollout_options, "latency_s": latency_s})
         workers = CampaignWorkers(export_dir, data_dir, min(plan.workers, len(todo)), rollout, live_feed=False)
         try:
             for i, (pose, seed, kind) in todo:

@@ -24,6 +24,8 @@ from typing import Iterable, Mapping, Sequence
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
+from tactilab.backend.views.figures_intervals import counts_of, error_bars, interval_labels, visible_heights
+
 SENSORS = ("realsense", "gelsight", "evetac")
 SENSOR_LABELS = {"realsense": "RealSense", "gelsight": "GelSight", "evetac": "Evetac"}
 SENSOR_COLORS = {"realsense": "#4C72B0", "gelsight": "#DD8452", "evetac": "#55A868"}
@@ -236,15 +238,18 @@ def mean_success_bars(measured: Mapping, include_thesis: bool = True, title: str
     Fig. 6.1)" (same colours, hatched).
     """
     values = {combination_key(k): _rate_n(v) for k, v in measured.items()}
+    counts = {combination_key(k): counts_of(v) for k, v in measured.items()}
     keys = _ordered_combinations(list(values) + (list(THESIS_MEAN_SUCCESS) if include_thesis else []))
     x = [combination_label(k) for k in keys]
     colors = [combination_color(k) for k in keys]
     sim = [values.get(k, (None, None))[0] for k in keys]
+    bar_counts = [counts.get(k) for k in keys]
     n = [values.get(k, (None, None))[1] for k in keys]
     fig = go.Figure(go.Bar(
-        name="simulation", x=x, y=sim, marker={"color": colors}, text=[_pct(v) for v in sim], textposition="outside",
-        customdata=[("" if k is None else f" (n={k})") for k in n],
-        hovertemplate="%{x}<br>simulation %{y:.0%}%{customdata}<extra></extra>",
+        name="simulation", x=x, y=visible_heights(sim), marker={"color": colors}, text=[_pct(v) for v in sim],
+        textposition="outside", error_y=error_bars(sim, bar_counts),
+        customdata=[[_pct(v), ("" if k is None else f" (n={k})") + ci] for v, k, ci in zip(sim, n, interval_labels(bar_counts))],
+        hovertemplate="%{x}<br>simulation %{customdata[0]}%{customdata[1]}<extra></extra>",
     ))
     if include_thesis:
         th = [THESIS_MEAN_SUCCESS.get(k) for k in keys]
@@ -272,11 +277,13 @@ def marginal_success_bars(per_combination: Mapping, title: str | None = None) ->
     cov_x = [COVERAGE_LABELS[c] for c in COVERAGES_MM]
     for k in keys:
         m, color, label = stats[k], combination_color(k), combination_label(k)
-        fig.add_trace(go.Bar(name=label, legendgroup=k, x=ang_x, y=m["by_angle"], marker={"color": color},
-                             customdata=m["n_by_angle"], hovertemplate=label + " %{x}: %{y:.0%} (n=%{customdata})<extra></extra>"),
+        fig.add_trace(go.Bar(name=label, legendgroup=k, x=ang_x, y=visible_heights(m["by_angle"]), marker={"color": color},
+                             customdata=list(zip(map(_pct, m["by_angle"]), m["n_by_angle"])),
+                             hovertemplate=label + " %{x}: %{customdata[0]} (n=%{customdata[1]})<extra></extra>"),
                       row=1, col=1)
-        fig.add_trace(go.Bar(name=label, legendgroup=k, showlegend=False, x=cov_x, y=m["by_coverage"], marker={"color": color},
-                             customdata=m["n_by_coverage"], hovertemplate=label + " %{x}: %{y:.0%} (n=%{customdata})<extra></extra>"),
+        fig.add_trace(go.Bar(name=label, legendgroup=k, showlegend=False, x=cov_x, y=visible_heights(m["by_coverage"]), marker={"color": color},
+                             customdata=list(zip(map(_pct, m["by_coverage"]), m["n_by_coverage"])),
+                             hovertemplate=label + " %{x}: %{customdata[0]} (n=%{customdata[1]})<extra></extra>"),
                       row=2, col=1)
     if keys:
         mean_ang = [_mean(stats[k]["by_angle"][j] for k in keys) for j in range(len(ANGLES_DEG))]

@@ -6,13 +6,16 @@ from collections import defaultdict
 
 from sqlalchemy.orm import sessionmaker
 
+from tactilab.backend.analysis.intervals import rate_with_interval
 from tactilab.backend.views import figures
 from tactilab.backend.training.policies import list_policies
 from tactilab.backend.trials.store import tallies
 
 
 def results_by_combination(sessions: sessionmaker, policy_ids: set[int] | None = None) -> dict:
-    """``{"combos": {key: {"policies", "records", "mean", "n", "robustness"}}}`` from decided trials.
+    """``{"combos": {key: {"policies", "records", "mean", "n", "successes", "ci95", "robustness"}}}`` from
+    decided trials. ``mean``: the mean of the per-pose rates (the thesis' average); ``ci95``: the Wilson
+    95 % interval of the pooled ``successes`` of ``n``; robustness entries carry ``rate``, ``n``, ``ci95``.
 
     Trials of policies with the same sensor combination are pooled; unperturbed trials make
     the success grid, perturbed ones the robustness rates (per type).
@@ -36,14 +39,17 @@ def results_by_combination(sessions: sessionmaker, policy_ids: set[int] | None =
     out = {}
     for key, entry in combos.items():
         marg = figures.marginals(entry["records"]) if entry["records"] else None
+        pooled = rate_with_interval(sum(r["successes"] for r in entry["records"]), sum(r["n"] for r in entry["records"]))
         out[key] = {
             "policies": sorted(entry["policies"]),
             "label": figures.combination_label(key),
             "records": entry["records"],
             "grid": figures.success_grid(entry["records"]) if entry["records"] else None,
             "mean": marg["mean"] if marg else None,
-            "n": sum(r["n"] for r in entry["records"]),
-            "robustness": {k: {**v, "rate": v["successes"] / v["n"] if v["n"] else None} for k, v in entry["robustness"].items()},
+            "n": pooled["n"],
+            "successes": pooled["successes"],
+            "ci95": pooled["ci95"],
+            "robustness": {k: rate_with_interval(v["successes"], v["n"]) for k, v in entry["robustness"].items()},
         }
     return {"combos": out}
 
@@ -53,7 +59,7 @@ def results_figures(results: dict) -> dict:
     combos = results["combos"]
     with_trials = {k: v for k, v in combos.items() if v["records"]}
     return {
-        "mean_success": figures.mean_success_bars({k: v["mean"] for k, v in with_trials.items()}),
+        "mean_success": figures.mean_success_bars({k: {"successes": v["successes"], "n": v["n"]} for k, v in with_trials.items()}),
         "heatmaps": {k: figures.success_heatmap(v["records"], sensors=k) for k, v in with_trials.items()},
         "marginals": figures.marginal_success_bars({k: v["records"] for k, v in with_trials.items()}) if with_trials else None,
         "robustness": figures.robustness_table({k: {t: r for t, r in v["robustness"].items()} for k, v in combos.items()

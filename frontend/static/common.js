@@ -54,6 +54,12 @@ export function fmt(v, digits = 2, unit = "") {
   return (typeof v === "number" ? v.toFixed(digits) : String(v)) + (unit ? " " + unit : "");
 }
 export function pct(rate) { return rate === null || rate === undefined ? "—" : `${Math.round(100 * rate)}%`; }
+// A success rate with its Wilson 95 % interval and trial count: "62% [57–67%] n=360".
+export function pctInterval(rate, ci, n) {
+  if (rate === null || rate === undefined) return "—";
+  const band = ci ? ` [${Math.round(100 * ci[0])}–${Math.round(100 * ci[1])}%]` : "";
+  return `${pct(rate)}${band} n=${n}`;
+}
 export function timeOf(iso) {
   if (!iso) return "—";
   const d = new Date(/[zZ]|[+-]\d\d:\d\d$/.test(iso) ? iso : iso + "Z");

@@ -1,6 +1,6 @@
 // Results: Fig 6.1 (mean success), Fig 6.2 (heatmap per combination), Fig 6.3 (marginals), Table 6.1.
 
-import { $, drawFigure, get, guard, h, mountChrome, pct } from "./common.js";
+import { $, drawFigure, get, guard, h, mountChrome, pct, pctInterval } from "./common.js";
 
 mountChrome();
 
@@ -14,15 +14,17 @@ function empty(el, text) {
 function renderTable(combos) {
   const tbody = $("#combo-table tbody");
   const keys = Object.keys(combos);
-  if (!keys.length) { tbody.replaceChildren(h("tr", {}, h("td", { colspan: 5, class: "muted" }, "no decided trials yet — run trials or a campaign, log outcomes"))); return; }
+  if (!keys.length) { tbody.replaceChildren(h("tr", {}, h("td", { colspan: 6, class: "muted" }, "no decided trials yet — run trials or a campaign, log outcomes"))); return; }
   tbody.replaceChildren(...keys.map((k) => {
     const c = combos[k];
     const rob = ["force", "visual", "tactile"].map((t) => {
       const r = c.robustness[t];
-      return r ? `${pct(r.rate)} (n=${r.n})` : "—";
+      return r ? pctInterval(r.rate, r.ci95, r.n) : "—";
     }).join(" / ");
     return h("tr", { dataset: { combo: k, n: c.n } }, h("td", {}, c.label), h("td", {}, c.policies.map((p) => `#${p}`).join(", ")),
-      h("td", { class: "num" }, c.n), h("td", { class: "num mean" }, pct(c.mean)), h("td", {}, rob));
+      h("td", { class: "num" }, c.n), h("td", { class: "num mean" }, pct(c.mean)),
+      h("td", { class: "num interval", title: "pooled successes with the Wilson 95 % interval" },
+        pctInterval(c.n ? c.successes / c.n : null, c.ci95, c.n)), h("td", {}, rob));
   }));
 }
 

@@ -1,6 +1,6 @@
 // Study: start / resume the chapter-6 study in the background, follow its stages, read its report.
 
-import { $, drawFigure, get, guard, h, mountChrome, notify, pct, post } from "./common.js";
+import { $, drawFigure, get, guard, h, mountChrome, notify, pct, pctInterval, post } from "./common.js";
 
 mountChrome();
 
@@ -41,9 +41,18 @@ async function refresh() {
       h("td", { class: "num" }, v.minutes == null ? "—" : v.minutes.toFixed(2)))));
   const r = await get(`/api/studies/${encodeURIComponent(name)}/report`);
   $("#report-table tbody").replaceChildren(...Object.keys(r.success_grid).map((k) => {
-    const rob = ["force", "visual", "tactile"].map((t) => (r.robustness[k] && r.robustness[k][t] && r.robustness[k][t].n) ? pct(r.robustness[k][t].success_rate) : "—").join(" / ");
+    const rob = ["force", "visual", "tactile"].map((t) => {
+      const e = r.robustness[k] && r.robustness[k][t];
+      return e && e.n ? pctInterval(e.success_rate, e.ci95, e.n) : "—";
+    }).join(" / ");
     const pr = r.pose_recovery[k];
-    return h("tr", { dataset: { combo: k } }, h("td", {}, label(k)), h("td", { class: "num" }, pct(r.success_by_combo[k])),
+    const pooled = (r.success_pooled || {})[k];
+    const seeds = ((r.success_by_seed || {})[k] || []).map(pct).join(" / ");
+    const lat = (r.success_at_latency || {})[k];
+    const late = lat ? `${pctInterval(lat.at_latency.rate, lat.at_latency.ci95, lat.at_latency.n)} at ${lat.latency_ms == null ? "?" : lat.latency_ms.toFixed(0)} ms` : "—";
+    return h("tr", { dataset: { combo: k } }, h("td", {}, label(k)),
+      h("td", { class: "num success" }, pooled ? pctInterval(pooled.rate, pooled.ci95, pooled.n) : pct(r.success_by_combo[k])),
+      h("td", { class: "num seeds" }, seeds || "—"), h("td", { class: "num latency" }, late),
       h("td", { class: "num" }, pct(THESIS[k])), h("td", { class: "num" }, r.trials_by_combo[k]), h("td", {}, rob),
       h("td", {}, pr ? pr.mean_off_diagonal.toFixed(3) : "—"));
   }));

@@ -1,0 +1,53 @@
+"""The study's success figures with their uncertainty: per combination the pooled rate over
+every training seed with its Wilson 95 % interval, the rate of each seed, their mean and
+spread, success at the policy's own inference latency beside zero latency, and the minutes
+each training took."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from tactilab.backend.analysis.intervals import rate_with_interval, seed_spread
+from tactilab.backend.study.plan import StudyPlan
+from tactilab.backend.study.stages import ComboStages
+from tactilab.backend.views import figures
+
+Rows = Callable[[str], list]
+"""stage key → the stage's complete trial rows (``success`` attribute)."""
+
+
+def _wins(rows) -> tuple[int, int]:
+    return sum(bool(r.success) for r in rows), len(rows)
+
+
+def seed_statistics(plan: StudyPlan, seeds: int, stages: dict, rows_of: Rows) -> dict:
+    """Report keys ``seeds``, ``success_ci95``, ``success_by_seed``, ``success_seed_spread``,
+    ``success_pooled``, ``success_at_latency`` and ``train_minutes`` (per combination key)."""
+    ci95, by_seed, spread, pooled, at_latency, minutes = {}, {}, {}, {}, {}, {}
+    for sensors in plan.combinations:
+        key = figures.combination_key(sensors)
+        per_seed = [ComboStages.of(sensors, s) for s in range(seeds)]
+        counts = [_wins(rows_of(k.eval)) for k in per_seed]
+        wins, n = sum(c[0] for c in counts), sum(c[1] for c in counts)
+        pooled[key] = rate_with_interval(wins, n)
+        ci95[key] = pooled[key]["ci95"]
+        by_seed[key] = [rate_with_interval(w, k)["rate"] for w, k in counts]
+        spread[key] = seed_spread(by_seed[key])
+        minutes[key] = [stages.get(k.train, {}).get("minutes") if stages.get(k.train, {}).get("done") else None
+                        for k in per_seed]
+        at_latency[key] = _at_latency(per_seed[0], stages, rows_of)
+    return {"seeds": seeds, "success_ci95": ci95, "success_by_seed": by_seed, "success_seed_spread": spread,
+            "success_pooled": pooled, "success_at_latency": at_latency, "train_minutes": minutes}
+
+
+def _at_latency(keys: ComboStages, stages: dict, rows_of: Rows) -> dict | None:
+    """Seed-0 success at zero latency and at the policy's own measured latency, same trials."""
+    stage = stages.get(keys.eval_latency, {})
+    late = rows_of(keys.eval_latency)
+    if not late:
+        return None
+    zero = rate_with_interval(*_wins(rows_of(keys.eval)))
+    lagged = rate_with_interval(*_wins(late))
+    drop = None if zero["rate"] is None or lagged["rate"] is None else round(zero["rate"] - lagged["rate"], 4)
+    return {"latency_ms": stage.get("latency_ms"), "zero_latency": zero, "at_latency": lagged,
+            "drop_points": None if drop is None else round(100 * drop, 2)}
