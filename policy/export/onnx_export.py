@@ -52,6 +52,7 @@ from typing import Any, Callable, Mapping, Sequence
 import torch
 
 from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec
+from tactilab.policy.model.presets import HEAD_SAMPLERS
 from tactilab.policy.runtime.onnx_policy import OnnxPolicy, step_coefficient_row
 from tactilab.policy.runtime.sessions import MANIFEST_FILE, MANIFEST_FORMAT
 from tactilab.policy.export.graphs import CONDITIONS, DenoiserGraph, EncoderGraph, export_graph, opset_of, to_fp16, to_int8
@@ -59,8 +60,9 @@ from tactilab.policy.export.parity import PARITY_BATCH, measure_parity, parity_i
 
 PARITY_TOLERANCE = 1e-3
 """Max abs difference (normalised action units) of the fp32 chunk allowed against PyTorch."""
-EXTRA_SAMPLERS = (("ddpm", 30), ("ddim", 10))
-"""Exported besides the preset's own sampler: the thesis sampler (DDPM 30) and DDIM 10."""
+EXTRA_SAMPLERS = {"ddpm": (("ddpm", 30), ("ddim", 10)), "flow": (("flow", 1), ("flow", 2), ("flow", 4), ("flow", 10))}
+"""Exported besides the preset's own sampler, per action head: the thesis sampler (DDPM 30) and DDIM 10
+for the diffusion head; 1, 2, 4 and 10 Euler steps for the flow head (the step count is chosen at inference)."""
 EXPORTERS = ("dynamo", "torchscript")
 NORMALIZERS_FILE = "normalizers.json"
 SCHEDULER_FILE = "scheduler.json"
@@ -87,15 +89,18 @@ class ParityError(RuntimeError):
 def _sampler_list(policy, samplers) -> list[tuple[str, int]]:
     p = policy.preset
     default = (p.inference_sampler, int(p.inference_steps))
-    wanted = [default, *(EXTRA_SAMPLERS if samplers is None else samplers)]
+    wanted = [default, *(EXTRA_SAMPLERS[p.head] if samplers is None else samplers)]
     out: list[tuple[str, int]] = []
     for item in wanted:
         if isinstance(item, str):
             kind, _, steps = item.partition("-")
             item = (kind, int(steps) if steps else p.inference_steps)
         kind, steps = str(item[0]), min(int(item[1]), p.train_timesteps)
-        if kind not in ("ddpm", "ddim"):
-            raise ExportError(f"unknown sampler {kind!r}; choose ddpm or ddim")
+        allowed = HEAD_SAMPLERS[p.head]
+        if kind not in allowed:
+            raise ExportError(f"sampler {kind!r} cannot sample the {p.head} head; choose {' or '.join(allowed)}")
+        if kind == "flow" and p.train_timesteps % steps:
+            raise ExportError(f"flow steps must divide the {p.train_timesteps} train steps, got {steps}")
         if (kind, steps) not in out:
             out.append((kind, steps))
     return out
@@ -125,6 +130,8 @@ def _scheduler_json(policy, samplers: list[tuple[str, int]]) -> dict:
             prev = sched.prev_timestep(t)
             rows.append(step_coefficient_row(t, prev, sched.step_coefficients(t)))
         entry = {"kind": kind, "steps": int(steps), "timesteps": [int(t) for t in sched.timesteps], "coefficients": rows}
+        if kind == "flow":
+            entry["update"] = "euler"  # x += dt * v per step, clipped to [-1, 1] after the last when clip_sample
         if kind == "ddim":
             entry["eta"] = float(sched.eta)
         table["samplers"][f"{kind}-{steps}"] = entry

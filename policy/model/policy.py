@@ -28,7 +28,7 @@ from tactilab.policy.data.sequence_dataset import SENSORS, validate_sensors
 from tactilab.policy.model.denoiser import NoisePredictionTransformer
 from tactilab.policy.model.presets import PolicyPreset, get_preset
 from tactilab.policy.model.resnet import ResNet18
-from tactilab.policy.model.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler
+from tactilab.policy.model.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler, training_scheduler
 
 """Image modalities, in the order their latents are concatenated."""
 SENSOR_CHANNELS = {"realsense": 3, "gelsight": 3, "evetac": 1}
@@ -93,7 +93,7 @@ class DiffusionPolicy(nn.Module):
             dropout=p.dropout,
             causal_attn=p.causal_attn,
         )
-        self.noise_scheduler = DDPMScheduler.from_preset(p)
+        self.noise_scheduler = training_scheduler(p)
 
     # --- properties ---------------------------------------------------------------
     @property
@@ -160,7 +160,8 @@ class DiffusionPolicy(nn.Module):
         return torch.randn(shape, generator=generator, device=dev).to(self.device)
 
     def compute_loss(self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
-        """ε-prediction MSE (eq. 3.29) on ``batch["action"]`` at t ~ U{0 … T-1}, ε ~ N(0, I)."""
+        """The head's regression MSE on ``batch["action"]`` at t ~ U{0 … T-1}, ε ~ N(0, I): ε-prediction
+        (eq. 3.29) for the diffusion head, the velocity a − ε for the flow head (:mod:`.flow`)."""
         x0 = self._get(batch, ACTION_KEY)
         if x0.dim() != 3 or x0.shape[1:] != (self.pred_horizon, ACTION_DIM):
             raise ValueError(f"action: expected (B, {self.pred_horizon}, {ACTION_DIM}), got {tuple(x0.shape)}")
@@ -170,7 +171,7 @@ class DiffusionPolicy(nn.Module):
         dev = generator.device if generator is not None else self.device
         t = torch.randint(0, self.preset.train_timesteps, (B,), generator=generator, device=dev).to(self.device)
         x_t = self.noise_scheduler.add_noise(x0, noise, t)
-        return F.mse_loss(self.denoiser(x_t, t, cond), noise)
+        return F.mse_loss(self.denoiser(x_t, t, cond), self.noise_scheduler.training_target(x0, noise))
 
     def forward(self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """Same as :meth:`compute_loss` (so the policy can be wrapped by DDP / called directly)."""
@@ -192,7 +193,7 @@ class DiffusionPolicy(nn.Module):
     ) -> torch.Tensor:
         """Normalised action chunk (B, T_p, 7) for the observations in ``batch``.
 
-        ``sampler``: "ddpm" / "ddim" (default: the preset's); ``steps``: reverse steps
+        ``sampler``: "ddpm" / "ddim" / "flow" (default: the preset's); ``steps``: reverse (Euler) steps
         (default: the preset's ``inference_steps``); ``initial_noise``: x_{T-1} (B, T_p, 7)
         (default: drawn from ``generator``). DDPM also draws its per-step noise from
         ``generator``. Runs in whatever train/eval mode the module is in — call ``eval()``.

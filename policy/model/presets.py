@@ -20,7 +20,13 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
 
-SAMPLERS = ("ddpm", "ddim")
+SAMPLERS = ("ddpm", "ddim", "flow")
+HEAD_SAMPLERS = {"ddpm": ("ddpm", "ddim"), "flow": ("flow",)}
+"""Action head → the samplers that can draw from it: the ε-prediction diffusion head samples with DDPM
+or DDIM, the flow-matching head (:mod:`.flow`) with Euler steps."""
+HEAD_DEFAULTS = {"ddpm": {"inference_sampler": "ddim", "inference_steps": 10},
+                 "flow": {"inference_sampler": "flow", "inference_steps": 4}}
+"""The sampler a run gets when it changes the head and names no sampler."""
 
 
 @dataclass(frozen=True)
@@ -38,10 +44,12 @@ class PolicyPreset:
       feed-forward and embeddings), ``causal_attn`` causal self-attention mask on the action
       tokens.
     Horizons (Table 5.2): ``obs_horizon`` T_o, ``pred_horizon`` T_p, ``action_horizon`` T_a.
+    Action head: ``head`` "ddpm" (ε-prediction diffusion, thesis) or "flow" (flow matching,
+      :mod:`.flow`: velocity prediction on the same T-step time grid, Euler sampling).
     Diffusion (:mod:`.schedulers`): ``train_timesteps`` T; ``beta_start``/``beta_end`` the
       clip range of the cosine-schedule betas (SPEC §2); ``clip_sample`` clip the predicted
       x0 to the normalised action range [-1, 1] in each reverse step; ``inference_sampler``
-      "ddpm" (thesis) or "ddim"; ``inference_steps`` reverse steps at inference (evenly spaced
+      "ddpm" (thesis) or "ddim" ("flow" for the flow head); ``inference_steps`` reverse (Euler) steps at inference (evenly spaced
       subset of the T train steps); ``ddim_eta`` DDIM stochasticity (0 = deterministic).
     Training (read by the training loop): ``epochs``, ``batch_size``, ``lr`` (AdamW peak),
       ``warmup_steps`` (linear warm-up, then cosine annealing), ``weight_decay``,
@@ -64,6 +72,8 @@ class PolicyPreset:
     obs_horizon: int = 2
     pred_horizon: int = 10
     action_horizon: int = 8
+    # action head
+    head: str = "ddpm"
     # diffusion
     train_timesteps: int = 100
     beta_start: float = 1e-4
@@ -108,8 +118,14 @@ class PolicyPreset:
             )
         if not 0.0 < self.beta_start < self.beta_end < 1.0:
             raise ValueError(f"need 0 < beta_start < beta_end < 1, got [{self.beta_start}, {self.beta_end}]")
-        if self.inference_sampler not in SAMPLERS:
-            raise ValueError(f"inference_sampler must be one of {SAMPLERS}, got {self.inference_sampler!r}")
+        if self.head not in HEAD_SAMPLERS:
+            raise ValueError(f"head must be one of {tuple(HEAD_SAMPLERS)}, got {self.head!r}")
+        if self.inference_sampler not in HEAD_SAMPLERS[self.head]:
+            raise ValueError(f"inference_sampler must be one of {HEAD_SAMPLERS[self.head]} for head {self.head!r}, "
+                             f"got {self.inference_sampler!r}")
+        if self.head == "flow" and self.train_timesteps % self.inference_steps:
+            raise ValueError(f"inference_steps ({self.inference_steps}) must divide train_timesteps "
+                             f"({self.train_timesteps}) for the flow head")
         if self.inference_steps > self.train_timesteps:
             raise ValueError(
                 f"inference_steps ({self.inference_steps}) must be <= train_timesteps ({self.train_timesteps})"
@@ -135,7 +151,11 @@ class PolicyPreset:
         return cls(**data)
 
     def replace(self, **changes) -> "PolicyPreset":
-        """A copy with some fields changed (validated again)."""
+        """A copy with some fields changed (validated again). Changing ``head`` without naming a
+        sampler also switches to that head's default sampler (:data:`HEAD_DEFAULTS`)."""
+        head = changes.get("head", self.head)
+        if head != self.head and head in HEAD_DEFAULTS and "inference_sampler" not in changes:
+            changes = {**HEAD_DEFAULTS[head], **changes}
         return replace(self, **changes)
 
 
@@ -231,7 +251,10 @@ augmentation regularises.
 """
 
 
-PRESETS: dict[str, PolicyPreset] = {"thesis": THESIS, "cpu": CPU}
+CPU_FLOW = CPU.replace(name="cpu-flow", head="flow")
+"""The cpu preset with the flow-matching head, sampled with 4 Euler steps by default."""
+
+PRESETS: dict[str, PolicyPreset] = {"thesis": THESIS, "cpu": CPU, "cpu-flow": CPU_FLOW}
 
 
 def get_preset(name: str | PolicyPreset) -> PolicyPreset:

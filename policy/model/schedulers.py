@@ -52,6 +52,8 @@ from typing import Sequence
 
 import torch
 
+from tactilab.policy.model.flow import FlowMatchingScheduler
+
 COSINE_S = 0.008
 
 
@@ -155,6 +157,11 @@ class _CosineScheduler:
             cache[key] = self.alphas_cumprod.to(device=device, dtype=dtype)
         return cache[key]
 
+    @staticmethod
+    def training_target(x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """What the ε-prediction network regresses: the noise itself (eq. 3.29)."""
+        return noise
+
     def predict_x0(self, model_output: torch.Tensor, t: int, x_t: torch.Tensor) -> torch.Tensor:
         """x̂_0 = (x_t − √(1−ᾱ_t) ε) / √ᾱ_t, clipped to [-1, 1] when ``clip_sample``."""
         ab = self.alpha_bar(t)
@@ -252,17 +259,25 @@ class DDIMScheduler(_CosineScheduler):
         return out
 
 
-SCHEDULERS = {"ddpm": DDPMScheduler, "ddim": DDIMScheduler}
+SCHEDULERS = {"ddpm": DDPMScheduler, "ddim": DDIMScheduler, "flow": FlowMatchingScheduler}
+"""Sampler name → scheduler class (``flow``: Euler steps of the flow head, :mod:`.flow`)."""
+TRAINING_SCHEDULERS = {"ddpm": DDPMScheduler, "flow": FlowMatchingScheduler}
+"""Action head → the scheduler whose ``add_noise`` / ``training_target`` define its loss."""
 
 
 def make_scheduler(kind: str, preset, num_inference_steps: int | None = None):
-    """``"ddpm"`` or ``"ddim"`` scheduler for a preset (DDIM gets the preset's ``ddim_eta``)."""
+    """``"ddpm"``, ``"ddim"`` or ``"flow"`` scheduler for a preset (DDIM gets the preset's ``ddim_eta``)."""
     if kind not in SCHEDULERS:
         raise ValueError(f"unknown sampler {kind!r}; choose from {tuple(SCHEDULERS)}")
     kw = {"eta": preset.ddim_eta} if kind == "ddim" else {}
     return SCHEDULERS[kind].from_preset(preset, num_inference_steps, **kw)
 
 
+def training_scheduler(preset):
+    """The scheduler of the preset's ``head`` for training (noising and the regression target)."""
+    return TRAINING_SCHEDULERS[preset.head].from_preset(preset)
+
+
 __all__: Sequence[str] = (
-    "DDPMScheduler", "DDIMScheduler", "make_scheduler", "cosine_betas", "cosine_f", "evenly_spaced_timesteps",
+    "DDPMScheduler", "DDIMScheduler", "FlowMatchingScheduler", "make_scheduler", "training_scheduler", "cosine_betas", "cosine_f", "evenly_spaced_timesteps",
 )

@@ -282,6 +282,8 @@ class OnnxPolicy:
         shape = (B, self.pred_horizon, self.action_dim)
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         x = gen.standard_normal(shape, dtype=np.float32) if noise is None else np.asarray(noise, np.float32).reshape(shape)
+        if table["kind"] == "flow":
+            return self._run_flow(memory, table, x), key, len(table["coefficients"])
         ddpm = table["kind"] == "ddpm"
         clip = self.clip_sample
         for i, c in enumerate(table["coefficients"]):
@@ -299,6 +301,12 @@ class OnnxPolicy:
                 x = x + c["sigma"] * z
             x = x.astype(np.float32, copy=False)
         return x, key, len(table["coefficients"])
+
+    def _run_flow(self, memory: np.ndarray, table: dict, x: np.ndarray) -> np.ndarray:
+        """Euler steps of the flow head: x += dt · v per step, clipped after the last (``clip_sample``)."""
+        for c in table["coefficients"]:
+            x = (x + c["dt"] * self.denoise(x, c["t"], memory)).astype(np.float32, copy=False)
+        return np.clip(x, -1.0, 1.0) if self.clip_sample else x
 
     def sample_normalized(
         self,
@@ -398,8 +406,11 @@ class OnnxPolicy:
 
 
 def step_coefficient_row(t: int, prev_t: int, coeffs: Mapping[str, float]) -> dict:
-    """A scheduler.json row (used by the exporter): the step's scalars plus √ᾱ_t, √(1−ᾱ_t)."""
-    ab = float(coeffs["ab_t"])
-    row = {"t": int(t), "prev_t": int(prev_t), "sqrt_ab_t": math.sqrt(ab), "sqrt_one_minus_ab_t": math.sqrt(1.0 - ab)}
+    """A scheduler.json row (used by the exporter): the step's scalars plus, for a diffusion
+    sampler, √ᾱ_t and √(1−ᾱ_t) (a flow step has ``dt`` and ``last`` only)."""
+    row = {"t": int(t), "prev_t": int(prev_t)}
+    if "ab_t" in coeffs:
+        ab = float(coeffs["ab_t"])
+        row.update(sqrt_ab_t=math.sqrt(ab), sqrt_one_minus_ab_t=math.sqrt(1.0 - ab))
     row.update({k: float(v) for k, v in coeffs.items()})
     return row
