@@ -22,6 +22,10 @@ def cmd_study(args: argparse.Namespace) -> int:
             plan = dataclasses.replace(plan, seeds=args.seeds)
         if args.head is not None:
             plan = dataclasses.replace(plan, head=args.head)
+        if args.epochs is not None:
+            plan = dataclasses.replace(plan, train_epochs=args.epochs)
+        if args.eval_every is not None:
+            plan = dataclasses.replace(plan, train_options={**plan.train_options, "eval_every_epochs": args.eval_every})
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -86,5 +90,8 @@ def add_study_commands(sub) -> None:
                             "the report pools them and gives each seed's rate")
     study.add_argument("--head", choices=["ddpm", "flow"], default=None,
                        help="action head of every policy (default: the preset's)")
+    study.add_argument("--epochs", type=int, default=None, metavar="N", help="training epochs per combination (default: the plan's)")
+    study.add_argument("--eval-every", type=int, default=None, metavar="N",
+                       help="evaluate sampled actions every N training epochs (default 1; the last epoch always)")
     study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     study.set_defaults(func=cmd_study)

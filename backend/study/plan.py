@@ -61,6 +61,8 @@ class StudyPlan:
     one training run is not a result (three runs of one recipe lit 59–73 %)."""
     head: str | None = None
     """Action head of every policy (``"ddpm"`` or ``"flow"``, see the presets); None: the preset's."""
+    exporter: str = "dynamo"
+    """torch.onnx exporter of the policies (``"torchscript"``: 3–4× faster to export, same parity gate)."""
     latency_eval: bool = True
     """Run the evaluation trials of the seed-0 policy again with its own measured inference
     latency (the chunk arrives that late, its first points skipped), beside zero latency."""
@@ -79,7 +81,7 @@ class StudyPlan:
             "train_max_steps": self.train_max_steps, "preset_overrides": dict(self.preset_overrides),
             "trial_time_limit_s": self.trial_time_limit_s, "workers": self.workers,
             "train_options": dict(self.train_options), "rollout_options": dict(self.rollout_options),
-            "seeds": self.seeds, "head": self.head, "latency_eval": self.latency_eval,
+            "seeds": self.seeds, "head": self.head, "latency_eval": self.latency_eval, "exporter": self.exporter,
         }
 
     def train_overrides(self) -> dict:
@@ -100,6 +102,6 @@ STUDY_PLANS: dict[str, StudyPlan] = {
     "tiny": StudyPlan(
         name="tiny", collection_plan="tiny", combinations=(("gelsight", "evetac"), ("realsense",)),
         eval_poses=(MatchPose(14.0, -10.0), MatchPose(21.0, 20.0)), eval_trials_per_pose=2, robustness_trials=2,
-        train_max_steps=3, train_split="none", trial_time_limit_s=3.0,
+        train_max_steps=3, train_split="none", trial_time_limit_s=3.0, exporter="torchscript",
     ),
 }

@@ -12,6 +12,10 @@ threads per session:
 - ``ms_encode`` (median encoder time per inference, steady state), ``ms_encode_all_frames``
   (T_o frames per modality), ``ms_per_denoise_step``, ``ms_condition``, ``ms_observe``;
 - ``hz_ddpm30``: the thesis sampler (DDPM, 30 steps) on the same ``cpu`` model;
+- ``hz_by_head``: Hz per action head and sampler / step count — the ``cpu`` preset's diffusion
+  head (DDIM-10, DDPM-30) and the ``cpu-flow`` preset's flow head (1, 2, 4, 10 Euler steps),
+  all timed interleaved in the same run; ``hz_flow``: the flow preset's default step count;
+  ``cpu_model``: the processor the absolute figures were measured on;
 - ``thesis_hz_ddpm30`` / ``thesis_hz_ddim10``: the same for the ``thesis`` preset;
 - ``thread_plan``: the intra-op threads of each session under the ``threads`` budget (the
   condition / denoiser of the small ``cpu`` model get 1, see
@@ -151,7 +155,7 @@ def interleaved(steps: dict[str, Callable], observations: list, block: int, warm
     return out
 
 
-def _export(preset: str, out: Path, seed: int, exporter: str):
+def _export(preset: str, out: Path, seed: int, exporter: str, int8: bool = True):
     import torch
 
     from tactilab.policy.export import export_policy
@@ -159,12 +163,29 @@ def _export(preset: str, out: Path, seed: int, exporter: str):
 
     torch.manual_seed(seed)
     policy = DiffusionPolicy(preset, SENSORS).eval()
-    manifest = export_policy(policy, synthetic_normalizers(), out, exporter=exporter, int8=True)
+    manifest = export_policy(policy, synthetic_normalizers(), out, exporter=exporter, int8=int8)
     return policy, manifest
 
 
 def _r(v: float, nd: int = 3) -> float:
     return round(float(v), nd)
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; the platform's processor string elsewhere)."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+FLOW_STEPS = (1, 2, 4, 10)
+"""Euler step counts of the flow head timed by the bench (all exported by default)."""
 
 
 def bench_inference(
@@ -179,101 +200,129 @@ def bench_inference(
 ) -> dict:
     """The figures of ``tactilab bench inference`` (see the module docstring). ``work_dir``:
     where the exports go (default: a temporary folder, removed afterwards)."""
-    from tactilab.policy.runtime.onnx_policy import OnnxPolicy
-
     say = progress or (lambda msg: None)
     started = time.perf_counter()
     load_before = os.getloadavg()[0]
     tmp = tempfile.TemporaryDirectory(prefix="tactilab-bench-") if work_dir is None else None
     root = Path(tmp.name if tmp is not None else work_dir)
     try:
-        warm = 3
-        observations = random_observations(repeats + warm, seed=seed)
-        say("exporting the cpu preset")
-        t0 = time.perf_counter()
-        policy, manifest = _export("cpu", root / "cpu", seed, exporter)
-        export_s = time.perf_counter() - t0
-        default = manifest["sampler"]
-        cpu = root / "cpu"
-        rt_full = OnnxPolicy(cpu, threads=threads, cache_latents=False)
-        configs = {
-            "main": runtime_step(OnnxPolicy(cpu, threads=threads)),
-            "ddpm30": runtime_step(OnnxPolicy(cpu, threads=threads), sampler="ddpm-30"),
-            "uncached": runtime_step(rt_full),
-            "threads1": runtime_step(OnnxPolicy(cpu, threads=1)),
-            "all_threads": runtime_step(OnnxPolicy(cpu, threads=dict.fromkeys(("encoder", "condition", "denoiser"), threads))),
-            "int8": runtime_step(OnnxPolicy(cpu, threads=threads, precision="int8")),
-        }
-        torch_rt = {n: OnnxPolicy(cpu, threads=threads, cache_latents=False) for n in sorted({int(threads), 1})}
-        for n, rt in torch_rt.items():
-            configs[f"torch_threads_{n}"] = torch_step(policy, rt, default["name"], default["steps"], n)
-        say(f"timing the cpu preset ({', '.join(configs)}), interleaved")
-        t = interleaved(configs, observations, block=5, warmup=warm)
-        torch_ms = {k.removeprefix("torch_"): v["ms"] for k, v in t.items() if k.startswith("torch_")}
-        main, full = t["main"], t["uncached"]
-        result = {
-            "preset": "cpu",
-            "sensors": list(SENSORS),
-            "sampler": default["key"],
-            "threads": int(threads),
-            "thread_plan": dict(rt_full.threads),
-            "batch": 1,
-            "samples": main["n"],
-            "hz": _r(1e3 / main["ms"], 2),
-            "ms_total": _r(main["ms"]),
-            "ms_observe": _r(main["ms_observe"]),
-            "ms_encode": _r(main["ms_encode"]),
-            "ms_encode_all_frames": _r(full["ms_encode"]),
-            "ms_condition": _r(main["ms_condition"]),
-            "ms_per_denoise_step": _r(main["ms_per_denoise_step"]),
-            "hz_uncached": _r(1e3 / full["ms"], 2),
-            "hz_ddpm30": _r(1e3 / t["ddpm30"]["ms"], 2),
-            "ms_per_denoise_step_ddpm30": _r(t["ddpm30"]["ms_per_denoise_step"]),
-            "hz_threads1": _r(1e3 / t["threads1"]["ms"], 2),
-            f"hz_all_sessions_{threads}_threads": _r(1e3 / t["all_threads"]["ms"], 2),
-            "hz_int8": _r(1e3 / t["int8"]["ms"], 2),
-            "ms_per_denoise_step_int8": _r(t["int8"]["ms_per_denoise_step"]),
-            "parity_fp32_max_abs_diff": max(v["max_abs_diff"] for v in manifest["parity"]["fp32"].values()),
-            "parity_int8_max_abs_diff": max(v["max_abs_diff"] for v in manifest["parity"]["int8"].values()),
-            "torch_ms": {k: _r(v, 2) for k, v in torch_ms.items()},
-            "ort_ms_same_work": _r(full["ms"]),
-            "ort_speedup_vs_torch": _r(min(torch_ms.values()) / full["ms"], 2),
-            "cpu_export_s": _r(export_s, 1),
-            "num_parameters": manifest["num_parameters"],
-        }
-        del configs, torch_rt, rt_full
+        observations = random_observations(repeats + 3, seed=seed)
+        result = _bench_cpu_presets(root, observations, threads, seed, exporter, say)
         if thesis:
-            say("exporting the thesis preset")
-            t0 = time.perf_counter()
-            tpolicy, tmanifest = _export("thesis", root / "thesis", seed, exporter)
-            result["thesis_export_s"] = _r(time.perf_counter() - t0, 1)
-            del tpolicy
-            th = root / "thesis"
-            configs = {
-                "ddpm30": runtime_step(OnnxPolicy(th, threads=threads), sampler="ddpm-30"),
-                "ddim10": runtime_step(OnnxPolicy(th, threads=threads), sampler="ddim-10"),
-                "ddpm30_int8": runtime_step(OnnxPolicy(th, threads=threads, precision="int8"), sampler="ddpm-30"),
-                "ddim10_int8": runtime_step(OnnxPolicy(th, threads=threads, precision="int8"), sampler="ddim-10"),
-            }
-            say("timing the thesis preset, interleaved")
-            tt = interleaved(configs, observations[: thesis_repeats + 2], block=2, warmup=2)
-            result.update({
-                "thesis_hz_ddpm30": _r(1e3 / tt["ddpm30"]["ms"], 2),
-                "thesis_hz_ddim10": _r(1e3 / tt["ddim10"]["ms"], 2),
-                "thesis_ms_encode": _r(tt["ddim10"]["ms_encode"], 2),
-                "thesis_ms_per_denoise_step": _r(tt["ddim10"]["ms_per_denoise_step"], 2),
-                "thesis_hz_ddpm30_int8": _r(1e3 / tt["ddpm30_int8"]["ms"], 2),
-                "thesis_hz_ddim10_int8": _r(1e3 / tt["ddim10_int8"]["ms"], 2),
-                "thesis_ms_per_denoise_step_int8": _r(tt["ddim10_int8"]["ms_per_denoise_step"], 2),
-                "thesis_parity_fp32_max_abs_diff": max(v["max_abs_diff"] for v in tmanifest["parity"]["fp32"].values()),
-                "thesis_parity_int8_max_abs_diff": max(v["max_abs_diff"] for v in tmanifest["parity"]["int8"].values()),
-                "thesis_num_parameters": tmanifest["num_parameters"],
-            })
-            del configs
+            result.update(_bench_thesis(root, observations[: thesis_repeats + 2], threads, seed, exporter, say))
         result["load_avg_1min"] = {"start": round(load_before, 2), "end": round(os.getloadavg()[0], 2)}
         result["cpu_count"] = os.cpu_count()
+        result["cpu_model"] = cpu_model()
         result["wall_s"] = _r(time.perf_counter() - started, 1)
         return result
     finally:
         if tmp is not None:
             tmp.cleanup()
+
+
+def _bench_cpu_presets(root: Path, observations: list, threads: int, seed: int, exporter: str, say) -> dict:
+    """The ``cpu`` preset (diffusion head) and ``cpu-flow`` (flow head), timed interleaved in one run."""
+    from tactilab.policy.runtime.onnx_policy import OnnxPolicy
+
+    say("exporting the cpu preset")
+    t0 = time.perf_counter()
+    policy, manifest = _export("cpu", root / "cpu", seed, exporter)
+    export_s = time.perf_counter() - t0
+    say("exporting the cpu-flow preset")
+    _, flow_manifest = _export("cpu-flow", root / "cpu-flow", seed, exporter, int8=False)
+    default = manifest["sampler"]
+    cpu, flow = root / "cpu", root / "cpu-flow"
+    rt_full = OnnxPolicy(cpu, threads=threads, cache_latents=False)
+    configs = {
+        "main": runtime_step(OnnxPolicy(cpu, threads=threads)),
+        "ddpm30": runtime_step(OnnxPolicy(cpu, threads=threads), sampler="ddpm-30"),
+        "uncached": runtime_step(rt_full),
+        "threads1": runtime_step(OnnxPolicy(cpu, threads=1)),
+        "all_threads": runtime_step(OnnxPolicy(cpu, threads=dict.fromkeys(("encoder", "condition", "denoiser"), threads))),
+        "int8": runtime_step(OnnxPolicy(cpu, threads=threads, precision="int8")),
+        **{f"flow-{k}": runtime_step(OnnxPolicy(flow, threads=threads), sampler=f"flow-{k}") for k in FLOW_STEPS},
+    }
+    torch_rt = {n: OnnxPolicy(cpu, threads=threads, cache_latents=False) for n in sorted({int(threads), 1})}
+    for n, rt in torch_rt.items():
+        configs[f"torch_threads_{n}"] = torch_step(policy, rt, default["name"], default["steps"], n)
+    say(f"timing the cpu presets ({', '.join(configs)}), interleaved")
+    t = interleaved(configs, observations, block=5, warmup=3)
+    result = _cpu_figures(t, manifest, default, threads, dict(rt_full.threads), export_s)
+    hz = {k: _r(1e3 / t[f"flow-{k}"]["ms"], 2) for k in FLOW_STEPS}
+    flow_default = flow_manifest["sampler"]
+    result.update({
+        "hz_by_head": {"ddpm": {default["key"]: result["hz"], "ddpm-30": result["hz_ddpm30"]},
+                       "flow": {f"flow-{k}": v for k, v in hz.items()}},
+        "hz_flow": hz[flow_default["steps"]] if flow_default["steps"] in hz else None,
+        "flow_sampler": flow_default["key"],
+        "flow_ms_per_step": _r(t[f"flow-{FLOW_STEPS[-1]}"]["ms_per_denoise_step"]),
+        "flow_parity_fp32_max_abs_diff": max(v["max_abs_diff"] for v in flow_manifest["parity"]["fp32"].values()),
+    })
+    return result
+
+
+def _cpu_figures(t: dict, manifest: dict, default: dict, threads: int, thread_plan: dict, export_s: float) -> dict:
+    torch_ms = {k.removeprefix("torch_"): v["ms"] for k, v in t.items() if k.startswith("torch_")}
+    main, full = t["main"], t["uncached"]
+    return {
+        "preset": "cpu",
+        "sensors": list(SENSORS),
+        "sampler": default["key"],
+        "threads": int(threads),
+        "thread_plan": thread_plan,
+        "batch": 1,
+        "samples": main["n"],
+        "hz": _r(1e3 / main["ms"], 2),
+        "ms_total": _r(main["ms"]),
+        "ms_observe": _r(main["ms_observe"]),
+        "ms_encode": _r(main["ms_encode"]),
+        "ms_encode_all_frames": _r(full["ms_encode"]),
+        "ms_condition": _r(main["ms_condition"]),
+        "ms_per_denoise_step": _r(main["ms_per_denoise_step"]),
+        "hz_uncached": _r(1e3 / full["ms"], 2),
+        "hz_ddpm30": _r(1e3 / t["ddpm30"]["ms"], 2),
+        "ms_per_denoise_step_ddpm30": _r(t["ddpm30"]["ms_per_denoise_step"]),
+        "hz_threads1": _r(1e3 / t["threads1"]["ms"], 2),
+        f"hz_all_sessions_{threads}_threads": _r(1e3 / t["all_threads"]["ms"], 2),
+        "hz_int8": _r(1e3 / t["int8"]["ms"], 2),
+        "ms_per_denoise_step_int8": _r(t["int8"]["ms_per_denoise_step"]),
+        "parity_fp32_max_abs_diff": max(v["max_abs_diff"] for v in manifest["parity"]["fp32"].values()),
+        "parity_int8_max_abs_diff": max(v["max_abs_diff"] for v in manifest["parity"]["int8"].values()),
+        "torch_ms": {k: _r(v, 2) for k, v in torch_ms.items()},
+        "ort_ms_same_work": _r(full["ms"]),
+        "ort_speedup_vs_torch": _r(min(torch_ms.values()) / full["ms"], 2),
+        "cpu_export_s": _r(export_s, 1),
+        "num_parameters": manifest["num_parameters"],
+    }
+
+
+def _bench_thesis(root: Path, observations: list, threads: int, seed: int, exporter: str, say) -> dict:
+    from tactilab.policy.runtime.onnx_policy import OnnxPolicy
+
+    say("exporting the thesis preset")
+    t0 = time.perf_counter()
+    tpolicy, tmanifest = _export("thesis", root / "thesis", seed, exporter)
+    export_s = time.perf_counter() - t0
+    del tpolicy
+    th = root / "thesis"
+    configs = {
+        "ddpm30": runtime_step(OnnxPolicy(th, threads=threads), sampler="ddpm-30"),
+        "ddim10": runtime_step(OnnxPolicy(th, threads=threads), sampler="ddim-10"),
+        "ddpm30_int8": runtime_step(OnnxPolicy(th, threads=threads, precision="int8"), sampler="ddpm-30"),
+        "ddim10_int8": runtime_step(OnnxPolicy(th, threads=threads, precision="int8"), sampler="ddim-10"),
+    }
+    say("timing the thesis preset, interleaved")
+    tt = interleaved(configs, observations, block=2, warmup=2)
+    return {
+        "thesis_export_s": _r(export_s, 1),
+        "thesis_hz_ddpm30": _r(1e3 / tt["ddpm30"]["ms"], 2),
+        "thesis_hz_ddim10": _r(1e3 / tt["ddim10"]["ms"], 2),
+        "thesis_ms_encode": _r(tt["ddim10"]["ms_encode"], 2),
+        "thesis_ms_per_denoise_step": _r(tt["ddim10"]["ms_per_denoise_step"], 2),
+        "thesis_hz_ddpm30_int8": _r(1e3 / tt["ddpm30_int8"]["ms"], 2),
+        "thesis_hz_ddim10_int8": _r(1e3 / tt["ddim10_int8"]["ms"], 2),
+        "thesis_ms_per_denoise_step_int8": _r(tt["ddim10_int8"]["ms_per_denoise_step"], 2),
+        "thesis_parity_fp32_max_abs_diff": max(v["max_abs_diff"] for v in tmanifest["parity"]["fp32"].values()),
+        "thesis_parity_int8_max_abs_diff": max(v["max_abs_diff"] for v in tmanifest["parity"]["int8"].values()),
+        "thesis_num_parameters": tmanifest["num_parameters"],
+    }

@@ -46,9 +46,12 @@ def preset_assignment(text: str) -> tuple[str, object]:
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--dataset", default=None, help="recorded dataset to train on (required unless --resume)")
     parser.add_argument("--sensors", default=None, help="comma-separated subset of realsense,gelsight,evetac (default: all three)")
-    parser.add_argument("--preset", default=None, help="policy preset: cpu (default) or thesis")
+    parser.add_argument("--preset", default=None, help="policy preset: cpu (default), cpu-flow (the cpu preset with the flow head) or thesis")
     parser.add_argument("--set", dest="preset_set", action="append", type=preset_assignment, default=[], metavar="KEY=VALUE",
                         help="change one preset field for this run (repeatable), e.g. --set lr=3e-4")
+    parser.add_argument("--head", choices=["ddpm", "flow"], default=None,
+                        help="action head: ddpm (diffusion, sampled with DDPM / DDIM) or flow (flow matching, Euler steps); "
+                             "default: the preset's")
     parser.add_argument("--epochs", type=positive_int, default=None, help="epochs (default: the preset's)")
     parser.add_argument("--max-steps", type=positive_int, default=None, help="stop after this many optimiser steps")
     parser.add_argument("--batch-size", type=positive_int, default=None, help="batch size per process (default: the preset's)")
@@ -104,7 +107,7 @@ def config_from_args(args: argparse.Namespace):
         "num_threads": args.threads,
     }
     if args.resume:
-        for name in ("dataset", "sensors", "preset", "seed", "split", "action_field", "relative_actions", "trim_after_contact_s",
+        for name in ("dataset", "sensors", "preset", "head", "seed", "split", "action_field", "relative_actions", "trim_after_contact_s",
                      "realsense_roi", "ee_noise_mm"):
             if getattr(args, name) is not None:
                 raise ValueError(f"--{name} cannot change on --resume (the run folder fixes it)")
@@ -124,7 +127,7 @@ def config_from_args(args: argparse.Namespace):
         dataset=args.dataset,
         sensors=tuple(args.sensors.split(",")) if args.sensors is not None else ("realsense", "gelsight", "evetac"),
         preset=args.preset or "cpu",
-        preset_overrides=dict(args.preset_set),
+        preset_overrides={**({"head": args.head} if args.head else {}), **dict(args.preset_set)},
         seed=args.seed if args.seed is not None else 0,
         split=args.split or "auto",
         action_field=args.action_field or "target_pose",
