@@ -117,7 +117,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.what == "train":
         from tactilab.policy.train.train_bench import bench_train
 
-        result = bench_train(preset="cpu")
+        result = bench_train(preset="cpu", compare=("cpu-flow", "cpu-light-flow"))
     elif args.what == "api":
         from tactilab.app.api_bench import bench_api
 

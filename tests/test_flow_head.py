@@ -1,5 +1,6 @@
 """The flow-matching head: its maths, a loss that falls on a tiny dataset, ONNX parity of every
-exported step count, and a closed-loop trial in the simulated cell through the same runtime."""
+exported step count (with the light modality stems), and a closed-loop trial in the simulated
+cell through the same runtime."""
 
 from __future__ import annotations
 
@@ -86,14 +87,27 @@ def test_flow_loss_falls_and_few_steps_sample_the_demonstrated_chunk():
 
 @pytest.fixture(scope="module")
 def flow_export(tmp_path_factory):
-    from tactilab.policy.export.untrained import cached_export
+    """A tiny policy with the flow head and the light modality stems, exported once."""
+    from tactilab.policy.export.onnx_export import export_policy
+    from tactilab.policy.export.untrained import TINY, sim_normalizers, tiny_policy, torch_threads
 
-    return cached_export(tmp_path_factory.mktemp("flow"), exporter="torchscript", head="flow", threads=1)
+    preset = TINY.replace(name="tiny-light-flow", encoder="light", head="flow")
+    out = tmp_path_factory.mktemp("flow") / "light-flow"
+    with torch_threads(1):
+        return out, export_policy(tiny_policy(preset=preset), sim_normalizers(), out, exporter="torchscript")
+
+
+def test_light_stems_cost_a_fraction_of_the_resnets():
+    full = DiffusionPolicy(get_preset("cpu"), ("realsense", "gelsight", "evetac"))
+    light = DiffusionPolicy(get_preset("cpu-light-flow"), ("realsense", "gelsight", "evetac"))
+    assert light.num_parameters("encoders") < full.num_parameters("encoders") / 10
+    assert light.num_parameters("denoiser") == full.num_parameters("denoiser")  # same transformer and condition
 
 
 def test_flow_export_passes_the_parity_gate_for_every_step_count(flow_export):
     export_dir, manifest = flow_export
-    assert manifest["preset"]["head"] == "flow" and manifest["sampler"]["key"] == "flow-4"
+    assert manifest["preset"]["head"] == "flow" and manifest["preset"]["encoder"] == "light"
+    assert manifest["sampler"]["key"] == "flow-4"
     assert manifest["samplers"] == ["flow-4", "flow-1", "flow-2", "flow-10"]
     fp32 = manifest["parity"]["fp32"]
     assert set(fp32) == set(manifest["samplers"]) and all(v["passed"] and v["max_abs_diff"] <= 1e-3 for v in fp32.values())
@@ -110,3 +124,4 @@ def test_flow_policy_runs_a_closed_loop_trial(flow_export):
     assert rec.result is not None and np.isfinite(rec.executed).all()
     one = policy.infer(rng=0, sampler="flow-1")
     assert one.sampler == "flow-1" and one.steps == 1 and np.isfinite(one.actions).all()
+

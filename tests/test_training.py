@@ -291,9 +291,14 @@ def test_bench_train_reports_samples_per_s():
     from tactilab.policy.train.train_bench import bench_train
 
     tiny = get_preset("cpu").replace(**TINY, batch_size=8)
-    r = bench_train(tiny, steps=2, warmup_steps=1, sensors=("evetac",), n_episodes=1, episode_s=2.0, num_threads=1)
+    light = tiny.replace(name="tiny-light-flow", encoder="light", head="flow")
+    r = bench_train(tiny, steps=2, warmup_steps=1, sensors=("evetac",), n_episodes=1, episode_s=2.0, num_threads=1,
+                    compare=(light,))
     assert r["samples_per_s"] > 0 and r["batch_size"] == 8 and r["sensors"] == ["evetac"]
     assert 0.0 <= r["fetch_share"] <= 1.0 and r["steps"] == 2
+    other = r["presets"]["tiny-light-flow"]  # timed in the same run, interleaved
+    assert other["head"] == "flow" and other["encoder"] == "light" and other["steps"] == 2
+    assert r["speedup"]["tiny-light-flow"] == round(other["samples_per_s"] / r["samples_per_s"], 2)
 
 
 def test_cpu_threads_turns_onednn_off_on_one_thread_and_restores_both():

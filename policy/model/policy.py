@@ -28,6 +28,7 @@ from tactilab.policy.data.sequence_dataset import SENSORS, validate_sensors
 from tactilab.policy.model.denoiser import NoisePredictionTransformer
 from tactilab.policy.model.presets import PolicyPreset, get_preset
 from tactilab.policy.model.resnet import ResNet18
+from tactilab.policy.model.stems import STEM_SPECS, LightStem
 from tactilab.policy.model.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler, training_scheduler
 
 """Image modalities, in the order their latents are concatenated."""
@@ -44,19 +45,21 @@ def canonical_sensors(sensors) -> tuple[str, ...]:
 
 
 class ImageEncoder(nn.Module):
-    """(N, C, H, W) normalised image → (N, latent_dim): resize by ``image_scale``, then ResNet18.
+    """(N, C, H, W) normalised image → (N, latent_dim): resize by ``image_scale``, then ResNet18
+    (``stem`` None) or the light stem of that sensor (:mod:`.stems`).
 
     Resize: ``image_scale = 1/k`` for an integer k ≥ 2 is k×k average pooling (for k = 2 this
     is exactly bilinear interpolation at 0.5, at less than half its cost); any other scale
     ≠ 1 is bilinear interpolation (``align_corners=False``).
     """
 
-    def __init__(self, in_channels: int, latent_dim: int, width: int, image_scale: float = 1.0):
+    def __init__(self, in_channels: int, latent_dim: int, width: int, image_scale: float = 1.0, stem: str | None = None):
         super().__init__()
         self.image_scale = float(image_scale)
         inv = 1.0 / self.image_scale
         self.pool = int(round(inv)) if self.image_scale < 1.0 and abs(inv - round(inv)) < 1e-9 else 0
-        self.resnet = ResNet18(in_channels, latent_dim, width)
+        # ``resnet``: the module's name in checkpoints, kept for the light stems too.
+        self.resnet = ResNet18(in_channels, latent_dim, width) if stem is None else LightStem(in_channels, latent_dim, STEM_SPECS[stem])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.pool:
@@ -77,9 +80,10 @@ class DiffusionPolicy(nn.Module):
         super().__init__()
         self.preset = p = get_preset(preset)
         self.sensors = canonical_sensors(sensors)
-        self.encoders = nn.ModuleDict(
-            {s: ImageEncoder(SENSOR_CHANNELS[s], p.latent_dim, p.encoder_width, p.image_scale) for s in self.sensors}
-        )
+        self.encoders = nn.ModuleDict({
+            s: ImageEncoder(SENSOR_CHANNELS[s], p.latent_dim, p.encoder_width, p.image_scale, s if p.encoder == "light" else None)
+            for s in self.sensors
+        })
         self.cond_dim = len(self.sensors) * p.latent_dim + ACTION_DIM
         self.denoiser = NoisePredictionTransformer(
             cond_dim=self.cond_dim,

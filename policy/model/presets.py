@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 
 SAMPLERS = ("ddpm", "ddim", "flow")
+ENCODERS = ("resnet18", "light")
 HEAD_SAMPLERS = {"ddpm": ("ddpm", "ddim"), "flow": ("flow",)}
 """Action head → the samplers that can draw from it: the ε-prediction diffusion head samples with DDPM
 or DDIM, the flow-matching head (:mod:`.flow`) with Euler steps."""
@@ -33,7 +34,8 @@ HEAD_DEFAULTS = {"ddpm": {"inference_sampler": "ddim", "inference_steps": 10},
 class PolicyPreset:
     """Hyperparameters of one diffusion policy (units: steps are downsampled policy steps).
 
-    Encoder (one ResNet18 per image modality, :mod:`.resnet`):
+    Encoder: ``encoder`` "resnet18" (one ResNet18 per image modality, :mod:`.resnet`, thesis) or
+      "light" (a small stem sized for each sensor's cue, :mod:`.stems`; ``encoder_width`` unused);
       ``encoder_width`` base channels of the ResNet (stages ×1, ×2, ×4, ×8; thesis 64);
       ``image_scale`` resize factor applied inside the model before the encoder (bilinear;
       0.5 on the policy shapes = exact 2×2 average pooling; thesis 1.0);
@@ -58,6 +60,7 @@ class PolicyPreset:
 
     name: str = "custom"
     # encoder
+    encoder: str = "resnet18"
     encoder_width: int = 64
     image_scale: float = 1.0
     latent_dim: int = 128
@@ -118,6 +121,8 @@ class PolicyPreset:
             )
         if not 0.0 < self.beta_start < self.beta_end < 1.0:
             raise ValueError(f"need 0 < beta_start < beta_end < 1, got [{self.beta_start}, {self.beta_end}]")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {ENCODERS}, got {self.encoder!r}")
         if self.head not in HEAD_SAMPLERS:
             raise ValueError(f"head must be one of {tuple(HEAD_SAMPLERS)}, got {self.head!r}")
         if self.inference_sampler not in HEAD_SAMPLERS[self.head]:
@@ -254,7 +259,10 @@ augmentation regularises.
 CPU_FLOW = CPU.replace(name="cpu-flow", head="flow")
 """The cpu preset with the flow-matching head, sampled with 4 Euler steps by default."""
 
-PRESETS: dict[str, PolicyPreset] = {"thesis": THESIS, "cpu": CPU, "cpu-flow": CPU_FLOW}
+CPU_LIGHT_FLOW = CPU_FLOW.replace(name="cpu-light-flow", encoder="light")
+"""``cpu-flow`` with the light modality-specific stems instead of three ResNet18s."""
+
+PRESETS: dict[str, PolicyPreset] = {"thesis": THESIS, "cpu": CPU, "cpu-flow": CPU_FLOW, "cpu-light-flow": CPU_LIGHT_FLOW}
 
 
 def get_preset(name: str | PolicyPreset) -> PolicyPreset:
