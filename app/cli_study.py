@@ -22,6 +22,8 @@ def cmd_study(args: argparse.Namespace) -> int:
             plan = dataclasses.replace(plan, seeds=args.seeds)
         if args.head is not None:
             plan = dataclasses.replace(plan, head=args.head)
+        if args.encoder is not None:
+            plan = dataclasses.replace(plan, preset_overrides={**plan.preset_overrides, "encoder": args.encoder})
         if args.epochs is not None:
             plan = dataclasses.replace(plan, train_epochs=args.epochs)
         if args.eval_every is not None:
@@ -90,6 +92,8 @@ def add_study_commands(sub) -> None:
                             "the report pools them and gives each seed's rate")
     study.add_argument("--head", choices=["ddpm", "flow"], default=None,
                        help="action head of every policy (default: the preset's)")
+    study.add_argument("--encoder", choices=["resnet18", "light"], default=None,
+                       help="image encoders of every policy: one ResNet18 per sensor or the light modality stems (default: the preset's)")
     study.add_argument("--epochs", type=int, default=None, metavar="N", help="training epochs per combination (default: the plan's)")
     study.add_argument("--eval-every", type=int, default=None, metavar="N",
                        help="evaluate sampled actions every N training epochs (default 1; the last epoch always)")
