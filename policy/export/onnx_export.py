@@ -41,7 +41,6 @@ The graphs as torch modules and their writing are in :mod:`.graphs`, the measure
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import tempfile
@@ -53,13 +52,11 @@ import torch
 
 from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec
 from tactilab.policy.model.presets import HEAD_SAMPLERS
-from tactilab.policy.runtime.onnx_policy import OnnxPolicy, step_coefficient_row
+from tactilab.policy.runtime.onnx_policy import step_coefficient_row
 from tactilab.policy.runtime.sessions import MANIFEST_FILE, MANIFEST_FORMAT
 from tactilab.policy.export.graphs import CONDITIONS, DenoiserGraph, EncoderGraph, export_graph, opset_of, to_fp16, to_int8
-from tactilab.policy.export.parity import PARITY_BATCH, measure_parity, parity_inputs, policy_shape
+from tactilab.policy.export.parity import PARITY_BATCH, PARITY_TOLERANCE, ParityCheck, ParityError, policy_shape
 
-PARITY_TOLERANCE = 1e-3
-"""Max abs difference (normalised action units) of the fp32 chunk allowed against PyTorch."""
 EXTRA_SAMPLERS = {"ddpm": (("ddpm", 30), ("ddim", 10)), "flow": (("flow", 1), ("flow", 2), ("flow", 4), ("flow", 10))}
 """Exported besides the preset's own sampler, per action head: the thesis sampler (DDPM 30) and DDIM 10
 for the diffusion head; 1, 2, 4 and 10 Euler steps for the flow head (the step count is chosen at inference)."""
@@ -74,16 +71,6 @@ DEN_NOISY, DEN_T, DEN_MEM, DEN_OUT = "noisy_actions", "timestep", "memory_obs", 
 
 class ExportError(ValueError):
     """Bad input to the exporter (missing checkpoint, normalisers, folder in the way …)."""
-
-
-class ParityError(RuntimeError):
-    """The fp32 ONNX policy differs from PyTorch by more than the tolerance; nothing was written."""
-
-    def __init__(self, message: str, parity: dict):
-        super().__init__(message)
-        self.parity = parity
-        diffs = [v.get("max_abs_diff", math.nan) for v in parity.values()]
-        self.max_abs_diff = max((d if math.isfinite(d) else math.inf for d in diffs), default=math.nan)
 
 
 def _sampler_list(policy, samplers) -> list[tuple[str, int]]:
@@ -254,33 +241,13 @@ def export_policy(
     by torch). Returns the manifest; raises :class:`ParityError` (nothing written) when
     the fp32 chunk differs from PyTorch by more than :data:`PARITY_TOLERANCE`.
     """
-    from tactilab.policy.data.downsample import DEFAULT_F_DS_HZ
-
     say = progress or (lambda msg: None)
     if exporter not in EXPORTERS:
         raise ExportError(f"exporter must be one of {EXPORTERS}, got {exporter!r}")
     started = time.perf_counter()
     policy, norms, source = _load_source(checkpoint_or_policy, normalizers)
-    if out_dir is None:
-        if source["checkpoint"] is None:
-            raise ExportError("out_dir: required when exporting a policy object")
-        out_dir = Path(source["checkpoint"]).parent / "onnx"
-    out = Path(out_dir).expanduser().absolute()
-    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST_FILE).exists())):
-        raise ExportError(f"{out}: exists, is not empty and holds no policy export; choose another --out")
-    trained = source.get("data") or {}  # what the checkpoint says the policy was trained on
-    if image_specs is None and trained.get("image_specs"):
-        from tactilab.policy.runtime.normalize import image_spec_from_dict
-
-        image_specs = {s: image_spec_from_dict(s, d) for s, d in trained["image_specs"].items()}
-    if f_ds_hz is None and trained.get("f_ds_hz"):
-        f_ds_hz = float(trained["f_ds_hz"])
-    specs = dict(DEFAULT_IMAGE_SPECS if image_specs is None else image_specs)
-    for s in policy.sensors:
-        if s not in specs:
-            raise ExportError(f"image_specs: no ImageSpec for sensor {s!r}")
-        if specs[s].channels != norms.images[s].channels:
-            raise ExportError(f"{s}: image normaliser has {norms.images[s].channels} channels, the spec {specs[s].channels}")
+    out = _output_dir(out_dir, source)
+    specs, f_ds_hz = _specs_and_rate(policy, norms, source, image_specs, f_ds_hz)
     sampler_list = _sampler_list(policy, samplers)
 
     was_training = policy.training
@@ -289,119 +256,20 @@ def export_policy(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
-        p = policy.preset
-        B, To, Tp = PARITY_BATCH, p.obs_horizon, p.pred_horizon
-        files = {"encoders": {}, "condition": "condition.onnx", "denoiser": "denoiser.onnx"}
-        gen = torch.Generator().manual_seed(parity_seed)
-        for s in policy.sensors:
-            say(f"exporting encoder_{s}")
-            files["encoders"][s] = f"encoder_{s}.onnx"
-            x = torch.randn((B, *policy_shape(specs[s])), generator=gen)
-            export_graph(EncoderGraph(policy.encoders[s]), (x,), tmp / files["encoders"][s], [ENC_IN], [ENC_OUT],
-                         {ENC_IN: "n"}, exporter, opset)
-        say("exporting condition")
-        cond_names = [f"latent_{s}" for s in policy.sensors] + [COND_POSE]
-        cond_args = tuple(torch.randn((B, To, p.latent_dim), generator=gen) for _ in policy.sensors) + (
-            torch.rand((B, To, 7), generator=gen) * 2 - 1,
-        )
-        export_graph(CONDITIONS[len(policy.sensors)](policy.denoiser), cond_args, tmp / files["condition"], cond_names,
-                     [COND_OUT], {n: "batch" for n in cond_names}, exporter, opset)
-        say("exporting denoiser")
-        with torch.no_grad():
-            memory = policy.denoiser.encode_condition(torch.cat(list(cond_args), dim=-1))
-        den_args = (torch.randn((B, Tp, 7), generator=gen), torch.tensor([p.train_timesteps - 1, 0]), memory)
-        export_graph(DenoiserGraph(policy.denoiser, p.train_timesteps), den_args, tmp / files["denoiser"],
-                     [DEN_NOISY, DEN_T, DEN_MEM], [DEN_OUT], {DEN_NOISY: "batch", DEN_T: "batch", DEN_MEM: "batch"},
-                     exporter, opset)
-
+        files = _export_graphs(policy, specs, tmp, exporter, opset, parity_seed, say)
         _write_json(tmp / NORMALIZERS_FILE, norms.to_dict())
         _write_json(tmp / SCHEDULER_FILE, _scheduler_json(policy, sampler_list))
-        manifest: dict[str, Any] = {
-            "format": MANIFEST_FORMAT,
-            "preset": p.to_dict(),
-            "sensors": list(policy.sensors),
-            "horizons": {"obs": To, "pred": Tp, "action": p.action_horizon, "action_start": To - 1},
-            "action_dim": 7,
-            "latent_dim": p.latent_dim,
-            "cond_dim": policy.cond_dim,
-            "n_layers": p.n_layers,
-            "d_model": p.d_model,
-            "f_ds_hz": float(DEFAULT_F_DS_HZ if f_ds_hz is None else f_ds_hz),
-            "action_field": trained.get("action_field"),
-            "action_frame": trained.get("action_frame", "absolute"),
-            "sampler": {"name": sampler_list[0][0], "steps": sampler_list[0][1], "key": f"{sampler_list[0][0]}-{sampler_list[0][1]}"},
-            "samplers": [f"{k}-{n}" for k, n in sampler_list],
-            "image_specs": {s: specs[s].to_dict() for s in policy.sensors},
-            "image_shapes": {s: list(policy_shape(specs[s])) for s in policy.sensors},
-            "files": {"fp32": files},
-            "normalizers": NORMALIZERS_FILE,
-            "scheduler": SCHEDULER_FILE,
-            "io": {
-                "encoder": {"input": ENC_IN, "output": ENC_OUT, "input_shape": ["N", "C", "H", "W"], "output_shape": ["N", p.latent_dim]},
-                "condition": {"inputs": {**{s: f"latent_{s}" for s in policy.sensors}, "ee_pose": COND_POSE}, "output": COND_OUT,
-                              "output_shape": ["B", p.n_layers, 2, To, p.d_model]},
-                "denoiser": {"inputs": {"noisy": DEN_NOISY, "timestep": DEN_T, "memory": DEN_MEM}, "output": DEN_OUT,
-                             "output_shape": ["B", Tp, 7]},
-            },
-            "opset": opset_of(tmp / files["denoiser"]),
-            "exporter": exporter,
-            "versions": {"torch": torch.__version__, "onnxruntime": _ort_version()},
-            "num_parameters": policy.num_parameters(),
-            "source": source,
-        }
+        manifest = _manifest(policy, specs, files, sampler_list, source, f_ds_hz, exporter, tmp)
         _write_json(tmp / MANIFEST_FILE, manifest)
-
         say("parity check (fp32)")
-        images, pose, rng = parity_inputs(policy, norms, specs, parity_seed)
-        runtime = OnnxPolicy(tmp, threads=2, batch=None)
-        fp32, refs = measure_parity(runtime, policy, images, pose, sampler_list, rng, None)
-        del runtime
-        tol = float(PARITY_TOLERANCE)
-        failed = {k: v for k, v in fp32.items() if not (v["max_abs_diff"] <= tol)}
-        for v in fp32.values():
-            v["passed"] = bool(v["max_abs_diff"] <= tol)
-        if failed:
-            worst = max(failed.items(), key=lambda kv: kv[1]["max_abs_diff"] if math.isfinite(kv[1]["max_abs_diff"]) else math.inf)
-            why = f" ({worst[1]['error']})" if "error" in worst[1] else ""
-            raise ParityError(
-                f"parity check failed: max abs diff {worst[1]['max_abs_diff']:.3g} (sampler {worst[0]}) > tolerance "
-                f"{tol:g} between onnxruntime and PyTorch{why}; nothing written",
-                fp32,
-            )
-        parity: dict[str, Any] = {
-            "tolerance": tol,
-            "units": "normalised action ([-1, 1])",
-            "batch": B,
-            "seed": parity_seed,
-            "provider": "CPUExecutionProvider",
-            "reference": "PyTorch uncached path (condition + denoiser.forward each step)",
-            "gated": ["fp32"],
-            "passed": True,
-            "fp32": fp32,
-        }
-        if fp16:
-            say("fp16 variant")
-            f16 = _variant_files(files, "fp16", encoders_too=True)
-            for src, dst in _pairs(files, f16):
-                to_fp16(tmp / src, tmp / dst)
-            manifest["files"]["fp16"] = f16
-        if int8:
-            say("int8 variant")
-            i8 = _variant_files(files, "int8", encoders_too=False)
-            for src, dst in _pairs(files, i8):
-                if src != dst:
-                    to_int8(tmp / src, tmp / dst)
-            manifest["files"]["int8"] = i8
+        check = ParityCheck(policy, norms, specs, sampler_list, parity_seed)
+        parity = check.gate(tmp, PARITY_TOLERANCE)
+        _write_variants(tmp, files, manifest, fp16, int8, say)
         _write_json(tmp / MANIFEST_FILE, manifest)
         for precision in ("fp16", "int8"):
             if precision in manifest["files"]:
                 say(f"parity check ({precision}, measured)")
-                try:
-                    rt = OnnxPolicy(tmp, threads=2, precision=precision, batch=None)
-                    parity[precision], _ = measure_parity(rt, policy, images, pose, sampler_list, rng, refs)
-                    del rt
-                except Exception as exc:  # fp16 kernels missing on the CPU provider, …
-                    parity[precision] = {"error": f"{type(exc).__name__}: {exc}"[:300]}
+                parity[precision] = check.measure(tmp, precision)
         manifest["parity"] = parity
         manifest["export_s"] = round(time.perf_counter() - started, 2)
         manifest["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
@@ -415,6 +283,131 @@ def export_policy(
         policy.train(was_training)
     manifest["out_dir"] = str(out)
     return manifest
+
+
+def _output_dir(out_dir, source: dict) -> Path:
+    if out_dir is None:
+        if source["checkpoint"] is None:
+            raise ExportError("out_dir: required when exporting a policy object")
+        out_dir = Path(source["checkpoint"]).parent / "onnx"
+    out = Path(out_dir).expanduser().absolute()
+    if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST_FILE).exists())):
+        raise ExportError(f"{out}: exists, is not empty and holds no policy export; choose another --out")
+    return out
+
+
+def _specs_and_rate(policy, norms, source: dict, image_specs, f_ds_hz) -> tuple[dict, float | None]:
+    """The image specs and policy rate the policy was trained with (the checkpoint's, unless given)."""
+    trained = source.get("data") or {}  # what the checkpoint says the policy was trained on
+    if image_specs is None and trained.get("image_specs"):
+        from tactilab.policy.runtime.normalize import image_spec_from_dict
+
+        image_specs = {s: image_spec_from_dict(s, d) for s, d in trained["image_specs"].items()}
+    if f_ds_hz is None and trained.get("f_ds_hz"):
+        f_ds_hz = float(trained["f_ds_hz"])
+    specs = dict(DEFAULT_IMAGE_SPECS if image_specs is None else image_specs)
+    for s in policy.sensors:
+        if s not in specs:
+            raise ExportError(f"image_specs: no ImageSpec for sensor {s!r}")
+        if specs[s].channels != norms.images[s].channels:
+            raise ExportError(f"{s}: image normaliser has {norms.images[s].channels} channels, the spec {specs[s].channels}")
+    return specs, f_ds_hz
+
+
+def _export_graphs(policy, specs: dict, tmp: Path, exporter: str, opset: int | None, seed: int, say) -> dict:
+    """Trace and write the encoder of every sensor, the condition and the denoiser step graphs."""
+    p = policy.preset
+    B, To, Tp = PARITY_BATCH, p.obs_horizon, p.pred_horizon
+    files = {"encoders": {}, "condition": "condition.onnx", "denoiser": "denoiser.onnx"}
+    gen = torch.Generator().manual_seed(seed)
+    for s in policy.sensors:
+        say(f"exporting encoder_{s}")
+        files["encoders"][s] = f"encoder_{s}.onnx"
+        x = torch.randn((B, *policy_shape(specs[s])), generator=gen)
+        export_graph(EncoderGraph(policy.encoders[s]), (x,), tmp / files["encoders"][s], [ENC_IN], [ENC_OUT],
+                     {ENC_IN: "n"}, exporter, opset)
+    say("exporting condition")
+    cond_names = [f"latent_{s}" for s in policy.sensors] + [COND_POSE]
+    cond_args = tuple(torch.randn((B, To, p.latent_dim), generator=gen) for _ in policy.sensors) + (
+        torch.rand((B, To, 7), generator=gen) * 2 - 1,
+    )
+    export_graph(CONDITIONS[len(policy.sensors)](policy.denoiser), cond_args, tmp / files["condition"], cond_names,
+                 [COND_OUT], {n: "batch" for n in cond_names}, exporter, opset)
+    say("exporting denoiser")
+    with torch.no_grad():
+        memory = policy.denoiser.encode_condition(torch.cat(list(cond_args), dim=-1))
+    den_args = (torch.randn((B, Tp, 7), generator=gen), torch.tensor([p.train_timesteps - 1, 0]), memory)
+    export_graph(DenoiserGraph(policy.denoiser, p.train_timesteps), den_args, tmp / files["denoiser"],
+                 [DEN_NOISY, DEN_T, DEN_MEM], [DEN_OUT], {DEN_NOISY: "batch", DEN_T: "batch", DEN_MEM: "batch"},
+                 exporter, opset)
+    return files
+
+
+def _head_section(preset) -> dict:
+    """What the denoiser's output means and how the runtime turns it into a chunk (see docs/flow-head.md)."""
+    if preset.head == "flow":
+        return {"kind": "flow", "prediction": "velocity", "time": "tau = timestep / train_timesteps",
+                "update": "euler", "train_timesteps": int(preset.train_timesteps)}
+    return {"kind": "ddpm", "prediction": "epsilon", "time": "diffusion step", "update": "ddpm / ddim",
+            "train_timesteps": int(preset.train_timesteps)}
+
+
+def _manifest(policy, specs: dict, files: dict, sampler_list, source: dict, f_ds_hz, exporter: str, tmp: Path) -> dict:
+    from tactilab.policy.data.downsample import DEFAULT_F_DS_HZ
+
+    p = policy.preset
+    To, Tp = p.obs_horizon, p.pred_horizon
+    trained = source.get("data") or {}
+    return {
+        "format": MANIFEST_FORMAT,
+        "preset": p.to_dict(),
+        "sensors": list(policy.sensors),
+        "horizons": {"obs": To, "pred": Tp, "action": p.action_horizon, "action_start": To - 1},
+        "action_dim": 7,
+        "latent_dim": p.latent_dim,
+        "cond_dim": policy.cond_dim,
+        "n_layers": p.n_layers,
+        "d_model": p.d_model,
+        "f_ds_hz": float(DEFAULT_F_DS_HZ if f_ds_hz is None else f_ds_hz),
+        "action_field": trained.get("action_field"),
+        "action_frame": trained.get("action_frame", "absolute"),
+        "head": _head_section(p),
+        "sampler": {"name": sampler_list[0][0], "steps": sampler_list[0][1], "key": f"{sampler_list[0][0]}-{sampler_list[0][1]}"},
+        "samplers": [f"{k}-{n}" for k, n in sampler_list],
+        "image_specs": {s: specs[s].to_dict() for s in policy.sensors},
+        "image_shapes": {s: list(policy_shape(specs[s])) for s in policy.sensors},
+        "files": {"fp32": files},
+        "normalizers": NORMALIZERS_FILE,
+        "scheduler": SCHEDULER_FILE,
+        "io": {
+            "encoder": {"input": ENC_IN, "output": ENC_OUT, "input_shape": ["N", "C", "H", "W"], "output_shape": ["N", p.latent_dim]},
+            "condition": {"inputs": {**{s: f"latent_{s}" for s in policy.sensors}, "ee_pose": COND_POSE}, "output": COND_OUT,
+                          "output_shape": ["B", p.n_layers, 2, To, p.d_model]},
+            "denoiser": {"inputs": {"noisy": DEN_NOISY, "timestep": DEN_T, "memory": DEN_MEM}, "output": DEN_OUT,
+                         "output_shape": ["B", Tp, 7]},
+        },
+        "opset": opset_of(tmp / files["denoiser"]),
+        "exporter": exporter,
+        "versions": {"torch": torch.__version__, "onnxruntime": _ort_version()},
+        "num_parameters": policy.num_parameters(),
+        "source": source,
+    }
+
+
+def _write_variants(tmp: Path, files: dict, manifest: dict, fp16: bool, int8: bool, say) -> None:
+    if fp16:
+        say("fp16 variant")
+        f16 = _variant_files(files, "fp16", encoders_too=True)
+        for src, dst in _pairs(files, f16):
+            to_fp16(tmp / src, tmp / dst)
+        manifest["files"]["fp16"] = f16
+    if int8:
+        say("int8 variant")
+        i8 = _variant_files(files, "int8", encoders_too=False)
+        for src, dst in _pairs(files, i8):
+            if src != dst:
+                to_int8(tmp / src, tmp / dst)
+        manifest["files"]["int8"] = i8
 
 
 def _pairs(files: dict, variant: dict):

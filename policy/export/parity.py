@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 from typing import Mapping
 
 import numpy as np
@@ -15,6 +16,18 @@ from tactilab.policy.runtime.onnx_policy import OnnxPolicy
 
 PARITY_BATCH = 2
 """Observations per parity run."""
+PARITY_TOLERANCE = 1e-3
+"""Max abs difference (normalised action units) of the fp32 chunk allowed against PyTorch."""
+
+
+class ParityError(RuntimeError):
+    """The fp32 ONNX policy differs from PyTorch by more than the tolerance; nothing was written."""
+
+    def __init__(self, message: str, parity: dict):
+        super().__init__(message)
+        self.parity = parity
+        diffs = [v.get("max_abs_diff", math.nan) for v in parity.values()]
+        self.max_abs_diff = max((d if math.isfinite(d) else math.inf for d in diffs), default=math.nan)
 
 
 def policy_shape(spec: ImageSpec) -> tuple[int, int, int]:
@@ -74,3 +87,42 @@ def measure_parity(runtime: OnnxPolicy, policy, images, pose, samplers, rng, ref
             "ms": round((time.perf_counter() - t0) * 1e3, 2),
         }
     return results, refs
+
+
+class ParityCheck:
+    """onnxruntime against PyTorch on the same random observations and noise: the fp32 gate, and the
+    measured (not gated) differences of the fp16 / int8 variants against the same reference chunks."""
+
+    def __init__(self, policy, norms, specs: dict, sampler_list, seed: int):
+        self.policy, self.sampler_list, self.seed = policy, sampler_list, seed
+        self.images, self.pose, self.rng = parity_inputs(policy, norms, specs, seed)
+        self.refs: dict | None = None
+
+    def gate(self, folder: Path, tolerance: float = PARITY_TOLERANCE) -> dict:
+        """The parity record; :class:`ParityError` when an fp32 chunk is off by more than ``tolerance``."""
+        runtime = OnnxPolicy(folder, threads=2, batch=None)
+        fp32, self.refs = measure_parity(runtime, self.policy, self.images, self.pose, self.sampler_list, self.rng, None)
+        del runtime
+        tol = float(tolerance)
+        failed = {k: v for k, v in fp32.items() if not (v["max_abs_diff"] <= tol)}
+        for v in fp32.values():
+            v["passed"] = bool(v["max_abs_diff"] <= tol)
+        if failed:
+            worst = max(failed.items(), key=lambda kv: kv[1]["max_abs_diff"] if math.isfinite(kv[1]["max_abs_diff"]) else math.inf)
+            why = f" ({worst[1]['error']})" if "error" in worst[1] else ""
+            raise ParityError(
+                f"parity check failed: max abs diff {worst[1]['max_abs_diff']:.3g} (sampler {worst[0]}) > tolerance "
+                f"{tol:g} between onnxruntime and PyTorch{why}; nothing written",
+                fp32,
+            )
+        return {"tolerance": tol, "units": "normalised action ([-1, 1])", "batch": PARITY_BATCH, "seed": self.seed,
+                "provider": "CPUExecutionProvider", "reference": "PyTorch uncached path (condition + denoiser.forward each step)",
+                "gated": ["fp32"], "passed": True, "fp32": fp32}
+
+    def measure(self, folder: Path, precision: str) -> dict:
+        try:
+            rt = OnnxPolicy(folder, threads=2, precision=precision, batch=None)
+            result, _ = measure_parity(rt, self.policy, self.images, self.pose, self.sampler_list, self.rng, self.refs)
+            return result
+        except Exception as exc:  # fp16 kernels missing on the CPU provider, …
+            return {"error": f"{type(exc).__name__}: {exc}"[:300]}
