@@ -320,6 +320,11 @@ def test_results_heatmap_cell_follows_a_logged_outcome(server, context, fast_tri
     expect(page.locator("#fig-marginals.js-plotly-plot")).to_be_visible()
     expect(page.locator("#fig-robustness.js-plotly-plot")).to_be_visible()
     expect(page.locator('#combo-table tr[data-combo="realsense+gelsight+evetac"]')).to_be_visible()
+    # the pooled rate with its Wilson 95 % interval and n; a 0 % bar is still drawn
+    expect(page.locator('#combo-table tr[data-combo="realsense+gelsight+evetac"] td.interval')).to_contain_text("n=1")
+    bar = page.evaluate("() => { const d = document.getElementById('fig-mean').data[0];"
+                        " return {y: d.y[d.x.indexOf('{RealSense, GelSight, Evetac}')], err: d.error_y.array.length}; }")
+    assert bar["y"] > 0 and bar["err"] > 0
 
     # the operator overrules the automatic outcome on the Trials page, in another tab
     verdict = "broken" if before == 1 else "success"
