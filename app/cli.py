@@ -110,6 +110,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
             "sensors": loader["sensors"],
             **recording,
         }
+    elif args.what == "inference" and args.policy:
+        from tactilab.policy.runtime.inference_bench import bench_export
+
+        result = bench_export(args.policy)
     elif args.what == "inference":
         from tactilab.app.cli_policy import bench_inference
 
@@ -181,7 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--rate", type=float, default=200.0, help="api: requests per second (half state reads, half outcome posts)")
     bench.add_argument("--campaign-workers", type=int, default=1, help="api: trial worker processes of the background campaign")
     bench.add_argument("--no-campaign", action="store_true", help="api: the same load on an idle server (the baseline)")
-    bench.add_argument("--policy", default=None, help="api: export folder to run (default: a tiny untrained export)")
+    bench.add_argument("--policy", default=None, help="api: export folder to run (default: a tiny untrained export); "
+                                                      "inference: time this export's samplers instead of untrained presets")
     bench.set_defaults(func=cmd_bench)
     return parser
 

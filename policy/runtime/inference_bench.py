@@ -326,3 +326,36 @@ def _bench_thesis(root: Path, observations: list, threads: int, seed: int, expor
         "thesis_parity_int8_max_abs_diff": max(v["max_abs_diff"] for v in tmanifest["parity"]["int8"].values()),
         "thesis_num_parameters": tmanifest["num_parameters"],
     }
+
+
+def bench_export(export_dir: str | Path, repeats: int = 30, threads: int = 2, seed: int = 0) -> dict:
+    """Hz at batch 1 of an existing export (e.g. a trained policy) for every sampler it has,
+    observation in → chunk out, timed interleaved; needs no torch."""
+    from tactilab.policy.runtime.onnx_policy import OnnxPolicy
+
+    started = time.perf_counter()
+    load_before = os.getloadavg()[0]
+    probe = OnnxPolicy(export_dir, threads=threads)
+    observations = random_observations(repeats + 3, sensors=probe.sensors, seed=seed)
+    configs = {key: runtime_step(OnnxPolicy(export_dir, threads=threads), sampler=key) for key in probe.samplers}
+    t = interleaved(configs, observations, block=5, warmup=3)
+    default = probe.default_sampler
+    return {
+        "export_dir": str(export_dir),
+        "preset": probe.manifest["preset"]["name"],
+        "head": probe.manifest["preset"].get("head", "ddpm"),
+        "encoder": probe.manifest["preset"].get("encoder", "resnet18"),
+        "sensors": list(probe.sensors),
+        "sampler": default,
+        "threads": int(threads),
+        "batch": 1,
+        "hz": _r(1e3 / t[default]["ms"], 2),
+        "hz_by_sampler": {k: _r(1e3 / v["ms"], 2) for k, v in t.items()},
+        "ms_encode": _r(t[default]["ms_encode"]),
+        "ms_per_denoise_step": {k: _r(v["ms_per_denoise_step"]) for k, v in t.items()},
+        "samples": t[default]["n"],
+        "load_avg_1min": {"start": round(load_before, 2), "end": round(os.getloadavg()[0], 2)},
+        "cpu_count": os.cpu_count(),
+        "cpu_model": cpu_model(),
+        "wall_s": _r(time.perf_counter() - started, 1),
+    }
