@@ -181,7 +181,9 @@ class _StudyRun:
         if seed:
             return
         if plan.latency_eval:
-            latency_ms = evaluated.get("median_inference_ms") or self._median_inference_ms(keys.eval)
+            latency_ms = evaluated.get("median_inference_ms") or self._median_inference_ms(keys.eval) or 0.0
+            self.state.stage(keys.eval_latency)["latency_ms"] = latency_ms  # the report shows it while the stage runs
+            self.state.save()
             _stage(self.state, keys.eval_latency, self.progress, lambda _st: {
                 **self._trials(keys.eval_latency, policy_id, export_dir, jobs, latency_s=latency_ms / 1e3),
                 "latency_ms": latency_ms})

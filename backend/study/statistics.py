@@ -16,6 +16,11 @@ Rows = Callable[[str], list]
 """stage key → the stage's complete trial rows (``success`` attribute)."""
 
 
+def _trial_index(row) -> str:
+    """The job index a trial's plan key ends in (``study:<name>:<stage>:00042`` → ``00042``)."""
+    return row.plan_key.rsplit(":", 1)[-1]
+
+
 def _wins(rows) -> tuple[int, int]:
     return sum(bool(r.success) for r in rows), len(rows)
 
@@ -41,12 +46,15 @@ def seed_statistics(plan: StudyPlan, seeds: int, stages: dict, rows_of: Rows) ->
 
 
 def _at_latency(keys: ComboStages, stages: dict, rows_of: Rows) -> dict | None:
-    """Seed-0 success at zero latency and at the policy's own measured latency, same trials."""
+    """Seed-0 success at zero latency and at the policy's own measured latency, on the same trials
+    (those the latency stage has finished)."""
     stage = stages.get(keys.eval_latency, {})
     late = rows_of(keys.eval_latency)
     if not late:
         return None
-    zero = rate_with_interval(*_wins(rows_of(keys.eval)))
+    # Same trials on both sides (index = pose and seed), also while the latency stage is still running.
+    done = {_trial_index(r) for r in late}
+    zero = rate_with_interval(*_wins([r for r in rows_of(keys.eval) if _trial_index(r) in done]))
     lagged = rate_with_interval(*_wins(late))
     drop = None if zero["rate"] is None or lagged["rate"] is None else round(zero["rate"] - lagged["rate"], 4)
     return {"latency_ms": stage.get("latency_ms"), "zero_latency": zero, "at_latency": lagged,
