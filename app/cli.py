@@ -110,6 +110,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
             "sensors": loader["sensors"],
             **recording,
         }
+    elif args.what == "inference" and args.policy:
+        from tactilab.policy.runtime.inference_bench import bench_export
+
+        result = bench_export(args.policy)
     elif args.what == "inference":
         from tactilab.app.cli_policy import bench_inference
 
@@ -117,7 +121,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.what == "train":
         from tactilab.policy.train.train_bench import bench_train
 
-        result = bench_train(preset="cpu")
+        result = bench_train(preset="cpu", compare=("cpu-flow", "cpu-light-flow"))
     elif args.what == "api":
         from tactilab.app.api_bench import bench_api
 
@@ -191,7 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="api: rates (requests/s) of the capacity sweep, comma-separated; empty: no sweep")
     bench.add_argument("--campaign-workers", type=int, default=1, help="api: trial worker processes of the background campaign")
     bench.add_argument("--no-campaign", action="store_true", help="api: the same load on an idle server (the baseline)")
-    bench.add_argument("--policy", default=None, help="api: export folder to run (default: a tiny untrained export)")
+    bench.add_argument("--policy", default=None, help="api: export folder to run (default: a tiny untrained export); "
+                                                      "inference: time this export's samplers instead of untrained presets")
     bench.set_defaults(func=cmd_bench)
     return parser
 

@@ -168,6 +168,7 @@ class Tally(_Out):
     n: int
     successes: int
     rate: float | None = None
+    ci95: list[float] | None = Field(default=None, description="Wilson 95 % interval of the rate (None at n = 0)")
 
 
 class Campaign(_Out):

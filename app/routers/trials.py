@@ -14,6 +14,7 @@ from tactilab.app.security import operator_only
 from tactilab.app.services import RecordsDep, TrialsDep
 from tactilab.backend.trials.records import MAX_PAGE
 from tactilab.backend.trials.service import CampaignRequest, TrialRequest
+from tactilab.backend.analysis.intervals import rate_with_interval
 from tactilab.robot.sim.cell import THESIS_POSES, MatchPose
 from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
 
@@ -56,7 +57,7 @@ def post_outcome(trial_id: IdPath, body: OutcomeIn, records: RecordsDep) -> dict
 @router.get("/tallies", response_model=list[Tally])
 def tallies(records: RecordsDep, campaign_id: IdQuery = None) -> list[dict]:
     """Success per policy × pose (× perturbation type) over decided trials."""
-    return records.tallies(campaign_id)
+    return [{**row, "ci95": rate_with_interval(row["successes"], row["n"])["ci95"]} for row in records.tallies(campaign_id)]
 
 
 @router.post("/campaigns", status_code=202, response_model=Accepted, **operator_only(400, 404, 409, 410, 413))

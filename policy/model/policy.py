@@ -28,7 +28,8 @@ from tactilab.policy.data.sequence_dataset import SENSORS, validate_sensors
 from tactilab.policy.model.denoiser import NoisePredictionTransformer
 from tactilab.policy.model.presets import PolicyPreset, get_preset
 from tactilab.policy.model.resnet import ResNet18
-from tactilab.policy.model.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler
+from tactilab.policy.model.stems import STEM_SPECS, LightStem
+from tactilab.policy.model.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler, training_scheduler
 
 """Image modalities, in the order their latents are concatenated."""
 SENSOR_CHANNELS = {"realsense": 3, "gelsight": 3, "evetac": 1}
@@ -44,19 +45,21 @@ def canonical_sensors(sensors) -> tuple[str, ...]:
 
 
 class ImageEncoder(nn.Module):
-    """(N, C, H, W) normalised image → (N, latent_dim): resize by ``image_scale``, then ResNet18.
+    """(N, C, H, W) normalised image → (N, latent_dim): resize by ``image_scale``, then ResNet18
+    (``stem`` None) or the light stem of that sensor (:mod:`.stems`).
 
     Resize: ``image_scale = 1/k`` for an integer k ≥ 2 is k×k average pooling (for k = 2 this
     is exactly bilinear interpolation at 0.5, at less than half its cost); any other scale
     ≠ 1 is bilinear interpolation (``align_corners=False``).
     """
 
-    def __init__(self, in_channels: int, latent_dim: int, width: int, image_scale: float = 1.0):
+    def __init__(self, in_channels: int, latent_dim: int, width: int, image_scale: float = 1.0, stem: str | None = None):
         super().__init__()
         self.image_scale = float(image_scale)
         inv = 1.0 / self.image_scale
         self.pool = int(round(inv)) if self.image_scale < 1.0 and abs(inv - round(inv)) < 1e-9 else 0
-        self.resnet = ResNet18(in_channels, latent_dim, width)
+        # ``resnet``: the module's name in checkpoints, kept for the light stems too.
+        self.resnet = ResNet18(in_channels, latent_dim, width) if stem is None else LightStem(in_channels, latent_dim, STEM_SPECS[stem])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.pool:
@@ -77,9 +80,10 @@ class DiffusionPolicy(nn.Module):
         super().__init__()
         self.preset = p = get_preset(preset)
         self.sensors = canonical_sensors(sensors)
-        self.encoders = nn.ModuleDict(
-            {s: ImageEncoder(SENSOR_CHANNELS[s], p.latent_dim, p.encoder_width, p.image_scale) for s in self.sensors}
-        )
+        self.encoders = nn.ModuleDict({
+            s: ImageEncoder(SENSOR_CHANNELS[s], p.latent_dim, p.encoder_width, p.image_scale, s if p.encoder == "light" else None)
+            for s in self.sensors
+        })
         self.cond_dim = len(self.sensors) * p.latent_dim + ACTION_DIM
         self.denoiser = NoisePredictionTransformer(
             cond_dim=self.cond_dim,
@@ -93,7 +97,7 @@ class DiffusionPolicy(nn.Module):
             dropout=p.dropout,
             causal_attn=p.causal_attn,
         )
-        self.noise_scheduler = DDPMScheduler.from_preset(p)
+        self.noise_scheduler = training_scheduler(p)
 
     # --- properties ---------------------------------------------------------------
     @property
@@ -160,7 +164,8 @@ class DiffusionPolicy(nn.Module):
         return torch.randn(shape, generator=generator, device=dev).to(self.device)
 
     def compute_loss(self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
-        """ε-prediction MSE (eq. 3.29) on ``batch["action"]`` at t ~ U{0 … T-1}, ε ~ N(0, I)."""
+        """The head's regression MSE on ``batch["action"]`` at t ~ U{0 … T-1}, ε ~ N(0, I): ε-prediction
+        (eq. 3.29) for the diffusion head, the velocity a − ε for the flow head (:mod:`.flow`)."""
         x0 = self._get(batch, ACTION_KEY)
         if x0.dim() != 3 or x0.shape[1:] != (self.pred_horizon, ACTION_DIM):
             raise ValueError(f"action: expected (B, {self.pred_horizon}, {ACTION_DIM}), got {tuple(x0.shape)}")
@@ -170,7 +175,7 @@ class DiffusionPolicy(nn.Module):
         dev = generator.device if generator is not None else self.device
         t = torch.randint(0, self.preset.train_timesteps, (B,), generator=generator, device=dev).to(self.device)
         x_t = self.noise_scheduler.add_noise(x0, noise, t)
-        return F.mse_loss(self.denoiser(x_t, t, cond), noise)
+        return F.mse_loss(self.denoiser(x_t, t, cond), self.noise_scheduler.training_target(x0, noise))
 
     def forward(self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """Same as :meth:`compute_loss` (so the policy can be wrapped by DDP / called directly)."""
@@ -192,7 +197,7 @@ class DiffusionPolicy(nn.Module):
     ) -> torch.Tensor:
         """Normalised action chunk (B, T_p, 7) for the observations in ``batch``.
 
-        ``sampler``: "ddpm" / "ddim" (default: the preset's); ``steps``: reverse steps
+        ``sampler``: "ddpm" / "ddim" / "flow" (default: the preset's); ``steps``: reverse (Euler) steps
         (default: the preset's ``inference_steps``); ``initial_noise``: x_{T-1} (B, T_p, 7)
         (default: drawn from ``generator``). DDPM also draws its per-step noise from
         ``generator``. Runs in whatever train/eval mode the module is in — call ``eval()``.
