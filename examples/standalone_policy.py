@@ -138,10 +138,17 @@ class StandalonePolicy:
         return self.condition.run([io["condition"]["output"]], feeds)[0]
 
     def sample(self, memory: np.ndarray, sampler: str, noise: np.ndarray, step_noise: np.ndarray | None) -> np.ndarray:
-        """The normalised chunk (1, T_p, 7): one denoiser call and one update per exported step."""
+        """The normalised chunk (1, T_p, 7): one denoiser call and one update per exported step
+        (DDPM / DDIM: ε-prediction updates; flow: velocity Euler steps)."""
         table = self.scheduler["samplers"][sampler]
         names = self.manifest["io"]["denoiser"]
         x = noise.astype(np.float32)
+        if table["kind"] == "flow":  # rectified flow: K Euler steps x += dt * v, clipped once after the last
+            for c in table["coefficients"]:
+                feeds = {names["inputs"]["noisy"]: x, names["inputs"]["timestep"]: np.array([c["t"]], np.int64),
+                         names["inputs"]["memory"]: memory}
+                x = (x + c["dt"] * self.denoiser.run([names["output"]], feeds)[0]).astype(np.float32)
+            return np.clip(x, -1.0, 1.0) if self.scheduler["clip_sample"] else x
         for i, c in enumerate(table["coefficients"]):
             feeds = {names["inputs"]["noisy"]: x, names["inputs"]["timestep"]: np.array([c["t"]], np.int64),
                      names["inputs"]["memory"]: memory}

@@ -125,3 +125,17 @@ def test_flow_policy_runs_a_closed_loop_trial(flow_export):
     one = policy.infer(rng=0, sampler="flow-1")
     assert one.sampler == "flow-1" and one.steps == 1 and np.isfinite(one.actions).all()
 
+
+
+def test_standalone_example_runs_the_flow_head_like_onnx_policy(flow_export):
+    from test_policy_format import _observations, _reference_actions, _standalone
+
+    export_dir, manifest = flow_export
+    T_o, T_p = manifest["horizons"]["obs"], manifest["horizons"]["pred"]
+    observations = _observations(seed=4, n=T_o + 1)
+    noise = np.random.default_rng(8).standard_normal((T_p, 7)).astype(np.float32)
+    expected = _reference_actions(export_dir, observations, "flow-4", noise, None)
+    window = observations[-T_o:]
+    frames = {s: [o[s] for o in window] for s in manifest["sensors"]}
+    got = _standalone().StandalonePolicy(export_dir).act(frames, [o["ee_pose"] for o in window], "flow-4", noise=noise)
+    assert got.shape == expected.shape and np.max(np.abs(got - expected)) <= 1e-4
