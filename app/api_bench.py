@@ -65,8 +65,11 @@ async def _load(base: str, token: str, trial_ids: list[int], rate_hz: float, dur
                 kind = "post_outcome"
                 tid = trial_ids[(k // 2) % len(trial_ids)]
                 note = f"bench-{k}"
-                r = await client.post(f"/api/trials/{tid}/outcome", json={"outcome": "success" if k % 3 else "weak_strike", "note": note},
-                                      headers=headers)
+                r = await client.post(
+                    f"/api/trials/{tid}/outcome",
+                    json={"outcome": "success" if k % 3 else "weak_strike", "note": note},
+                    headers=headers,
+                )
                 if r.status_code == 200:
                     acked.append((tid, r.json()["logged"]["id"], note))
             if r.status_code == 200:
@@ -94,8 +97,16 @@ async def _load(base: str, token: str, trial_ids: list[int], rate_hz: float, dur
             r = await client.get(f"/api/trials/{tid}/outcomes")
             logged |= {(tid, e["id"], e["note"]) for e in r.json()} if r.status_code == 200 else set()
     lost = sum(1 for a in acked if a not in logged)
-    return {"lat": lat, "errors": errors, "shed": shed, "elapsed_s": elapsed, "requests": n, "fps": fps, "lost_rows": lost,
-            "acked_posts": len(acked)}
+    return {
+        "lat": lat,
+        "errors": errors,
+        "shed": shed,
+        "elapsed_s": elapsed,
+        "requests": n,
+        "fps": fps,
+        "lost_rows": lost,
+        "acked_posts": len(acked),
+    }
 
 
 def _start_load_target(server: ServerProcess, export_dir: str, workers: int, campaign: bool, say) -> tuple[int, list[int]]:
@@ -105,8 +116,12 @@ def _start_load_target(server: ServerProcess, export_dir: str, workers: int, cam
 
     base, headers = server.base, server.headers
     pid = httpx.post(f"{base}/api/policies", json={"export_dir": export_dir, "name": "bench"}, headers=headers).json()["id"]
-    r = httpx.post(f"{base}/api/campaigns", headers=headers, timeout=30.0,
-                   json={"policy_id": pid, "trials_per_pose": 20, "workers": workers if campaign else 1, "name": "bench"})
+    r = httpx.post(
+        f"{base}/api/campaigns",
+        headers=headers,
+        timeout=30.0,
+        json={"policy_id": pid, "trials_per_pose": 20, "workers": workers if campaign else 1, "name": "bench"},
+    )
     r.raise_for_status()
     campaign_id = r.json()["id"]
 
@@ -188,8 +203,16 @@ def _summary(outs: list[dict]) -> dict:
     }
 
 
-def bench_api(duration_s: float = 10.0, rate_hz: float = 100.0, workers: int = 1, export_dir: str | None = None,
-              progress=None, campaign: bool = True, windows: int = 3, capacity_rates: tuple[float, ...] = CAPACITY_RATES) -> dict:
+def bench_api(
+    duration_s: float = 10.0,
+    rate_hz: float = 100.0,
+    workers: int = 1,
+    export_dir: str | None = None,
+    progress=None,
+    campaign: bool = True,
+    windows: int = 3,
+    capacity_rates: tuple[float, ...] = CAPACITY_RATES,
+) -> dict:
     """Run the benchmark; returns the JSON-ready result (see the module docstring).
 
     The load runs in ``windows`` windows of ``duration_s`` against the same server and
@@ -211,8 +234,18 @@ def bench_api(duration_s: float = 10.0, rate_hz: float = 100.0, workers: int = 1
         say(f"load: {rate_hz:g} requests/s for {duration_s:g} s + 3 WebSocket streams")
         outs = _run_windows(server, trial_ids, rate_hz, duration_s, windows)
         capacity = capacity_sweep(server, trial_ids, capacity_rates, duration_s, say) if capacity_rates else {}
-        done = sum(1 for t in httpx.get(f"{server.base}/api/trials", params={"campaign_id": campaign_id, "limit": 5000}).json()
-                   if t["status"] != "running")
+        done = sum(
+            1
+            for t in httpx.get(f"{server.base}/api/trials", params={"campaign_id": campaign_id, "limit": 5000}).json()
+            if t["status"] != "running"
+        )
         httpx.post(f"{server.base}/api/campaigns/cancel", headers=server.headers)
-    return {**_summary(outs), "rate_hz": rate_hz, **capacity, "campaign_trials_done": done,
-            "campaign_workers": workers if campaign else 0, "duration_s": duration_s, "cpu": cpu_model()}
+    return {
+        **_summary(outs),
+        "rate_hz": rate_hz,
+        **capacity,
+        "campaign_trials_done": done,
+        "campaign_workers": workers if campaign else 0,
+        "duration_s": duration_s,
+        "cpu": cpu_model(),
+    }

@@ -69,8 +69,14 @@ def _checks():
         status_code_conformance,
     )
 
-    return [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance,
-            response_schema_conformance, negative_data_rejection]
+    return [
+        not_a_server_error,
+        status_code_conformance,
+        content_type_conformance,
+        response_headers_conformance,
+        response_schema_conformance,
+        negative_data_rejection,
+    ]
 
 
 def _failure_kind(failure) -> str:
@@ -90,8 +96,9 @@ def _record(report: FuzzReport, label: str, response, exc: BaseException, case) 
         report.note(label, kind, response.status_code, f"{title}{request}")
 
 
-def _fuzz_operation(operation, report: FuzzReport, base_url: str, headers: dict, seed: int, max_examples: int,
-                    negative: bool) -> None:
+def _fuzz_operation(
+    operation, report: FuzzReport, base_url: str, headers: dict, seed: int, max_examples: int, negative: bool
+) -> None:
     """Generate and send ``max_examples`` cases per generation mode for one operation."""
     import hypothesis
     from hypothesis import HealthCheck, Phase, given
@@ -103,9 +110,16 @@ def _fuzz_operation(operation, report: FuzzReport, base_url: str, headers: dict,
     for mode in modes:
         strategy = operation.as_strategy(generation_mode=mode)
 
-        @hypothesis.settings(max_examples=max_examples, database=None, deadline=None, derandomize=False,
-                             phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck),
-                             report_multiple_bugs=True, print_blob=False)
+        @hypothesis.settings(
+            max_examples=max_examples,
+            database=None,
+            deadline=None,
+            derandomize=False,
+            phases=[Phase.explicit, Phase.generate],
+            suppress_health_check=list(HealthCheck),
+            report_multiple_bugs=True,
+            print_blob=False,
+        )
         @hypothesis.seed(seed)
         @given(case=strategy)
         def run(case) -> None:

@@ -45,9 +45,22 @@ def _serve(data_dir: Path, port: int, token: str) -> subprocess.Popen:
     """``tactilab serve`` on ``port``, waited for until ``/api/health`` answers (60 s at most)."""
     import httpx
 
-    cmd = [sys.executable, "-m", "tactilab.app.cli", "serve", "--port", str(port), "--data-dir", str(data_dir),
-           "--token", token, "--no-viser"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+    cmd = [
+        sys.executable,
+        "-m",
+        "tactilab.app.cli",
+        "serve",
+        "--port",
+        str(port),
+        "--data-dir",
+        str(data_dir),
+        "--token",
+        token,
+        "--no-viser",
+    ]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
+    )
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         try:
@@ -68,8 +81,12 @@ def record_tiny_dataset(base_url: str, token: str, timeout_s: float = 120.0) -> 
     headers = {"Authorization": f"Bearer {token}"}
     ids = []
     for seed in (3, 4):
-        r = httpx.post(f"{base_url}/api/demos", headers=headers, timeout=30,
-                       json={"dataset": "tiny", "coverage_mm": 14, "angle_deg": 10, "seed": seed})
+        r = httpx.post(
+            f"{base_url}/api/demos",
+            headers=headers,
+            timeout=30,
+            json={"dataset": "tiny", "coverage_mm": 14, "angle_deg": 10, "seed": seed},
+        )
         r.raise_for_status()
         ids.append(r.json()["id"])
         deadline = time.monotonic() + timeout_s
@@ -99,8 +116,10 @@ def _one_pass(data_dir: Path, seed: int, max_examples: int, with_dataset: bool) 
 def bench_fuzz(seed: int = 0, max_examples: int = 10) -> dict:
     """Both passes; the summed keys first, then ``passes`` (``empty``, ``tiny_dataset``) and ``cpu``."""
     work = Path(tempfile.mkdtemp(prefix="tactilab-fuzz-"))
-    passes = {"empty": _one_pass(work / "empty", seed, max_examples, with_dataset=False),
-              "tiny_dataset": _one_pass(work / "tiny", seed, max_examples, with_dataset=True)}
+    passes = {
+        "empty": _one_pass(work / "empty", seed, max_examples, with_dataset=False),
+        "tiny_dataset": _one_pass(work / "tiny", seed, max_examples, with_dataset=True),
+    }
     return {
         "fuzz_server_errors": sum(p["fuzz_server_errors"] for p in passes.values()),
         "fuzz_schema_violations": sum(p["fuzz_schema_violations"] for p in passes.values()),
@@ -121,8 +140,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     result = bench_fuzz(seed=args.seed, max_examples=args.examples)
     if not args.json:
-        print(f"server errors {result['fuzz_server_errors']}, schema violations {result['fuzz_schema_violations']} "
-              f"over {result['fuzz_operations']} operations, {result['fuzz_requests']} requests ({result['cpu']})")
+        print(
+            f"server errors {result['fuzz_server_errors']}, schema violations {result['fuzz_schema_violations']} "
+            f"over {result['fuzz_operations']} operations, {result['fuzz_requests']} requests ({result['cpu']})"
+        )
     print(json.dumps(result))
     return 0 if result["fuzz_server_errors"] == 0 and result["fuzz_schema_violations"] == 0 else 1
 

@@ -90,8 +90,9 @@ def flood(port: int, path: str, connections: int, duration_s: float) -> dict:
 
     async def main() -> None:
         until = time.perf_counter() + duration_s
-        await asyncio.gather(*(_one_connection(port, request, until, latencies, statuses) for _ in range(connections)),
-                             return_exceptions=True)
+        await asyncio.gather(
+            *(_one_connection(port, request, until, latencies, statuses) for _ in range(connections)), return_exceptions=True
+        )
 
     asyncio.run(main())
     latencies.sort()

@@ -24,7 +24,9 @@ def wait_up(base: str, timeout_s: float = 60.0, proc: subprocess.Popen | None = 
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}: {proc.stderr.read().decode()[-2000:] if proc.stderr else ''}")
+            raise RuntimeError(
+                f"server exited with {proc.returncode}: {proc.stderr.read().decode()[-2000:] if proc.stderr else ''}"
+            )
         try:
             if httpx.get(f"{base}/api/health", timeout=1.0).status_code == 200:
                 return
@@ -47,9 +49,25 @@ class ServerProcess:
         self.proc: subprocess.Popen | None = None
 
     def start(self, timeout_s: float = 60.0) -> "ServerProcess":
-        self.proc = subprocess.Popen([sys.executable, "-m", "tactilab.app.cli", "serve", "--port", str(self.port),
-                                      "--data-dir", str(self.data_dir), "--token", self.token, "--no-viser"],
-                                     env=self.env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "tactilab.app.cli",
+                "serve",
+                "--port",
+                str(self.port),
+                "--data-dir",
+                str(self.data_dir),
+                "--token",
+                self.token,
+                "--no-viser",
+            ],
+            env=self.env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            start_new_session=True,
+        )
         wait_up(self.base, timeout_s, self.proc)
         return self
 

@@ -29,9 +29,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from tactilab.app.server import create_app
     from tactilab.app.settings import Settings
 
-    settings = Settings.from_env(data_dir=args.data_dir, host=args.host, port=args.port, robot_backend=args.robot_backend,
-                                 viser_port=args.viser_port, database_url=args.database_url, operator_token=args.token,
-                                 hardware_config=args.hardware_config)
+    settings = Settings.from_env(
+        data_dir=args.data_dir,
+        host=args.host,
+        port=args.port,
+        robot_backend=args.robot_backend,
+        viser_port=args.viser_port,
+        database_url=args.database_url,
+        operator_token=args.token,
+        hardware_config=args.hardware_config,
+    )
     if args.no_viser:
         settings = dataclasses.replace(settings, viser=False)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
@@ -40,17 +47,23 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except ValueError as exc:  # unknown backend, bad hardware description: one line, not a traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"tactilab: dashboard http://{settings.host}:{settings.port}/live  API docs /docs  backend={settings.robot_backend}  "
-          f"data={settings.data_dir}", flush=True)
-    print(f"tactilab: operator token in {settings.data_dir / 'operator_token'} (pages on this machine use it automatically)", flush=True)
+    print(
+        f"tactilab: dashboard http://{settings.host}:{settings.port}/live  API docs /docs  backend={settings.robot_backend}  "
+        f"data={settings.data_dir}",
+        flush=True,
+    )
+    print(
+        f"tactilab: operator token in {settings.data_dir / 'operator_token'} (pages on this machine use it automatically)",
+        flush=True,
+    )
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning", ws_ping_interval=20)
     return 0
 
 
 def cmd_sim_run(args: argparse.Namespace) -> int:
     from tactilab.robot.sim.cell import MatchPose, SimCellConfig
-    from tactilab.robot.sim.snapshot import SnapshotRecorder
     from tactilab.robot.sim.sim_bench import run_demo
+    from tactilab.robot.sim.snapshot import SnapshotRecorder
 
     if not 0.0 < args.coverage <= 40.0:
         print(f"error: --coverage must be in (0, 40] mm, got {args.coverage}", file=sys.stderr)
@@ -60,12 +73,17 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
         return 2
     config = SimCellConfig(render_sensors=args.snapshot is not None)
     recorder = SnapshotRecorder(Path(args.snapshot)) if args.snapshot else None
-    cell, demo, wall = run_demo(MatchPose(args.coverage, args.angle), args.seed, config, observer=recorder.attach if recorder else None)
+    cell, demo, wall = run_demo(
+        MatchPose(args.coverage, args.angle), args.seed, config, observer=recorder.attach if recorder else None
+    )
     result = cell.result()
     payload = {
         **result.as_dict(),
         "pose_label": {"coverage_mm": args.coverage, "angle_deg": args.angle},
-        "true_pose": {"coverage_mm": round(cell.true_coverage_m * 1e3, 3), "angle_deg": round(math.degrees(cell.true_angle_rad), 3)},
+        "true_pose": {
+            "coverage_mm": round(cell.true_coverage_m * 1e3, 3),
+            "angle_deg": round(math.degrees(cell.true_angle_rad), 3),
+        },
         "seed": args.seed,
         "slip_deg": round(math.degrees(cell.slip_angle_rad), 3),
         "max_normal_force_n": round(cell.match.events.max_normal_force_n, 3),
@@ -92,6 +110,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "sim":
         result = bench.bench_sim(repeats=args.repeats)
     elif args.what == "demonstrator":
+
         def progress(done: int, total: int) -> None:
             if not args.json or sys.stderr.isatty():
                 print(f"\r  {done}/{total} demonstrations", end="", file=sys.stderr, flush=True)
@@ -129,9 +148,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
             if not args.json or sys.stderr.isatty():
                 print(f"  {msg}", file=sys.stderr, flush=True)
 
-        result = bench_api(duration_s=args.duration, rate_hz=args.rate, workers=args.campaign_workers,
-                           export_dir=args.policy, progress=say, campaign=not args.no_campaign,
-                           windows=args.repeats, capacity_rates=tuple(float(r) for r in args.capacity_rates.split(",") if r))
+        result = bench_api(
+            duration_s=args.duration,
+            rate_hz=args.rate,
+            workers=args.campaign_workers,
+            export_dir=args.policy,
+            progress=say,
+            campaign=not args.no_campaign,
+            windows=args.repeats,
+            capacity_rates=tuple(float(r) for r in args.capacity_rates.split(",") if r),
+        )
     elif args.what == "faults":
         from tactilab.app.faults_bench import bench_faults
 
@@ -159,8 +185,12 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
     serve.add_argument("--data-dir", default=None, help="data folder (default ./data)")
     serve.add_argument("--robot-backend", default=None, help="work cell backend: sim (default) or real")
-    serve.add_argument("--hardware-config", default=None, metavar="TOML",
-                       help="hardware description of the real cell (default <data-dir>/hardware.toml if present)")
+    serve.add_argument(
+        "--hardware-config",
+        default=None,
+        metavar="TOML",
+        help="hardware description of the real cell (default <data-dir>/hardware.toml if present)",
+    )
     serve.add_argument("--viser-port", type=int, default=None, help="port of the 3D view (default 8080)")
     serve.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
     serve.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite in the data folder)")
@@ -190,13 +220,22 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--seeds", type=int, default=20, help="demonstrator: seeds per pose")
     bench.add_argument("--workers", type=int, default=2, help="demonstrator: worker processes")
     bench.add_argument("--duration", type=float, default=10.0, help="api: seconds of load; faults: seconds of the GET flood")
-    bench.add_argument("--rate", type=float, default=100.0, help="api: requests per second (half state reads, half outcome posts)")
-    bench.add_argument("--capacity-rates", default="50,100,150,200,300,400",
-                       help="api: rates (requests/s) of the capacity sweep, comma-separated; empty: no sweep")
+    bench.add_argument(
+        "--rate", type=float, default=100.0, help="api: requests per second (half state reads, half outcome posts)"
+    )
+    bench.add_argument(
+        "--capacity-rates",
+        default="50,100,150,200,300,400",
+        help="api: rates (requests/s) of the capacity sweep, comma-separated; empty: no sweep",
+    )
     bench.add_argument("--campaign-workers", type=int, default=1, help="api: trial worker processes of the background campaign")
     bench.add_argument("--no-campaign", action="store_true", help="api: the same load on an idle server (the baseline)")
-    bench.add_argument("--policy", default=None, help="api: export folder to run (default: a tiny untrained export); "
-                                                      "inference: time this export's samplers instead of untrained presets")
+    bench.add_argument(
+        "--policy",
+        default=None,
+        help="api: export folder to run (default: a tiny untrained export); "
+        "inference: time this export's samplers instead of untrained presets",
+    )
     bench.set_defaults(func=cmd_bench)
     return parser
 

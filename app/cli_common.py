@@ -18,7 +18,10 @@ def open_data(args: argparse.Namespace):
     sessions = init_db(settings.resolved_database_url)
     recovered = recover_interrupted(sessions, settings.data_dir)
     if recovered:
-        print(f"recovered {len(recovered)} interrupted recording(s): demo {', '.join(map(str, recovered))} marked incomplete", file=sys.stderr)
+        print(
+            f"recovered {len(recovered)} interrupted recording(s): demo {', '.join(map(str, recovered))} marked incomplete",
+            file=sys.stderr,
+        )
     return settings, sessions
 
 

@@ -22,7 +22,9 @@ def cmd_demo_collect(args: argparse.Namespace) -> int:
         return 2
     settings, sessions = open_data(args)
     started = time.perf_counter()
-    bar = tqdm(total=None, unit="demo", desc=f"collect {args.dataset}", file=sys.stderr, disable=args.json and not sys.stderr.isatty())
+    bar = tqdm(
+        total=None, unit="demo", desc=f"collect {args.dataset}", file=sys.stderr, disable=args.json and not sys.stderr.isatty()
+    )
 
     def progress(done: int, total: int, outcome) -> None:
         if bar.total is None:
@@ -33,7 +35,9 @@ def cmd_demo_collect(args: argparse.Namespace) -> int:
         bar.refresh()
 
     try:
-        summary = collect(settings.data_dir, sessions, args.dataset, args.plan, resume=args.resume, workers=args.workers, progress=progress)
+        summary = collect(
+            settings.data_dir, sessions, args.dataset, args.plan, resume=args.resume, workers=args.workers, progress=progress
+        )
     except ValueError as exc:
         bar.close()
         print(f"error: {exc}", file=sys.stderr)
@@ -72,7 +76,9 @@ def cmd_demo_list(args: argparse.Namespace) -> int:
         print(f"{'id':>5} {'dataset':<16} {'cov':>4} {'ang':>4} {'status':<10} {'outcome':<12} {'dur s':>6}  note")
         for d in demos:
             duration = f"{d.duration_s:6.2f}" if d.duration_s is not None else "     -"
-            print(f"{d.id:>5} {d.dataset:<16} {d.coverage_class_mm:>4g} {d.angle_class_deg:>4g} {d.status:<10} {d.outcome or '-':<12} {duration}  {d.operator_note}")
+            print(
+                f"{d.id:>5} {d.dataset:<16} {d.coverage_class_mm:>4g} {d.angle_class_deg:>4g} {d.status:<10} {d.outcome or '-':<12} {duration}  {d.operator_note}"
+            )
     print(json.dumps({"demos": [d.as_dict() for d in demos]}))
     return 0
 
@@ -88,7 +94,9 @@ def cmd_dataset_stats(args: argparse.Namespace) -> int:
         return 2
     if not args.json:
         angles = list(next(iter(stats["counts_grid"].values())))
-        print(f"dataset {stats['dataset']}: {stats['complete']} complete demos, success {stats['success_rate']}, status {stats['by_status']}")
+        print(
+            f"dataset {stats['dataset']}: {stats['complete']} complete demos, success {stats['success_rate']}, status {stats['by_status']}"
+        )
         print("coverage \\ angle " + " ".join(f"{a:>5}" for a in angles))
         for coverage, row in stats["counts_grid"].items():
             print(f"{coverage + ' mm':>16} " + " ".join(f"{row[a]:>5}" for a in angles))
@@ -111,7 +119,9 @@ def add_data_commands(sub) -> None:
 
     collect = demo_sub.add_parser("collect", help="record a whole plan of demonstrations (simulator)")
     collect.add_argument("--dataset", required=True)
-    collect.add_argument("--plan", default="thesis", help="thesis (108 demos, Table 5.1), thesis-x4 (Table 5.1 four times, new seeds) or tiny")
+    collect.add_argument(
+        "--plan", default="thesis", help="thesis (108 demos, Table 5.1), thesis-x4 (Table 5.1 four times, new seeds) or tiny"
+    )
     collect.add_argument("--resume", action="store_true", help="continue an interrupted collection")
     collect.add_argument("--workers", type=int, default=2, help="parallel simulator processes")
     add_data_arguments(collect)

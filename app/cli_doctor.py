@@ -58,7 +58,11 @@ def doctor_report(hardware_config: str | Path | None = None, panda_timeout_s: fl
     }
     for name in WORKCELLS:
         backends.setdefault(name, {"usable": None, "detail": "no check", "description": workcell_entry(name).description})
-    return {"backends": backends, "devices": devices, "hardware_config": None if hardware_config is None else str(hardware_config)}
+    return {
+        "backends": backends,
+        "devices": devices,
+        "hardware_config": None if hardware_config is None else str(hardware_config),
+    }
 
 
 def cmd_doctor(args: argparse.Namespace) -> int:

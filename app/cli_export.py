@@ -24,7 +24,15 @@ def cmd_dataset_export_lerobot(args: argparse.Namespace) -> int:
 
     def progress(done: int, total: int, info: dict | None) -> None:
         if not bars:
-            bars.append(tqdm(total=total, unit="episode", desc=f"export {args.name}", file=sys.stderr, disable=args.json and not sys.stderr.isatty()))
+            bars.append(
+                tqdm(
+                    total=total,
+                    unit="episode",
+                    desc=f"export {args.name}",
+                    file=sys.stderr,
+                    disable=args.json and not sys.stderr.isatty(),
+                )
+            )
         bar = bars[0]
         bar.n = done
         if info is not None:
@@ -75,8 +83,12 @@ def add_export_commands(dataset_sub) -> None:
     )
     export.add_argument("name", help="dataset name")
     export.add_argument("out", help="output folder (must not exist, or be empty)")
-    export.add_argument("--fps", type=float, default=30.0,
-                        help="frames per second, a whole number 1-100 (default 30, the wrist camera's rate; slower sensors repeat frames)")
+    export.add_argument(
+        "--fps",
+        type=float,
+        default=30.0,
+        help="frames per second, a whole number 1-100 (default 30, the wrist camera's rate; slower sensors repeat frames)",
+    )
     export.add_argument("--include-incomplete", action="store_true", help="also export demos marked incomplete")
     export.add_argument(
         "--action",
@@ -84,10 +96,16 @@ def add_export_commands(dataset_sub) -> None:
         default="next-ee-pose",
         help="action of frame t: the TCP pose of frame t+1 (default) or the impedance target at t",
     )
-    export.add_argument("--cameras", choices=list(CAMERA_MODES), default="video",
-                        help="video: GelSight and RealSense as MP4 video, Evetac as PNG (lossy video smears its events); "
-                        "all-video; image: every camera as PNG in the parquet (default video)")
-    export.add_argument("--vcodec", choices=list(VIDEO_CODECS), default="av1", help="video codec: av1 (SVT-AV1, LeRobot's default) or h264")
+    export.add_argument(
+        "--cameras",
+        choices=list(CAMERA_MODES),
+        default="video",
+        help="video: GelSight and RealSense as MP4 video, Evetac as PNG (lossy video smears its events); "
+        "all-video; image: every camera as PNG in the parquet (default video)",
+    )
+    export.add_argument(
+        "--vcodec", choices=list(VIDEO_CODECS), default="av1", help="video codec: av1 (SVT-AV1, LeRobot's default) or h264"
+    )
     add_data_arguments(export)
     export.set_defaults(func=cmd_dataset_export_lerobot)
 

@@ -62,7 +62,9 @@ def cmd_export(args: argparse.Namespace) -> int:
             print(f"  {msg}", file=sys.stderr, flush=True)
 
     try:
-        manifest = export_policy(ckpt, out_dir=args.out, fp16=args.fp16, int8=args.int8, exporter=args.exporter, progress=progress)
+        manifest = export_policy(
+            ckpt, out_dir=args.out, fp16=args.fp16, int8=args.int8, exporter=args.exporter, progress=progress
+        )
     except ParityError as exc:
         print(f"error: {_first_line(exc)}", file=sys.stderr)
         if args.json:
@@ -73,8 +75,10 @@ def cmd_export(args: argparse.Namespace) -> int:
         return 2
     summary = export_summary(manifest)
     if not args.json:
-        print(f"exported {summary['preset']} policy ({','.join(summary['sensors'])}) to {summary['out_dir']} "
-              f"in {summary['export_s']} s (opset {summary['opset']}, {summary['exporter']})")
+        print(
+            f"exported {summary['preset']} policy ({','.join(summary['sensors'])}) to {summary['out_dir']} "
+            f"in {summary['export_s']} s (opset {summary['opset']}, {summary['exporter']})"
+        )
         for precision, per_sampler in summary["parity_max_abs_diff"].items():
             gate = f" (gate {summary['parity_tolerance']:g})" if precision == "fp32" else " (measured)"
             cells = ", ".join(f"{k}: {v:.2e}" if isinstance(v, float) else f"{k}: {v}" for k, v in per_sampler.items())
@@ -94,10 +98,19 @@ def add_policy_commands(subparsers) -> None:
         "written (exit 2).",
     )
     export.add_argument("checkpoint", help="best.pt / latest.pt of a training run, or the run folder (its best.pt)")
-    export.add_argument("--out", default=None, metavar="DIR", help="output folder (default: <run folder>/onnx; a previous export there is replaced)")
+    export.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="output folder (default: <run folder>/onnx; a previous export there is replaced)",
+    )
     export.add_argument("--fp16", action="store_true", help="also write fp16 models (for GPU execution providers)")
-    export.add_argument("--int8", action="store_true", help="also write int8 dynamically quantised condition/denoiser models (CPU)")
-    export.add_argument("--exporter", choices=["dynamo", "torchscript"], default="dynamo", help="torch.onnx exporter (default dynamo)")
+    export.add_argument(
+        "--int8", action="store_true", help="also write int8 dynamically quantised condition/denoiser models (CPU)"
+    )
+    export.add_argument(
+        "--exporter", choices=["dynamo", "torchscript"], default="dynamo", help="torch.onnx exporter (default dynamo)"
+    )
     export.add_argument("--json", action="store_true", help="only the JSON line")
     export.set_defaults(func=cmd_export)
 

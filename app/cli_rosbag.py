@@ -28,11 +28,22 @@ def cmd_dataset_import_rosbag(args: argparse.Namespace) -> int:
     if not args.json:
         for bag, demo in zip(args.bags, demos):
             counts = ", ".join(f"{n} {s}" for s, n in sorted(demo.frame_counts.items()))
-            print(f"{bag} → demo {demo.id} ({demo.coverage_class_mm:g} mm, {demo.angle_class_deg:g}°, {demo.outcome}, "
-                  f"{demo.duration_s:.2f} s: {counts})")
-    print(json.dumps({"dataset": args.dataset, "imported": [d.id for d in demos],
-                      "demos": [{"id": d.id, "bag": b, "outcome": d.outcome, "duration_s": d.duration_s, "frame_counts": d.frame_counts}
-                                for b, d in zip(args.bags, demos)]}))
+            print(
+                f"{bag} → demo {demo.id} ({demo.coverage_class_mm:g} mm, {demo.angle_class_deg:g}°, {demo.outcome}, "
+                f"{demo.duration_s:.2f} s: {counts})"
+            )
+    print(
+        json.dumps(
+            {
+                "dataset": args.dataset,
+                "imported": [d.id for d in demos],
+                "demos": [
+                    {"id": d.id, "bag": b, "outcome": d.outcome, "duration_s": d.duration_s, "frame_counts": d.frame_counts}
+                    for b, d in zip(args.bags, demos)
+                ],
+            }
+        )
+    )
     return 0
 
 

@@ -7,27 +7,50 @@ import dataclasses
 import json
 import sys
 
+REPORT_SUMMARY_KEYS = (
+    "success_by_combo",
+    "success_ci95",
+    "success_by_seed",
+    "success_at_latency",
+    "train_minutes",
+    "robustness",
+    "eval_trials_per_hour",
+    "stage_minutes",
+    "ranking",
+    "targets",
+)
+
+
+def plan_from_args(args: argparse.Namespace):
+    """The named study plan with the command line's changes (ValueError for a bad value)."""
+    from tactilab.backend.study.plan import STUDY_PLANS
+
+    plan = STUDY_PLANS[args.plan]
+    changes = {}
+    if args.workers is not None:
+        changes["workers"] = args.workers
+    if args.seeds is not None:
+        changes["seeds"] = args.seeds
+    if args.head is not None:
+        changes["head"] = args.head
+    if args.encoder is not None:
+        changes["preset_overrides"] = {**plan.preset_overrides, "encoder": args.encoder}
+    if args.epochs is not None:
+        changes["train_epochs"] = args.epochs
+    if args.eval_every is not None:
+        changes["train_options"] = {**plan.train_options, "eval_every_epochs": args.eval_every}
+    for key, value in changes.items():  # one at a time, as each replace validates the plan
+        plan = dataclasses.replace(plan, **{key: value})
+    return plan
+
 
 def cmd_study(args: argparse.Namespace) -> int:
-    from tactilab.backend.storage.db import init_db
-    from tactilab.backend.study.plan import STUDY_PLANS
     from tactilab.app.settings import Settings
+    from tactilab.backend.storage.db import init_db
 
     settings = Settings.from_env(data_dir=args.data_dir, database_url=args.database_url)
-    plan = STUDY_PLANS[args.plan]
-    if args.workers is not None:
-        plan = dataclasses.replace(plan, workers=args.workers)
     try:
-        if args.seeds is not None:
-            plan = dataclasses.replace(plan, seeds=args.seeds)
-        if args.head is not None:
-            plan = dataclasses.replace(plan, head=args.head)
-        if args.encoder is not None:
-            plan = dataclasses.replace(plan, preset_overrides={**plan.preset_overrides, "encoder": args.encoder})
-        if args.epochs is not None:
-            plan = dataclasses.replace(plan, train_epochs=args.epochs)
-        if args.eval_every is not None:
-            plan = dataclasses.replace(plan, train_options={**plan.train_options, "eval_every_epochs": args.eval_every})
+        plan = plan_from_args(args)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -35,19 +58,22 @@ def cmd_study(args: argparse.Namespace) -> int:
     sessions = init_db(settings.resolved_database_url)
     name = args.name or plan.name
     if args.action == "report":
-        from tactilab.backend.study.report import build_report
+        return _print_report(args, settings, sessions, plan, name)
+    return _run(args, settings, sessions, plan, name)
 
-        report = build_report(settings.data_dir, sessions, plan, name, with_figures=False)
-        if not args.json:
-            for key in ("success_by_combo", "success_ci95", "success_by_seed", "success_at_latency", "train_minutes",
-                        "robustness", "eval_trials_per_hour", "stage_minutes", "ranking", "targets"):
-                print(f"{key}: {json.dumps(report[key], default=str)}")
-        print(json.dumps(report, default=str))
-        return 0
 
-    from tactilab.backend.study.lock import StudyRunning
-    from tactilab.backend.study.runner import run_study
+def _print_report(args, settings, sessions, plan, name: str) -> int:
+    from tactilab.backend.study.report import build_report
 
+    report = build_report(settings.data_dir, sessions, plan, name, with_figures=False)
+    if not args.json:
+        for key in REPORT_SUMMARY_KEYS:
+            print(f"{key}: {json.dumps(report[key], default=str)}")
+    print(json.dumps(report, default=str))
+    return 0
+
+
+def _progress_printer(args, name: str):
     def progress(kind: str, info: dict) -> None:
         if args.json and not sys.stderr.isatty():
             return
@@ -55,14 +81,32 @@ def cmd_study(args: argparse.Namespace) -> int:
             extra = f" ({info['minutes']:.2f} min)" if "minutes" in info else ""
             print(f"[study {name}] {info['stage']}: {info['state']}{extra}", file=sys.stderr, flush=True)
         elif kind == "epoch":
-            print(f"  {info['stage']} epoch {info['epoch']}/{info['epochs']} loss {info['train_loss']} "
-                  f"test {info['test_action_err_mm']} mm", file=sys.stderr, flush=True)
+            print(
+                f"  {info['stage']} epoch {info['epoch']}/{info['epochs']} loss {info['train_loss']} "
+                f"test {info['test_action_err_mm']} mm",
+                file=sys.stderr,
+                flush=True,
+            )
         elif kind == "trial" and (info["done"] % 20 == 0 or info["done"] == info["total"]):
             print(f"  {info['stage']}: {info['done']}/{info['total']} trials", file=sys.stderr, flush=True)
 
+    return progress
+
+
+def _run(args, settings, sessions, plan, name: str) -> int:
+    from tactilab.backend.study.lock import StudyRunning
+    from tactilab.backend.study.runner import run_study
+
     try:
-        state = run_study(settings.data_dir, sessions, plan, name, progress, database_url=settings.database_url,
-                          only=tuple(args.only) if args.only else None)
+        state = run_study(
+            settings.data_dir,
+            sessions,
+            plan,
+            name,
+            _progress_printer(args, name),
+            database_url=settings.database_url,
+            only=tuple(args.only) if args.only else None,
+        )
     except (KeyError, ValueError) as exc:
         print(f"error: {exc.args[0] if exc.args else exc}", file=sys.stderr)
         return 2
@@ -70,32 +114,56 @@ def cmd_study(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 3
     minutes = {k: v.get("minutes") for k, v in state["stages"].items()}
-    print(json.dumps({"study": name, "plan": plan.name, "stages_done": sum(v.get("done", False) for v in state["stages"].values()),
-                      "stage_minutes": minutes}))
+    done = sum(v.get("done", False) for v in state["stages"].values())
+    print(json.dumps({"study": name, "plan": plan.name, "stages_done": done, "stage_minutes": minutes}))
     return 0
 
 
 def add_study_commands(sub) -> None:
-    study = sub.add_parser("study", help="the sensor-combination study (collect, train, export, evaluate, analyse); "
-                                         "'study report' prints its results")
+    study = sub.add_parser(
+        "study",
+        help="the sensor-combination study (collect, train, export, evaluate, analyse); 'study report' prints its results",
+    )
     study.add_argument("action", nargs="?", choices=["run", "report"], default="run")
     study.add_argument("--plan", choices=["thesis", "tiny"], default="thesis")
     study.add_argument("--name", default=None, help="study name (default: the plan's); its state is <data-dir>/studies/<name>")
     study.add_argument("--workers", type=int, default=None, help="trial / collection worker processes (default 2)")
     study.add_argument("--data-dir", default=None)
     study.add_argument("--database-url", default=None)
-    study.add_argument("--only", action="append", metavar="COMBO", default=None,
-                       help="work on this combination only this time (slug as in the report, e.g. RS-GS; repeatable); "
-                            "collect runs first, the others wait for a later run")
-    study.add_argument("--seeds", type=int, default=None, metavar="N",
-                       help="train and evaluate each combination with N seeds (1..16; default: the plan's, 1); "
-                            "the report pools them and gives each seed's rate")
-    study.add_argument("--head", choices=["ddpm", "flow"], default=None,
-                       help="action head of every policy (default: the preset's)")
-    study.add_argument("--encoder", choices=["resnet18", "light"], default=None,
-                       help="image encoders of every policy: one ResNet18 per sensor or the light modality stems (default: the preset's)")
-    study.add_argument("--epochs", type=int, default=None, metavar="N", help="training epochs per combination (default: the plan's)")
-    study.add_argument("--eval-every", type=int, default=None, metavar="N",
-                       help="evaluate sampled actions every N training epochs (default 1; the last epoch always)")
+    study.add_argument(
+        "--only",
+        action="append",
+        metavar="COMBO",
+        default=None,
+        help="work on this combination only this time (slug as in the report, e.g. RS-GS; repeatable); "
+        "collect runs first, the others wait for a later run",
+    )
+    study.add_argument(
+        "--seeds",
+        type=int,
+        default=None,
+        metavar="N",
+        help="train and evaluate each combination with N seeds (1..16; default: the plan's, 1); "
+        "the report pools them and gives each seed's rate",
+    )
+    study.add_argument(
+        "--head", choices=["ddpm", "flow"], default=None, help="action head of every policy (default: the preset's)"
+    )
+    study.add_argument(
+        "--encoder",
+        choices=["resnet18", "light"],
+        default=None,
+        help="image encoders of every policy: one ResNet18 per sensor or the light modality stems (default: the preset's)",
+    )
+    study.add_argument(
+        "--epochs", type=int, default=None, metavar="N", help="training epochs per combination (default: the plan's)"
+    )
+    study.add_argument(
+        "--eval-every",
+        type=int,
+        default=None,
+        metavar="N",
+        help="evaluate sampled actions every N training epochs (default 1; the last epoch always)",
+    )
     study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     study.set_defaults(func=cmd_study)

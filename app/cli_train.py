@@ -32,8 +32,8 @@ def _raise_interrupt(signum, frame):  # SIGTERM → the same clean stop as Ctrl-
 def cmd_train(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from tactilab.policy.train.args import config_from_args
     from tactilab.backend.training.demo_source import demos_for
+    from tactilab.policy.train.args import config_from_args
     from tactilab.policy.train.trainer import TrainingCancelled, train
 
     try:
@@ -53,10 +53,20 @@ def cmd_train(args: argparse.Namespace) -> int:
         if kind == "start":
             for note in event.get("notes", []):
                 print(f"note: {note}", file=sys.stderr)
-            bar = tqdm(total=event["epochs"], initial=event["start_epoch"], unit="epoch", desc=f"train {config.dataset}",
-                       file=sys.stderr, disable=quiet, dynamic_ncols=True)
+            bar = tqdm(
+                total=event["epochs"],
+                initial=event["start_epoch"],
+                unit="epoch",
+                desc=f"train {config.dataset}",
+                file=sys.stderr,
+                disable=quiet,
+                dynamic_ncols=True,
+            )
             if not args.json:
-                print(f"run folder: {event['run_dir']}  ({event['train_samples']} samples, {event['steps_per_epoch']} steps/epoch, split {event['split']}, {event['device']})", file=sys.stderr)
+                print(
+                    f"run folder: {event['run_dir']}  ({event['train_samples']} samples, {event['steps_per_epoch']} steps/epoch, split {event['split']}, {event['device']})",
+                    file=sys.stderr,
+                )
         elif kind == "step" and bar is not None:
             bar.set_postfix_str(f"loss {event['loss']:.4f} step {event['step']}/{event['total_steps']}", refresh=True)
         elif kind == "epoch" and bar is not None:

@@ -86,7 +86,11 @@ def validation_reply(exc: RequestValidationError) -> JSONResponse:
     """Pydantic's errors with the input shortened to an excerpt and the context made plain text."""
     errors = []
     for error in exc.errors():
-        item = {"loc": list(error.get("loc", ())), "msg": str(error.get("msg", "invalid")), "type": str(error.get("type", "value_error"))}
+        item = {
+            "loc": list(error.get("loc", ())),
+            "msg": str(error.get("msg", "invalid")),
+            "type": str(error.get("type", "value_error")),
+        }
         if "input" in error:
             item["input"] = excerpt(error["input"])
         errors.append(item)

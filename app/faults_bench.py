@@ -66,10 +66,15 @@ def measure_flood(server: ServerProcess, connections: int = 64, flood_s: float =
     proc.join(10)
     conn.close()
     times.sort()
-    return {"estop_p99_ms_flood": round(times[min(len(times) - 1, int(0.99 * len(times)))], 2),
-            "estop_max_ms_flood": round(times[-1], 2), "estop_median_ms_flood": round(times[len(times) // 2], 2),
-            "flood_get_p99_ms": reads["p99_ms"], "flood_requests": reads["requests"], "flood_statuses": reads["statuses"],
-            "flood_connections": connections}
+    return {
+        "estop_p99_ms_flood": round(times[min(len(times) - 1, int(0.99 * len(times)))], 2),
+        "estop_max_ms_flood": round(times[-1], 2),
+        "estop_median_ms_flood": round(times[len(times) // 2], 2),
+        "flood_get_p99_ms": reads["p99_ms"],
+        "flood_requests": reads["requests"],
+        "flood_statuses": reads["statuses"],
+        "flood_connections": connections,
+    }
 
 
 def wait_campaign_ended(conn: RawConnection, campaign_id: int, timeout_s: float = 30.0) -> None:
@@ -87,8 +92,12 @@ def wait_campaign_ended(conn: RawConnection, campaign_id: int, timeout_s: float 
 def measure_campaign_start(server: ServerProcess, policy_id: int, trials_per_pose: int = 200) -> dict:
     """E-stop 50 ms after a big campaign was accepted: ms until latched and the campaign ended."""
     conn = RawConnection(server.port)
-    status, body, _ = conn.call("POST", "/api/campaigns", {"policy_id": policy_id, "trials_per_pose": trials_per_pose,
-                                                           "workers": 2, "name": "estop"}, server.headers)
+    status, body, _ = conn.call(
+        "POST",
+        "/api/campaigns",
+        {"policy_id": policy_id, "trials_per_pose": trials_per_pose, "workers": 2, "name": "estop"},
+        server.headers,
+    )
     if status != 202:
         raise RuntimeError(f"campaign refused: {status} {body}")
     time.sleep(0.05)
@@ -99,21 +108,27 @@ def measure_campaign_start(server: ServerProcess, policy_id: int, trials_per_pos
     _, trials, _ = conn.call("GET", f"/api/trials?campaign_id={body['id']}&limit=5000")
     conn.call("POST", "/api/robot/reset", headers=server.headers)
     conn.close()
-    return {"estop_ms_campaign_start": round(ended_ms, 2), "estop_latch_ms_campaign_start": round(latch_ms, 2),
-            "campaign_trials_planned": 18 * trials_per_pose, "campaign_trials_created": len(trials),
-            "campaign_trials_running_after_estop": sum(t["status"] == "running" for t in trials)}
+    return {
+        "estop_ms_campaign_start": round(ended_ms, 2),
+        "estop_latch_ms_campaign_start": round(latch_ms, 2),
+        "campaign_trials_planned": 18 * trials_per_pose,
+        "campaign_trials_created": len(trials),
+        "campaign_trials_running_after_estop": sum(t["status"] == "running" for t in trials),
+    }
 
 
 def _post_slowly(server: ServerProcess, body: bytes, upload_s: float, marks: dict) -> None:
     """POST ``body`` to the campaigns route in chunks over ``upload_s``; ``marks[q]`` set at each quarter."""
     conn = RawConnection(server.port)
-    head = (f"POST /api/campaigns HTTP/1.1\r\nHost: {conn.host}\r\nContent-Type: application/json\r\n"
-            f"Authorization: Bearer {server.token}\r\nContent-Length: {len(body)}\r\n\r\n").encode()
+    head = (
+        f"POST /api/campaigns HTTP/1.1\r\nHost: {conn.host}\r\nContent-Type: application/json\r\n"
+        f"Authorization: Bearer {server.token}\r\nContent-Length: {len(body)}\r\n\r\n"
+    ).encode()
     conn.sock.sendall(head)
     chunks = 40
     size = -(-len(body) // chunks)
     for k in range(chunks):
-        conn.sock.sendall(body[k * size:(k + 1) * size])
+        conn.sock.sendall(body[k * size : (k + 1) * size])
         for q in (1, 2, 3, 4):
             if k + 1 == q * chunks // 4:
                 marks[q].set()
@@ -144,12 +159,24 @@ def measure_big_body(server: ServerProcess, body_mb: float = 10.0, upload_s: flo
     conn.call("POST", "/api/robot/reset", headers=server.headers)
     poster.join(120)
     conn.close()
-    return {"estop_ms_big_body": round(max(during), 2), "estop_ms_after_big_body": round(after, 2),
-            "big_body_mb": round(len(body) / 2**20, 2)}
+    return {
+        "estop_ms_big_body": round(max(during), 2),
+        "estop_ms_after_big_body": round(after, 2),
+        "big_body_mb": round(len(body) / 2**20, 2),
+    }
 
 
-def bench_faults(progress=None, flood_s: float = 10.0, estops: int = 20, connections: int = 64, trials_per_pose: int = 200,
-                 body_mb: float = 10.0, posts: int = 1000, export_dir: str | None = None, fuzz_examples: int = 10) -> dict:
+def bench_faults(
+    progress=None,
+    flood_s: float = 10.0,
+    estops: int = 20,
+    connections: int = 64,
+    trials_per_pose: int = 200,
+    body_mb: float = 10.0,
+    posts: int = 1000,
+    export_dir: str | None = None,
+    fuzz_examples: int = 10,
+) -> dict:
     """Run every fault scenario (module docstring); returns the JSON-ready figures.
 
     ``fuzz_examples``: schemathesis examples per operation (0 skips the fuzzing).

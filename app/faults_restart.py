@@ -28,8 +28,11 @@ def running_rows(server: ServerProcess) -> dict:
     campaigns = httpx.get(f"{server.base}/api/campaigns").json()
     trials = httpx.get(f"{server.base}/api/trials", params={"limit": 5000}).json()
     demos = httpx.get(f"{server.base}/api/demos").json()
-    return {"campaigns": sum(c["state"] == "running" for c in campaigns), "trials": sum(t["status"] == "running" for t in trials),
-            "recordings": sum(d["status"] == "recording" for d in demos)}
+    return {
+        "campaigns": sum(c["state"] == "running" for c in campaigns),
+        "trials": sum(t["status"] == "running" for t in trials),
+        "recordings": sum(d["status"] == "recording" for d in demos),
+    }
 
 
 def kill_mid_campaign(server: ServerProcess, policy_id: int, trials_per_pose: int = 2) -> int:
@@ -37,8 +40,12 @@ def kill_mid_campaign(server: ServerProcess, policy_id: int, trials_per_pose: in
     trial, SIGKILL the server (and its workers); returns the campaign id."""
     import httpx
 
-    r = httpx.post(f"{server.base}/api/campaigns", headers=server.headers, timeout=30.0,
-                   json={"policy_id": policy_id, "trials_per_pose": trials_per_pose, "workers": 2, "name": "killed"})
+    r = httpx.post(
+        f"{server.base}/api/campaigns",
+        headers=server.headers,
+        timeout=30.0,
+        json={"policy_id": policy_id, "trials_per_pose": trials_per_pose, "workers": 2, "name": "killed"},
+    )
     r.raise_for_status()
     cid = r.json()["id"]
 
@@ -54,7 +61,9 @@ def kill_mid_campaign(server: ServerProcess, policy_id: int, trials_per_pose: in
 def kill_mid_recording(server: ServerProcess) -> None:
     import httpx
 
-    r = httpx.post(f"{server.base}/api/demos", headers=server.headers, json={"dataset": "faults", "coverage_mm": 14, "angle_deg": 0})
+    r = httpx.post(
+        f"{server.base}/api/demos", headers=server.headers, json={"dataset": "faults", "coverage_mm": 14, "angle_deg": 0}
+    )
     r.raise_for_status()
     wait_for(lambda: httpx.get(f"{server.base}/api/robot/state").json()["activity"] is not None, 30, "the recording")
     time.sleep(1.0)
@@ -86,9 +95,13 @@ def measure_restarts(data_dir: Path, export_dir: str, posts: int = 1000, progres
     say(f"{posts} concurrent outcome posts on {len(trial_ids)} trials")
     log = asyncio.run(post_outcomes(server, trial_ids, posts))
     server.stop()
-    return {"stuck_running_after_restart": sum(stuck.values()) + sum(after.values()),
-            "stuck_detail": {"after_campaign_kill": stuck, "after_recording_kill": after},
-            "killed_campaign_state": states.get(cid), "latch_survives_restart": bool(latched), **log}
+    return {
+        "stuck_running_after_restart": sum(stuck.values()) + sum(after.values()),
+        "stuck_detail": {"after_campaign_kill": stuck, "after_recording_kill": after},
+        "killed_campaign_state": states.get(cid),
+        "latch_survives_restart": bool(latched),
+        **log,
+    }
 
 
 async def post_outcomes(server: ServerProcess, trial_ids: list[int], posts: int, concurrency: int = 64) -> dict:
@@ -108,8 +121,9 @@ async def post_outcomes(server: ServerProcess, trial_ids: list[int], posts: int,
             note = f"verdict-{k}"
             async with gate:
                 while True:
-                    r = await client.post(f"/api/trials/{tid}/outcome", json={"outcome": "success" if k % 2 else "weak_strike",
-                                                                             "note": note})
+                    r = await client.post(
+                        f"/api/trials/{tid}/outcome", json={"outcome": "success" if k % 2 else "weak_strike", "note": note}
+                    )
                     if r.status_code != 503:
                         break
                     shed += 1
@@ -123,5 +137,11 @@ async def post_outcomes(server: ServerProcess, trial_ids: list[int], posts: int,
     logged = {(tid, e["id"], e["note"]) for tid, entries in logs.items() for e in entries}
     lost = sum(1 for a in acked if a not in logged)
     wrong = sum(1 for tid, entries in logs.items() if entries and effective[tid] != entries[-1]["outcome"])
-    return {"lost_outcomes": lost, "outcome_posts_acknowledged": len(acked), "outcome_posts": posts,
-            "outcome_posts_shed_and_retried": shed, "outcome_trials": len(trial_ids), "effective_outcome_not_latest": wrong}
+    return {
+        "lost_outcomes": lost,
+        "outcome_posts_acknowledged": len(acked),
+        "outcome_posts": posts,
+        "outcome_posts_shed_and_retried": shed,
+        "outcome_trials": len(trial_ids),
+        "effective_outcome_not_latest": wrong,
+    }

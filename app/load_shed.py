@@ -29,9 +29,17 @@ class LoadShedMiddleware:
             return
         if self.in_flight >= self.max_in_flight:
             self.shed += 1
-            await send({"type": "http.response.start", "status": 503,
-                        "headers": [(b"content-type", b"application/json"), (b"retry-after", str(RETRY_AFTER_S).encode()),
-                                    (b"content-length", str(len(_BODY)).encode())]})
+            await send(
+                {
+                    "type": "http.response.start",
+                    "status": 503,
+                    "headers": [
+                        (b"content-type", b"application/json"),
+                        (b"retry-after", str(RETRY_AFTER_S).encode()),
+                        (b"content-length", str(len(_BODY)).encode()),
+                    ],
+                }
+            )
             await send({"type": "http.response.body", "body": _BODY})
             return
         self.in_flight += 1  # one event loop: no lock needed

@@ -11,9 +11,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from tactilab.backend.trials.campaign_run import MAX_CAMPAIGN_POSES, MAX_TRIALS_PER_POSE
 from tactilab.app.limits import INT64_MAX, MAX_SEED
 from tactilab.backend.naming import MAX_NAME_CHARS, SAFE_NAME_PATTERN
+from tactilab.backend.trials.campaign_run import MAX_CAMPAIGN_POSES, MAX_TRIALS_PER_POSE
 from tactilab.robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM
 
 MAX_NOTE_CHARS = 2000
@@ -58,7 +58,9 @@ class DemoStart(PoseLabel):
 
 class DemoStop(_Strict):
     outcome: Literal["lit", "broken", "missed_strip", "no_contact", "weak_strike", "timeout", "safety_stop"] | None = Field(
-        default=None, description="the operator's label of a kinesthetic demonstration (hardware); the simulator classifies its own")
+        default=None,
+        description="the operator's label of a kinesthetic demonstration (hardware); the simulator classifies its own",
+    )
 
 
 PresetValue = int | float | bool | str
@@ -71,8 +73,11 @@ class TrainStart(_Strict):
     epochs: int | None = Field(default=None, ge=1, le=10_000)
     max_steps: int | None = Field(default=None, ge=1, le=100_000_000)
     seed: int = Field(default=0, ge=0, le=MAX_SEED)
-    preset_overrides: dict[str, PresetValue] = Field(default_factory=dict, max_length=MAX_PRESET_OVERRIDES,
-                                                     description="fields of the preset to change (names of PolicyPreset)")
+    preset_overrides: dict[str, PresetValue] = Field(
+        default_factory=dict,
+        max_length=MAX_PRESET_OVERRIDES,
+        description="fields of the preset to change (names of PolicyPreset)",
+    )
 
     @field_validator("preset_overrides")
     @classmethod
@@ -95,14 +100,24 @@ class TrainStart(_Strict):
 
 
 class ExportStart(_Strict):
-    name: str | None = Field(default=None, min_length=1, max_length=MAX_NAME_CHARS, pattern=SAFE_NAME_PATTERN,
-                             description="policy name, also its export folder under the run")
+    name: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_NAME_CHARS,
+        pattern=SAFE_NAME_PATTERN,
+        description="policy name, also its export folder under the run",
+    )
 
 
 class PolicyRegister(_Strict):
     export_dir: str = Field(min_length=1, max_length=MAX_PATH_CHARS)
-    name: str | None = Field(default=None, min_length=1, max_length=MAX_NAME_CHARS, pattern=SAFE_NAME_PATTERN,
-                             description="policy name (default from preset, sensors and folder)")
+    name: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_NAME_CHARS,
+        pattern=SAFE_NAME_PATTERN,
+        description="policy name (default from preset, sensors and folder)",
+    )
 
 
 class PerturbationIn(_Strict):
@@ -120,8 +135,9 @@ class TrialStart(PoseLabel):
 
 class CampaignStart(_Strict):
     policy_id: int = Field(ge=1, le=INT64_MAX)
-    poses: list[PoseLabel] | None = Field(default=None, min_length=1, max_length=MAX_CAMPAIGN_POSES,
-                                          description="default: the 18 thesis poses")
+    poses: list[PoseLabel] | None = Field(
+        default=None, min_length=1, max_length=MAX_CAMPAIGN_POSES, description="default: the 18 thesis poses"
+    )
     trials_per_pose: int = Field(default=20, ge=1, le=MAX_TRIALS_PER_POSE)
     perturbation: PerturbationType | None = None
     seed: int = Field(default=0, ge=0, le=MAX_SEED)

@@ -111,8 +111,11 @@ def require_operator(request: Request, credentials: Annotated[HTTPAuthorizationC
         raise HTTPException(status.HTTP_403_FORBIDDEN, "cross-origin request refused: open the dashboard from this server")
     token = request.app.state.operator_token
     if credentials is None or not secrets.compare_digest(credentials.credentials, token):
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "operator token required: Authorization: Bearer <token>",
-                            headers={"WWW-Authenticate": "Bearer"})
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            "operator token required: Authorization: Bearer <token>",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
 
 
 def operator_only(*statuses: int) -> dict:

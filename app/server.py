@@ -11,20 +11,52 @@ from fastapi.staticfiles import StaticFiles
 
 from tactilab.app.errors import install_error_handlers
 from tactilab.app.limits import BodySizeLimit
+from tactilab.app.load_shed import LoadShedMiddleware
 from tactilab.app.responses import Health
-from tactilab.app.routers import analysis, campaign_resume, datasets, demos, jobs, outcome_log, pages, perturbations, policies
-from tactilab.app.routers import pose_recovery_status, robot, rosbag_import, stream, studies, trials
+from tactilab.app.routers import (
+    analysis,
+    campaign_resume,
+    datasets,
+    demos,
+    jobs,
+    outcome_log,
+    pages,
+    perturbations,
+    policies,
+    pose_recovery_status,
+    robot,
+    rosbag_import,
+    stream,
+    studies,
+    trials,
+)
 from tactilab.app.security import load_or_create_token
 from tactilab.app.services import Services
 from tactilab.app.settings import Settings
-from tactilab.app.load_shed import LoadShedMiddleware
 from tactilab.app.state_read import StateReadMiddleware
 from tactilab.app.stop_path import StopPathMiddleware
 
-ROUTERS = (robot, datasets, rosbag_import, demos, jobs, policies, trials, campaign_resume, outcome_log, perturbations, analysis,
-           pose_recovery_status, studies, stream, pages)
-DESCRIPTION = ("Operator API for learning tactile skills: demos, training jobs, trials, analysis. "
-               "Mutating calls need `Authorization: Bearer <operator token>`.")
+ROUTERS = (
+    robot,
+    datasets,
+    rosbag_import,
+    demos,
+    jobs,
+    policies,
+    trials,
+    campaign_resume,
+    outcome_log,
+    perturbations,
+    analysis,
+    pose_recovery_status,
+    studies,
+    stream,
+    pages,
+)
+DESCRIPTION = (
+    "Operator API for learning tactile skills: demos, training jobs, trials, analysis. "
+    "Mutating calls need `Authorization: Bearer <operator token>`."
+)
 
 
 def plotly_js_dir() -> Path:

@@ -12,26 +12,26 @@ from typing import Annotated
 
 from fastapi import Depends
 from sqlalchemy.exc import OperationalError
-from starlette.requests import HTTPConnection
 from sqlalchemy.orm import Session, sessionmaker
+from starlette.requests import HTTPConnection
 
+from tactilab.app.settings import Settings
 from tactilab.backend.analysis.service import AnalysisService
+from tactilab.backend.cell.hardware_link import HardwareLink
+from tactilab.backend.cell.latch import LatchFile
+from tactilab.backend.cell.supervisor import CellSupervisor
+from tactilab.backend.demos.catalog import recover_interrupted
 from tactilab.backend.demos.datasets import DatasetService
 from tactilab.backend.demos.replay import DemoReplay
 from tactilab.backend.demos.service import DemoService
-from tactilab.backend.demos.catalog import recover_interrupted
-from tactilab.backend.cell.hardware_link import HardwareLink
-from tactilab.backend.cell.latch import LatchFile
-from tactilab.backend.training.jobs import JobService
-from tactilab.backend.training.policies import PolicyCache, PolicyRegistry
-from tactilab.backend.cell.supervisor import CellSupervisor
 from tactilab.backend.storage.db import checkpoint_and_truncate, init_db
 from tactilab.backend.study.service import StudyService
-from tactilab.backend.trials.recovery import recover_interrupted_trials
+from tactilab.backend.training.jobs import JobService
+from tactilab.backend.training.policies import PolicyCache, PolicyRegistry
 from tactilab.backend.trials.records import TrialRecords
+from tactilab.backend.trials.recovery import recover_interrupted_trials
 from tactilab.backend.trials.service import TrialService
 from tactilab.robot.registry import workcell_entry
-from tactilab.app.settings import Settings
 
 
 def hardware_link(settings: Settings) -> HardwareLink | None:
@@ -77,8 +77,9 @@ class Services:
         sessions = init_db(settings.resolved_database_url, background_checkpoint=True)
         recover_interrupted(sessions, data_dir)
         recover_interrupted_trials(sessions)
-        runtime = CellSupervisor(idle_cell=settings.idle_cell, hardware=hardware_link(settings),
-                                 latch_file=LatchFile.in_data_dir(data_dir))
+        runtime = CellSupervisor(
+            idle_cell=settings.idle_cell, hardware=hardware_link(settings), latch_file=LatchFile.in_data_dir(data_dir)
+        )
         demos = DemoService(runtime, sessions, data_dir, realtime=realtime)
         return cls(
             settings=settings,
@@ -97,10 +98,9 @@ class Services:
 
     def start(self) -> None:
         if self.settings.viser:
-            from tactilab.backend.views.viser_view import LiveView
-
             from tactilab.backend.cell.hardware_link import HardwareSource
             from tactilab.backend.views.live_sources import CellSource
+            from tactilab.backend.views.viser_view import LiveView
 
             view = self.live_view = LiveView(host=self.settings.host, port=self.settings.viser_port)
             view.start()

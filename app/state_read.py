@@ -26,8 +26,13 @@ class StateReadMiddleware:
             status = scope["app"].state.services.runtime.status()
             # The same encoding as FastAPI's JSON responses (no NaN / inf, compact).
             body = json.dumps(status, ensure_ascii=False, allow_nan=False, separators=(",", ":"), default=float).encode()
-            await send({"type": "http.response.start", "status": 200,
-                        "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+            await send(
+                {
+                    "type": "http.response.start",
+                    "status": 200,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+                }
+            )
             await send({"type": "http.response.body", "body": body})
             return
         await self.app(scope, receive, send)

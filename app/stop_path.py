@@ -50,8 +50,12 @@ class StopPathMiddleware:
         app = scope["app"]
         token = _bearer_token(scope)
         if token is None or not secrets.compare_digest(token.encode(), app.state.operator_token.encode()):
-            await _reply(send, 401, {"detail": "operator token required: Authorization: Bearer <token>"},
-                         ((b"www-authenticate", b"Bearer"),))
+            await _reply(
+                send,
+                401,
+                {"detail": "operator token required: Authorization: Bearer <token>"},
+                ((b"www-authenticate", b"Bearer"),),
+            )
             return
         runtime = app.state.services.runtime
         activity = runtime.latch("operator e-stop")

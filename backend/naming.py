@@ -23,6 +23,9 @@ def checked_name(name: str, field: str) -> str:
     """``name`` if it is a safe folder name, else Invalid naming ``field``."""
     if not is_safe_name(name):
         shown = name if isinstance(name, str) and len(name) <= 40 else f"{str(name)[:40]}…"
-        raise Invalid(f"{field}: {shown!r} is not a safe name: 1-{MAX_NAME_CHARS} letters, digits, '_', '.', '+' or '-', "
-                      "starting with a letter or digit", field=field)
+        raise Invalid(
+            f"{field}: {shown!r} is not a safe name: 1-{MAX_NAME_CHARS} letters, digits, '_', '.', '+' or '-', "
+            "starting with a letter or digit",
+            field=field,
+        )
     return name

@@ -38,8 +38,23 @@ def main() -> None:
 
     export_dir = cached_export(f"{data_dir}/export")[0]
     port, token = free_port(), "example-token"
-    server = subprocess.Popen([sys.executable, "-m", "tactilab.app.cli", "serve", "--port", str(port), "--data-dir", data_dir,
-                               "--token", token, "--no-viser"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tactilab.app.cli",
+            "serve",
+            "--port",
+            str(port),
+            "--data-dir",
+            data_dir,
+            "--token",
+            token,
+            "--no-viser",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         api = httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {token}"}, timeout=30)
         for _ in range(300):

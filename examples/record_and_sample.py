@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tactilab.backend.demos.collection import collect
 from tactilab.backend.demos.catalog import dataset_stats
+from tactilab.backend.demos.collection import collect
 from tactilab.backend.storage.db import default_database_url, init_db
 from tactilab.backend.training.demo_source import training_demos
 from tactilab.policy.data.recorded import build_datasets

@@ -31,13 +31,14 @@ def main() -> None:
 
         export_dir = cached_export(tempfile.mkdtemp(prefix="tactilab-example-"))[0]
     policy = OnnxPolicy(export_dir)
-    rec = run_policy_trial(policy, MatchPose(args.coverage, args.angle), args.seed,
-                           config=RolloutConfig(time_limit_s=args.time_limit))
+    rec = run_policy_trial(
+        policy, MatchPose(args.coverage, args.angle), args.seed, config=RolloutConfig(time_limit_s=args.time_limit)
+    )
     s = rec.summary()
     print(f"outcome: {s['outcome']}  (first contact {s['first_contact_t_s']}, ignition {s['ignition_t_s']})")
     print(f"true in-hand pose: {s['true_coverage_mm']:.1f} mm, {s['true_angle_deg']:.1f} deg")
     print(f"inferences: {s['inferences']}  median ms: " + ", ".join(f"{k} {v:.1f}" for k, v in s["median_timing_ms"].items()))
-    print(f"latents per modality: " + ", ".join(f"{k} {v.shape}" for k, v in rec.latents.items()))
+    print("latents per modality: " + ", ".join(f"{k} {v.shape}" for k, v in rec.latents.items()))
     print(f"predicted chunks {rec.predicted.shape}, executed path {rec.executed.shape}, wall {s['wall_s']:.1f} s")
 
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 import math
 
-from tactilab.robot.sim.sim_bench import run_demo
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig
+from tactilab.robot.sim.sim_bench import run_demo
 from tactilab.robot.sim.snapshot import SnapshotRecorder
 
 

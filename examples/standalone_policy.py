@@ -145,13 +145,19 @@ class StandalonePolicy:
         x = noise.astype(np.float32)
         if table["kind"] == "flow":  # rectified flow: K Euler steps x += dt * v, clipped once after the last
             for c in table["coefficients"]:
-                feeds = {names["inputs"]["noisy"]: x, names["inputs"]["timestep"]: np.array([c["t"]], np.int64),
-                         names["inputs"]["memory"]: memory}
+                feeds = {
+                    names["inputs"]["noisy"]: x,
+                    names["inputs"]["timestep"]: np.array([c["t"]], np.int64),
+                    names["inputs"]["memory"]: memory,
+                }
                 x = (x + c["dt"] * self.denoiser.run([names["output"]], feeds)[0]).astype(np.float32)
             return np.clip(x, -1.0, 1.0) if self.scheduler["clip_sample"] else x
         for i, c in enumerate(table["coefficients"]):
-            feeds = {names["inputs"]["noisy"]: x, names["inputs"]["timestep"]: np.array([c["t"]], np.int64),
-                     names["inputs"]["memory"]: memory}
+            feeds = {
+                names["inputs"]["noisy"]: x,
+                names["inputs"]["timestep"]: np.array([c["t"]], np.int64),
+                names["inputs"]["memory"]: memory,
+            }
             eps = self.denoiser.run([names["output"]], feeds)[0]
             x0 = (x - c["sqrt_one_minus_ab_t"] * eps) / c["sqrt_ab_t"]
             if self.scheduler["clip_sample"]:

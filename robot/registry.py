@@ -31,8 +31,11 @@ def _sim_entry() -> WorkCellEntry:
 def _real_entry() -> WorkCellEntry:
     from tactilab.robot.drivers.real_cell import RealCellConfig, RealWorkCell
 
-    return WorkCellEntry(RealCellConfig, RealWorkCell,
-                         "Franka Panda (panda-python) + GelSight Mini (OpenCV) + Evetac (dv-processing) + RealSense (pyrealsense2)")
+    return WorkCellEntry(
+        RealCellConfig,
+        RealWorkCell,
+        "Franka Panda (panda-python) + GelSight Mini (OpenCV) + Evetac (dv-processing) + RealSense (pyrealsense2)",
+    )
 
 
 WORKCELLS: dict[str, Callable[[], WorkCellEntry]] = {

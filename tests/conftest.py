@@ -12,6 +12,7 @@ import pytest
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from tactilab.robot.sim.demonstrator import Demonstrator
 
+
 @pytest.fixture(scope="session")
 def export_root(tmp_path_factory) -> Path:
     """Where the session's tiny policy exports go (shared by the export and runtime tests)."""

@@ -18,6 +18,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+
 def column_major(rotation: np.ndarray, translation) -> list[float]:
     """A 4×4 transform flattened column-major, the way libfranka sends O_T_EE."""
     m = np.eye(4)
@@ -72,9 +73,14 @@ class FakePanda:
 
     def get_state(self):
         with self._lock:
-            return types.SimpleNamespace(q=[0.0, -0.78, 0.0, -2.36, 0.0, 1.57, 0.78], dq=[0.0] * 7,
-                                         O_T_EE=list(self.o_t_ee), O_F_ext_hat_K=list(self.wrench),
-                                         current_errors=[], last_motion_errors=[])
+            return types.SimpleNamespace(
+                q=[0.0, -0.78, 0.0, -2.36, 0.0, 1.57, 0.78],
+                dq=[0.0] * 7,
+                O_T_EE=list(self.o_t_ee),
+                O_F_ext_hat_K=list(self.wrench),
+                current_errors=[],
+                last_motion_errors=[],
+            )
 
     def start_controller(self, controller):
         self.log.append("start_controller")
@@ -120,11 +126,13 @@ class FakeRealSense:
 
     stream = SimpleNamespace(color="stream.color", depth="stream.depth")
     format = SimpleNamespace(rgb8="format.rgb8", bgr8="format.bgr8")
-    camera_info = SimpleNamespace(name="camera_info.name", serial_number="camera_info.serial_number",
-                                  usb_type_descriptor="camera_info.usb_type_descriptor")
+    camera_info = SimpleNamespace(
+        name="camera_info.name", serial_number="camera_info.serial_number", usb_type_descriptor="camera_info.usb_type_descriptor"
+    )
 
-    def __init__(self, cameras=(("Intel RealSense D405", "130322270000"),), frames=(), start_error=None,
-                 loop_at_hz: float | None = None):
+    def __init__(
+        self, cameras=(("Intel RealSense D405", "130322270000"),), frames=(), start_error=None, loop_at_hz: float | None = None
+    ):
         """``loop_at_hz``: serve ``frames`` over and over at this rate, as a running camera does
         (otherwise each frame once, as fast as asked, then a timeout)."""
         self.cameras = list(cameras)
@@ -187,8 +195,7 @@ class FakeRealSense:
 
 class FakeDevice:
     def __init__(self, name, serial):
-        self._info = {"camera_info.name": name, "camera_info.serial_number": serial,
-                      "camera_info.usb_type_descriptor": "3.2"}
+        self._info = {"camera_info.name": name, "camera_info.serial_number": serial, "camera_info.usb_type_descriptor": "3.2"}
 
     def supports(self, field):
         return field in self._info
@@ -278,8 +285,10 @@ def hardware_boundary(folder):
     colour = [np.full((480, 640, 3), v, np.uint8) for v in (40, 120, 200)]
     gelsight, evetac = write_media(folder)
     toml = folder / "hardware.toml"
-    toml.write_text(f'[panda]\nrobot_ip = "127.0.0.1"\n[gelsight]\nsource = "{gelsight}"\nrealtime = true\n'
-                    f'[evetac]\nsource = "{evetac}"\nrealtime = true\n[realsense]\n')
+    toml.write_text(
+        f'[panda]\nrobot_ip = "127.0.0.1"\n[gelsight]\nsource = "{gelsight}"\nrealtime = true\n'
+        f'[evetac]\nsource = "{evetac}"\nrealtime = true\n[realsense]\n'
+    )
     import pytest
 
     with pytest.MonkeyPatch.context() as mp:

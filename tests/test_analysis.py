@@ -9,7 +9,15 @@ import math
 import numpy as np
 import pytest
 
-from tactilab.policy.analysis import cosine_similarity_matrix, latest_step_latents, pca_scores, pose_label, pose_recovery, responsiveness_by_modality, temporal_responsiveness
+from tactilab.policy.analysis import (
+    cosine_similarity_matrix,
+    latest_step_latents,
+    pca_scores,
+    pose_label,
+    pose_recovery,
+    responsiveness_by_modality,
+    temporal_responsiveness,
+)
 
 # --- temporal responsiveness --------------------------------------------------------------
 
@@ -205,8 +213,11 @@ def test_collect_pose_latents_on_a_tiny_exported_policy(tiny_export):
 def _records(rng, rate_fn):
     from tactilab.backend.views.figures import ANGLES_DEG, COVERAGES_MM
 
-    return [{"coverage_mm": c, "angle_deg": a, "n": 20, "successes": int(round(20 * rate_fn(c, a)))}
-            for c in COVERAGES_MM for a in ANGLES_DEG]
+    return [
+        {"coverage_mm": c, "angle_deg": a, "n": 20, "successes": int(round(20 * rate_fn(c, a)))}
+        for c in COVERAGES_MM
+        for a in ANGLES_DEG
+    ]
 
 
 def _is_figure(d):
@@ -262,16 +273,21 @@ def test_mean_success_bars_include_the_thesis_values():
 
 def test_mean_success_bars_show_zero_bars_and_wilson_error_bars():
     from tactilab.backend.analysis.intervals import wilson_interval
-    from tactilab.backend.views.figures import mean_success_bars, marginal_success_bars
+    from tactilab.backend.views.figures import marginal_success_bars, mean_success_bars
     from tactilab.backend.views.figures_intervals import ZERO_BAR_HEIGHT
 
-    fig = _is_figure(mean_success_bars({"realsense": {"successes": 0, "n": 40}, "gelsight+evetac": {"successes": 30, "n": 40}},
-                                       include_thesis=False))
+    fig = _is_figure(
+        mean_success_bars(
+            {"realsense": {"successes": 0, "n": 40}, "gelsight+evetac": {"successes": 30, "n": 40}}, include_thesis=False
+        )
+    )
     (sim,) = fig["data"]
     rs, ge = sim["x"].index("{RealSense}"), sim["x"].index("{GelSight, Evetac}")
     assert sim["y"][rs] == ZERO_BAR_HEIGHT > 0 and sim["text"][rs] == "0%"  # drawn, and still read as 0 %
     low, high = wilson_interval(30, 40)
-    assert sim["error_y"]["array"][ge] == pytest.approx(high - 0.75) and sim["error_y"]["arrayminus"][ge] == pytest.approx(0.75 - low)
+    assert sim["error_y"]["array"][ge] == pytest.approx(high - 0.75) and sim["error_y"]["arrayminus"][ge] == pytest.approx(
+        0.75 - low
+    )
     assert sim["error_y"]["arrayminus"][rs] == 0.0 and sim["error_y"]["array"][rs] == pytest.approx(wilson_interval(0, 40)[1])
     assert "n=40" in sim["customdata"][ge][1] and "95 % CI" in sim["customdata"][ge][1]
     marg = marginal_success_bars({"realsense": [{"coverage_mm": 7, "angle_deg": 0, "success": False}]})
@@ -281,8 +297,9 @@ def test_mean_success_bars_show_zero_bars_and_wilson_error_bars():
 def test_robustness_table():
     from tactilab.backend.views.figures import robustness_table
 
-    fig = _is_figure(robustness_table({"gelsight+evetac": {"force": 0.8, "tactile": {"successes": 2, "n": 10}},
-                                       "realsense": {"force": True}}))
+    fig = _is_figure(
+        robustness_table({"gelsight+evetac": {"force": 0.8, "tactile": {"successes": 2, "n": 10}}, "realsense": {"force": True}})
+    )
     cells = fig["data"][0]["cells"]["values"]
     header = fig["data"][0]["header"]["values"]
     rows = cells[0]
@@ -336,9 +353,16 @@ def test_analysis_figures():
     with pytest.raises(ValueError, match="labels"):
         pose_similarity_heatmap(m, ["S,-20"])
 
-    metrics = [{"epoch": e, "train_loss": 1.0 / e, "test_loss": (1.2 / e if e % 2 == 0 else None),
-                "test_action_err_mm": (10.0 / e if e % 2 == 0 else None), "test_action_err_deg": (3.0 / e if e % 2 == 0 else None)}
-               for e in range(1, 7)]
+    metrics = [
+        {
+            "epoch": e,
+            "train_loss": 1.0 / e,
+            "test_loss": (1.2 / e if e % 2 == 0 else None),
+            "test_action_err_mm": (10.0 / e if e % 2 == 0 else None),
+            "test_action_err_deg": (3.0 / e if e % 2 == 0 else None),
+        }
+        for e in range(1, 7)
+    ]
     fig = _is_figure(training_curves(metrics))
     by_name = {d["name"]: d for d in fig["data"]}
     assert by_name["train loss"]["x"] == [1, 2, 3, 4, 5, 6]
@@ -350,9 +374,11 @@ def test_analysis_figures():
 def test_ranking_explanation_names_the_outcome_gaps_and_the_sensor_cues():
     from tactilab.backend.study.explain import explain_ranking
 
-    outcomes = {"realsense+evetac": {"lit": 230, "weak_strike": 60, "no_contact": 40, "broken": 30},
-                "realsense+gelsight": {"lit": 212, "weak_strike": 86, "no_contact": 39, "missed_strip": 23},
-                "realsense": {"lit": 116, "weak_strike": 111, "no_contact": 133}}
+    outcomes = {
+        "realsense+evetac": {"lit": 230, "weak_strike": 60, "no_contact": 40, "broken": 30},
+        "realsense+gelsight": {"lit": 212, "weak_strike": 86, "no_contact": 39, "missed_strip": 23},
+        "realsense": {"lit": 116, "weak_strike": 111, "no_contact": 133},
+    }
     trials = {k: sum(v.values()) for k, v in outcomes.items()}
     success = {k: v["lit"] / trials[k] for k, v in outcomes.items()}
     thesis = {"realsense+gelsight": 0.46, "realsense+evetac": 0.34, "realsense": 0.17}
@@ -377,8 +403,12 @@ def test_wilson_interval_matches_published_values():
 
     # Newcombe (1998), Table I, Wilson score method: 81/263 → 0.2553–0.3662; 15/148 → 0.0624–0.1605;
     # 0/20 → 0–0.1611; 1/29 → 0.0061–0.1718.
-    for (k, n), expected in {(81, 263): (0.2553, 0.3662), (15, 148): (0.0624, 0.1605),
-                             (0, 20): (0.0, 0.1611), (1, 29): (0.0061, 0.1718)}.items():
+    for (k, n), expected in {
+        (81, 263): (0.2553, 0.3662),
+        (15, 148): (0.0624, 0.1605),
+        (0, 20): (0.0, 0.1611),
+        (1, 29): (0.0061, 0.1718),
+    }.items():
         np.testing.assert_allclose(wilson_interval(k, n), expected, atol=1e-4)
     assert wilson_interval(0, 0) is None and rate_with_interval(0, 0)["ci95"] is None
     assert wilson_interval(20, 20)[1] == 1.0 and interval_text(224, 360) == "62% [57–67%], n=360"

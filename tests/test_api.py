@@ -47,8 +47,12 @@ def register(client, export_dir) -> int:
 def test_mutations_need_the_token_reads_do_not(client):
     assert client.get("/api/robot/state").status_code == 200
     assert client.get("/api/trials").status_code == 200
-    for path, body in [("/api/robot/estop", None), ("/api/demos", {"dataset": "d", "coverage_mm": 14, "angle_deg": 0}),
-                       ("/api/trials/1/outcome", {"outcome": "success"}), ("/api/jobs", {"dataset": "d", "sensors": ["gelsight"]})]:
+    for path, body in [
+        ("/api/robot/estop", None),
+        ("/api/demos", {"dataset": "d", "coverage_mm": 14, "angle_deg": 0}),
+        ("/api/trials/1/outcome", {"outcome": "success"}),
+        ("/api/jobs", {"dataset": "d", "sensors": ["gelsight"]}),
+    ]:
         assert client.post(path, json=body).status_code == 401, path
         assert client.post(path, json=body, headers={"Authorization": "Bearer wrong"}).status_code == 401, path
     assert client.get("/api/demos").json() == []  # nothing was written
@@ -97,7 +101,9 @@ def test_record_a_demo_then_conflict_is_409(client):
     grid = client.get("/api/datasets/d1").json()["counts_grid"]
     assert grid["7"]["20"] >= 1 and grid["14"]["0"] == 0
     timeline = client.get(f"/api/demos/{demo_id}/timeline").json()
-    assert len(timeline["streams"]["gelsight"]) == demo["frame_counts"]["gelsight"] and len(timeline["joint_path"]["q_rad"][0]) == 7
+    assert (
+        len(timeline["streams"]["gelsight"]) == demo["frame_counts"]["gelsight"] and len(timeline["joint_path"]["q_rad"][0]) == 7
+    )
     frame = client.get(f"/api/demos/{demo_id}/frames/realsense/3")
     assert frame.status_code == 200 and frame.content[:2] == b"\xff\xd8"
     assert client.get(f"/api/demos/{demo_id}/frames/realsense/999999").status_code == 404
@@ -108,9 +114,17 @@ def test_record_a_demo_then_conflict_is_409(client):
 
 def test_trial_outcome_perturbation_and_tallies(client, export_dir):
     pid = register(client, export_dir)
-    r = client.post("/api/trials", headers=AUTH, json={
-        "policy_id": pid, "coverage_mm": 14, "angle_deg": 10, "seed": 2,
-        "perturbations": [{"type": "visual", "start": 0.5, "duration": 1.0}]})
+    r = client.post(
+        "/api/trials",
+        headers=AUTH,
+        json={
+            "policy_id": pid,
+            "coverage_mm": 14,
+            "angle_deg": 10,
+            "seed": 2,
+            "perturbations": [{"type": "visual", "start": 0.5, "duration": 1.0}],
+        },
+    )
     assert r.status_code == 202, r.text
     tid = r.json()["id"]
     conflict = client.post("/api/trials", headers=AUTH, json={"policy_id": pid, "coverage_mm": 14, "angle_deg": 10})
@@ -123,13 +137,24 @@ def test_trial_outcome_perturbation_and_tallies(client, export_dir):
     # Logging from another program: the outcome and a perturbation after the fact.
     r = client.post(f"/api/trials/{tid}/outcome", json={"outcome": "success", "note": "lit on 2nd stroke"}, headers=AUTH)
     assert r.status_code == 200 and r.json()["success"] is True
-    r = client.post(f"/api/trials/{tid}/perturbations", json={"type": "force", "start": 1.0, "duration": 0.3, "magnitude": 5},
-                    headers=AUTH)
+    r = client.post(
+        f"/api/trials/{tid}/perturbations", json={"type": "force", "start": 1.0, "duration": 0.3, "magnitude": 5}, headers=AUTH
+    )
     assert r.status_code == 201 and r.json()["applied"] is False
     assert len(client.get(f"/api/trials/{tid}/perturbations").json()) == 2
     tallies = client.get("/api/tallies").json()
-    assert tallies == [{"policy_id": pid, "perturbation": None, "coverage_mm": 14.0, "angle_deg": 10.0, "n": 1, "successes": 1, "rate": 1.0,
-                        "ci95": [0.2065, 1.0]}]  # Wilson 95 % of 1 of 1
+    assert tallies == [
+        {
+            "policy_id": pid,
+            "perturbation": None,
+            "coverage_mm": 14.0,
+            "angle_deg": 10.0,
+            "n": 1,
+            "successes": 1,
+            "rate": 1.0,
+            "ci95": [0.2065, 1.0],
+        }
+    ]  # Wilson 95 % of 1 of 1
     results = client.get("/api/analysis/results").json()
     grid = results["combos"]["realsense+gelsight+evetac"]["grid"]
     assert grid["rates"][1][3] == 1.0  # Middle coverage, +10°
@@ -164,9 +189,17 @@ def test_estop_holds_the_robot_within_one_tick_and_blocks_new_activities(client,
 
 def test_campaign_runs_in_workers_and_fills_tallies(client, export_dir):
     pid = register(client, export_dir)
-    r = client.post("/api/campaigns", headers=AUTH, json={
-        "policy_id": pid, "poses": [{"coverage_mm": 7, "angle_deg": 0}, {"coverage_mm": 21, "angle_deg": 30}],
-        "trials_per_pose": 2, "workers": 2, "perturbation": "force"})
+    r = client.post(
+        "/api/campaigns",
+        headers=AUTH,
+        json={
+            "policy_id": pid,
+            "poses": [{"coverage_mm": 7, "angle_deg": 0}, {"coverage_mm": 21, "angle_deg": 30}],
+            "trials_per_pose": 2,
+            "workers": 2,
+            "perturbation": "force",
+        },
+    )
     assert r.status_code == 202, r.text
     cid = r.json()["id"]
     assert client.post("/api/demos", json={"dataset": "d", "coverage_mm": 14, "angle_deg": 0}, headers=AUTH).status_code == 409

@@ -53,20 +53,33 @@ def fields_of(reply) -> set[str]:
 
 
 def test_integers_beyond_int64_are_422_in_paths_queries_and_bodies(client):
-    gets = [f"/api/trials/{TOO_BIG}", f"/api/policies/{TOO_BIG}", f"/api/jobs/{TOO_BIG}", f"/api/demos/{TOO_BIG}",
-            f"/api/jobs/{TOO_BIG}/metrics", f"/api/demos/{TOO_BIG}/timeline", f"/api/demos/1/frames/gelsight/{TOO_BIG}",
-            f"/api/trials/{TOO_BIG}/perturbations", f"/api/analysis/responsiveness/{TOO_BIG}",
-            f"/api/analysis/pose-recovery/{TOO_BIG}", f"/api/trials?policy_id={TOO_BIG}", f"/api/trials?offset={TOO_BIG}",
-            f"/api/tallies?campaign_id={TOO_BIG}", f"/api/analysis/results?policy_ids=1,{TOO_BIG}"]
+    gets = [
+        f"/api/trials/{TOO_BIG}",
+        f"/api/policies/{TOO_BIG}",
+        f"/api/jobs/{TOO_BIG}",
+        f"/api/demos/{TOO_BIG}",
+        f"/api/jobs/{TOO_BIG}/metrics",
+        f"/api/demos/{TOO_BIG}/timeline",
+        f"/api/demos/1/frames/gelsight/{TOO_BIG}",
+        f"/api/trials/{TOO_BIG}/perturbations",
+        f"/api/analysis/responsiveness/{TOO_BIG}",
+        f"/api/analysis/pose-recovery/{TOO_BIG}",
+        f"/api/trials?policy_id={TOO_BIG}",
+        f"/api/trials?offset={TOO_BIG}",
+        f"/api/tallies?campaign_id={TOO_BIG}",
+        f"/api/analysis/results?policy_ids=1,{TOO_BIG}",
+    ]
     for path in gets:
         r = client.get(path)
         assert r.status_code == 422, (path, r.status_code, r.text)
-    posts = [(f"/api/trials/{TOO_BIG}/outcome", {"outcome": "success"}, "trial_id"),
-             ("/api/trials", {"policy_id": TOO_BIG, "coverage_mm": 14, "angle_deg": 0}, "policy_id"),
-             ("/api/trials", {"policy_id": 1, "coverage_mm": 14, "angle_deg": 0, "seed": 2**64}, "seed"),
-             ("/api/campaigns", {"policy_id": 1, "seed": 2**64}, "seed"),
-             ("/api/jobs", {"dataset": "d", "sensors": ["gelsight"], "seed": 2**64}, "seed"),
-             ("/api/demos", {"dataset": "d", "coverage_mm": 14, "angle_deg": 0, "seed": TOO_BIG}, "seed")]
+    posts = [
+        (f"/api/trials/{TOO_BIG}/outcome", {"outcome": "success"}, "trial_id"),
+        ("/api/trials", {"policy_id": TOO_BIG, "coverage_mm": 14, "angle_deg": 0}, "policy_id"),
+        ("/api/trials", {"policy_id": 1, "coverage_mm": 14, "angle_deg": 0, "seed": 2**64}, "seed"),
+        ("/api/campaigns", {"policy_id": 1, "seed": 2**64}, "seed"),
+        ("/api/jobs", {"dataset": "d", "sensors": ["gelsight"], "seed": 2**64}, "seed"),
+        ("/api/demos", {"dataset": "d", "coverage_mm": 14, "angle_deg": 0, "seed": TOO_BIG}, "seed"),
+    ]
     for path, body, field in posts:
         r = client.post(path, json=body, headers=AUTH)
         assert r.status_code == 422 and field in fields_of(r), (path, r.text)
@@ -82,8 +95,11 @@ def test_non_finite_numbers_and_oversized_lists_are_refused(client):
     assert r.status_code == 422 and "start" in fields_of(r), r.text
     r = client.post("/api/campaigns", json={"policy_id": 1, "poses": [{"coverage_mm": 14, "angle_deg": 0}] * 1001}, headers=AUTH)
     assert r.status_code == 422 and "poses" in fields_of(r)
-    r = client.post("/api/jobs", json={"dataset": "d", "sensors": ["gelsight"],
-                                       "preset_overrides": {f"f{i}": 1 for i in range(100)}}, headers=AUTH)
+    r = client.post(
+        "/api/jobs",
+        json={"dataset": "d", "sensors": ["gelsight"], "preset_overrides": {f"f{i}": 1 for i in range(100)}},
+        headers=AUTH,
+    )
     assert r.status_code == 422 and "preset_overrides" in fields_of(r)
     for overrides in ({"dropout": "abc"}, {"no_such_field": 1}, {"encoder_width": 1.5}):  # would fail in the job
         r = client.post("/api/jobs", json={"dataset": "d", "sensors": ["gelsight"], "preset_overrides": overrides}, headers=AUTH)
@@ -103,6 +119,7 @@ def test_bodies_over_the_limit_are_413_before_parsing(tmp_path):
         r = client.post("/api/trials/1/outcome", content=big, headers={**AUTH, "Content-Type": "application/json"})
         assert r.status_code == 413 and len(r.content) < 200 and "1048576" in r.json()["detail"]
     with make_client(tmp_path, max_body_bytes=1000) as client:
+
         def chunks():  # no Content-Length: counted as it arrives
             for _ in range(10):
                 yield b"[" + b"1," * 100
@@ -156,8 +173,9 @@ def test_a_discarded_demo_and_deleted_files_are_gone_not_500(client, export_dir,
     assert client.get("/api/demos/999/timeline").status_code == 404
     pid = client.post("/api/policies", json={"export_dir": str(export_dir), "name": "tiny"}, headers=AUTH).json()["id"]
     client.app.state.services.trials.policies.get(str(export_dir))
-    tid = client.post("/api/trials", json={"policy_id": pid, "coverage_mm": 14, "angle_deg": 10, "seed": 1},
-                      headers=AUTH).json()["id"]
+    tid = client.post("/api/trials", json={"policy_id": pid, "coverage_mm": 14, "angle_deg": 10, "seed": 1}, headers=AUTH).json()[
+        "id"
+    ]
     wait_idle(client, 120)
     trial = client.get(f"/api/trials/{tid}").json()
     assert trial["has_artifact"]
@@ -171,8 +189,12 @@ def test_a_discarded_demo_and_deleted_files_are_gone_not_500(client, export_dir,
     shutil.rmtree(doomed)
     pose = {"coverage_mm": 14, "angle_deg": 10}
     assert client.post("/api/trials", json={"policy_id": gone_id, **pose}, headers=AUTH).status_code == 410
-    assert client.post("/api/campaigns", json={"policy_id": gone_id, "poses": [pose], "trials_per_pose": 1},
-                       headers=AUTH).status_code == 410
+    assert (
+        client.post(
+            "/api/campaigns", json={"policy_id": gone_id, "poses": [pose], "trials_per_pose": 1}, headers=AUTH
+        ).status_code
+        == 410
+    )
     assert client.post(f"/api/analysis/pose-recovery/{gone_id}", headers=AUTH).status_code == 410
     assert len(client.get("/api/trials").json()) == 1 and client.get("/api/campaigns").json() == []
 

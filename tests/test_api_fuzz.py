@@ -7,9 +7,10 @@ the gone paths are reached.
 
 from __future__ import annotations
 
+from web_server import running_server
+
 from tactilab.app.api_fuzz import fuzz_live_server
 from tactilab.app.api_fuzz_bench import record_tiny_dataset
-from web_server import running_server
 
 EXAMPLES_PER_OPERATION = 6
 SEED = 20261218

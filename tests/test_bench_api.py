@@ -8,8 +8,27 @@ import sys
 
 
 def test_bench_api_reports_latency_streams_and_no_lost_rows():
-    res = subprocess.run([sys.executable, "-m", "tactilab.app.cli", "bench", "api", "--json", "--duration", "1.5",
-                          "--rate", "40", "--repeats", "1", "--capacity-rates", "40"], capture_output=True, text=True, timeout=240)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tactilab.app.cli",
+            "bench",
+            "api",
+            "--json",
+            "--duration",
+            "1.5",
+            "--rate",
+            "40",
+            "--repeats",
+            "1",
+            "--capacity-rates",
+            "40",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert out["lost_rows"] == 0 and out["errors"] == {"get_state": 0, "post_outcome": 0}

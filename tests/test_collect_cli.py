@@ -18,7 +18,9 @@ from tactilab.backend.storage.models import DemoRow
 def tactilab(*args: str, data_dir) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "tactilab.app.cli", *args, "--data-dir", str(data_dir)],
-        capture_output=True, text=True, timeout=240,
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
 
 
@@ -31,9 +33,23 @@ def statuses(data_dir) -> list[tuple[str | None, str]]:
 def test_killed_collection_resumes_without_duplicates(tmp_path):
     data_dir = tmp_path / "data"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tactilab.app.cli", "demo", "collect", "--dataset", "k", "--plan", "tiny",
-         "--workers", "1", "--data-dir", str(data_dir)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        [
+            sys.executable,
+            "-m",
+            "tactilab.app.cli",
+            "demo",
+            "collect",
+            "--dataset",
+            "k",
+            "--plan",
+            "tiny",
+            "--workers",
+            "1",
+            "--data-dir",
+            str(data_dir),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     try:
         deadline = time.monotonic() + 120
@@ -73,7 +89,9 @@ def test_collect_cli_rejects_bad_input_without_writing(tmp_path):
     data_dir = tmp_path / "data"
     unknown = tactilab("demo", "collect", "--dataset", "x", "--plan", "huge", data_dir=data_dir)
     assert unknown.returncode == 2 and "unknown plan 'huge'" in unknown.stderr
-    bad_seed = tactilab("demo", "record", "--dataset", "x", "--coverage", "14", "--angle", "10", "--seed", "-4", data_dir=data_dir)
+    bad_seed = tactilab(
+        "demo", "record", "--dataset", "x", "--coverage", "14", "--angle", "10", "--seed", "-4", data_dir=data_dir
+    )
     assert bad_seed.returncode == 2 and "--seed" in bad_seed.stderr
     bad_pose = tactilab("demo", "record", "--dataset", "x", "--coverage", "13", "--angle", "10", data_dir=data_dir)
     assert bad_pose.returncode == 2 and "coverage 13 mm is not a class" in bad_pose.stderr

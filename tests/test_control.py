@@ -10,7 +10,15 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from tactilab.robot.control import CartesianImpedanceController, ImpedanceConfig, SafetyConfig, SafetyGuard, TrajectoryBuffer, interpolate_chunk, slerp
+from tactilab.robot.control import (
+    CartesianImpedanceController,
+    ImpedanceConfig,
+    SafetyConfig,
+    SafetyGuard,
+    TrajectoryBuffer,
+    interpolate_chunk,
+    slerp,
+)
 
 DT = 1e-3
 JOINT_DAMPING = 0.5  # N·m·s/rad, added by hand: aba ignores model.damping
@@ -22,9 +30,7 @@ class Panda:
     """7-DoF reduced Panda, gravity compensated, with a 1 kHz Euler step."""
 
     def __init__(self) -> None:
-        share = importlib.metadata.distribution("example-robot-data").locate_file(
-            "cmeel.prefix/share"
-        )
+        share = importlib.metadata.distribution("example-robot-data").locate_file("cmeel.prefix/share")
         urdf = share / "example-robot-data/robots/panda_description/urdf/panda.urdf"
         full = pin.buildModelFromUrdf(str(urdf))
         fingers = [full.getJointId(n) for n in ("panda_finger_joint1", "panda_finger_joint2")]
@@ -50,9 +56,7 @@ class Panda:
 
     def kinematics(self, q):
         pin.framesForwardKinematics(self.model, self.data, q)
-        jac = pin.computeFrameJacobian(
-            self.model, self.data, q, self.tcp, pin.LOCAL_WORLD_ALIGNED
-        )
+        jac = pin.computeFrameJacobian(self.model, self.data, q, self.tcp, pin.LOCAL_WORLD_ALIGNED)
         pose = self.data.oMf[self.tcp]
         return pose.translation.copy(), pose.rotation.copy(), jac
 
@@ -66,9 +70,7 @@ class Panda:
         if self.aba_includes_armature:
             ddq = pin.aba(self.model, self.data, q, dq, tau)
         else:
-            ddq = np.linalg.solve(
-                self.mass_matrix(q), tau - pin.nonLinearEffects(self.model, self.data, q, dq)
-            )
+            ddq = np.linalg.solve(self.mass_matrix(q), tau - pin.nonLinearEffects(self.model, self.data, q, dq))
         dq = dq + DT * ddq
         return q + DT * dq, dq
 
@@ -132,9 +134,7 @@ def test_orientation_step_converges(panda, axis):
     p0, r0, _ = panda.kinematics(READY_Q)
     target_rotation = pin.exp3(rotvec) @ r0  # 0.1 rad about a world axis
     controller = CartesianImpedanceController(ImpedanceConfig(), READY_Q)
-    positions, rotations, _ = simulate(
-        panda, controller, p0, quat(target_rotation), seconds=2.0
-    )
+    positions, rotations, _ = simulate(panda, controller, p0, quat(target_rotation), seconds=2.0)
     angle = np.array([np.linalg.norm(pin.log3(target_rotation @ r.T)) for r in rotations])
     # Rotational axes are overdamped (ζ ≈ 2-4 with K_rot 50-140 and a wrist
     # inertia of ~0.1-0.6 kg·m²): slow, no overshoot.
@@ -159,9 +159,7 @@ def test_nullspace_moves_joints_not_tcp(panda):
     assert np.abs(tau_null).max() > 0.1
     np.testing.assert_allclose(jac @ tau_null, 0.0, atol=1e-10)
     # With zero task stiffness (hence zero damping) the torque is the nullspace term.
-    no_task = CartesianImpedanceController(
-        ImpedanceConfig(task_stiffness=(0.0,) * 6), nullspace_q
-    )
+    no_task = CartesianImpedanceController(ImpedanceConfig(task_stiffness=(0.0,) * 6), nullspace_q)
     tau = no_task.torque(READY_Q, dq, jac, p0, r0, p0 + 0.01, quat(r0))
     np.testing.assert_allclose(tau, tau_null, atol=1e-12)
 
@@ -194,9 +192,7 @@ def test_external_wrench_feedforward(panda):
     base = on.torque(*args)
     on.reset()
     np.testing.assert_allclose(on.torque(*args, external_wrench=wrench) - base, jac.T @ wrench)
-    off = CartesianImpedanceController(
-        ImpedanceConfig(use_external_wrench_feedforward=False), READY_Q
-    )
+    off = CartesianImpedanceController(ImpedanceConfig(use_external_wrench_feedforward=False), READY_Q)
     np.testing.assert_allclose(off.torque(*args, external_wrench=wrench), base)
 
 

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
+from tactilab.backend.demos.catalog import list_demos
 from tactilab.backend.demos.collection import collect
 from tactilab.backend.storage.db import default_database_url, init_db
-from tactilab.policy.data.downsample import align_episode
-from tactilab.backend.demos.catalog import list_demos
 from tactilab.backend.training.demo_source import training_demos
+from tactilab.policy.data.downsample import align_episode
 from tactilab.policy.data.recorded import build_datasets
-from tactilab.policy.episodes.writer import EpisodeReader
 from tactilab.policy.data.sequence_dataset import SequenceConfig, make_loader
+from tactilab.policy.episodes.writer import EpisodeReader
 
 
 @pytest.fixture(scope="module")

@@ -25,6 +25,7 @@ dv = pytest.importorskip("dv_processing")
 
 from conftest import DEMO_POSE, DEMO_SEED  # noqa: E402
 from hardware_fakes import write_event_recording  # noqa: E402
+
 from tactilab.robot.drivers.errors import DeviceUnavailable  # noqa: E402
 from tactilab.robot.drivers.evetac import Evetac, EvetacConfig, discover_evetac, evetac_status  # noqa: E402
 from tactilab.robot.evetac_frames import EVENT_DTYPE, accumulate_window  # noqa: E402
@@ -145,8 +146,14 @@ def test_noise_filter_drops_isolated_events_and_keeps_a_dense_burst(tmp_path):
         log = _play(EvetacConfig(source=str(path), noise_filter=noise_filter))
         events = np.concatenate([e for _, e in log["evetac_events"]])
         # The burst patch, binned: sensor x 320..325 → 80..81, y 240..245 → 60..61; 0.5..0.52 s after start.
-        in_burst = ((events["x"] >= 80) & (events["x"] <= 81) & (events["y"] >= 60) & (events["y"] <= 61)
-                    & (events["t"] >= 0.5 - 1e-6) & (events["t"] < 0.52))
+        in_burst = (
+            (events["x"] >= 80)
+            & (events["x"] <= 81)
+            & (events["y"] >= 60)
+            & (events["y"] <= 61)
+            & (events["t"] >= 0.5 - 1e-6)
+            & (events["t"] < 0.52)
+        )
         return int(np.count_nonzero(~in_burst)), int(np.count_nonzero(in_burst)), len(log["evetac"])
 
     noise_off, burst_off, frames_off = counts(False)
@@ -248,8 +255,10 @@ def _fake_dv(monkeypatch, camera, names=("DXA0001", "DXA0002")):
 
     descriptors = [SimpleNamespace(cameraModel="DVXplorer", serialNumber=n) for n in names]
     opened = []
-    fake = SimpleNamespace(io=SimpleNamespace(camera=SimpleNamespace(
-        discover=lambda: descriptors, open=lambda d: opened.append(d) or camera)), noise=dv.noise)
+    fake = SimpleNamespace(
+        io=SimpleNamespace(camera=SimpleNamespace(discover=lambda: descriptors, open=lambda d: opened.append(d) or camera)),
+        noise=dv.noise,
+    )
     monkeypatch.setattr(driver, "_dv", lambda: fake)
     return opened
 

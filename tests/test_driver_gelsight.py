@@ -13,10 +13,16 @@ import time
 import cv2
 import numpy as np
 import pytest
-
 from hardware_fakes import collect_frames
+
 from tactilab.robot.drivers.errors import DeviceUnavailable
-from tactilab.robot.drivers.gelsight_mini import FrameRateLimiter, GelSightMini, GelSightMiniConfig, discover_gelsight, gelsight_status
+from tactilab.robot.drivers.gelsight_mini import (
+    FrameRateLimiter,
+    GelSightMini,
+    GelSightMiniConfig,
+    discover_gelsight,
+    gelsight_status,
+)
 from tactilab.robot.interfaces import SensorFrame
 
 RAW_H, RAW_W = 240, 320
@@ -38,7 +44,7 @@ def raw_frame(k: int) -> np.ndarray:
 def expected_frame(bgr: np.ndarray) -> np.ndarray:
     """Crop 1/7 per side, to RGB, area-resize to 160 x 120: written out here, independently of the driver."""
     r, c = RAW_H // 7, RAW_W // 7
-    rgb = cv2.cvtColor(bgr[r:RAW_H - r, c:RAW_W - c], cv2.COLOR_BGR2RGB)
+    rgb = cv2.cvtColor(bgr[r : RAW_H - r, c : RAW_W - c], cv2.COLOR_BGR2RGB)
     return cv2.resize(rgb, (160, 120), interpolation=cv2.INTER_AREA)
 
 
@@ -132,11 +138,20 @@ def write_sysfs(root, names: dict[int, str]):
 
 def test_discovery_by_name_takes_the_lowest_index_that_opens(tmp_path, png_pattern):
     sysfs = tmp_path / "sysfs"
-    write_sysfs(sysfs, {0: "Integrated Camera: Integrated C", 1: "GelSight Mini R0B 28J3-CWXU: Ge",
-                        3: "gelsight mini R0B 28J3-CWXU: Ge", 10: "GelSight Mini R0B 2BG8-ABCD: Ge"})
-    assert discover_gelsight(sysfs) == [(1, "GelSight Mini R0B 28J3-CWXU: Ge"),
-                                        (3, "gelsight mini R0B 28J3-CWXU: Ge"),
-                                        (10, "GelSight Mini R0B 2BG8-ABCD: Ge")]
+    write_sysfs(
+        sysfs,
+        {
+            0: "Integrated Camera: Integrated C",
+            1: "GelSight Mini R0B 28J3-CWXU: Ge",
+            3: "gelsight mini R0B 28J3-CWXU: Ge",
+            10: "GelSight Mini R0B 2BG8-ABCD: Ge",
+        },
+    )
+    assert discover_gelsight(sysfs) == [
+        (1, "GelSight Mini R0B 28J3-CWXU: Ge"),
+        (3, "gelsight mini R0B 28J3-CWXU: Ge"),
+        (10, "GelSight Mini R0B 2BG8-ABCD: Ge"),
+    ]
     tried = []
 
     def factory(index, api):
@@ -145,8 +160,7 @@ def test_discovery_by_name_takes_the_lowest_index_that_opens(tmp_path, png_patte
         return cv2.VideoCapture(png_pattern) if index == 3 else cv2.VideoCapture()
 
     config = GelSightMiniConfig(throttle=False)
-    sensor = GelSightMini(config, clock=fake_clock(), sysfs_root=sysfs, dev_root=tmp_path / "dev",
-                          capture_factory=factory)
+    sensor = GelSightMini(config, clock=fake_clock(), sysfs_root=sysfs, dev_root=tmp_path / "dev", capture_factory=factory)
     received = collect_frames(sensor, N_FRAMES + 1, timeout_s=5.0)
     assert tried == [1, 3]
     assert "video3" in sensor.source_label and "28J3" in sensor.source_label
@@ -162,9 +176,13 @@ def test_discovery_by_name_takes_the_lowest_index_that_opens(tmp_path, png_patte
 def test_device_frames_are_throttled_to_rate_hz(tmp_path, png_pattern):
     sysfs = tmp_path / "sysfs"
     write_sysfs(sysfs, {2: "GelSight Mini R0B 28J3-CWXU: Ge"})
-    sensor = GelSightMini(GelSightMiniConfig(rate_hz=18.0), clock=fake_clock(0.0, 1 / 25),
-                          sysfs_root=sysfs, dev_root=tmp_path / "dev",
-                          capture_factory=lambda index, api: cv2.VideoCapture(png_pattern))
+    sensor = GelSightMini(
+        GelSightMiniConfig(rate_hz=18.0),
+        clock=fake_clock(0.0, 1 / 25),
+        sysfs_root=sysfs,
+        dev_root=tmp_path / "dev",
+        capture_factory=lambda index, api: cv2.VideoCapture(png_pattern),
+    )
     received = collect_frames(sensor, N_FRAMES + 1, timeout_s=5.0)
     # camera frames at 0, 40, ... 360 ms; each 55.6 ms slot of the 18 Hz grid takes the nearest one
     assert [round(t * 1000) for _, t, _ in received] == [0, 40, 120, 160, 200, 280, 320]
@@ -199,8 +217,7 @@ def test_no_device_with_that_name_is_one_line(tmp_path):
 def test_device_that_will_not_open_and_missing_sysfs(tmp_path):
     sysfs = tmp_path / "sysfs"
     write_sysfs(sysfs, {4: "GelSight Mini R0B 28J3-CWXU: Ge"})
-    sensor = GelSightMini(sysfs_root=sysfs, dev_root=tmp_path / "dev",
-                          capture_factory=lambda *a: cv2.VideoCapture())
+    sensor = GelSightMini(sysfs_root=sysfs, dev_root=tmp_path / "dev", capture_factory=lambda *a: cv2.VideoCapture())
     with pytest.raises(DeviceUnavailable, match=r"video4 would not open") as info:
         sensor.start()
     assert "\n" not in str(info.value)

@@ -22,8 +22,8 @@ import types
 
 import numpy as np
 import pytest
-
 from hardware_fakes import ROT_Z_90, START, FakePanda, column_major, fake_panda_py, free_port
+
 from tactilab.robot.control import ImpedanceConfig
 from tactilab.robot.drivers import panda_connect
 from tactilab.robot.drivers.errors import DeviceUnavailable
@@ -33,6 +33,7 @@ from tactilab.robot.interfaces import RobotMode
 
 REFLEX = 'libfranka: Move command aborted: motion aborted by reflex! ["cartesian_reflex"]\ncontrol_command_success_rate: 0.97'
 
+
 @pytest.fixture(scope="module")
 def fci_listener():
     """A socket that accepts TCP connections like the control unit's FCI command port."""
@@ -41,7 +42,6 @@ def fci_listener():
     server.listen(64)
     yield server.getsockname()[1]
     server.close()
-
 
 
 @pytest.fixture
@@ -70,8 +70,9 @@ def wait_for(condition, timeout_s: float = 3.0) -> bool:
 
 
 def test_state_maps_column_major_o_t_ee_and_wrench():
-    state = types.SimpleNamespace(q=[0.1] * 7, dq=[0.0] * 7, O_T_EE=column_major(ROT_Z_90, (0.45, -0.1, 0.3)),
-                                  O_F_ext_hat_K=[1.0, 2.0, 3.0, 0.1, 0.2, 0.3])
+    state = types.SimpleNamespace(
+        q=[0.1] * 7, dq=[0.0] * 7, O_T_EE=column_major(ROT_Z_90, (0.45, -0.1, 0.3)), O_F_ext_hat_K=[1.0, 2.0, 3.0, 0.1, 0.2, 0.3]
+    )
     sample = robot_state_from_libfranka(state, 1.5, np.zeros(7), RobotMode.IMPEDANCE)
     s = math.sqrt(0.5)
     # Read row-major, the same list would give -90° about z: (0, 0, -s, s) and a zero translation.
@@ -234,7 +235,10 @@ def test_package_missing_names_the_extra(monkeypatch):
     with pytest.raises(DeviceUnavailable) as info:
         PandaRobot(PandaConfig(robot_ip="127.0.0.1"))
     assert "Franka Panda" in str(info.value) and "pip install 'tactilab[panda]'" in str(info.value)
-    assert panda_status(PandaConfig()) == (False, "Franka Panda: Python package 'panda-python' is not installed — pip install 'tactilab[panda]'")
+    assert panda_status(PandaConfig()) == (
+        False,
+        "Franka Panda: Python package 'panda-python' is not installed — pip install 'tactilab[panda]'",
+    )
 
 
 def test_panda_status_with_nothing_listening(monkeypatch):

@@ -16,8 +16,8 @@ import sys
 
 import numpy as np
 import pytest
-
 from hardware_fakes import FakeRealSense, collect_frames
+
 from tactilab.robot.drivers.errors import DeviceUnavailable
 from tactilab.robot.drivers.realsense import RealSenseCamera, RealSenseConfig, load_pyrealsense2, realsense_status
 from tactilab.robot.interfaces import SensorFrame
@@ -52,8 +52,7 @@ def test_requests_colour_640x480_rgb8_30fps_and_delivers_uncropped_copies():
 
 
 def test_serial_is_passed_to_enable_device():
-    rs = FakeRealSense(cameras=[("Intel RealSense D405", "111"), ("Intel RealSense D435", "222")],
-                       frames=colour_images(1))
+    rs = FakeRealSense(cameras=[("Intel RealSense D405", "111"), ("Intel RealSense D435", "222")], frames=colour_images(1))
     camera = RealSenseCamera(RealSenseConfig(serial="222", timeout_ms=200), rs_module=rs)
     collect_frames(camera, 2, timeout_s=3.0)
     assert rs.configs[0].devices == ["222"]
@@ -123,7 +122,9 @@ def test_unsupported_mode_is_one_line():
 def test_status_reports_the_camera():
     rs = FakeRealSense(cameras=[("Intel RealSense D405", "111"), ("Intel RealSense D435", "222")])
     assert realsense_status(rs_module=rs) == (
-        True, "RealSense: Intel RealSense D405 (serial 111, USB 3.2) connected; 2 cameras connected")
+        True,
+        "RealSense: Intel RealSense D405 (serial 111, USB 3.2) connected; 2 cameras connected",
+    )
     ok, line = realsense_status(RealSenseConfig(serial="222"), rs_module=rs)
     assert ok and "D435 (serial 222" in line
 
@@ -132,8 +133,7 @@ def test_missing_package_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # makes `import pyrealsense2` fail
     with pytest.raises(DeviceUnavailable) as info:
         RealSenseCamera().start()
-    assert str(info.value) == ("RealSense: Python package 'pyrealsense2' is not installed — "
-                               "pip install 'tactilab[realsense]'")
+    assert str(info.value) == ("RealSense: Python package 'pyrealsense2' is not installed — pip install 'tactilab[realsense]'")
     assert realsense_status() == (False, str(info.value))
 
 
@@ -149,10 +149,14 @@ def test_fake_uses_only_names_the_real_library_has():
     for group in ("stream", "format", "camera_info"):
         for name in vars(getattr(FakeRealSense, group)):
             assert hasattr(getattr(rs, group), name), f"pyrealsense2.{group}.{name}"
-    for cls, methods in ((rs.pipeline, ["start", "wait_for_frames", "stop"]),
-                         (rs.config, ["enable_device", "enable_stream"]),
-                         (rs.context, ["query_devices"]), (rs.device, ["supports", "get_info"]),
-                         (rs.composite_frame, ["get_color_frame"]), (rs.frame, ["get_data", "__bool__"])):
+    for cls, methods in (
+        (rs.pipeline, ["start", "wait_for_frames", "stop"]),
+        (rs.config, ["enable_device", "enable_stream"]),
+        (rs.context, ["query_devices"]),
+        (rs.device, ["supports", "get_info"]),
+        (rs.composite_frame, ["get_color_frame"]),
+        (rs.frame, ["get_data", "__bool__"]),
+    ):
         for method in methods:
             assert hasattr(cls, method), f"pyrealsense2.{cls.__name__}.{method}"
 

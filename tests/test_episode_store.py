@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tactilab.policy.episodes import reader as episode_reader, zarr_layout as episode_zarr
+from tactilab.policy.episodes import reader as episode_reader
+from tactilab.policy.episodes import zarr_layout as episode_zarr
 from tactilab.policy.episodes.format import EVENT_STREAM, IMAGE_STREAMS, default_stream_specs
 from tactilab.policy.episodes.writer import EpisodeError, EpisodeReader, EpisodeWriteError, EpisodeWriter, recover_episode
 from tactilab.robot.interfaces import RobotMode, RobotState, SensorFrame
@@ -342,9 +343,7 @@ def test_wrong_robot_state_shape_surfaces_on_next_call(tmp_path):
     path = tmp_path / "rs.zarr"
     writer = EpisodeWriter(path, small_specs(), {})
     bad = robot_state(4)
-    bad = RobotState(
-        bad.t_s, np.zeros(6), bad.dq_rad_per_s, bad.ee_pose, bad.external_wrench, bad.target_pose, bad.mode
-    )
+    bad = RobotState(bad.t_s, np.zeros(6), bad.dq_rad_per_s, bad.ee_pose, bad.external_wrench, bad.target_pose, bad.mode)
     for i in range(600):  # one chunk: handed to the writer thread at the chunk boundary
         writer.append("proprio", (i + 1) / 600.0, robot_state(i) if i != 4 else bad)
     writer._queue.join()  # wait until the writer thread has tried it

@@ -15,7 +15,10 @@ def test_sim_demo_example_lights_the_match_and_writes_snapshots(tmp_path):
     out = tmp_path / "snaps"
     proc = subprocess.run(
         [sys.executable, str(ROOT / "examples/sim_demo.py"), "--out", str(out)],
-        capture_output=True, text=True, timeout=120, check=True,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
     )
     assert "outcome: lit" in proc.stdout
     written = sorted(p.name for p in out.glob("*.png"))
@@ -27,7 +30,10 @@ def test_sim_demo_example_lights_the_match_and_writes_snapshots(tmp_path):
 def test_record_and_sample_example_prints_batch_shapes(tmp_path):
     proc = subprocess.run(
         [sys.executable, str(ROOT / "examples/record_and_sample.py"), "--data-dir", str(tmp_path / "d")],
-        capture_output=True, text=True, timeout=240, check=True,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        check=True,
     )
     assert "recorded 3 demos" in proc.stdout
     assert "obs.realsense" in proc.stdout and "(8, 2, 3, 120, 120)" in proc.stdout
@@ -35,14 +41,24 @@ def test_record_and_sample_example_prints_batch_shapes(tmp_path):
 
 
 def test_run_trial_example_runs_the_closed_loop(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "examples/run_trial.py"), "--time-limit", "2"],
-                          capture_output=True, text=True, timeout=240, check=True)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples/run_trial.py"), "--time-limit", "2"],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        check=True,
+    )
     assert "outcome: " in proc.stdout and "inferences: 20" in proc.stdout
     assert "predicted chunks (20, 8, 7)" in proc.stdout and "evetac (20, " in proc.stdout
 
 
 def test_api_client_example_records_runs_and_logs(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "examples/api_client.py"), "--data-dir", str(tmp_path / "d")],
-                          capture_output=True, text=True, timeout=300, check=True)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples/api_client.py"), "--data-dir", str(tmp_path / "d")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
     assert "grid row 14 mm: {'-20': 0, '-10': 0, '0': 0, '10': 1" in proc.stdout
     assert "'successes': 0" in proc.stdout and "'n': 1" in proc.stdout

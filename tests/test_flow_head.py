@@ -53,12 +53,26 @@ def test_flow_loss_falls_and_few_steps_sample_the_demonstrated_chunk():
     torch.set_num_threads(1)
     try:
         torch.manual_seed(0)
-        tiny = PolicyPreset(name="tiny-flow", encoder_width=8, latent_dim=16, n_layers=2, n_heads=2, d_model=64, ffn_mult=2,
-                            dropout=0.0, head="flow", inference_sampler="flow", inference_steps=4)
+        tiny = PolicyPreset(
+            name="tiny-flow",
+            encoder_width=8,
+            latent_dim=16,
+            n_layers=2,
+            n_heads=2,
+            d_model=64,
+            ffn_mult=2,
+            dropout=0.0,
+            head="flow",
+            inference_sampler="flow",
+            inference_steps=4,
+        )
         sensors, B = ("gelsight", "evetac"), 8
         g = torch.Generator().manual_seed(11)
-        batch = {"obs.gelsight": torch.randn(B, 2, 3, 8, 10, generator=g), "obs.evetac": torch.randn(B, 2, 1, 8, 10, generator=g),
-                 "obs.ee_pose": torch.rand(B, 2, 7, generator=g) * 2 - 1}
+        batch = {
+            "obs.gelsight": torch.randn(B, 2, 3, 8, 10, generator=g),
+            "obs.evetac": torch.randn(B, 2, 1, 8, 10, generator=g),
+            "obs.ee_pose": torch.rand(B, 2, 7, generator=g) * 2 - 1,
+        }
         phase = torch.rand(B, 1, 7, generator=g) * 6.28
         batch["action"] = 0.8 * torch.sin(phase + 2.0 * torch.linspace(0, 1, 10)[None, :, None])
         pol = DiffusionPolicy(tiny, sensors)
@@ -77,8 +91,10 @@ def test_flow_loss_falls_and_few_steps_sample_the_demonstrated_chunk():
         assert first / last >= 5, (first, last)
         pol.eval()
         spread = (batch["action"] - batch["action"].mean(dim=0)).abs().mean()
-        errors = {k: float((pol.sample(batch, steps=k, generator=torch.Generator().manual_seed(1)) - batch["action"]).abs().mean())
-                  for k in (1, 4, 10)}
+        errors = {
+            k: float((pol.sample(batch, steps=k, generator=torch.Generator().manual_seed(1)) - batch["action"]).abs().mean())
+            for k in (1, 4, 10)
+        }
         # a few Euler steps land near each demo's own chunk; one step (the straight-line guess from noise) less so
         assert errors[4] < 0.3 * spread and errors[10] < 0.3 * spread and errors[1] < 0.6 * spread, (errors, float(spread))
     finally:
@@ -124,7 +140,6 @@ def test_flow_policy_runs_a_closed_loop_trial(flow_export):
     assert rec.result is not None and np.isfinite(rec.executed).all()
     one = policy.infer(rng=0, sampler="flow-1")
     assert one.sampler == "flow-1" and one.steps == 1 and np.isfinite(one.actions).all()
-
 
 
 def test_standalone_example_runs_the_flow_head_like_onnx_policy(flow_export):

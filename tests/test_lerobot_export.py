@@ -15,13 +15,13 @@ import pyarrow.parquet as pq
 import pytest
 from sqlalchemy import select
 
-from tactilab.backend.demos.collection import collect
 from tactilab.backend.demos.catalog import get_or_create_dataset, list_demos
+from tactilab.backend.demos.collection import collect
 from tactilab.backend.export.lerobot import ALIGN_STREAMS, CAMERA_MODES, IMAGE_FEATURES, TASK, ExportError, export_lerobot
 from tactilab.backend.storage.db import default_database_url, init_db
-from tactilab.policy.episodes.writer import EpisodeReader
 from tactilab.backend.storage.models import DemoRow
 from tactilab.policy.data.downsample import align_episode
+from tactilab.policy.episodes.writer import EpisodeReader
 from tactilab.policy.runtime.normalize import canonicalize_quaternion
 
 FPS = 30
@@ -99,8 +99,21 @@ def test_layout_counts_and_keys_agree(exported):
     assert info["splits"] == {"train": "0:3"}
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
     assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-    lerobot_keys = {"codebase_version", "robot_type", "total_episodes", "total_frames", "total_tasks", "chunks_size",
-                    "data_files_size_in_mb", "video_files_size_in_mb", "fps", "splits", "data_path", "video_path", "features"}
+    lerobot_keys = {
+        "codebase_version",
+        "robot_type",
+        "total_episodes",
+        "total_frames",
+        "total_tasks",
+        "chunks_size",
+        "data_files_size_in_mb",
+        "video_files_size_in_mb",
+        "fps",
+        "splits",
+        "data_path",
+        "video_path",
+        "features",
+    }
     assert set(info) == lerobot_keys  # nothing of our own (no image_path)
     assert (out / info["data_path"].format(chunk_index=0, file_index=0)).is_file()
     for name in ("meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet"):
@@ -115,8 +128,14 @@ def test_layout_counts_and_keys_agree(exported):
 
     features = info["features"]
     assert data.column_names == [k for k, ft in features.items() if ft["dtype"] != "video"]
-    assert {"observation.state", "action", "observation.wrench", "observation.joint_positions",
-            "observation.joint_velocities", *IMAGE_FEATURES} <= set(features)
+    assert {
+        "observation.state",
+        "action",
+        "observation.wrench",
+        "observation.joint_positions",
+        "observation.joint_velocities",
+        *IMAGE_FEATURES,
+    } <= set(features)
     assert {"timestamp", "frame_index", "episode_index", "index", "task_index"} <= set(features)
     assert features["observation.state"]["names"] == ["x", "y", "z", "qx", "qy", "qz", "qw"]
     assert features["observation.wrench"]["shape"] == [6] and features["observation.joint_positions"]["shape"] == [7]
@@ -126,9 +145,16 @@ def test_layout_counts_and_keys_agree(exported):
     for key in VIDEO_KEYS:
         ft = features[key]
         assert ft["dtype"] == "video" and ft["names"] == ["height", "width", "channels"]
-        assert ft["info"] == {"video.height": ft["shape"][0], "video.width": ft["shape"][1], "video.codec": "av1",
-                              "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": FPS,
-                              "video.channels": 3, "has_audio": False}
+        assert ft["info"] == {
+            "video.height": ft["shape"][0],
+            "video.width": ft["shape"][1],
+            "video.codec": "av1",
+            "video.pix_fmt": "yuv420p",
+            "video.is_depth_map": False,
+            "video.fps": FPS,
+            "video.channels": 3,
+            "has_audio": False,
+        }
         assert (out / info["video_path"].format(video_key=key, chunk_index=0, file_index=0)).is_file()
     for key, ft in features.items():
         if ft["dtype"] == "video":
@@ -140,7 +166,9 @@ def test_layout_counts_and_keys_agree(exported):
         elif ft["shape"] == [1]:
             assert field.type == pa.from_numpy_dtype(np.dtype(ft["dtype"])), key
         else:
-            assert field.type.list_size == ft["shape"][0] and field.type.value_type == pa.from_numpy_dtype(np.dtype(ft["dtype"])), key
+            assert field.type.list_size == ft["shape"][0] and field.type.value_type == pa.from_numpy_dtype(
+                np.dtype(ft["dtype"])
+            ), key
 
     tasks = pq.read_table(out / "meta/tasks.parquet")
     assert tasks.column("task").to_pylist() == [TASK] and tasks.column("task_index").to_pylist() == [0]
@@ -198,7 +226,9 @@ def test_values_equal_what_the_episode_store_and_alignment_give(exported, record
     episodes = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     data = read_data(out)
     state, action, wrench = column(data, "observation.state"), column(data, "action"), column(data, "observation.wrench")
-    videos = {key: decode_video(out / info["video_path"].format(video_key=key, chunk_index=0, file_index=0)) for key in VIDEO_KEYS}
+    videos = {
+        key: decode_video(out / info["video_path"].format(video_key=key, chunk_index=0, file_index=0)) for key in VIDEO_KEYS
+    }
     for row in (episodes[0], episodes[2]):
         reader = readers[row["demo_id"]]
         alignment = align(reader)
@@ -207,8 +237,12 @@ def test_values_equal_what_the_episode_store_and_alignment_give(exported, record
         ee = canonicalize_quaternion(reader.read("proprio", "ee_pose", ip), reference)
         assert np.array_equal(state[rows], ee.astype(np.float32))
         assert np.array_equal(wrench[rows], reader.read("proprio", "wrench", ip).astype(np.float32))
-        assert np.array_equal(column(data, "observation.joint_positions")[rows], reader.read("proprio", "q", ip).astype(np.float32))
-        assert np.array_equal(column(data, "observation.joint_velocities")[rows], reader.read("proprio", "dq", ip).astype(np.float32))
+        assert np.array_equal(
+            column(data, "observation.joint_positions")[rows], reader.read("proprio", "q", ip).astype(np.float32)
+        )
+        assert np.array_equal(
+            column(data, "observation.joint_velocities")[rows], reader.read("proprio", "dq", ip).astype(np.float32)
+        )
         # action: the pose of the next frame; the last one a pose reached one period later
         assert np.array_equal(action[rows][:-1], state[rows][1:])
         t_proprio = reader.timestamps("proprio")
@@ -231,7 +265,9 @@ def _check_camera_frames(reader, alignment, row, data_column, videos):
     for key in VIDEO_KEYS:  # lossy AV1: the frame at from_timestamp + j / fps is close to the recorded one
         frames, pts = videos[key]
         first = int(round(row[f"videos/{key}/from_timestamp"] * FPS))
-        assert np.allclose(pts[first : first + row["length"]], row[f"videos/{key}/from_timestamp"] + np.arange(row["length"]) / FPS)
+        assert np.allclose(
+            pts[first : first + row["length"]], row[f"videos/{key}/from_timestamp"] + np.arange(row["length"]) / FPS
+        )
         recorded = reader.read(IMAGE_FEATURES[key], "frames", alignment.indices[IMAGE_FEATURES[key]])
         error = np.abs(frames[first : first + row["length"]].astype(np.int16) - recorded.astype(np.int16))
         assert error.mean() < 3.0, (key, error.mean())
@@ -317,7 +353,9 @@ def test_incomplete_demos_only_on_request_and_data_files_roll_over(recorded, tmp
     assert episodes[-1]["status"] == "incomplete"
     info = json.loads((tmp_path / "three/meta/info.json").read_text())
     for row in episodes:
-        path = tmp_path / "three" / info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+        path = (
+            tmp_path / "three" / info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+        )
         table = pq.read_table(path)
         assert column(table, "episode_index").tolist() == [row["episode_index"]] * row["length"]
         assert column(table, "index").tolist() == list(range(row["dataset_from_index"], row["dataset_to_index"]))

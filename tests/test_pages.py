@@ -164,7 +164,9 @@ def test_live_streams_all_three_sensors_and_estop_latches_and_resets(server, con
         assert fig.locator("img").get_attribute("src").startswith("blob:")
         expect(fig).to_have_attribute("data-size", re.compile(r"^[1-9]\d*x[1-9]\d*$"))  # decoded and shown
     for sensor in ("realsense", "gelsight", "evetac"):  # measured fps shown once two seconds of frames are in
-        expect(page.locator(f"figure.sensor[data-sensor={sensor}]")).to_have_attribute("data-fps", re.compile(r"^[1-9]\d*\.\d$"), timeout=10_000)
+        expect(page.locator(f"figure.sensor[data-sensor={sensor}]")).to_have_attribute(
+            "data-fps", re.compile(r"^[1-9]\d*\.\d$"), timeout=10_000
+        )
     expect(page.locator('#state dd[data-field="mode"]')).to_have_text("impedance")
     expect(page.locator("#activity-big")).to_have_text("idle")
     expect(page.locator("#viser-off")).to_be_visible()  # started without the 3D view: said so, no broken iframe
@@ -241,12 +243,16 @@ def test_demos_record_updates_the_pose_grid_and_replays(server, context, tmp_pat
     expect(page.locator("#replay-panel")).to_be_visible()
     for sensor in ("realsense", "gelsight", "evetac"):
         expect(page.locator(f"#replay-frames figure[data-sensor={sensor}]")).to_have_attribute("data-index", "0")
-    page.eval_on_selector("#scrub", "s => { s.value = String(Math.round((+s.min + +s.max) / 2)); s.dispatchEvent(new Event('input')); }")
+    page.eval_on_selector(
+        "#scrub", "s => { s.value = String(Math.round((+s.min + +s.max) / 2)); s.dispatchEvent(new Event('input')); }"
+    )
     for sensor in ("realsense", "gelsight", "evetac"):
         fig = page.locator(f"#replay-frames figure[data-sensor={sensor}]")
         expect(fig).to_have_attribute("data-index", re.compile(r"^[1-9]\d*$"))
-        page.wait_for_function(f"(() => {{ const i = document.querySelector('#replay-frames img[data-sensor={sensor}]'); "
-                               f"return i.complete && i.naturalWidth > 0 && /frames\\/{sensor}\\/[1-9]/.test(i.src); }})()")
+        page.wait_for_function(
+            f"(() => {{ const i = document.querySelector('#replay-frames img[data-sensor={sensor}]'); "
+            f"return i.complete && i.naturalWidth > 0 && /frames\\/{sensor}\\/[1-9]/.test(i.src); }})()"
+        )
     page.click("#replay3d-btn")  # no 3D view in this server: said so, not silently
     expect(page.locator(".msg-warn").first).to_contain_text("no 3D view")
     tab.screenshot("demos")
@@ -316,7 +322,9 @@ def test_trials_run_perturb_and_log_an_outcome(server, context, policy):
     expect(log_row).to_have_count(1)
     expect(log_row).to_have_attribute("data-applied", "true")  # applied to the live trial
     for sensor in ("realsense", "gelsight", "evetac"):  # watched live
-        expect(page.locator(f"figure.sensor[data-sensor={sensor}]")).to_have_attribute("data-frames", re.compile(r"^([3-9]|\d{2,})$"))
+        expect(page.locator(f"figure.sensor[data-sensor={sensor}]")).to_have_attribute(
+            "data-frames", re.compile(r"^([3-9]|\d{2,})$")
+        )
     expect(page.locator("#watch-hint")).to_contain_text(f"trial {trial_id}")
     tab.allow(r"status of 409", r"/api/trials$")  # one robot: a second trial is refused, visibly
     page.click("#run-btn")
@@ -337,16 +345,19 @@ def test_trials_run_perturb_and_log_an_outcome(server, context, policy):
 
 
 # --- Results ---------------------------------------------------------------------------------------
-HEATMAP_CELL_JS = ("() => { const el = document.getElementById('heatmap-realsense-gelsight-evetac');"
-                   " return el && el.data ? el.data[0].z[0][0] : undefined; }")  # row 7 mm, column −20°
+HEATMAP_CELL_JS = (
+    "() => { const el = document.getElementById('heatmap-realsense-gelsight-evetac');"
+    " return el && el.data ? el.data[0].z[0][0] : undefined; }"
+)  # row 7 mm, column −20°
 
 
 def test_results_heatmap_cell_follows_a_logged_outcome(server, context, fast_trial):
     tab = open_tab(context, server.url + "/results")
     page = tab.page
     page.select_option("#auto-s", "2")
-    page.wait_for_function(HEATMAP_CELL_JS.replace("return el && el.data ? el.data[0].z[0][0] : undefined;",
-                                                   "return !!(el && el.data);"))
+    page.wait_for_function(
+        HEATMAP_CELL_JS.replace("return el && el.data ? el.data[0].z[0][0] : undefined;", "return !!(el && el.data);")
+    )
     before = page.evaluate(HEATMAP_CELL_JS)
     assert before in (0, 1), before  # one decided trial at this pose: 0 % or 100 %
     expect(page.locator("#fig-mean.js-plotly-plot")).to_be_visible()
@@ -355,8 +366,10 @@ def test_results_heatmap_cell_follows_a_logged_outcome(server, context, fast_tri
     expect(page.locator('#combo-table tr[data-combo="realsense+gelsight+evetac"]')).to_be_visible()
     # the pooled rate with its Wilson 95 % interval and n; a 0 % bar is still drawn
     expect(page.locator('#combo-table tr[data-combo="realsense+gelsight+evetac"] td.interval')).to_contain_text("n=1")
-    bar = page.evaluate("() => { const d = document.getElementById('fig-mean').data[0];"
-                        " return {y: d.y[d.x.indexOf('{RealSense, GelSight, Evetac}')], err: d.error_y.array.length}; }")
+    bar = page.evaluate(
+        "() => { const d = document.getElementById('fig-mean').data[0];"
+        " return {y: d.y[d.x.indexOf('{RealSense, GelSight, Evetac}')], err: d.error_y.array.length}; }"
+    )
     assert bar["y"] > 0 and bar["err"] > 0
 
     # the operator overrules the automatic outcome on the Trials page, in another tab
@@ -365,12 +378,14 @@ def test_results_heatmap_cell_follows_a_logged_outcome(server, context, fast_tri
     expect(trials_tab.page.locator("#trial-card")).to_have_attribute("data-trial-id", str(fast_trial["id"]))
     trials_tab.page.click(f"#outcome-buttons button[data-outcome={verdict}]")
     expect(trials_tab.page.locator(f"#trial-table tbody tr[data-trial-id='{fast_trial['id']}']")).to_have_attribute(
-        "data-operator-outcome", verdict)
+        "data-operator-outcome", verdict
+    )
     trials_tab.assert_no_console_errors()
     trials_tab.page.close()
 
-    page.wait_for_function(f"(() => {{ const v = ({HEATMAP_CELL_JS})(); return v !== undefined && v !== {before}; }})()",
-                           timeout=20_000)  # auto refresh
+    page.wait_for_function(
+        f"(() => {{ const v = ({HEATMAP_CELL_JS})(); return v !== undefined && v !== {before}; }})()", timeout=20_000
+    )  # auto refresh
     assert page.evaluate(HEATMAP_CELL_JS) == 1 - before
     old = page.locator("#updated").text_content()
     time.sleep(1.1)
@@ -403,8 +418,12 @@ def test_analysis_responsiveness_and_pose_recovery_render(server, context, fast_
     lo, hi = markers["range"]
     assert all(lo <= x <= hi for x in markers["shapes"]), markers  # on the time axis
     boxes = markers["labels"]
-    overlapping = [(a["text"], b["text"]) for i, a in enumerate(boxes) for b in boxes[i + 1:]
-                   if a["left"] < b["right"] and b["left"] < a["right"] and a["top"] < b["bottom"] and b["top"] < a["bottom"]]
+    overlapping = [
+        (a["text"], b["text"])
+        for i, a in enumerate(boxes)
+        for b in boxes[i + 1 :]
+        if a["left"] < b["right"] and b["left"] < a["right"] and a["top"] < b["bottom"] and b["top"] < a["bottom"]
+    ]
     assert overlapping == [], overlapping
 
     expect(page.locator("#pose-policy")).to_have_value(str(policy["id"]))
@@ -456,8 +475,10 @@ def hw_server(tmp_path_factory):
     from hardware_fakes import hardware_boundary
 
     folder = tmp_path_factory.mktemp("hw")
-    with hardware_boundary(folder) as toml, running_server(folder / "data", idle_cell=False, robot_backend="real",
-                                                           hardware_config=toml) as s:
+    with (
+        hardware_boundary(folder) as toml,
+        running_server(folder / "data", idle_cell=False, robot_backend="real", hardware_config=toml) as s,
+    ):
         yield s
 
 
@@ -494,8 +515,12 @@ def test_trials_page_lists_an_interrupted_campaign_and_resumes_it(server, contex
     from tactilab.backend.storage.models import CampaignRow
 
     with server.services.sessions() as session, session.begin():
-        row = CampaignRow(policy_id=policy["id"], name="crashed", state="interrupted",
-                          plan={"poses": [[7.0, -20.0]], "trials_per_pose": 1, "perturbation": None, "seed": 0, "workers": 1})
+        row = CampaignRow(
+            policy_id=policy["id"],
+            name="crashed",
+            state="interrupted",
+            plan={"poses": [[7.0, -20.0]], "trials_per_pose": 1, "perturbation": None, "seed": 0, "workers": 1},
+        )
         session.add(row)
         session.flush()
         cid = row.id

@@ -13,11 +13,17 @@ import torch
 from torch.utils.data import DataLoader
 
 from tactilab.policy.data.augment import DEFAULT_AUGMENT, AugmentParams, ImageAugmenter
-from tactilab.policy.data.loader_bench import bench_loader
 from tactilab.policy.data.downsample import align_streams
+from tactilab.policy.data.loader_bench import bench_loader
 from tactilab.policy.data.normalize import ImageNormalizer, LowDimNormalizer, Normalizers
 from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec, preprocess_frames
-from tactilab.policy.data.sequence_dataset import SequenceConfig, SequenceDataset, canonicalize_quaternions, collate_batch, make_loader
+from tactilab.policy.data.sequence_dataset import (
+    SequenceConfig,
+    SequenceDataset,
+    canonicalize_quaternions,
+    collate_batch,
+    make_loader,
+)
 from tactilab.policy.data.split import split_by_pose
 from tactilab.policy.data.synthetic import ArrayEpisode, synthetic_episode
 
@@ -160,12 +166,16 @@ def test_ee_pose_noise_is_millimetres_per_step_in_training_only():
     noisy = SequenceDataset([ep], dataclasses.replace(base, ee_pose_noise_m=0.002), train=True, seed=1)
     idx = list(range(len(clean)))
     norm = clean.normalizers.lowdim["obs.ee_pose"]
-    diff = norm.inverse(noisy.__getitems__(idx)["obs.ee_pose"].numpy()) - norm.inverse(clean.__getitems__(idx)["obs.ee_pose"].numpy())
+    diff = norm.inverse(noisy.__getitems__(idx)["obs.ee_pose"].numpy()) - norm.inverse(
+        clean.__getitems__(idx)["obs.ee_pose"].numpy()
+    )
     assert np.std(diff[..., :3]) == pytest.approx(0.002, rel=0.2)  # metres, on every position axis
     assert np.abs(np.corrcoef(diff[:, 0, 0], diff[:, 1, 0])[0, 1]) < 0.3  # independent per observation step
     np.testing.assert_allclose(diff[..., 3:], 0.0, atol=1e-6)  # orientations untouched
     noisy.eval_mode()
-    np.testing.assert_allclose(noisy.__getitems__(idx)["obs.ee_pose"].numpy(), clean.eval_mode().__getitems__(idx)["obs.ee_pose"].numpy())
+    np.testing.assert_allclose(
+        noisy.__getitems__(idx)["obs.ee_pose"].numpy(), clean.eval_mode().__getitems__(idx)["obs.ee_pose"].numpy()
+    )
     with pytest.raises(ValueError, match="ee_pose_noise_m"):
         SequenceConfig(ee_pose_noise_m=-0.001)
 
@@ -362,12 +372,7 @@ def test_dataset_train_and_eval_modes(full_dataset):
 # --- split -----------------------------------------------------------------------------
 def thesis_labels():
     """Table 5.1: 8 demos per pose at −20°/−10°, 5 elsewhere; 3 coverages × 6 angles = 108."""
-    return [
-        (c, a)
-        for c in (7.0, 14.0, 21.0)
-        for a in (-20.0, -10.0, 0.0, 10.0, 20.0, 30.0)
-        for _ in range(8 if a < 0 else 5)
-    ]
+    return [(c, a) for c in (7.0, 14.0, 21.0) for a in (-20.0, -10.0, 0.0, 10.0, 20.0, 30.0) for _ in range(8 if a < 0 else 5)]
 
 
 def test_split_counts_and_determinism():
@@ -420,7 +425,10 @@ def test_workers_draw_their_own_reproducible_augmentations(full_dataset):
 
     def run(seed):
         loader = DataLoader(
-            full_dataset, batch_sampler=[[0, 1], [0, 1]], num_workers=2, collate_fn=collate_batch,
+            full_dataset,
+            batch_sampler=[[0, 1], [0, 1]],
+            num_workers=2,
+            collate_fn=collate_batch,
             generator=torch.Generator().manual_seed(seed),
         )
         return [b["obs.gelsight"] for b in loader]

@@ -16,8 +16,7 @@ import pytest
 import torch
 
 from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS
-from tactilab.policy.export import ExportError, ParityError, export_policy
-from tactilab.policy.export import onnx_export
+from tactilab.policy.export import ExportError, ParityError, export_policy, onnx_export
 from tactilab.policy.export.untrained import SENSORS, sim_normalizers, tiny_policy, torch_threads
 
 
@@ -57,7 +56,9 @@ def test_manifest_contents(main_export):
     assert m["f_ds_hz"] == 10.0
     for s in SENSORS:
         assert tuple(m["image_shapes"][s]) == DEFAULT_IMAGE_SPECS[s].shape
-        assert m["image_specs"][s]["roi_hw"] == (None if DEFAULT_IMAGE_SPECS[s].roi_hw is None else list(DEFAULT_IMAGE_SPECS[s].roi_hw))
+        assert m["image_specs"][s]["roi_hw"] == (
+            None if DEFAULT_IMAGE_SPECS[s].roi_hw is None else list(DEFAULT_IMAGE_SPECS[s].roi_hw)
+        )
     assert isinstance(m["opset"], int) and m["opset"] >= 17
     assert m["exporter"] == "dynamo"
     for precision in ("fp32", "fp16", "int8"):

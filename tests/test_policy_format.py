@@ -89,8 +89,10 @@ def test_an_old_manifest_with_opencv_flags_still_reads(main_export, tmp_path):
     (old / "manifest.json").write_text(json.dumps(legacy))
     observations = _observations(seed=5, n=2)
     noise = np.random.default_rng(1).standard_normal((manifest["horizons"]["pred"], 7)).astype(np.float32)
-    np.testing.assert_array_equal(_reference_actions(old, observations, "ddim-10", noise, None),
-                                  _reference_actions(out, observations, "ddim-10", noise, None))
+    np.testing.assert_array_equal(
+        _reference_actions(old, observations, "ddim-10", noise, None),
+        _reference_actions(out, observations, "ddim-10", noise, None),
+    )
     frames = {s: [o[s] for o in observations] for s in SENSORS}
     standalone = _standalone().StandalonePolicy(old).act(frames, [o["ee_pose"] for o in observations], "ddim-10", noise=noise)
     assert standalone.shape == (manifest["horizons"]["action"], 7)

@@ -185,8 +185,10 @@ def test_parameter_counts():
     th = DiffusionPolicy("thesis", SENSORS)
     cpu = DiffusionPolicy("cpu", SENSORS)
     n_th, n_cpu = th.num_parameters(), cpu.num_parameters()
-    print(f"\nparameters: thesis {n_th / 1e6:.1f} M (encoders {th.num_parameters('encoders') / 1e6:.1f} M), "
-          f"cpu {n_cpu / 1e6:.2f} M (encoders {cpu.num_parameters('encoders') / 1e6:.2f} M)")
+    print(
+        f"\nparameters: thesis {n_th / 1e6:.1f} M (encoders {th.num_parameters('encoders') / 1e6:.1f} M), "
+        f"cpu {n_cpu / 1e6:.2f} M (encoders {cpu.num_parameters('encoders') / 1e6:.2f} M)"
+    )
     assert 50e6 < n_th < 90e6
     assert 2e6 < n_cpu < 8e6
     # a ResNet18 at width 64 has torchvision's 11.18 M conv/norm parameters (+ the head)
@@ -321,8 +323,17 @@ def one_thread():
 def test_tiny_model_overfits_a_tiny_batch(one_thread):
     torch.manual_seed(0)
     tiny = PolicyPreset(
-        name="tiny", encoder_width=8, image_scale=1.0, latent_dim=16, n_layers=2, n_heads=2, d_model=64,
-        ffn_mult=2, dropout=0.0, inference_sampler="ddim", inference_steps=10,
+        name="tiny",
+        encoder_width=8,
+        image_scale=1.0,
+        latent_dim=16,
+        n_layers=2,
+        n_heads=2,
+        d_model=64,
+        ffn_mult=2,
+        dropout=0.0,
+        inference_sampler="ddim",
+        inference_steps=10,
     )
     sensors, shapes, B = ("gelsight", "evetac"), {"gelsight": (3, 16, 20), "evetac": (1, 16, 20)}, 8
     b = make_batch(B, sensors, shapes, seed=11)

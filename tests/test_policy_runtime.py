@@ -222,7 +222,12 @@ def test_async_runner_ticks_replaces_and_drops(main_export):
     frames = _obs(rng)
     seen = []
     runner = AsyncPolicyRunner(
-        rt, robot, f_ds_hz=10, sources=lambda: frames, clock=lambda: now[0], latency_compensation=False,
+        rt,
+        robot,
+        f_ds_hz=10,
+        sources=lambda: frames,
+        clock=lambda: now[0],
+        latency_compensation=False,
         on_result=lambda res, pts: seen.append((res, pts)),
     )
     runner.start()
@@ -244,7 +249,7 @@ def test_async_runner_ticks_replaces_and_drops(main_export):
         stats = runner.stop()
     assert len(robot.calls) == 3 and stats["inferences"] == 3 and stats["dropped"] == 2
     assert stats["errors"] == 0 and not stats["running"]
-    for (points, replace), (res, pts) in zip(robot.calls, seen):
+    for (points, replace), (res, _pts) in zip(robot.calls, seen):
         assert replace is True
         assert points.shape == (8 * 100, 7)  # T_a actions × 100 ticks (10 Hz → 1 kHz) from the target
         np.testing.assert_array_equal(points[-1], res.actions[-1])

@@ -21,9 +21,8 @@ import sys
 import tomllib
 from pathlib import Path
 
-from packaging.requirements import Requirement
-
 from helpers.rosbags_fixture import write_ros1_bag
+from packaging.requirements import Requirement
 
 ROOT = Path(__file__).resolve().parent.parent
 TACTILAB = Path(sys.executable).with_name("tactilab")
@@ -64,8 +63,11 @@ def _third_party_imports() -> dict[str, list[str]]:
     for folder in ("app", "backend", "policy", "robot", "frontend", "examples"):
         for path in (ROOT / folder).rglob("*.py"):
             for node in ast.walk(ast.parse(path.read_text())):
-                names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
-                    [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else [])
+                names = (
+                    [a.name for a in node.names]
+                    if isinstance(node, ast.Import)
+                    else ([node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else [])
+                )
                 for name in names:
                     top = name.split(".")[0]
                     if top not in sys.stdlib_module_names and top != "tactilab":
@@ -100,17 +102,23 @@ def _last_json(proc: subprocess.CompletedProcess) -> dict:
 def test_readme_commands_run_from_the_installed_script(tmp_path):
     data = ["--data-dir", str(tmp_path / "data")]
     assert "dataset" in _run("--help", cwd=tmp_path).stdout
-    demo = _last_json(_run("demo", "record", "--dataset", "D", "--coverage", "14", "--angle", "10", "--seed", "1", *data, cwd=tmp_path))
+    demo = _last_json(
+        _run("demo", "record", "--dataset", "D", "--coverage", "14", "--angle", "10", "--seed", "1", *data, cwd=tmp_path)
+    )
     assert demo["status"] == "complete" and demo["frame_counts"]["proprio"] > 1000
     listing = _last_json(_run("demo", "list", "--dataset", "D", "--json", *data, cwd=tmp_path))
     assert [d["id"] for d in listing["demos"]] == [demo["id"]]
     stats = _last_json(_run("dataset", "stats", "D", "--json", *data, cwd=tmp_path))
     assert stats["complete"] == 1
-    exported = _last_json(_run("dataset", "export-lerobot", "D", str(tmp_path / "lerobot"), "--fps", "5", "--json", *data, cwd=tmp_path))
+    exported = _last_json(
+        _run("dataset", "export-lerobot", "D", str(tmp_path / "lerobot"), "--fps", "5", "--json", *data, cwd=tmp_path)
+    )
     assert exported["episodes"] == 1 and exported["video_files"] == 2
 
     # the thesis' topic map from examples/, on bags named as its labels file says
     bags = [str(write_ros1_bag(tmp_path / name, seconds=0.2)) for name in ("demo_001.bag", "demo_002.bag")]
     topics = str(ROOT / "examples" / "thesis_rosbag_topics.toml")
-    imported = _last_json(_run("dataset", "import-rosbag", *bags, "--dataset", "ros", "--topics", topics, "--json", *data, cwd=tmp_path))
+    imported = _last_json(
+        _run("dataset", "import-rosbag", *bags, "--dataset", "ros", "--topics", topics, "--json", *data, cwd=tmp_path)
+    )
     assert [d["outcome"] for d in imported["demos"]] == ["lit", "broken"]

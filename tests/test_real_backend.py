@@ -25,6 +25,7 @@ from fastapi.testclient import TestClient
 pytest.importorskip("dv_processing")
 
 from hardware_fakes import FakePanda, free_port, hardware_boundary  # noqa: E402
+
 from tactilab.app.server import create_app  # noqa: E402
 from tactilab.app.settings import Settings  # noqa: E402
 from tactilab.policy.episodes.writer import EpisodeReader  # noqa: E402
@@ -48,8 +49,9 @@ def hardware(tmp_path):
 
 @pytest.fixture
 def client(tmp_path, hardware):
-    settings = Settings(data_dir=tmp_path / "data", robot_backend="real", hardware_config=hardware, viser=False,
-                        operator_token=TOKEN)
+    settings = Settings(
+        data_dir=tmp_path / "data", robot_backend="real", hardware_config=hardware, viser=False, operator_token=TOKEN
+    )
     with TestClient(create_app(settings)) as c:
         yield c
 
@@ -113,8 +115,9 @@ def test_record_a_kinesthetic_demo_run_a_trial_and_log_its_outcome(client, expor
     assert trial["status"] == "complete" and trial["outcome"] == "unlabelled" and trial["success"] is None
     assert trial["timing"]["inferences"] >= 3
     assert len(controller.calls) - before > 500  # ~1 kHz set_control while the trial ran
-    r = client.post(f"/api/trials/{trial_id}/outcome", json={"outcome": "success", "note": "lit on the first stroke"},
-                    headers=AUTH)
+    r = client.post(
+        f"/api/trials/{trial_id}/outcome", json={"outcome": "success", "note": "lit on the first stroke"}, headers=AUTH
+    )
     assert r.status_code == 200 and r.json()["success"] is True
     tallies = [t for t in client.get("/api/tallies").json() if t["policy_id"] == policy_id]
     assert [(t["coverage_mm"], t["angle_deg"], t["n"], t["successes"]) for t in tallies] == [(14, 10, 1, 1)]
@@ -127,7 +130,9 @@ def test_record_a_kinesthetic_demo_run_a_trial_and_log_its_outcome(client, expor
 def test_estop_during_a_hardware_trial_stops_the_controller(client, export_dir):
     panda = FakePanda.instances[-1]
     policy_id = client.post("/api/policies", json={"export_dir": str(export_dir), "name": "tiny"}, headers=AUTH).json()["id"]
-    trial_id = client.post("/api/trials", json={"policy_id": policy_id, "coverage_mm": 7, "angle_deg": 0}, headers=AUTH).json()["id"]
+    trial_id = client.post("/api/trials", json={"policy_id": policy_id, "coverage_mm": 7, "angle_deg": 0}, headers=AUTH).json()[
+        "id"
+    ]
     time.sleep(0.8)
     state = client.post("/api/robot/estop", headers=AUTH).json()
     assert state["estop"]["latched"] and "stop_controller" in panda.log
@@ -142,8 +147,9 @@ def test_estop_during_a_hardware_trial_stops_the_controller(client, export_dir):
 
 def test_unreachable_robot_is_one_line_and_nothing_is_written(tmp_path, hardware, monkeypatch):
     monkeypatch.setattr(panda_connect, "FCI_COMMAND_PORT", free_port())  # nothing listens there
-    settings = Settings(data_dir=tmp_path / "data", robot_backend="real", hardware_config=hardware, viser=False,
-                        operator_token=TOKEN)
+    settings = Settings(
+        data_dir=tmp_path / "data", robot_backend="real", hardware_config=hardware, viser=False, operator_token=TOKEN
+    )
     with TestClient(create_app(settings)) as client:
         hw = client.get("/api/robot/state").json()["hardware"]
         assert hw["connected"] is False

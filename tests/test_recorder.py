@@ -7,12 +7,12 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from tactilab.backend.demos.collection import collect, plan_items, thesis_counts, thesis_plan, tiny_plan
 from tactilab.backend.demos.catalog import UnknownPoseLabel, dataset_stats, list_demos
+from tactilab.backend.demos.collection import collect, plan_items, thesis_counts, thesis_plan, tiny_plan
 from tactilab.backend.demos.recorder import DemoRequest, NoRecording, Recorder, RecordingInProgress
 from tactilab.backend.storage.db import default_database_url, init_db
-from tactilab.policy.episodes.writer import EpisodeReader
 from tactilab.backend.storage.models import DemoRow
+from tactilab.policy.episodes.writer import EpisodeReader
 
 
 @pytest.fixture()

@@ -7,8 +7,8 @@ import json
 
 import numpy as np
 import pytest
-
 from helpers.rosbags_fixture import T0_S, TOPICS, franka_pose, topic_map_toml, write_ros1_bag, write_ros2_bag
+
 from tactilab.app.cli import main
 from tactilab.backend.demos.catalog import list_demos
 from tactilab.backend.storage.db import init_db
@@ -19,14 +19,30 @@ from tactilab.robot.drivers.gelsight_mini import GelSightMiniConfig, to_recordin
 def _import(tmp_path, bags, labels, capsys, topics=None):
     (tmp_path / "map.toml").write_text(topic_map_toml(labels, topics))
     data = tmp_path / "data"
-    rc = main(["dataset", "import-rosbag", *map(str, bags), "--dataset", "ros", "--topics", str(tmp_path / "map.toml"),
-               "--data-dir", str(data), "--json"])
+    rc = main(
+        [
+            "dataset",
+            "import-rosbag",
+            *map(str, bags),
+            "--dataset",
+            "ros",
+            "--topics",
+            str(tmp_path / "map.toml"),
+            "--data-dir",
+            str(data),
+            "--json",
+        ]
+    )
     out, err = capsys.readouterr()
     return rc, out, err, data
 
 
 def test_ros1_and_ros2_bags_import_as_demos_with_native_rates_and_stamps(tmp_path, capsys):
-    bags = [write_ros1_bag(tmp_path / "a.bag"), write_ros2_bag(tmp_path / "b", mcap=True), write_ros2_bag(tmp_path / "c", mcap=False)]
+    bags = [
+        write_ros1_bag(tmp_path / "a.bag"),
+        write_ros2_bag(tmp_path / "b", mcap=True),
+        write_ros2_bag(tmp_path / "c", mcap=False),
+    ]
     labels = [("a.bag", 14, 10, "lit"), ("b", 7, -20, "broken"), ("c", 21, 30, "unlabelled")]
     rc, out, err, data = _import(tmp_path, bags, labels, capsys)
     assert rc == 0, err
@@ -34,7 +50,10 @@ def test_ros1_and_ros2_bags_import_as_demos_with_native_rates_and_stamps(tmp_pat
     assert len(summary["imported"]) == 3
     demos = list_demos(init_db(f"sqlite:///{data}/tactilab.db"), "ros")
     assert [(d.coverage_class_mm, d.angle_class_deg, d.outcome, d.status) for d in demos] == [
-        (14, 10, "lit", "complete"), (7, -20, "broken", "complete"), (21, 30, "unlabelled", "complete")]
+        (14, 10, "lit", "complete"),
+        (7, -20, "broken", "complete"),
+        (21, 30, "unlabelled", "complete"),
+    ]
     for demo in demos:
         reader = EpisodeReader(data / demo.episode_path)
         assert sorted(reader.streams()) == ["evetac", "evetac_events", "gelsight", "proprio", "realsense"]
@@ -82,8 +101,11 @@ def _check_events(reader):
     ("case", "expected"),
     [
         ("missing_topic", "topic /camera/color/image_raw (realsense) is not in the bag"),
-        ("wrong_type", "bad.bag: topic /cartesian_impedance_example_controller/equilibrium_pose (impedance_target) is "
-                       "sensor_msgs/msg/Image, expected geometry_msgs/msg/PoseStamped"),
+        (
+            "wrong_type",
+            "bad.bag: topic /cartesian_impedance_example_controller/equilibrium_pose (impedance_target) is "
+            "sensor_msgs/msg/Image, expected geometry_msgs/msg/PoseStamped",
+        ),
         ("no_messages", "topic /capture_node/events (evetac) has no messages"),
         ("stamps_back", "goes back"),
         ("no_label", "no label in"),
@@ -123,9 +145,8 @@ def _images_on_target_topic():
 
 def _bag_with_silent_topic(path):
     """A ROS 1 bag whose event topic is declared but has no message."""
-    from rosbags.rosbag1 import Writer
-
     from helpers.rosbags_fixture import demo_messages, typestore
+    from rosbags.rosbag1 import Writer
 
     store = typestore(ros1=True)
     messages = [m for m in demo_messages(store, seconds=0.2) if m[0] != TOPICS["evetac"]]

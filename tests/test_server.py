@@ -22,7 +22,10 @@ def test_serve_starts_on_loopback_and_reports_health(tmp_path):
     env = {**os.environ, "TACTILAB_DATA_DIR": str(tmp_path / "data")}
     proc = subprocess.Popen(
         [sys.executable, "-m", "tactilab.app.cli", "serve", "--port", str(port), "--viser-port", str(viser_port)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
     )
     try:
         deadline = time.monotonic() + 30

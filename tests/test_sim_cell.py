@@ -10,17 +10,18 @@ import math
 
 import numpy as np
 import pytest
-
 from conftest import DEMO_POSE, DEMO_SEED, record_streams
+
 from tactilab.robot.control.interpolation import slerp
 from tactilab.robot.interfaces import RobotMode, RobotState, WorkCell
 from tactilab.robot.registry import build_workcell
-from tactilab.robot.sim.sim_bench import run_demo
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
-from tactilab.robot.sim.demonstrator import Demonstrator, Phase as DemoPhase, min_jerk
+from tactilab.robot.sim.demonstrator import Demonstrator, min_jerk
+from tactilab.robot.sim.demonstrator import Phase as DemoPhase
 from tactilab.robot.sim.match_physics import MatchEvents
 from tactilab.robot.sim.outcome import Outcome, classify
 from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind, Phase
+from tactilab.robot.sim.sim_bench import run_demo
 
 SENSORS = ("gelsight", "evetac", "realsense")
 _EVETAC = SimCellConfig().evetac
@@ -42,8 +43,7 @@ def test_same_seed_gives_same_outcome_times_and_bit_identical_frames(recorded_de
     and rendering the sensors or not never changes the physics."""
     cell, demo, log = recorded_demo
     logs: list[dict] = []
-    again, demo_again, _ = run_demo(DEMO_POSE, DEMO_SEED, SimCellConfig(),
-                                    lambda c, d: logs.append(record_streams(c, d)))
+    again, demo_again, _ = run_demo(DEMO_POSE, DEMO_SEED, SimCellConfig(), lambda c, d: logs.append(record_streams(c, d)))
     log_again = logs[0]
     assert again.result().as_dict() == cell.result().as_dict()
     assert demo_again.phase_log == demo.phase_log
@@ -97,8 +97,15 @@ def assert_successful_demo(cell: SimWorkCell, demo: Demonstrator) -> None:
     assert [name for name, _ in demo.phase_log] == EXPECTED_PHASES
     assert np.all(np.diff([t for _, t in demo.phase_log]) > 0)
     assert demo.phase_log[-1][1] == pytest.approx(result.end_t_s)
-    assert set(result.as_dict()) >= {"outcome", "success", "first_contact_t_s", "ignition_t_s", "break_t_s",
-                                     "end_t_s", "safety_reason"}
+    assert set(result.as_dict()) >= {
+        "outcome",
+        "success",
+        "first_contact_t_s",
+        "ignition_t_s",
+        "break_t_s",
+        "end_t_s",
+        "safety_reason",
+    }
 
 
 @pytest.mark.parametrize("pose, seed", [(MatchPose(7.0, -20.0), 1), (MatchPose(21.0, 30.0), 2)])
@@ -272,26 +279,32 @@ def test_huge_external_force_triggers_safety_stop(fast_config):
 STRUCK = dict(first_contact_t_s=1.0, first_strip_contact_t_s=1.1, strip_slide_m=0.05)
 
 
-@pytest.mark.parametrize("ev, finished, safety, expected", [
-    (MatchEvents(**STRUCK, ignition_t_s=1.5), True, None, Outcome.LIT),
-    (MatchEvents(**STRUCK, ignition_t_s=1.5, break_t_s=1.8), True, None, Outcome.LIT),  # lit first, broke later
-    (MatchEvents(**STRUCK, ignition_t_s=1.5), True, "contact force", Outcome.LIT),  # lit before the stop
-    (MatchEvents(**STRUCK, break_t_s=1.4), True, None, Outcome.BROKEN),
-    (MatchEvents(**STRUCK, break_t_s=1.4), True, "contact force", Outcome.SAFETY_STOP),
-    (MatchEvents(), True, None, Outcome.NO_CONTACT),
-    (MatchEvents(), False, None, Outcome.NO_CONTACT),
-    (MatchEvents(**STRUCK), False, None, Outcome.TIMEOUT),
-    (MatchEvents(first_contact_t_s=1.0), True, None, Outcome.MISSED_STRIP),
-    (MatchEvents(**{**STRUCK, "strip_slide_m": 0.002}), True, None, Outcome.MISSED_STRIP),  # barely on the strip
-    (MatchEvents(**STRUCK), True, None, Outcome.WEAK_STRIKE),
-    (MatchEvents(), False, "e-stop", Outcome.SAFETY_STOP),
-])
+@pytest.mark.parametrize(
+    "ev, finished, safety, expected",
+    [
+        (MatchEvents(**STRUCK, ignition_t_s=1.5), True, None, Outcome.LIT),
+        (MatchEvents(**STRUCK, ignition_t_s=1.5, break_t_s=1.8), True, None, Outcome.LIT),  # lit first, broke later
+        (MatchEvents(**STRUCK, ignition_t_s=1.5), True, "contact force", Outcome.LIT),  # lit before the stop
+        (MatchEvents(**STRUCK, break_t_s=1.4), True, None, Outcome.BROKEN),
+        (MatchEvents(**STRUCK, break_t_s=1.4), True, "contact force", Outcome.SAFETY_STOP),
+        (MatchEvents(), True, None, Outcome.NO_CONTACT),
+        (MatchEvents(), False, None, Outcome.NO_CONTACT),
+        (MatchEvents(**STRUCK), False, None, Outcome.TIMEOUT),
+        (MatchEvents(first_contact_t_s=1.0), True, None, Outcome.MISSED_STRIP),
+        (MatchEvents(**{**STRUCK, "strip_slide_m": 0.002}), True, None, Outcome.MISSED_STRIP),  # barely on the strip
+        (MatchEvents(**STRUCK), True, None, Outcome.WEAK_STRIKE),
+        (MatchEvents(), False, "e-stop", Outcome.SAFETY_STOP),
+    ],
+)
 def test_classify(ev, finished, safety, expected):
     """Each outcome and the precedence rules (safety/break end a trial unless the match lit first)."""
     result = classify(ev, 2.0, finished, safety)
     assert result.outcome is expected and result.success == (expected is Outcome.LIT)
     assert (result.first_contact_t_s, result.ignition_t_s, result.break_t_s) == (
-        ev.first_contact_t_s, ev.ignition_t_s, ev.break_t_s)
+        ev.first_contact_t_s,
+        ev.ignition_t_s,
+        ev.break_t_s,
+    )
     assert result.end_t_s == 2.0 and result.safety_reason == safety
     assert result.as_dict()["outcome"] == expected.value
 

@@ -13,11 +13,11 @@ from pathlib import Path
 
 import cv2
 import pytest
-
 from conftest import DEMO_POSE, DEMO_SEED
-from tactilab.robot.sim.sim_bench import run_demo
+
 from tactilab.robot.sim.cell import SimCellConfig
 from tactilab.robot.sim.outcome import Outcome
+from tactilab.robot.sim.sim_bench import run_demo
 
 DEMO_ARGS = ["sim", "run", "--coverage", "14", "--angle", "10", "--seed", str(DEMO_SEED)]
 CONSOLE_SCRIPT = Path(sys.executable).with_name("tactilab")

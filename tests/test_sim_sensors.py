@@ -12,7 +12,15 @@ import numpy as np
 import pytest
 
 from tactilab.robot.sim.sensor_scene import GraspGeometry, PlateGeometry, SensorScene
-from tactilab.robot.sim.sensors import EVENT_DTYPE, EvetacConfig, GelSightConfig, RealSenseConfig, SimEvetac, SimGelSight, SimRealSense
+from tactilab.robot.sim.sensors import (
+    EVENT_DTYPE,
+    EvetacConfig,
+    GelSightConfig,
+    RealSenseConfig,
+    SimEvetac,
+    SimGelSight,
+    SimRealSense,
+)
 
 GRASP = GraspGeometry()
 PLATE = PlateGeometry()
@@ -42,10 +50,20 @@ def make_scene(
     tip = np.asarray(PLATE.center_m) + standoff_mm * 1e-3 * PLATE.normal
     ee = tip - rotation @ GRASP.tip_offset_in_ee(angle, coverage)
     return SensorScene(
-        t_s=t_s, match_angle_rad=angle, match_coverage_m=coverage, grip_force_n=grip_n,
-        pad_normal_load_n=normal_n, pad_shear_n=np.asarray(shear_n, float), sliding_speed_m_per_s=speed_m_per_s,
-        in_contact=normal_n > 0.0, tip_normal_force_n=normal_n, ee_accel_m_per_s2=np.asarray(accel, float),
-        ee_position_m=ee, ee_rotation=rotation, tip_position_m=tip, **flags,
+        t_s=t_s,
+        match_angle_rad=angle,
+        match_coverage_m=coverage,
+        grip_force_n=grip_n,
+        pad_normal_load_n=normal_n,
+        pad_shear_n=np.asarray(shear_n, float),
+        sliding_speed_m_per_s=speed_m_per_s,
+        in_contact=normal_n > 0.0,
+        tip_normal_force_n=normal_n,
+        ee_accel_m_per_s2=np.asarray(accel, float),
+        ee_position_m=ee,
+        ee_rotation=rotation,
+        tip_position_m=tip,
+        **flags,
     )
 
 
@@ -181,8 +199,7 @@ def test_evetac_does_not_show_static_pose():
     for angle, coverage in ((-20.0, 7.0), (30.0, 21.0)):
         sensor = SimEvetac(EvetacConfig(), GRASP, np.random.default_rng(3))
         sensor.reset(make_scene(angle, coverage, 2.0, (1.0, 0.0)))
-        outputs = run_windows(sensor, [make_scene(angle, coverage, 2.0, (1.0, 0.0), t_s=(k + 1) * WINDOW_S)
-                                       for k in range(5)])
+        outputs = run_windows(sensor, [make_scene(angle, coverage, 2.0, (1.0, 0.0), t_s=(k + 1) * WINDOW_S) for k in range(5)])
         assert max(len(e) for _, e in outputs) <= 3 * NOISE_MEAN
         frames.append(np.stack([f for f, _ in outputs]))
     # Both poses: sparse noise only, no imprint — the frames differ only at noise pixels.
@@ -203,7 +220,7 @@ def colour_mask(image: np.ndarray, rgb: tuple[int, int, int], tolerance: float =
 
 def centre_crop(image: np.ndarray, size: int = 180) -> np.ndarray:
     h, w = image.shape[:2]
-    return image[(h - size) // 2:(h + size) // 2, (w - size) // 2:(w + size) // 2]
+    return image[(h - size) // 2 : (h + size) // 2, (w - size) // 2 : (w + size) // 2]
 
 
 def test_realsense_blackout_is_black():
@@ -235,8 +252,9 @@ def test_realsense_shows_match_and_fingers():
 def test_realsense_broken_match_is_a_stub():
     cfg = RealSenseConfig()
     whole = colour_mask(small_realsense().render(make_scene(0.0, 14.0)), cfg.wood_rgb).sum()
-    stub = colour_mask(small_realsense().render(make_scene(0.0, 14.0, broken=True, broken_free_length_m=0.02)),
-                       cfg.wood_rgb).sum()
+    stub = colour_mask(
+        small_realsense().render(make_scene(0.0, 14.0, broken=True, broken_free_length_m=0.02)), cfg.wood_rgb
+    ).sum()
     assert 0 < stub < 0.6 * whole
 
 
@@ -264,8 +282,19 @@ def test_same_seed_same_frames(sensor_kind):
             return SimEvetac(EvetacConfig(), GRASP, rng)
         return SimRealSense(RealSenseConfig(), GRASP, PLATE, rng)
 
-    scenes = [make_scene(5.0, 12.0, normal_n=1.0 * k, shear_n=(0.5, 0.2 * k), speed_m_per_s=0.1 * (k > 2),
-                         t_s=(k + 1) * WINDOW_S, lit=k > 3, flame_age_s=0.1) for k in range(6)]
+    scenes = [
+        make_scene(
+            5.0,
+            12.0,
+            normal_n=1.0 * k,
+            shear_n=(0.5, 0.2 * k),
+            speed_m_per_s=0.1 * (k > 2),
+            t_s=(k + 1) * WINDOW_S,
+            lit=k > 3,
+            flame_age_s=0.1,
+        )
+        for k in range(6)
+    ]
     runs = []
     for seed in (7, 7, 8):
         sensor = build(seed)

@@ -30,7 +30,9 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     data_dir.mkdir()
     state_path = data_dir / "studies" / "tiny" / "study.json"
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
-    proc = subprocess.Popen(study_cmd(data_dir), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    proc = subprocess.Popen(
+        study_cmd(data_dir), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+    )
     sessions = init_db(default_database_url(data_dir))
     deadline = time.monotonic() + 240
     killed_in = None
@@ -103,11 +105,26 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     assert {"mean_success", "heatmaps", "marginals", "outcomes", "robustness", "pose_recovery"} <= set(report["figures"])
     assert {k: sum(v.values()) for k, v in report["outcomes_by_combo"].items()} == report["trials_by_combo"]
     assert report["pose_recovery"]["gelsight+evetac"]["poses"] == 18
-    printed = subprocess.run(study_cmd(data_dir, "--json")[:3] + ["study", "report", "--plan", "tiny", "--data-dir", str(data_dir), "--json"],
-                             env=env, capture_output=True, text=True, timeout=60)
+    printed = subprocess.run(
+        study_cmd(data_dir, "--json")[:3] + ["study", "report", "--plan", "tiny", "--data-dir", str(data_dir), "--json"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     last = json.loads(printed.stdout.strip().splitlines()[-1])
-    assert {"success_by_combo", "success_grid", "robustness", "eval_trials_per_hour", "stage_minutes", "success_ci95",
-            "seeds", "success_by_seed", "success_at_latency", "train_minutes"} <= set(last)
+    assert {
+        "success_by_combo",
+        "success_grid",
+        "robustness",
+        "eval_trials_per_hour",
+        "stage_minutes",
+        "success_ci95",
+        "seeds",
+        "success_by_seed",
+        "success_at_latency",
+        "train_minutes",
+    } <= set(last)
 
 
 def test_stage_minutes_count_running_time_only(tmp_path):

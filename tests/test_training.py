@@ -24,11 +24,18 @@ import torch
 from tactilab.app.cli_train import main as cli_train_main
 from tactilab.backend.demos.collection import collect
 from tactilab.backend.storage.db import default_database_url, init_db
+from tactilab.backend.training.demo_source import demos_for
 from tactilab.policy.train import runlog
 from tactilab.policy.train.checkpoint import load_checkpoint, load_policy
-from tactilab.policy.train.evaluation import action_errors, eval_indices, evaluate_sums, executed_steps, finalize, quaternion_angle_deg
+from tactilab.policy.train.evaluation import (
+    action_errors,
+    eval_indices,
+    evaluate_sums,
+    executed_steps,
+    finalize,
+    quaternion_angle_deg,
+)
 from tactilab.policy.train.optim import EMA, cosine_with_warmup
-from tactilab.backend.training.demo_source import demos_for
 from tactilab.policy.train.trainer import TrainConfig, derive_seed, open_datasets, train
 
 TINY = {
@@ -51,9 +58,27 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def tiny_cli_args(data_dir: Path, run_dir: Path, epochs: int = EPOCHS, sensors: str = "realsense,gelsight,evetac") -> list[str]:
-    args = ["--dataset", "tiny", "--data-dir", str(data_dir), "--run-dir", str(run_dir), "--epochs", str(epochs),
-            "--batch-size", str(BATCH), "--eval-samples", str(EVAL_SAMPLES), "--device", "cpu", "--threads", "1",
-            "--sensors", sensors, "--json"]
+    args = [
+        "--dataset",
+        "tiny",
+        "--data-dir",
+        str(data_dir),
+        "--run-dir",
+        str(run_dir),
+        "--epochs",
+        str(epochs),
+        "--batch-size",
+        str(BATCH),
+        "--eval-samples",
+        str(EVAL_SAMPLES),
+        "--device",
+        "cpu",
+        "--threads",
+        "1",
+        "--sensors",
+        sensors,
+        "--json",
+    ]
     for k, v in TINY.items():
         args += ["--set", f"{k}={v}"]
     return args
@@ -62,9 +87,19 @@ def tiny_cli_args(data_dir: Path, run_dir: Path, epochs: int = EPOCHS, sensors: 
 def tiny_config(data_dir: Path, run_dir: Path, epochs: int = EPOCHS, sensors=("realsense", "gelsight", "evetac")) -> TrainConfig:
     # One thread: on a shared 2-core machine two spinning OpenMP threads slow down ~10x
     # as soon as another process competes for the cores.
-    return TrainConfig(dataset="tiny", preset="cpu", preset_overrides=dict(TINY), epochs=epochs, batch_size=BATCH,
-                       eval_max_samples=EVAL_SAMPLES, data_dir=data_dir, run_dir=run_dir, device="cpu",
-                       sensors=tuple(sensors), num_threads=1)
+    return TrainConfig(
+        dataset="tiny",
+        preset="cpu",
+        preset_overrides=dict(TINY),
+        epochs=epochs,
+        batch_size=BATCH,
+        eval_max_samples=EVAL_SAMPLES,
+        data_dir=data_dir,
+        run_dir=run_dir,
+        device="cpu",
+        sensors=tuple(sensors),
+        num_threads=1,
+    )
 
 
 def subprocess_env() -> dict:
@@ -92,8 +127,14 @@ def uninterrupted(tiny_data, tmp_path_factory):
 
     def progress(event):
         if event["kind"] == "epoch":
-            seen.append((event["epoch"], [r["epoch"] for r in runlog.read_metrics(run_dir)], runlog.read_status(run_dir),
-                         load_checkpoint(run_dir / "latest.pt")["epoch"]))
+            seen.append(
+                (
+                    event["epoch"],
+                    [r["epoch"] for r in runlog.read_metrics(run_dir)],
+                    runlog.read_status(run_dir),
+                    load_checkpoint(run_dir / "latest.pt")["epoch"],
+                )
+            )
 
     config = tiny_config(tiny_data, run_dir)
     summary = train(config, progress, demos=demos_for(config))
@@ -132,7 +173,17 @@ def test_metrics_status_and_checkpoint_are_written_every_epoch(uninterrupted):
         assert status["state"] == "running" and status["pid"] == os.getpid()
         assert status["progress"] == pytest.approx(epoch / EPOCHS)
     rows = runlog.read_metrics(run_dir)
-    keys = {"epoch", "step", "train_loss", "test_loss", "test_action_mse_mm", "test_action_err_deg", "lr", "epoch_s", "samples_per_s"}
+    keys = {
+        "epoch",
+        "step",
+        "train_loss",
+        "test_loss",
+        "test_action_mse_mm",
+        "test_action_err_deg",
+        "lr",
+        "epoch_s",
+        "samples_per_s",
+    }
     assert all(keys <= set(r) and all(r[k] is not None for k in keys) for r in rows)
     assert rows[-1]["step"] == summary["steps"] == EPOCHS * 7  # 249 samples, batch 32, drop_last
     assert rows[-1]["train_loss"] < rows[0]["train_loss"]
@@ -159,8 +210,13 @@ def test_best_checkpoint_is_chosen_by_sampled_action_error(uninterrupted):
     datasets, _, _ = open_datasets(config, policy.preset, demos_for(config))
     ds = datasets.train
     sums = evaluate_sums(
-        policy, ds, eval_indices(len(ds), EVAL_SAMPLES), normalizers.lowdim["action"],
-        executed_steps(policy.obs_horizon, policy.action_horizon, policy.pred_horizon), BATCH, torch.device("cpu"),
+        policy,
+        ds,
+        eval_indices(len(ds), EVAL_SAMPLES),
+        normalizers.lowdim["action"],
+        executed_steps(policy.obs_horizon, policy.action_horizon, policy.pred_horizon),
+        BATCH,
+        torch.device("cpu"),
         seed=derive_seed(0, "eval", 0),
     )
     again = finalize(sums)
@@ -196,8 +252,14 @@ def test_resume_after_sigkill_gives_the_uninterrupted_losses(tiny_data, uninterr
     status = runlog.read_status(run_dir)
     assert status["state"] == "failed" and status["stale"]  # the dashboard sees the dead job
 
-    res = subprocess.run([sys.executable, "-m", "tactilab.app.cli_train", "--resume", str(run_dir), "--json"],
-                         cwd=tmp_path, env=subprocess_env(), capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "tactilab.app.cli_train", "--resume", str(run_dir), "--json"],
+        cwd=tmp_path,
+        env=subprocess_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     summary = json.loads(res.stdout.strip().splitlines()[-1])
     assert summary["state"] == "finished" and summary["epochs"] == EPOCHS and summary["resumed_from_epoch"] == killed_at
@@ -217,8 +279,16 @@ def test_resume_after_sigkill_gives_the_uninterrupted_losses(tiny_data, uninterr
 
 def test_two_gloo_processes_through_torchrun(tiny_data, tmp_path):
     run_dir = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           "-m", "tactilab.backend.training.torchrun_worker", *tiny_cli_args(tiny_data, run_dir, epochs=1, sensors="evetac")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        "-m",
+        "tactilab.backend.training.torchrun_worker",
+        *tiny_cli_args(tiny_data, run_dir, epochs=1, sensors="evetac"),
+    ]
     res = subprocess.run(cmd, cwd=tmp_path, env=subprocess_env(), capture_output=True, text=True, timeout=180)
     assert res.returncode == 0, res.stderr[-3000:]
     lines = [json.loads(line) for line in res.stdout.splitlines() if line.startswith("{")]
@@ -254,7 +324,9 @@ def test_two_gloo_processes_through_torchrun(tiny_data, tmp_path):
 )
 def test_cli_bad_input_exits_2_with_one_line(tiny_data, tmp_path, capsys, extra, message):
     extra = [str(tmp_path / "NOWHERE") if a == "NOWHERE" else a for a in extra]
-    code = cli_train_main([*extra, "--data-dir", str(tiny_data), "--run-dir", str(tmp_path / "run")] if "--resume" not in extra else extra)
+    code = cli_train_main(
+        [*extra, "--data-dir", str(tiny_data), "--run-dir", str(tmp_path / "run")] if "--resume" not in extra else extra
+    )
     err = capsys.readouterr().err.strip()
     assert code == 2
     assert err.count("\n") == 0 and err.startswith("error: ") and message in err, err
@@ -292,8 +364,9 @@ def test_bench_train_reports_samples_per_s():
 
     tiny = get_preset("cpu").replace(**TINY, batch_size=8)
     light = tiny.replace(name="tiny-light-flow", encoder="light", head="flow")
-    r = bench_train(tiny, steps=2, warmup_steps=1, sensors=("evetac",), n_episodes=1, episode_s=2.0, num_threads=1,
-                    compare=(light,))
+    r = bench_train(
+        tiny, steps=2, warmup_steps=1, sensors=("evetac",), n_episodes=1, episode_s=2.0, num_threads=1, compare=(light,)
+    )
     assert r["samples_per_s"] > 0 and r["batch_size"] == 8 and r["sensors"] == ["evetac"]
     assert 0.0 <= r["fetch_share"] <= 1.0 and r["steps"] == 2
     other = r["presets"]["tiny-light-flow"]  # timed in the same run, interleaved

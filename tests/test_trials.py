@@ -8,10 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from tactilab.backend.views.live_sources import CellSource
-from tactilab.backend.cell.supervisor import ActivityConflict, CellSupervisor
+from tactilab.backend.cell.supervisor import ActivityConflict, CellSupervisor, EStopped
 from tactilab.backend.trials.campaign import STANDARD_PERTURBATIONS, standard_perturbation
 from tactilab.backend.trials.rollout import RolloutConfig, run_policy_trial
+from tactilab.backend.views.live_sources import CellSource
 from tactilab.policy.export.untrained import cached_export
 from tactilab.policy.runtime import OnnxPolicy
 from tactilab.robot.sim.cell import MatchPose
@@ -71,8 +71,13 @@ def test_ensembling_blends_the_chunks_the_arm_follows(policy):
 
     def trial(decay):
         seen = []
-        rec = run_policy_trial(policy, MatchPose(14.0, 10.0), seed=5, config=RolloutConfig(time_limit_s=0.6, ensemble_decay=decay),
-                               on_progress=lambda cell, _last: seen.append(cell.robot.active_target.copy()))
+        rec = run_policy_trial(
+            policy,
+            MatchPose(14.0, 10.0),
+            seed=5,
+            config=RolloutConfig(time_limit_s=0.6, ensemble_decay=decay),
+            on_progress=lambda cell, _last: seen.append(cell.robot.active_target.copy()),
+        )
         targets[decay] = np.asarray(seen)
         return rec
 
@@ -118,8 +123,14 @@ def test_estop_while_inference_hangs_holds_the_robot_from_the_next_tick(policy):
     result = {}
 
     def run():
-        result["rec"] = run_policy_trial(slow, MatchPose(7.0, 0.0), seed=1, config=RolloutConfig(time_limit_s=5.0),
-                                         stop=stop.is_set, on_cell=lambda c: (cells.append(c), runtime.show_cell(c)))
+        result["rec"] = run_policy_trial(
+            slow,
+            MatchPose(7.0, 0.0),
+            seed=1,
+            config=RolloutConfig(time_limit_s=5.0),
+            stop=stop.is_set,
+            on_cell=lambda c: (cells.append(c), runtime.show_cell(c)),
+        )
         runtime.release(activity)
 
     thread = threading.Thread(target=run)
@@ -133,7 +144,7 @@ def test_estop_while_inference_hangs_holds_the_robot_from_the_next_tick(policy):
     rec = result["rec"]
     assert rec.stopped_early and cell.tick - tick_at_estop <= 1
     assert runtime.activity is None and runtime.status()["estop"]["latched"]
-    with pytest.raises(Exception):
+    with pytest.raises(EStopped):
         runtime.claim("trial")  # latched until reset
     runtime.reset()
     assert cell.robot.mode.value == "impedance"

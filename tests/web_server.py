@@ -54,13 +54,27 @@ class WebServer:
 
 
 @contextlib.contextmanager
-def running_server(data_dir: Path, viser: bool = False, idle_cell: bool = True, realtime: bool = False,
-                   startup_timeout_s: float = 60.0, **settings) -> Iterator[WebServer]:
+def running_server(
+    data_dir: Path,
+    viser: bool = False,
+    idle_cell: bool = True,
+    realtime: bool = False,
+    startup_timeout_s: float = 60.0,
+    **settings,
+) -> Iterator[WebServer]:
     """Serve a fresh app on ``data_dir``; yields a :class:`WebServer` and shuts it down after.
     ``settings``: further :class:`Settings` fields (e.g. ``robot_backend="real"``)."""
     port = free_port()
-    settings = Settings(data_dir=Path(data_dir), host="127.0.0.1", port=port, viser=viser,
-                        viser_port=free_port() if viser else 8080, idle_cell=idle_cell, operator_token=None, **settings)
+    settings = Settings(
+        data_dir=Path(data_dir),
+        host="127.0.0.1",
+        port=port,
+        viser=viser,
+        viser_port=free_port() if viser else 8080,
+        idle_cell=idle_cell,
+        operator_token=None,
+        **settings,
+    )
     app = create_app(settings, realtime=realtime)
     config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
     server = uvicorn.Server(config)

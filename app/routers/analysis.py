@@ -24,14 +24,17 @@ def parse_policy_ids(text: str | None) -> set[int] | None:
         return None
     parts = [v.strip() for v in text.split(",") if v.strip()]
     if len(parts) > MAX_POLICY_IDS or not all(v.isascii() and v.isdigit() and 1 <= int(v) <= INT64_MAX for v in parts):
-        raise Invalid(f"policy_ids: up to {MAX_POLICY_IDS} comma-separated ids from 1 to {INT64_MAX}", field="policy_ids",
-                      location="query")
+        raise Invalid(
+            f"policy_ids: up to {MAX_POLICY_IDS} comma-separated ids from 1 to {INT64_MAX}", field="policy_ids", location="query"
+        )
     return {int(v) for v in parts}
 
 
 @router.get("/results", response_model=Results)
-def results(analysis: AnalysisDep,
-            policy_ids: Annotated[str | None, Query(max_length=2000, description="comma-separated policy ids")] = None) -> dict:
+def results(
+    analysis: AnalysisDep,
+    policy_ids: Annotated[str | None, Query(max_length=2000, description="comma-separated policy ids")] = None,
+) -> dict:
     """Per sensor combination: success grid (Fig 6.2), mean (Fig 6.1), marginals (Fig 6.3), robustness (Table 6.1)."""
     return analysis.results(parse_policy_ids(policy_ids))
 
@@ -43,9 +46,12 @@ def responsiveness(trial_id: IdPath, analysis: AnalysisDep) -> dict:
 
 
 @router.get("/pose-recovery/{policy_id}", response_model=PoseRecovery, responses=error_responses(404))
-def cached_pose_recovery(policy_id: IdPath, analysis: AnalysisDep,
-                         seed: Annotated[int, Query(ge=0, le=MAX_SEED)] = 0,
-                         n_pca: Annotated[int, Query(ge=1, le=16)] = 1) -> dict:
+def cached_pose_recovery(
+    policy_id: IdPath,
+    analysis: AnalysisDep,
+    seed: Annotated[int, Query(ge=0, le=MAX_SEED)] = 0,
+    n_pca: Annotated[int, Query(ge=1, le=16)] = 1,
+) -> dict:
     """The cached similarity matrix (404 until computed with POST)."""
     return analysis.cached_pose_recovery(policy_id, seed, n_pca)
 

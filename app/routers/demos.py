@@ -60,18 +60,26 @@ def demo_timeline(demo_id: IdPath, replay: ReplayDep) -> dict:
     return replay.timeline(demo_id)
 
 
-@router.get("/{demo_id}/frames/{sensor}/{index}", response_class=Response,
-            responses={200: {"content": {"image/jpeg": {}}, "description": "the frame as JPEG"}, **GONE})
-def demo_frame(demo_id: IdPath, sensor: Literal["realsense", "gelsight", "evetac"],
-               index: Annotated[int, Path(ge=0, le=INT64_MAX)], replay: ReplayDep) -> Response:
+@router.get(
+    "/{demo_id}/frames/{sensor}/{index}",
+    response_class=Response,
+    responses={200: {"content": {"image/jpeg": {}}, "description": "the frame as JPEG"}, **GONE},
+)
+def demo_frame(
+    demo_id: IdPath,
+    sensor: Literal["realsense", "gelsight", "evetac"],
+    index: Annotated[int, Path(ge=0, le=INT64_MAX)],
+    replay: ReplayDep,
+) -> Response:
     """One recorded frame as JPEG (404 outside the recorded range)."""
     jpeg = replay.frame_jpeg(demo_id, sensor, index)
     return Response(jpeg, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
 
 
 @router.post("/{demo_id}/replay", response_model=Replay, **operator_only(404, 409, 410, 413))
-def replay_in_viser(demo_id: IdPath, replay: ReplayDep, live_view: LiveViewDep,
-                    speed: Annotated[float, Query(gt=0.0, le=10.0)] = 1.0) -> dict:
+def replay_in_viser(
+    demo_id: IdPath, replay: ReplayDep, live_view: LiveViewDep, speed: Annotated[float, Query(gt=0.0, le=10.0)] = 1.0
+) -> dict:
     """Replay the demo's joint path in the 3D view."""
     path = replay.timeline(demo_id).get("joint_path")
     if live_view is None or path is None:

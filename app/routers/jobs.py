@@ -22,8 +22,9 @@ def list_jobs(jobs: JobsDep) -> list[dict]:
 @router.post("", status_code=202, response_model=Job, **operator_only(400, 404, 409, 413))
 def start_job(body: TrainStart, jobs: JobsDep) -> dict:
     """Train a policy for one sensor combination as a background process (404: no such dataset)."""
-    return jobs.start_training(body.dataset, list(body.sensors), body.preset, body.epochs, body.max_steps, body.seed,
-                               body.preset_overrides)
+    return jobs.start_training(
+        body.dataset, list(body.sensors), body.preset, body.epochs, body.max_steps, body.seed, body.preset_overrides
+    )
 
 
 @router.get("/{job_id}", response_model=Job, responses=error_responses(404))

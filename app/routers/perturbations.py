@@ -17,8 +17,9 @@ from tactilab.backend.trials.records import MAX_PAGE
 router = APIRouter(prefix="/api", tags=["perturbations"])
 
 
-@router.post("/trials/{trial_id}/perturbations", status_code=201, response_model=Perturbation,
-             **operator_only(400, 404, 409, 413))
+@router.post(
+    "/trials/{trial_id}/perturbations", status_code=201, response_model=Perturbation, **operator_only(400, 404, 409, 413)
+)
 def add_perturbation(trial_id: IdPath, body: PerturbationIn, trials: TrialsDep) -> dict:
     """Log a perturbation of a trial; during a live simulated trial it is also applied (``applied``)."""
     return trials.apply_perturbation(trial_id, body.type, body.start, body.duration, body.magnitude)

@@ -15,8 +15,11 @@ router = APIRouter(prefix="/api/analysis", tags=["analysis"])
 
 
 @router.get("/pose-recovery/{policy_id}/status", response_model=PoseRecoveryStatus, responses=error_responses(404))
-def pose_recovery_status(policy_id: IdPath, analysis: AnalysisDep,
-                         seed: Annotated[int, Query(ge=0, le=MAX_SEED)] = 0,
-                         n_pca: Annotated[int, Query(ge=1, le=16)] = 1) -> dict:
+def pose_recovery_status(
+    policy_id: IdPath,
+    analysis: AnalysisDep,
+    seed: Annotated[int, Query(ge=0, le=MAX_SEED)] = 0,
+    n_pca: Annotated[int, Query(ge=1, le=16)] = 1,
+) -> dict:
     """``computed``: whether these settings are cached; 404 only for an unknown policy."""
     return {"policy_id": policy_id, "computed": analysis.pose_recovery_computed(policy_id, seed, n_pca)}

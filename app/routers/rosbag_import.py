@@ -11,9 +11,9 @@ from pydantic import BaseModel, Field, StringConstraints
 from tactilab.app.limits import NamePath
 from tactilab.app.security import operator_only
 from tactilab.app.services import ServicesDep
-from tactilab.backend.errors import Invalid
 from tactilab.backend.demos.rosbag_import import MAX_BAGS, BagError, import_rosbags
 from tactilab.backend.demos.rosbag_topics import TopicMapError, load_topic_map
+from tactilab.backend.errors import Invalid
 
 router = APIRouter(prefix="/api/datasets", tags=["datasets"])
 

@@ -51,8 +51,11 @@ async def state_stream(websocket: WebSocket, runtime: RuntimeDep) -> None:
         return
 
 
-@router.get("/events", response_class=StreamingResponse,
-            responses={200: {"content": {"text/event-stream": {}}, "description": "an endless event stream"}})
+@router.get(
+    "/events",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}, "description": "an endless event stream"}},
+)
 async def events(request: Request, runtime: RuntimeDep, jobs: JobsDep) -> StreamingResponse:
     """Server-sent events: ``activity`` (what runs, its progress, the e-stop) and ``jobs`` (training progress)."""
 
@@ -63,8 +66,10 @@ async def events(request: Request, runtime: RuntimeDep, jobs: JobsDep) -> Stream
             status = runtime.status()
             payloads = {"activity": {"activity": status["activity"], "estop": status["estop"]}}
             if ticks % 4 == 0:
-                payloads["jobs"] = [{"id": j["id"], "status": j["status"], "export": j["export"], "policy_id": j["policy_id"]}
-                                    for j in await asyncio.to_thread(jobs.list)]
+                payloads["jobs"] = [
+                    {"id": j["id"], "status": j["status"], "export": j["export"], "policy_id": j["policy_id"]}
+                    for j in await asyncio.to_thread(jobs.list)
+                ]
             for name, payload in payloads.items():
                 text = json.dumps(payload, default=str)
                 if last.get(name) != text:

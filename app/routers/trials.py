@@ -12,9 +12,9 @@ from tactilab.app.responses import Accepted, Campaign, Cancelling, LoggedOutcome
 from tactilab.app.schemas import CampaignStart, OutcomeIn, TrialStart
 from tactilab.app.security import operator_only
 from tactilab.app.services import RecordsDep, TrialsDep
+from tactilab.backend.analysis.intervals import rate_with_interval
 from tactilab.backend.trials.records import MAX_PAGE
 from tactilab.backend.trials.service import CampaignRequest, TrialRequest
-from tactilab.backend.analysis.intervals import rate_with_interval
 from tactilab.robot.sim.cell import THESIS_POSES, MatchPose
 from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
 
@@ -24,8 +24,10 @@ router = APIRouter(prefix="/api", tags=["trials"])
 @router.post("/trials", status_code=202, response_model=Accepted, **operator_only(400, 404, 409, 410, 413, 503))
 def start_trial(body: TrialStart, trials: TrialsDep) -> Accepted:
     """Run one trial live (real time) on the simulator; optional perturbations at trial times."""
-    schedule = tuple(Perturbation(PerturbationKind(p.type), duration_s=p.duration, magnitude=p.magnitude, at_s=p.start or 0.0)
-                     for p in body.perturbations)
+    schedule = tuple(
+        Perturbation(PerturbationKind(p.type), duration_s=p.duration, magnitude=p.magnitude, at_s=p.start or 0.0)
+        for p in body.perturbations
+    )
     trial_id = trials.start_trial(TrialRequest(body.policy_id, body.coverage_mm, body.angle_deg, body.seed, schedule))
     return Accepted(id=trial_id, status="running")
 
@@ -37,9 +39,13 @@ def stop_trial(trials: TrialsDep) -> dict:
 
 
 @router.get("/trials", response_model=list[Trial])
-def list_trials(records: RecordsDep, policy_id: IdQuery = None, campaign_id: IdQuery = None,
-                limit: Annotated[int, Query(ge=1, le=MAX_PAGE)] = 200,
-                offset: Annotated[int, Query(ge=0, le=2**62)] = 0) -> list[dict]:
+def list_trials(
+    records: RecordsDep,
+    policy_id: IdQuery = None,
+    campaign_id: IdQuery = None,
+    limit: Annotated[int, Query(ge=1, le=MAX_PAGE)] = 200,
+    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+) -> list[dict]:
     return records.list(policy_id, campaign_id, limit, offset)
 
 
@@ -64,8 +70,9 @@ def tallies(records: RecordsDep, campaign_id: IdQuery = None) -> list[dict]:
 def start_campaign(body: CampaignStart, trials: TrialsDep) -> Accepted:
     """Policy × poses × N trials in worker processes, as fast as the CPU allows."""
     poses = tuple(MatchPose(p.coverage_mm, p.angle_deg) for p in body.poses) if body.poses else THESIS_POSES
-    cid = trials.start_campaign(CampaignRequest(body.policy_id, poses, body.trials_per_pose, body.perturbation, body.seed,
-                                                body.workers, body.name))
+    cid = trials.start_campaign(
+        CampaignRequest(body.policy_id, poses, body.trials_per_pose, body.perturbation, body.seed, body.workers, body.name)
+    )
     return Accepted(id=cid, status="running")
 
 

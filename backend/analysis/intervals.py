@@ -32,8 +32,12 @@ def wilson_interval(successes: float, n: int, z: float = Z_95) -> tuple[float, f
 def rate_with_interval(successes: float, n: int) -> dict:
     """``{"rate", "successes", "n", "ci95"}`` of one success count (rate and interval None at n = 0)."""
     ci = wilson_interval(successes, n)
-    return {"rate": successes / n if n else None, "successes": successes, "n": int(n),
-            "ci95": None if ci is None else [round(ci[0], 4), round(ci[1], 4)]}
+    return {
+        "rate": successes / n if n else None,
+        "successes": successes,
+        "n": int(n),
+        "ci95": None if ci is None else [round(ci[0], 4), round(ci[1], 4)],
+    }
 
 
 def seed_spread(rates: Sequence[float | None]) -> dict:
@@ -44,8 +48,13 @@ def seed_spread(rates: Sequence[float | None]) -> dict:
         return {"mean": None, "sd": None, "min": None, "max": None, "seeds": 0}
     mean = sum(vals) / len(vals)
     sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else None
-    return {"mean": round(mean, 4), "sd": None if sd is None else round(sd, 4), "min": min(vals), "max": max(vals),
-            "seeds": len(vals)}
+    return {
+        "mean": round(mean, 4),
+        "sd": None if sd is None else round(sd, 4),
+        "min": min(vals),
+        "max": max(vals),
+        "seeds": len(vals),
+    }
 
 
 def interval_text(successes: float, n: int) -> str:

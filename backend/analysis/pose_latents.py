@@ -80,8 +80,13 @@ class PoseLatents:
         return out
 
 
-def hold_and_capture(pose: MatchPose, sensors: Sequence[str], seed: int = 0, settle_s: float = DEFAULT_SETTLE_S,
-                     cell_config: SimCellConfig | None = None) -> tuple[dict, dict[str, float]]:
+def hold_and_capture(
+    pose: MatchPose,
+    sensors: Sequence[str],
+    seed: int = 0,
+    settle_s: float = DEFAULT_SETTLE_S,
+    cell_config: SimCellConfig | None = None,
+) -> tuple[dict, dict[str, float]]:
     """Build the cell for ``pose`` (no grasp error), hold the robot at home for ``settle_s``
     s of simulated time, and return ``(observation, frame times)``: the observation is
     ``{sensor: latest raw frame, "ee_pose": (7,)}`` as :meth:`OnnxPolicy.observe` takes it,

@@ -35,7 +35,7 @@ class AnalysisService:
         """λ per modality over the trial with first contact / ignition / end markers."""
         trial = self.records.get(trial_id)
         arrays = self.records.arrays(trial_id)
-        latents = {k[len("latent_"):]: v for k, v in arrays.items() if k.startswith("latent_")}
+        latents = {k[len("latent_") :]: v for k, v in arrays.items() if k.startswith("latent_")}
         policy = get_policy(self.sessions, trial["policy_id"])
         if "t_s" not in arrays or not latents:
             raise Conflict(f"trial {trial_id} stored no per-inference latents; λ needs them")
@@ -47,8 +47,9 @@ class AnalysisService:
             "trial": trial,
             "t_s": np.asarray(t).tolist(),
             "lambda": {k: np.asarray(v).tolist() for k, v in lambdas.items()},
-            "figure": figures_analysis.responsiveness_figure(t, lambdas, trial["events"],
-                                                             title=f"Trial {trial_id}: temporal responsiveness λ"),
+            "figure": figures_analysis.responsiveness_figure(
+                t, lambdas, trial["events"], title=f"Trial {trial_id}: temporal responsiveness λ"
+            ),
         }
 
     def cached_pose_recovery(self, policy_id: int, seed: int, n_pca: int) -> dict:
@@ -72,12 +73,15 @@ class AnalysisService:
 
         policy = require_export(get_policy(self.sessions, policy_id))
         result = collect_pose_latents(policy.export_dir, seed=seed, n_pca=n_pca)
-        value = _jsonable({
-            "policy": policy.as_dict(),
-            **result.to_dict(include_latents=False),
-            "figure": figures_analysis.pose_similarity_heatmap(result.similarity, result.labels, sensors=policy.sensors,
-                                                               title=f"Pose similarity: {policy.combo}"),
-        })
+        value = _jsonable(
+            {
+                "policy": policy.as_dict(),
+                **result.to_dict(include_latents=False),
+                "figure": figures_analysis.pose_similarity_heatmap(
+                    result.similarity, result.labels, sensors=policy.sensors, title=f"Pose similarity: {policy.combo}"
+                ),
+            }
+        )
         with self.sessions() as session, session.begin():
             session.merge(AnalysisCacheRow(key=_cache_key(policy_id, seed, n_pca), value=value))
         return value

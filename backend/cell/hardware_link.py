@@ -13,10 +13,10 @@ import threading
 from typing import Any
 
 from tactilab.backend.errors import Conflict, Unavailable
+from tactilab.backend.views.live_sources import CellSource
 from tactilab.robot.drivers.errors import DeviceUnavailable
 from tactilab.robot.interfaces import WorkCell
 from tactilab.robot.registry import build_workcell
-from tactilab.backend.views.live_sources import CellSource
 
 
 class HardwareUnavailable(Unavailable):

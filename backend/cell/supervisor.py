@@ -22,12 +22,12 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from tactilab.backend.errors import Conflict
-from tactilab.robot.interfaces import WorkCell
-from tactilab.robot.sim.cell import SimCellConfig, SimWorkCell
 from tactilab.backend.cell.hardware_link import HardwareLink, HardwareSource
 from tactilab.backend.cell.latch import LatchFile
+from tactilab.backend.errors import Conflict
 from tactilab.backend.views.live_sources import CellSource, LiveSource
+from tactilab.robot.interfaces import WorkCell
+from tactilab.robot.sim.cell import SimCellConfig, SimWorkCell
 
 
 class ActivityConflict(Conflict):
@@ -35,8 +35,10 @@ class ActivityConflict(Conflict):
 
     def __init__(self, running: dict):
         ref = running.get("ref") or running["kind"]
-        super().__init__(f"the robot is busy: {ref}" if ref.startswith(running["kind"]) else f"the robot is busy: {running['kind']} {ref}",
-                         running=running)
+        super().__init__(
+            f"the robot is busy: {ref}" if ref.startswith(running["kind"]) else f"the robot is busy: {running['kind']} {ref}",
+            running=running,
+        )
         self.running = running
 
 
@@ -68,15 +70,22 @@ class CellSupervisor:
     ``latch_file``: where the e-stop latch is persisted; a latch found there is restored.
     """
 
-    def __init__(self, sim_config: SimCellConfig | None = None, idle_cell: bool = True, hardware: HardwareLink | None = None,
-                 latch_file: LatchFile | None = None):
+    def __init__(
+        self,
+        sim_config: SimCellConfig | None = None,
+        idle_cell: bool = True,
+        hardware: HardwareLink | None = None,
+        latch_file: LatchFile | None = None,
+    ):
         self.sim_config = sim_config or SimCellConfig()
         self.hardware = hardware
         self._lock = threading.Lock()
         self._activity: Activity | None = None
         self.latch_file = latch_file
         restored = latch_file.read() if latch_file is not None else None
-        self._estop_reason: str | None = None if restored is None else f"{restored.get('reason') or 'e-stop'} (latched before a restart)"
+        self._estop_reason: str | None = (
+            None if restored is None else f"{restored.get('reason') or 'e-stop'} (latched before a restart)"
+        )
         self.latch_restored = restored is not None
         """True when the latch came from the file written by an earlier process."""
         self._live: LiveSource | None = None
@@ -206,8 +215,12 @@ class CellSupervisor:
         live = self._live
         return {
             "activity": self.activity,
-            "estop": {"latched": self._estop_reason is not None, "reason": self._estop_reason, "count": self.estop_count,
-                      "restored": self.latch_restored},
+            "estop": {
+                "latched": self._estop_reason is not None,
+                "reason": self._estop_reason,
+                "count": self.estop_count,
+                "restored": self.latch_restored,
+            },
             "robot": live.state() if live is not None else None,
             "hardware": self.hardware.status() if self.hardware is not None else None,
         }
@@ -231,7 +244,11 @@ class CellSupervisor:
             self.hardware.close()
 
     def _start_idle(self) -> None:
-        if self.hardware is not None or not self._idle_enabled or (self._idle_thread is not None and self._idle_thread.is_alive()):
+        if (
+            self.hardware is not None
+            or not self._idle_enabled
+            or (self._idle_thread is not None and self._idle_thread.is_alive())
+        ):
             return
         self._idle_stop.clear()
         self._idle_thread = threading.Thread(target=self._idle_loop, name="idle-cell", daemon=True)

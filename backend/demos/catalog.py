@@ -11,10 +11,10 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from tactilab.backend.errors import Invalid, NotFound
-from tactilab.robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM
+from tactilab.backend.storage.models import DatasetRow, DemoRow, DemoStatus, iso_utc
 from tactilab.policy.episodes.writer import EpisodeError, EpisodeReader, recover_episode
 from tactilab.robot.processes import pid_alive
-from tactilab.backend.storage.models import DatasetRow, DemoRow, DemoStatus, iso_utc
+from tactilab.robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM
 
 
 class UnknownPoseLabel(Invalid):
@@ -24,17 +24,23 @@ class UnknownPoseLabel(Invalid):
 def validate_pose_label(coverage_mm: float, angle_deg: float) -> None:
     """Raise :class:`UnknownPoseLabel` unless the label is a thesis class (§5.2, Table 5.1)."""
     if coverage_mm not in COVERAGE_CLASSES_MM:
-        raise UnknownPoseLabel(f"coverage {coverage_mm:g} mm is not a class; choose one of {', '.join(f'{c:g}' for c in COVERAGE_CLASSES_MM)} mm",
-                               field="coverage_mm")
+        raise UnknownPoseLabel(
+            f"coverage {coverage_mm:g} mm is not a class; choose one of {', '.join(f'{c:g}' for c in COVERAGE_CLASSES_MM)} mm",
+            field="coverage_mm",
+        )
     if angle_deg not in ANGLE_CLASSES_DEG:
-        raise UnknownPoseLabel(f"angle {angle_deg:g}° is not a class; choose one of {', '.join(f'{a:g}' for a in ANGLE_CLASSES_DEG)} degrees",
-                               field="angle_deg")
+        raise UnknownPoseLabel(
+            f"angle {angle_deg:g}° is not a class; choose one of {', '.join(f'{a:g}' for a in ANGLE_CLASSES_DEG)} degrees",
+            field="angle_deg",
+        )
 
 
 def validate_dataset_name(name: str) -> None:
     """Dataset names become folder names: letters, digits, ``-``, ``_``, ``.``; 1–64 characters."""
     if not name or len(name) > 64 or not all(ch.isalnum() or ch in "-_." for ch in name) or name.startswith("."):
-        raise Invalid(f"dataset name {name!r} must be 1-64 letters, digits, '-', '_' or '.' (not starting with '.')", field="dataset")
+        raise Invalid(
+            f"dataset name {name!r} must be 1-64 letters, digits, '-', '_' or '.' (not starting with '.')", field="dataset"
+        )
 
 
 def get_or_create_dataset(session: Session, name: str, robot_backend: str = "sim") -> DatasetRow:

@@ -18,13 +18,13 @@ from typing import Callable
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
-from tactilab.robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM, MatchPose, SimCellConfig
-from tactilab.robot.sim.jostle import JostleConfig
 from tactilab.backend.demos.catalog import recover_interrupted, validate_dataset_name
-from tactilab.robot.processes import exit_with_parent
 from tactilab.backend.demos.recorder import DemoRequest, create_demo_row, finish_demo_row
 from tactilab.backend.demos.sim_demonstration import DemoOutcome, record_sim_demonstration
 from tactilab.backend.storage.models import DatasetRow, DemoRow, DemoStatus
+from tactilab.robot.processes import exit_with_parent
+from tactilab.robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM, MatchPose, SimCellConfig
+from tactilab.robot.sim.jostle import JostleConfig
 
 THESIS_SEED_BASE = 10_000
 
@@ -61,12 +61,16 @@ def tiny_plan() -> list[PlanItem]:
 def thesis_times_plan(repeats: int) -> Callable[[], list[PlanItem]]:
     """Table 5.1 ``repeats`` times over, each repeat with new seeds (the first is the thesis plan):
     the same pose distribution with more demonstrations, for data-scaling experiments."""
+
     def plan() -> list[PlanItem]:
         items = list(thesis_plan())
         for r in range(1, repeats):
-            items += [PlanItem(f"thesis-x{repeats}:{r}:{i:03d}", item.pose, THESIS_SEED_BASE + 100_000 * r + i)
-                      for i, item in enumerate(thesis_plan())]
+            items += [
+                PlanItem(f"thesis-x{repeats}:{r}:{i:03d}", item.pose, THESIS_SEED_BASE + 100_000 * r + i)
+                for i, item in enumerate(thesis_plan())
+            ]
         return items
+
     return plan
 
 
@@ -77,7 +81,11 @@ def thesis_jostled_plan() -> list[PlanItem]:
 
 
 PLANS: dict[str, Callable[[], list[PlanItem]]] = {
-    "thesis": thesis_plan, "tiny": tiny_plan, "thesis-x4": thesis_times_plan(4), "thesis-jostled": thesis_jostled_plan}
+    "thesis": thesis_plan,
+    "tiny": tiny_plan,
+    "thesis-x4": thesis_times_plan(4),
+    "thesis-jostled": thesis_jostled_plan,
+}
 
 
 def plan_items(name: str) -> list[PlanItem]:
@@ -87,8 +95,9 @@ def plan_items(name: str) -> list[PlanItem]:
         raise ValueError(f"unknown plan {name!r}; known: {', '.join(sorted(PLANS))}") from None
 
 
-def _record_job(path: str, coverage_mm: float, angle_deg: float, seed: int, config: SimCellConfig | None,
-                jostle: JostleConfig | None = None) -> DemoOutcome:
+def _record_job(
+    path: str, coverage_mm: float, angle_deg: float, seed: int, config: SimCellConfig | None, jostle: JostleConfig | None = None
+) -> DemoOutcome:
     return record_sim_demonstration(Path(path), MatchPose(coverage_mm, angle_deg), seed, config, jostle=jostle)
 
 
@@ -117,14 +126,16 @@ def collect(
     with sessions() as session:
         done_keys = set(
             session.scalars(
-                select(DemoRow.plan_key).join(DatasetRow).where(
-                    DatasetRow.name == dataset, DemoRow.status == DemoStatus.COMPLETE.value, DemoRow.plan_key.is_not(None)
-                )
+                select(DemoRow.plan_key)
+                .join(DatasetRow)
+                .where(DatasetRow.name == dataset, DemoRow.status == DemoStatus.COMPLETE.value, DemoRow.plan_key.is_not(None))
             )
         )
     done_keys &= {item.key for item in items}
     if done_keys and not resume:
-        raise ValueError(f"dataset {dataset!r} already holds {len(done_keys)} demos of plan {plan!r}; pass --resume to continue it")
+        raise ValueError(
+            f"dataset {dataset!r} already holds {len(done_keys)} demos of plan {plan!r}; pass --resume to continue it"
+        )
     pending = [item for item in items if item.key not in done_keys]
     total, finished = len(items), len(done_keys)
     if progress:
@@ -138,7 +149,15 @@ def collect(
                 item = queue.pop(0)
                 request = DemoRequest(dataset, item.pose.coverage_mm, item.pose.angle_deg, item.seed, plan_key=item.key)
                 demo_id, relpath, seed = create_demo_row(sessions, request)
-                future = pool.submit(_record_job, str(Path(data_dir) / relpath), item.pose.coverage_mm, item.pose.angle_deg, seed, config, item.jostle)
+                future = pool.submit(
+                    _record_job,
+                    str(Path(data_dir) / relpath),
+                    item.pose.coverage_mm,
+                    item.pose.angle_deg,
+                    seed,
+                    config,
+                    item.jostle,
+                )
                 running[future] = demo_id
             completed, _ = wait(list(running), return_when=FIRST_COMPLETED)
             for future in completed:

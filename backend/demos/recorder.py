@@ -16,12 +16,12 @@ from pathlib import Path
 
 from sqlalchemy.orm import sessionmaker
 
-from tactilab.backend.errors import Conflict
-from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from tactilab.backend.demos.catalog import DemoSummary, episode_relpath, get_or_create_dataset, validate_pose_label
 from tactilab.backend.demos.sim_demonstration import DemoOutcome, record_sim_demonstration
 from tactilab.backend.demos.teaching_demonstration import record_teaching_demonstration
+from tactilab.backend.errors import Conflict
 from tactilab.backend.storage.models import DemoRow, DemoStatus
+from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 
 
 class RecordingInProgress(Conflict):
@@ -89,8 +89,15 @@ def finish_demo_row(sessions: sessionmaker, demo_id: int, outcome: DemoOutcome |
 class Recorder:
     """Owns the one active recording. Thread-safe; the API and the CLI both use it."""
 
-    def __init__(self, data_dir: Path, sessions: sessionmaker, sim_config: SimCellConfig | None = None, realtime: bool = True,
-                 on_cell=None, hardware=None):
+    def __init__(
+        self,
+        data_dir: Path,
+        sessions: sessionmaker,
+        sim_config: SimCellConfig | None = None,
+        realtime: bool = True,
+        on_cell=None,
+        hardware=None,
+    ):
         """``on_cell(cell)``: called when a recording's cell exists (the live views follow it).
         ``hardware``: a :class:`~tactilab.backend.cell.hardware_link.HardwareLink`; when given, demonstrations
         are kinesthetic (teaching mode on the real cell) instead of the simulator's expert."""
@@ -122,16 +129,29 @@ class Recorder:
         """Begin recording; returns the demo id. :class:`RecordingInProgress` if one runs."""
         with self._lock:
             if self._active is not None:
-                raise RecordingInProgress(f"demo {self._active['demo_id']} of dataset {self._active['dataset']!r} is being recorded")
+                raise RecordingInProgress(
+                    f"demo {self._active['demo_id']} of dataset {self._active['dataset']!r} is being recorded"
+                )
             cell = self.hardware.connect() if self.hardware is not None else None
             backend = self.hardware.backend if self.hardware is not None else "sim"
             demo_id, relpath, seed = create_demo_row(self.sessions, request, robot_backend=backend)
             stop = threading.Event()
-            state = {"demo_id": demo_id, "dataset": request.dataset, "stop": stop, "outcome": None, "error": None, "discard": False,
-                     "started": time.monotonic(), "cell": cell, "label": {}}
+            state = {
+                "demo_id": demo_id,
+                "dataset": request.dataset,
+                "stop": stop,
+                "outcome": None,
+                "error": None,
+                "discard": False,
+                "started": time.monotonic(),
+                "cell": cell,
+                "label": {},
+            }
             thread = threading.Thread(
-                target=self._run, args=(state, Path(self.data_dir) / relpath, MatchPose(request.coverage_mm, request.angle_deg), seed),
-                name=f"recorder-{demo_id}", daemon=True,
+                target=self._run,
+                args=(state, Path(self.data_dir) / relpath, MatchPose(request.coverage_mm, request.angle_deg), seed),
+                name=f"recorder-{demo_id}",
+                daemon=True,
             )
             state["thread"] = thread
             self._active = state
@@ -146,10 +166,13 @@ class Recorder:
 
         try:
             if state["cell"] is not None:
-                state["outcome"] = record_teaching_demonstration(path, pose, state["cell"], state["stop"], self.hardware.backend,
-                                                                 outcome=state["label"])
+                state["outcome"] = record_teaching_demonstration(
+                    path, pose, state["cell"], state["stop"], self.hardware.backend, outcome=state["label"]
+                )
                 return
-            state["outcome"] = record_sim_demonstration(path, pose, seed, self.sim_config, stop=state["stop"], realtime=self.realtime, on_cell=expose)
+            state["outcome"] = record_sim_demonstration(
+                path, pose, seed, self.sim_config, stop=state["stop"], realtime=self.realtime, on_cell=expose
+            )
         except BaseException as exc:  # surfaced by wait()
             state["error"] = exc
 

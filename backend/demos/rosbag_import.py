@@ -88,7 +88,9 @@ def scan_bag(path: Path, topic_map: TopicMap) -> BagScan:
             streams = _match_topics(path, reader, topic_map)
             _scan_messages(path, reader, streams)
     except (AnyReaderError, OSError) as exc:
-        raise BagError(f"{path}: not a readable ROS bag ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
+        raise BagError(
+            f"{path}: not a readable ROS bag ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})"
+        ) from None
     for stream, scan in streams.items():
         if scan.count == 0:
             raise BagError(f"{path}: topic {scan.topic} ({stream}) has no messages")
@@ -100,7 +102,9 @@ def _match_topics(path: Path, reader, topic_map: TopicMap) -> dict[str, _StreamS
     streams = {}
     for stream, topic in topic_map.topics.items():
         if topic not in present:
-            raise BagError(f"{path}: topic {topic} ({stream}) is not in the bag (it has {', '.join(sorted(present)) or 'no topics'})")
+            raise BagError(
+                f"{path}: topic {topic} ({stream}) is not in the bag (it has {', '.join(sorted(present)) or 'no topics'})"
+            )
         accepted = CONVERTERS[stream]
         if present[topic] not in accepted:
             raise BagError(f"{path}: topic {topic} ({stream}) is {present[topic]}, expected {' or '.join(accepted)}")
@@ -188,8 +192,10 @@ def _check_sensor_binning(scan: BagScan, topic_map: TopicMap) -> None:
     width, height = evetac.sensor_size
     out = topic_map.evetac
     if width % out.width_px or height % out.height_px:
-        raise BagError(f"{scan.path}: topic {evetac.topic} (evetac): the {width} x {height} sensor does not bin by a whole "
-                       f"factor to {out.width_px} x {out.height_px} (set [evetac] width_px / height_px)")
+        raise BagError(
+            f"{scan.path}: topic {evetac.topic} (evetac): the {width} x {height} sensor does not bin by a whole "
+            f"factor to {out.width_px} x {out.height_px} (set [evetac] width_px / height_px)"
+        )
 
 
 def _rate_hz(scan: _StreamScan, default_hz: float) -> float:
@@ -230,7 +236,9 @@ class _EpisodeFeed:
         self.target_t = np.array([t for t, _ in target.samples]) if target else None
         self.target_pose = np.array([p for _, p in target.samples]) if target else None
         g = topic_map.gelsight
-        self.gelsight = GelSightMiniConfig(border_crop_fraction=g.border_crop_fraction, width_px=g.width_px, height_px=g.height_px)
+        self.gelsight = GelSightMiniConfig(
+            border_crop_fraction=g.border_crop_fraction, width_px=g.width_px, height_px=g.height_px
+        )
         evetac = scan.streams.get("evetac")
         self.binner = None
         if evetac is not None:
@@ -276,10 +284,18 @@ def write_bag(scan: BagScan, topic_map: TopicMap, sessions: sessionmaker, data_d
     request = DemoRequest(dataset, label.coverage_mm, label.angle_deg, note=label.note)
     demo_id, relpath, _ = create_demo_row(sessions, request, robot_backend=ROBOT_BACKEND)
     specs = _episode_specs(scan, topic_map)
-    attrs = {"robot_backend": ROBOT_BACKEND, "coverage_class_mm": label.coverage_mm, "angle_class_deg": label.angle_deg,
-             "seed": None, "proprio_rate_hz": specs["proprio"].rate_hz,
-             "source": {"rosbag": scan.path.name, "topics": {s: v.topic for s, v in scan.streams.items()},
-                        "target_pose": "impedance_target" if "impedance_target" in scan.streams else "measured ee_pose"}}
+    attrs = {
+        "robot_backend": ROBOT_BACKEND,
+        "coverage_class_mm": label.coverage_mm,
+        "angle_class_deg": label.angle_deg,
+        "seed": None,
+        "proprio_rate_hz": specs["proprio"].rate_hz,
+        "source": {
+            "rosbag": scan.path.name,
+            "topics": {s: v.topic for s, v in scan.streams.items()},
+            "target_pose": "impedance_target" if "impedance_target" in scan.streams else "measured ee_pose",
+        },
+    }
     writer = EpisodeWriter(Path(data_dir) / relpath, specs, attrs)
     try:
         _feed(scan, topic_map, writer)
@@ -290,9 +306,15 @@ def write_bag(scan: BagScan, topic_map: TopicMap, sessions: sessionmaker, data_d
         raise
     franka = scan.streams["franka_state"]
     outcome = DemoOutcome(
-        outcome=label.outcome, true_coverage_mm=label.coverage_mm, true_angle_deg=label.angle_deg,
-        duration_s=round(franka.last_s - franka.first_s, 6), events={}, frame_counts=dict(writer.frame_counts), status="complete",
-        wall_s=time.perf_counter() - started, bytes_on_disk=writer.bytes_on_disk(),
+        outcome=label.outcome,
+        true_coverage_mm=label.coverage_mm,
+        true_angle_deg=label.angle_deg,
+        duration_s=round(franka.last_s - franka.first_s, 6),
+        events={},
+        frame_counts=dict(writer.frame_counts),
+        status="complete",
+        wall_s=time.perf_counter() - started,
+        bytes_on_disk=writer.bytes_on_disk(),
     )
     return finish_demo_row(sessions, demo_id, outcome, DemoStatus.COMPLETE)
 
@@ -310,7 +332,9 @@ def _feed(scan: BagScan, topic_map: TopicMap, writer: EpisodeWriter) -> None:
     feed.finish()
 
 
-def import_rosbags(paths: list[Path], topic_map: TopicMap, sessions: sessionmaker, data_dir: Path, dataset: str) -> list[DemoSummary]:
+def import_rosbags(
+    paths: list[Path], topic_map: TopicMap, sessions: sessionmaker, data_dir: Path, dataset: str
+) -> list[DemoSummary]:
     """Check every bag, then write each as a demo of ``dataset``; BagError / TopicMapError before anything is written."""
     scans = scan_bags([Path(p) for p in paths], topic_map, dataset)
     return [write_bag(scan, topic_map, sessions, data_dir, dataset) for scan in scans]

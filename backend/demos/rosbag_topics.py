@@ -131,7 +131,7 @@ def load_topic_map(path: Path) -> TopicMap:
 
 def _topics(section, path: Path) -> dict[str, str]:
     if not isinstance(section, dict):
-        raise TopicMapError(f"{path}: a [topics] table is required (at least franka_state = \"/…\")")
+        raise TopicMapError(f'{path}: a [topics] table is required (at least franka_state = "/…")')
     unknown = sorted(set(section) - set(STREAM_TOPICS))
     if unknown:
         raise TopicMapError(f"{path}: topics.{unknown[0]} is not a stream (known: {', '.join(STREAM_TOPICS)})")
@@ -165,8 +165,12 @@ def _section(raw: dict, key: str, cls, path: Path):
 def _check_sensor_settings(gelsight: GelSightImport, evetac: EvetacImport, path: Path) -> None:
     if not 0.0 <= gelsight.border_crop_fraction < 0.5:
         raise TopicMapError(f"{path}: gelsight.border_crop_fraction must be in [0, 0.5)")
-    for key, value in (("gelsight.width_px", gelsight.width_px), ("gelsight.height_px", gelsight.height_px),
-                       ("evetac.width_px", evetac.width_px), ("evetac.height_px", evetac.height_px)):
+    for key, value in (
+        ("gelsight.width_px", gelsight.width_px),
+        ("gelsight.height_px", gelsight.height_px),
+        ("evetac.width_px", evetac.width_px),
+        ("evetac.height_px", evetac.height_px),
+    ):
         if not (isinstance(value, int) and 8 <= value <= 4096):
             raise TopicMapError(f"{path}: {key} must be a whole number of pixels in [8, 4096], got {value!r}")
     if not 1.0 <= evetac.window_ms <= 1000.0:

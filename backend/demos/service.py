@@ -8,10 +8,10 @@ from pathlib import Path
 
 from sqlalchemy.orm import sessionmaker
 
-from tactilab.backend.errors import Conflict, NotFound
+from tactilab.backend.cell.supervisor import CellSupervisor
 from tactilab.backend.demos.catalog import DemoSummary, list_demos, validate_dataset_name, validate_pose_label
 from tactilab.backend.demos.recorder import DemoRequest, NoRecording, Recorder
-from tactilab.backend.cell.supervisor import CellSupervisor
+from tactilab.backend.errors import Conflict, NotFound
 from tactilab.backend.storage.models import DemoRow, DemoStatus
 
 
@@ -26,8 +26,14 @@ class DemoService:
         self.supervisor = supervisor
         self.sessions = sessions
         self.data_dir = Path(data_dir)
-        self.recorder = Recorder(self.data_dir, sessions, supervisor.sim_config, realtime=realtime,
-                                 on_cell=supervisor.show_cell, hardware=supervisor.hardware)
+        self.recorder = Recorder(
+            self.data_dir,
+            sessions,
+            supervisor.sim_config,
+            realtime=realtime,
+            on_cell=supervisor.show_cell,
+            hardware=supervisor.hardware,
+        )
         self._done = threading.Event()
         self._done.set()
         self.last: DemoSummary | None = None

@@ -90,8 +90,9 @@ def record_sim_demonstration(
         "true_angle_deg": math.degrees(cell.true_angle_rad),
     }
     if pushes:
-        attrs["jostle_pushes"] = [{"at_s": p.at_s, "duration_s": p.duration_s, "force_n": p.magnitude, "direction": list(p.direction)}
-                                  for p in pushes]
+        attrs["jostle_pushes"] = [
+            {"at_s": p.at_s, "duration_s": p.duration_s, "force_n": p.magnitude, "direction": list(p.direction)} for p in pushes
+        ]
     writer = EpisodeWriter(episode_path, specs, attrs)
     try:
         cell.subscribe(writer.append)
@@ -114,7 +115,11 @@ def record_sim_demonstration(
         true_coverage_mm=cell.true_coverage_m * 1e3,
         true_angle_deg=math.degrees(cell.true_angle_rad),
         duration_s=cell.time_s(),
-        events={"first_contact_t_s": result.first_contact_t_s, "ignition_t_s": result.ignition_t_s, "break_t_s": result.break_t_s},
+        events={
+            "first_contact_t_s": result.first_contact_t_s,
+            "ignition_t_s": result.ignition_t_s,
+            "break_t_s": result.break_t_s,
+        },
         frame_counts=dict(writer.frame_counts),
         status="complete",
         wall_s=time.perf_counter() - started,

@@ -12,11 +12,11 @@ import threading
 import time
 from pathlib import Path
 
-from tactilab.robot.interfaces import RobotMode, WorkCell
-from tactilab.robot.sim.cell import MatchPose
 from tactilab.backend.demos.sim_demonstration import DemoOutcome
 from tactilab.policy.episodes.format import EVENT_STREAM, default_stream_specs
 from tactilab.policy.episodes.writer import EpisodeWriter
+from tactilab.robot.interfaces import RobotMode, WorkCell
+from tactilab.robot.sim.cell import MatchPose
 
 UNLABELLED = "unlabelled"
 """Outcome of a hardware demonstration the operator has not labelled."""
@@ -42,14 +42,23 @@ def record_teaching_demonstration(
     """
     started_wall = time.perf_counter()
     fitted = {"proprio", *cell.sensors} | ({EVENT_STREAM} if "evetac" in cell.sensors else set())
-    specs = {name: spec for name, spec in default_stream_specs(
-        gelsight_shape=_shape(cell, "gelsight", (120, 160, 3)),
-        evetac_shape=_shape(cell, "evetac", (120, 160)),
-        realsense_shape=_shape(cell, "realsense", (480, 640, 3)),
-        proprio_rate_hz=float(getattr(getattr(cell, "config", None), "proprio_rate_hz", 600.0)),
-    ).items() if name in fitted}
-    attrs = {"robot_backend": backend, "coverage_class_mm": pose.coverage_mm, "angle_class_deg": pose.angle_deg,
-             "seed": None, "proprio_rate_hz": specs["proprio"].rate_hz}
+    specs = {
+        name: spec
+        for name, spec in default_stream_specs(
+            gelsight_shape=_shape(cell, "gelsight", (120, 160, 3)),
+            evetac_shape=_shape(cell, "evetac", (120, 160)),
+            realsense_shape=_shape(cell, "realsense", (480, 640, 3)),
+            proprio_rate_hz=float(getattr(getattr(cell, "config", None), "proprio_rate_hz", 600.0)),
+        ).items()
+        if name in fitted
+    }
+    attrs = {
+        "robot_backend": backend,
+        "coverage_class_mm": pose.coverage_mm,
+        "angle_class_deg": pose.angle_deg,
+        "seed": None,
+        "proprio_rate_hz": specs["proprio"].rate_hz,
+    }
     writer = EpisodeWriter(episode_path, specs, attrs, copy_payloads=True)
     t0 = cell.time_s()
 
@@ -71,9 +80,15 @@ def record_teaching_demonstration(
         cell.robot.set_mode(RobotMode.IMPEDANCE)
     label = (outcome or {}).get("outcome") or UNLABELLED
     return DemoOutcome(
-        outcome=label, true_coverage_mm=pose.coverage_mm, true_angle_deg=pose.angle_deg,
-        duration_s=cell.time_s() - t0, events={}, frame_counts=dict(writer.frame_counts), status="complete",
-        wall_s=time.perf_counter() - started_wall, bytes_on_disk=writer.bytes_on_disk(),
+        outcome=label,
+        true_coverage_mm=pose.coverage_mm,
+        true_angle_deg=pose.angle_deg,
+        duration_s=cell.time_s() - t0,
+        events={},
+        frame_counts=dict(writer.frame_counts),
+        status="complete",
+        wall_s=time.perf_counter() - started_wall,
+        bytes_on_disk=writer.bytes_on_disk(),
     )
 
 

@@ -72,8 +72,28 @@ from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
 from tactilab.backend.demos.catalog import DemoSummary, list_demos
-from tactilab.backend.export.lerobot_layout import ACTIONS, ALIGN_STREAMS, CHUNKS_SIZE, CODEBASE_VERSION, DATA_FILES_SIZE_IN_MB, DEFAULT_FEATURES, IMAGE_FEATURES, IMAGE_STRUCT, LOWDIM_FEATURES, TASK, VIDEO_FILES_SIZE_IN_MB, ExportError, as_rgb, check_out_dir, checked_fps, encode_png, fixed_list, image_shape, parquet_features
 from tactilab.backend.export.lerobot_data_files import DataFiles
+from tactilab.backend.export.lerobot_layout import (
+    ACTIONS,
+    ALIGN_STREAMS,
+    CHUNKS_SIZE,
+    CODEBASE_VERSION,
+    DATA_FILES_SIZE_IN_MB,
+    DEFAULT_FEATURES,
+    IMAGE_FEATURES,
+    IMAGE_STRUCT,
+    LOWDIM_FEATURES,
+    TASK,
+    VIDEO_FILES_SIZE_IN_MB,
+    ExportError,
+    as_rgb,
+    check_out_dir,
+    checked_fps,
+    encode_png,
+    fixed_list,
+    image_shape,
+    parquet_features,
+)
 from tactilab.backend.export.lerobot_meta import write_meta
 from tactilab.backend.export.lerobot_options import CAMERA_MODES, VIDEO_CODECS
 from tactilab.backend.export.lerobot_stats import array_stats, channel_histograms, histogram_stats
@@ -144,7 +164,11 @@ def _select_demos(sessions: sessionmaker, dataset: str, include_incomplete: bool
             counts[d.status] = counts.get(d.status, 0) + 1
         held = ", ".join(f"{n} {s}" for s, n in sorted(counts.items())) or "no demos"
         what = "complete or incomplete" if include_incomplete else "complete"
-        hint = "" if include_incomplete or not counts.get(DemoStatus.INCOMPLETE.value) else "; --include-incomplete exports the incomplete ones"
+        hint = (
+            ""
+            if include_incomplete or not counts.get(DemoStatus.INCOMPLETE.value)
+            else "; --include-incomplete exports the incomplete ones"
+        )
         raise ExportError(f"dataset {dataset!r} has no {what} demos to export ({held}){hint}")
     return chosen
 
@@ -189,7 +213,9 @@ def _camera_shapes(planned: list[_Planned]) -> dict[str, list[int]]:
 
 def _features(planned: list[_Planned], config: LeRobotExportConfig) -> dict:
     shapes = _camera_shapes(planned)
-    features = {key: {"dtype": "float32", "shape": [len(names)], "names": list(names)} for key, (_, names) in LOWDIM_FEATURES.items()}
+    features = {
+        key: {"dtype": "float32", "shape": [len(names)], "names": list(names)} for key, (_, names) in LOWDIM_FEATURES.items()
+    }
     for key, storage in config.camera_storage.items():
         features[key] = {"dtype": storage, "shape": shapes[key], "names": ["height", "width", "channels"]}
         if storage == "video":
@@ -252,7 +278,9 @@ def export_lerobot(
     demos = _select_demos(sessions, dataset, include_incomplete)
     planned, skipped = _plan(Path(data_dir), demos, config.fps)
     if not planned:
-        raise ExportError(f"dataset {dataset!r}: none of its {len(demos)} chosen demos has an exportable frame ({skipped[0]['reason']})")
+        raise ExportError(
+            f"dataset {dataset!r}: none of its {len(demos)} chosen demos has an exportable frame ({skipped[0]['reason']})"
+        )
     features = _features(planned, config)
     quat_reference = _quat_reference(planned[0])
 
@@ -302,16 +330,22 @@ def _quat_reference(first: _Planned) -> list[float]:
 def _video_tracks(root: Path, features: dict, config: LeRobotExportConfig) -> dict[str, VideoTrack]:
     codec = VIDEO_CODECS[config.vcodec]
     return {
-        key: VideoTrack(root, key, config.fps, codec, (ft["shape"][1], ft["shape"][0]), CHUNKS_SIZE, config.video_files_size_in_mb)
-        for key, ft in features.items() if ft["dtype"] == "video"
+        key: VideoTrack(
+            root, key, config.fps, codec, (ft["shape"][1], ft["shape"][0]), CHUNKS_SIZE, config.video_files_size_in_mb
+        )
+        for key, ft in features.items()
+        if ft["dtype"] == "video"
     }
 
 
-def _write_export(root: Path, planned: list[_Planned], features: dict, config: LeRobotExportConfig,
-                  quat_reference: list[float], progress) -> _Accumulated:
+def _write_export(
+    root: Path, planned: list[_Planned], features: dict, config: LeRobotExportConfig, quat_reference: list[float], progress
+) -> _Accumulated:
     """Data parquet files and videos, episode by episode; returns what the metadata needs."""
-    acc = _Accumulated(lowdim={k: [] for k, ft in features.items() if ft["dtype"] not in ("image", "video")},
-                       histograms={key: np.zeros((3, 256), np.int64) for key in IMAGE_FEATURES})
+    acc = _Accumulated(
+        lowdim={k: [] for k, ft in features.items() if ft["dtype"] not in ("image", "video")},
+        histograms={key: np.zeros((3, 256), np.int64) for key in IMAGE_FEATURES},
+    )
     data_files = DataFiles(root, features, config.data_files_size_in_mb)
     tracks = _video_tracks(root, features, config)
     if progress:
@@ -322,7 +356,9 @@ def _write_export(root: Path, planned: list[_Planned], features: dict, config: L
                 row = _export_episode(ep_index, p, features, config, quat_reference, acc, data_files, tracks, pool)
                 acc.episodes.append(row)
                 if progress:
-                    progress(ep_index + 1, len(planned), {"episode_index": ep_index, "demo_id": p.demo.id, "frames": row["length"]})
+                    progress(
+                        ep_index + 1, len(planned), {"episode_index": ep_index, "demo_id": p.demo.id, "frames": row["length"]}
+                    )
     finally:
         data_files.close()
         for track in tracks.values():
@@ -336,8 +372,17 @@ def _write_export(root: Path, planned: list[_Planned], features: dict, config: L
     return acc
 
 
-def _export_episode(ep_index: int, p: _Planned, features: dict, config: LeRobotExportConfig, quat_reference,
-                    acc: _Accumulated, data_files: DataFiles, tracks: dict[str, VideoTrack], pool) -> dict:
+def _export_episode(
+    ep_index: int,
+    p: _Planned,
+    features: dict,
+    config: LeRobotExportConfig,
+    quat_reference,
+    acc: _Accumulated,
+    data_files: DataFiles,
+    tracks: dict[str, VideoTrack],
+    pool,
+) -> dict:
     """One episode: its parquet rows, its video frames, its statistics; returns its episodes-index row."""
     lowdim = _lowdim_values(p, ep_index, acc.total_frames, config, quat_reference)
     columns = {key: fixed_list(v) if v.ndim == 2 else pa.array(v) for key, v in lowdim.items()}
@@ -349,8 +394,9 @@ def _export_episode(ep_index: int, p: _Planned, features: dict, config: LeRobotE
             video_columns.update(tracks[key].add_episode(frames))
         else:
             pngs = list(pool.map(encode_png, frames))
-            columns[key] = pa.StructArray.from_arrays([pa.array(pngs, pa.binary()), pa.nulls(len(pngs), pa.string())],
-                                                      fields=list(IMAGE_STRUCT))
+            columns[key] = pa.StructArray.from_arrays(
+                [pa.array(pngs, pa.binary()), pa.nulls(len(pngs), pa.string())], fields=list(IMAGE_STRUCT)
+            )
         hist = channel_histograms(frames)
         acc.histograms[key] += hist
         ep_stats[key] = histogram_stats(hist, len(frames))
@@ -359,14 +405,24 @@ def _export_episode(ep_index: int, p: _Planned, features: dict, config: LeRobotE
     for key in acc.lowdim:
         acc.lowdim[key].append(lowdim[key])
     length = table.num_rows
-    row = {"episode_index": ep_index, "length": length, "dataset_from_index": acc.total_frames,
-           "dataset_to_index": acc.total_frames + length, "data/chunk_index": chunk_index, "data/file_index": file_index,
-           **video_columns, "stats": {k: ep_stats[k] for k in features}, "t_first_frame_s": float(p.alignment.tick_times_s[0])}
+    row = {
+        "episode_index": ep_index,
+        "length": length,
+        "dataset_from_index": acc.total_frames,
+        "dataset_to_index": acc.total_frames + length,
+        "data/chunk_index": chunk_index,
+        "data/file_index": file_index,
+        **video_columns,
+        "stats": {k: ep_stats[k] for k in features},
+        "t_first_frame_s": float(p.alignment.tick_times_s[0]),
+    }
     acc.total_frames += length
     return row
 
 
-def _lowdim_values(p: _Planned, ep_index: int, global_from: int, config: LeRobotExportConfig, quat_reference) -> dict[str, np.ndarray]:
+def _lowdim_values(
+    p: _Planned, ep_index: int, global_from: int, config: LeRobotExportConfig, quat_reference
+) -> dict[str, np.ndarray]:
     """Vector and index features of one episode (float32 vectors; quaternions in the reference's hemisphere)."""
     reader, al = p.reader, p.alignment
     length = len(al)
@@ -385,11 +441,13 @@ def _lowdim_values(p: _Planned, ep_index: int, global_from: int, config: LeRobot
             vector = canonicalize_quaternion(vector, quat_reference)
         values[key] = vector.astype(np.float32)
     frame_index = np.arange(length, dtype=np.int64)
-    values.update({
-        "timestamp": (frame_index / float(config.fps)).astype(np.float32),
-        "frame_index": frame_index,
-        "episode_index": np.full(length, ep_index, np.int64),
-        "index": global_from + frame_index,
-        "task_index": np.zeros(length, np.int64),
-    })
+    values.update(
+        {
+            "timestamp": (frame_index / float(config.fps)).astype(np.float32),
+            "frame_index": frame_index,
+            "episode_index": np.full(length, ep_index, np.int64),
+            "index": global_from + frame_index,
+            "task_index": np.zeros(length, np.int64),
+        }
+    )
     return values

@@ -113,7 +113,13 @@ def tasks_table() -> pa.Table:
     pandas_meta = {
         "index_columns": ["task"],
         "column_indexes": [
-            {"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            }
         ],
         "columns": [
             {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
@@ -174,7 +180,9 @@ def checked_fps(fps: float) -> int:
         raise ExportError(f"fps must be a number, got {fps!r}") from None
     rounded = int(round(value)) if np.isfinite(value) else 0
     if rounded <= 0 or abs(value - rounded) > 1e-9:
-        raise ExportError(f"fps must be a positive whole number of frames per second (LeRobot stores an integer fps), got {fps!r}")
+        raise ExportError(
+            f"fps must be a positive whole number of frames per second (LeRobot stores an integer fps), got {fps!r}"
+        )
     if rounded > MAX_FPS:
         raise ExportError(f"fps must be at most {MAX_FPS}, got {fps!r}")
     return rounded

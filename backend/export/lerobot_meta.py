@@ -9,7 +9,18 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tactilab.backend.export.lerobot_layout import ALIGN_STREAMS, CHUNKS_SIZE, CODEBASE_VERSION, DATA_PATH, EPISODES_PATH, PROVENANCE_PATH, ROBOT_TYPE, TASK, TASKS_PATH, tasks_table
+from tactilab.backend.export.lerobot_layout import (
+    ALIGN_STREAMS,
+    CHUNKS_SIZE,
+    CODEBASE_VERSION,
+    DATA_PATH,
+    EPISODES_PATH,
+    PROVENANCE_PATH,
+    ROBOT_TYPE,
+    TASK,
+    TASKS_PATH,
+    tasks_table,
+)
 from tactilab.backend.export.lerobot_stats import jsonable
 from tactilab.backend.export.lerobot_video import VIDEO_PATH
 
@@ -29,8 +40,9 @@ _LABEL_COLUMNS = {
 """Our labels in the episodes index: column → (demo attribute, type). LeRobot ignores them."""
 
 
-def write_meta(root: Path, dataset: str, planned: list, skipped: list[dict], features: dict, config,
-               quat_reference: list[float], result) -> None:
+def write_meta(
+    root: Path, dataset: str, planned: list, skipped: list[dict], features: dict, config, quat_reference: list[float], result
+) -> None:
     """Write every ``meta/`` file of the export built under ``root``."""
     meta = root / "meta"
     meta.mkdir(exist_ok=True)
@@ -104,12 +116,14 @@ def _provenance(dataset: str, planned: list, skipped: list[dict], config, quat_r
         "vcodec": config.vcodec,
         "aligned_streams": list(ALIGN_STREAMS),
         "alignment": "frame j = tick j of a grid at fps anchored at the first proprio sample; each stream's latest "
-                     "sample at or before the tick (a slower stream repeats its frame)",
+        "sample at or before the tick (a slower stream repeats its frame)",
         "observation.state": "TCP pose [x, y, z (m), qx, qy, qz, qw] at the frame",
         "action": action,
         "quat_reference": quat_reference,
         "quaternions": "state and action quaternions flipped to q . quat_reference >= 0 (the policy's hemisphere rule)",
         "observation.images.evetac": "grayscale sensor; written as RGB with three equal channels",
-        "episodes": [{"episode_index": i, "demo_id": p.demo.id, "episode_path": p.demo.episode_path} for i, p in enumerate(planned)],
+        "episodes": [
+            {"episode_index": i, "demo_id": p.demo.id, "episode_path": p.demo.episode_path} for i, p in enumerate(planned)
+        ],
         "skipped": skipped,
     }

@@ -7,9 +7,21 @@ from dataclasses import dataclass
 CAMERA_MODES: dict[str, dict[str, str]] = {
     # Evetac frames are single-pixel events on grey: a lossy codec smears them (SVT-AV1 at CRF 30:
     # mean error 1.8 levels, up to 129 at an event), so by default they stay lossless PNG.
-    "video": {"observation.images.gelsight": "video", "observation.images.evetac": "image", "observation.images.realsense": "video"},
-    "all-video": {"observation.images.gelsight": "video", "observation.images.evetac": "video", "observation.images.realsense": "video"},
-    "image": {"observation.images.gelsight": "image", "observation.images.evetac": "image", "observation.images.realsense": "image"},
+    "video": {
+        "observation.images.gelsight": "video",
+        "observation.images.evetac": "image",
+        "observation.images.realsense": "video",
+    },
+    "all-video": {
+        "observation.images.gelsight": "video",
+        "observation.images.evetac": "video",
+        "observation.images.realsense": "video",
+    },
+    "image": {
+        "observation.images.gelsight": "image",
+        "observation.images.evetac": "image",
+        "observation.images.realsense": "image",
+    },
 }
 """``--cameras`` choices: per camera feature, ``video`` (MP4 under ``videos/``) or ``image`` (PNG in the parquet)."""
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from tactilab.backend.export.lerobot_layout import QUANTILES
 
+
 def array_stats(values: np.ndarray) -> dict[str, np.ndarray]:
     """LeRobot statistics of (N,) or (N, D) values, per dimension (float64)."""
     x = np.asarray(values, dtype=np.float64).reshape(len(values), -1)

@@ -19,13 +19,12 @@ from tactilab.backend.export.lerobot_options import VideoCodec
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 
 
-
-
 class VideoTrack:
     """The MP4 files of one camera feature; :meth:`add_episode` per episode, :meth:`close` at the end."""
 
-    def __init__(self, root: Path, key: str, fps: int, codec: VideoCodec, size: tuple[int, int],
-                 chunks_size: int, file_limit_mb: float):
+    def __init__(
+        self, root: Path, key: str, fps: int, codec: VideoCodec, size: tuple[int, int], chunks_size: int, file_limit_mb: float
+    ):
         self.root, self.key, self.fps, self.codec = Path(root), key, int(fps), codec
         self.width, self.height = size
         self.chunks_size, self.limit_bytes = chunks_size, float(file_limit_mb) * 1024 * 1024
@@ -88,11 +87,15 @@ class VideoTrack:
         self._container = self._stream = None
 
 
-
 def video_info(height: int, width: int, fps: int, codec: VideoCodec) -> dict:
     """The ``info`` block of a video feature in ``meta/info.json`` (LeRobot's keys)."""
     return {
-        "video.height": int(height), "video.width": int(width), "video.codec": codec.codec_name,
-        "video.pix_fmt": codec.pix_fmt, "video.is_depth_map": False, "video.fps": int(fps),
-        "video.channels": 3, "has_audio": False,
+        "video.height": int(height),
+        "video.width": int(width),
+        "video.codec": codec.codec_name,
+        "video.pix_fmt": codec.pix_fmt,
+        "video.is_depth_map": False,
+        "video.fps": int(fps),
+        "video.channels": 3,
+        "has_audio": False,
     }

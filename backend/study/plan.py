@@ -73,15 +73,25 @@ class StudyPlan:
 
     def as_dict(self) -> dict:
         return {
-            "name": self.name, "collection_plan": self.collection_plan,
+            "name": self.name,
+            "collection_plan": self.collection_plan,
             "combinations": [list(c) for c in self.combinations],
             "eval_poses": [[p.coverage_mm, p.angle_deg] for p in self.eval_poses],
-            "eval_trials_per_pose": self.eval_trials_per_pose, "robustness_trials": self.robustness_trials,
-            "perturbations": list(self.perturbations), "preset": self.preset, "train_epochs": self.train_epochs,
-            "train_max_steps": self.train_max_steps, "preset_overrides": dict(self.preset_overrides),
-            "trial_time_limit_s": self.trial_time_limit_s, "workers": self.workers,
-            "train_options": dict(self.train_options), "rollout_options": dict(self.rollout_options),
-            "seeds": self.seeds, "head": self.head, "latency_eval": self.latency_eval, "exporter": self.exporter,
+            "eval_trials_per_pose": self.eval_trials_per_pose,
+            "robustness_trials": self.robustness_trials,
+            "perturbations": list(self.perturbations),
+            "preset": self.preset,
+            "train_epochs": self.train_epochs,
+            "train_max_steps": self.train_max_steps,
+            "preset_overrides": dict(self.preset_overrides),
+            "trial_time_limit_s": self.trial_time_limit_s,
+            "workers": self.workers,
+            "train_options": dict(self.train_options),
+            "rollout_options": dict(self.rollout_options),
+            "seeds": self.seeds,
+            "head": self.head,
+            "latency_eval": self.latency_eval,
+            "exporter": self.exporter,
         }
 
     def train_overrides(self) -> dict:
@@ -95,13 +105,25 @@ THESIS_TRAIN_EPOCHS = 80
 
 STUDY_PLANS: dict[str, StudyPlan] = {
     "thesis": StudyPlan(
-        name="thesis", collection_plan="thesis-jostled", combinations=THESIS_COMBINATIONS, eval_poses=THESIS_POSES,
-        eval_trials_per_pose=20, robustness_trials=20, train_epochs=THESIS_TRAIN_EPOCHS,
+        name="thesis",
+        collection_plan="thesis-jostled",
+        combinations=THESIS_COMBINATIONS,
+        eval_poses=THESIS_POSES,
+        eval_trials_per_pose=20,
+        robustness_trials=20,
+        train_epochs=THESIS_TRAIN_EPOCHS,
         train_options={"trim_after_contact_s": 0.5, "ee_pose_noise_m": 0.002},
     ),
     "tiny": StudyPlan(
-        name="tiny", collection_plan="tiny", combinations=(("gelsight", "evetac"), ("realsense",)),
-        eval_poses=(MatchPose(14.0, -10.0), MatchPose(21.0, 20.0)), eval_trials_per_pose=2, robustness_trials=2,
-        train_max_steps=3, train_split="none", trial_time_limit_s=3.0, exporter="torchscript",
+        name="tiny",
+        collection_plan="tiny",
+        combinations=(("gelsight", "evetac"), ("realsense",)),
+        eval_poses=(MatchPose(14.0, -10.0), MatchPose(21.0, 20.0)),
+        eval_trials_per_pose=2,
+        robustness_trials=2,
+        train_max_steps=3,
+        train_split="none",
+        trial_time_limit_s=3.0,
+        exporter="torchscript",
     ),
 }

@@ -9,20 +9,23 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
-from tactilab.backend.views import figures, figures_analysis
+from tactilab.backend.analysis.intervals import rate_with_interval
 from tactilab.backend.storage.models import TrialRow
-from tactilab.backend.trials.store import load_artifact
 from tactilab.backend.study.explain import explain_ranking
 from tactilab.backend.study.plan import StudyPlan
 from tactilab.backend.study.stages import ComboStages
 from tactilab.backend.study.statistics import seed_statistics
-from tactilab.backend.analysis.intervals import rate_with_interval
+from tactilab.backend.trials.store import load_artifact
+from tactilab.backend.views import figures, figures_analysis
 
 
 def _trials(sessions: sessionmaker, study: str, stage: str) -> list[TrialRow]:
     with sessions() as session:
-        return list(session.scalars(select(TrialRow).where(TrialRow.plan_key.like(f"study:{study}:{stage}:%"),
-                                                           TrialRow.status == "complete")))
+        return list(
+            session.scalars(
+                select(TrialRow).where(TrialRow.plan_key.like(f"study:{study}:{stage}:%"), TrialRow.status == "complete")
+            )
+        )
 
 
 def _rows_cache(sessions: sessionmaker, study: str):
@@ -41,8 +44,9 @@ def _ranking(values: dict[str, float | None]) -> list[str]:
     return [k for k, v in sorted(values.items(), key=lambda kv: -(kv[1] if kv[1] is not None else -1.0))]
 
 
-def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str | None = None,
-                 with_figures: bool = True) -> dict:
+def build_report(
+    data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str | None = None, with_figures: bool = True
+) -> dict:
     """Report dict with the keys of the issue (``success_by_combo``, ``success_grid``, ``robustness``,
     ``eval_trials_per_hour``, ``stage_minutes``), the uncertainty of every rate (``success_ci95``,
     ``seeds``, ``success_by_seed``, ``success_seed_spread``, ``success_pooled``, ``success_at_latency``,
@@ -56,32 +60,12 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
     stages = state["stages"]
     seeds = max(int(state.get("plan", {}).get("seeds", 1)), plan.seeds)
     rows_of = _rows_cache(sessions, name)
-    success_by_combo, success_grid, robustness, trials_per_hour, n_by_combo, outcomes = {}, {}, {}, [], {}, {}
-    eval_rows: dict[str, list[TrialRow]] = {}
-    eval_records: dict[str, list[dict]] = {}
-    for sensors in plan.combinations:
-        key, stage = figures.combination_key(sensors), ComboStages.of(sensors)
-        rows = [r for seed in range(seeds) for r in rows_of(ComboStages.of(sensors, seed).eval)]
-        eval_rows[key] = rows
-        records = eval_records[key] = [{"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg,
-                                        "success": bool(r.success)} for r in rows]
-        n_by_combo[key] = len(rows)
-        outcomes[key] = _outcome_counts(rows)
-        if records:
-            success_grid[key] = figures.success_grid(records)["rates"]
-            success_by_combo[key] = figures.marginals(records)["mean"]
-        robustness[key] = {}
-        for kind in plan.perturbations:
-            rrows = rows_of(stage.robust(kind))
-            wins = rate_with_interval(sum(bool(r.success) for r in rrows), len(rrows))
-            robustness[key][kind] = {"success_rate": wins["rate"], "n": wins["n"], "ci95": wins["ci95"]}
-        rate = stages.get(stage.eval, {}).get("trials_per_hour")
-        if rate:
-            trials_per_hour.append(rate)
+    combos = _per_combination(plan, seeds, stages, rows_of)
+    success_by_combo, n_by_combo, outcomes = combos["success_by_combo"], combos["n_by_combo"], combos["outcomes"]
+    eval_records, robustness, trials_per_hour = combos["eval_records"], combos["robustness"], combos["trials_per_hour"]
     full = figures.combination_key(plan.combinations[0])
     measured_rank = _ranking(success_by_combo)
     thesis_rank = _ranking({k: v for k, v in figures.THESIS_MEAN_SUCCESS.items() if k in success_by_combo})
-    vision_only = success_by_combo.get("realsense")
     stats = seed_statistics(plan, seeds, stages, rows_of)
     report = {
         "study": name,
@@ -89,38 +73,95 @@ def build_report(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: 
         "success_by_combo": success_by_combo,
         "trials_by_combo": n_by_combo,
         **stats,
-        "success_grid": success_grid,
+        "success_grid": combos["success_grid"],
         "outcomes_by_combo": outcomes,
         "robustness": robustness,
         "eval_trials_per_hour": round(float(np.median(trials_per_hour)), 1) if trials_per_hour else None,
         "stage_minutes": {k: v.get("minutes") for k, v in stages.items() if v.get("done")},
         "stages_done": sorted(k for k, v in stages.items() if v.get("done")),
         "thesis": {"success_by_combo": figures.THESIS_MEAN_SUCCESS, "robustness": figures.THESIS_ROBUSTNESS},
-        "ranking": {"measured": measured_rank, "thesis": thesis_rank, "same_as_thesis": measured_rank == thesis_rank,
-                    "explanation": explain_ranking(measured_rank, success_by_combo, n_by_combo, outcomes,
-                                                   figures.THESIS_MEAN_SUCCESS, stats["success_by_seed"])},
-        "targets": {
-            "full_sensor_success_ge_0_6": (success_by_combo.get(full) or 0.0) >= 0.6 if full in success_by_combo else None,
-            "tactile_beats_vision_only": (all((v or 0.0) > vision_only for k, v in success_by_combo.items() if k != "realsense")
-                                          if vision_only is not None and len(success_by_combo) > 1 else None),
+        "ranking": {
+            "measured": measured_rank,
+            "thesis": thesis_rank,
+            "same_as_thesis": measured_rank == thesis_rank,
+            "explanation": explain_ranking(
+                measured_rank, success_by_combo, n_by_combo, outcomes, figures.THESIS_MEAN_SUCCESS, stats["success_by_seed"]
+            ),
         },
-        "pose_recovery": {figures.combination_key(s): _offdiag(stages.get(ComboStages.of(s).pose_recovery, {}).get("similarity"))
-                          for s in plan.combinations},
+        "targets": _targets(success_by_combo, full),
+        "pose_recovery": {
+            figures.combination_key(s): _offdiag(stages.get(ComboStages.of(s).pose_recovery, {}).get("similarity"))
+            for s in plan.combinations
+        },
     }
-    report["responsiveness"] = _responsiveness(data_dir, sessions, eval_rows.get(full, []), with_figures)
+    report["responsiveness"] = _responsiveness(data_dir, sessions, combos["eval_rows"].get(full, []), with_figures)
     if with_figures:
-        report["figures"] = {
-            "mean_success": figures.mean_success_bars({k: {"successes": v["successes"], "n": v["n"]}
-                                                       for k, v in stats["success_pooled"].items() if v["n"]}),
-            "heatmaps": {k: figures.success_heatmap(records, sensors=k) for k, records in eval_records.items() if records},
-            "marginals": figures.marginal_success_bars({k: r for k, r in eval_records.items() if r}) if any(eval_records.values()) else None,
-            "outcomes": figures.outcome_bars({k: v for k, v in outcomes.items() if v}) if any(outcomes.values()) else None,
-            "robustness": figures.robustness_table({k: {t: v["success_rate"] for t, v in r.items() if v["n"]} for k, r in robustness.items()}),
-            "pose_recovery": {figures.combination_key(s): figures_analysis.pose_similarity_heatmap(
-                np.asarray(st["similarity"]), st["labels"], sensors=s)
-                for s in plan.combinations if (st := stages.get(ComboStages.of(s).pose_recovery, {})).get("similarity")},
-        }
+        report["figures"] = _report_figures(plan, stages, stats, eval_records, outcomes, robustness)
     return report
+
+
+def _per_combination(plan: StudyPlan, seeds: int, stages: dict, rows_of) -> dict:
+    """Success, grid, outcomes and robustness of each combination's evaluation trials (every seed pooled)."""
+    out = {
+        k: {} for k in ("success_by_combo", "success_grid", "robustness", "n_by_combo", "outcomes", "eval_rows", "eval_records")
+    }
+    out["trials_per_hour"] = []
+    for sensors in plan.combinations:
+        key, stage = figures.combination_key(sensors), ComboStages.of(sensors)
+        rows = [r for seed in range(seeds) for r in rows_of(ComboStages.of(sensors, seed).eval)]
+        out["eval_rows"][key] = rows
+        records = out["eval_records"][key] = [
+            {"coverage_mm": r.coverage_class_mm, "angle_deg": r.angle_class_deg, "success": bool(r.success)} for r in rows
+        ]
+        out["n_by_combo"][key] = len(rows)
+        out["outcomes"][key] = _outcome_counts(rows)
+        if records:
+            out["success_grid"][key] = figures.success_grid(records)["rates"]
+            out["success_by_combo"][key] = figures.marginals(records)["mean"]
+        out["robustness"][key] = {}
+        for kind in plan.perturbations:
+            rrows = rows_of(stage.robust(kind))
+            wins = rate_with_interval(sum(bool(r.success) for r in rrows), len(rrows))
+            out["robustness"][key][kind] = {"success_rate": wins["rate"], "n": wins["n"], "ci95": wins["ci95"]}
+        rate = stages.get(stage.eval, {}).get("trials_per_hour")
+        if rate:
+            out["trials_per_hour"].append(rate)
+    return out
+
+
+def _targets(success_by_combo: dict, full: str) -> dict:
+    vision_only = success_by_combo.get("realsense")
+    return {
+        "full_sensor_success_ge_0_6": (success_by_combo.get(full) or 0.0) >= 0.6 if full in success_by_combo else None,
+        "tactile_beats_vision_only": (
+            all((v or 0.0) > vision_only for k, v in success_by_combo.items() if k != "realsense")
+            if vision_only is not None and len(success_by_combo) > 1
+            else None
+        ),
+    }
+
+
+def _report_figures(plan: StudyPlan, stages: dict, stats: dict, eval_records: dict, outcomes: dict, robustness: dict) -> dict:
+    return {
+        "mean_success": figures.mean_success_bars(
+            {k: {"successes": v["successes"], "n": v["n"]} for k, v in stats["success_pooled"].items() if v["n"]}
+        ),
+        "heatmaps": {k: figures.success_heatmap(records, sensors=k) for k, records in eval_records.items() if records},
+        "marginals": figures.marginal_success_bars({k: r for k, r in eval_records.items() if r})
+        if any(eval_records.values())
+        else None,
+        "outcomes": figures.outcome_bars({k: v for k, v in outcomes.items() if v}) if any(outcomes.values()) else None,
+        "robustness": figures.robustness_table(
+            {k: {t: v["success_rate"] for t, v in r.items() if v["n"]} for k, r in robustness.items()}
+        ),
+        "pose_recovery": {
+            figures.combination_key(s): figures_analysis.pose_similarity_heatmap(
+                np.asarray(st["similarity"]), st["labels"], sensors=s
+            )
+            for s in plan.combinations
+            if (st := stages.get(ComboStages.of(s).pose_recovery, {})).get("similarity")
+        },
+    }
 
 
 def _outcome_counts(rows: list[TrialRow]) -> dict[str, int]:
@@ -148,7 +189,7 @@ def _responsiveness(data_dir: Path, sessions: sessionmaker, rows: list[TrialRow]
     if chosen is None:
         return None
     arrays = load_artifact(data_dir, sessions, chosen.id)
-    latents = {k[len("latent_"):]: v for k, v in arrays.items() if k.startswith("latent_")}
+    latents = {k[len("latent_") :]: v for k, v in arrays.items() if k.startswith("latent_")}
     t, lam = responsiveness_by_modality(latents, arrays["t_s"])
     events = chosen.events or {}
     contact = events.get("first_contact_t_s")
@@ -157,9 +198,14 @@ def _responsiveness(data_dir: Path, sessions: sessionmaker, rows: list[TrialRow]
         v = np.asarray(v)
         before = v[t < contact] if contact is not None else v[:0]
         after = v[t >= contact] if contact is not None else v
-        summary[s] = {"mean_before_contact": float(before.mean()) if len(before) else None,
-                      "mean_after_contact": float(after.mean()) if len(after) else None, "max": float(v.max()) if len(v) else None}
+        summary[s] = {
+            "mean_before_contact": float(before.mean()) if len(before) else None,
+            "mean_after_contact": float(after.mean()) if len(after) else None,
+            "max": float(v.max()) if len(v) else None,
+        }
     out = {"trial_id": chosen.id, "events": events, "by_modality": summary}
     if with_figure:
-        out["figure"] = figures_analysis.responsiveness_figure(t, lam, events, title=f"Trial {chosen.id}: temporal responsiveness λ")
+        out["figure"] = figures_analysis.responsiveness_figure(
+            t, lam, events, title=f"Trial {chosen.id}: temporal responsiveness λ"
+        )
     return out

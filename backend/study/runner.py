@@ -21,15 +21,15 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
-from tactilab.robot.sim.cell import MatchPose
-from tactilab.backend.training.policies import register_policy
 from tactilab.backend.storage.models import TrialRow
-from tactilab.backend.trials import store
-from tactilab.backend.trials.campaign import CampaignWorkers
-from tactilab.backend.trials.rollout import RolloutConfig
 from tactilab.backend.study.lock import study_lock
 from tactilab.backend.study.plan import StudyPlan
 from tactilab.backend.study.stages import ComboStages, combo_slug
+from tactilab.backend.training.policies import register_policy
+from tactilab.backend.trials import store
+from tactilab.backend.trials.campaign import CampaignWorkers
+from tactilab.backend.trials.rollout import RolloutConfig
+from tactilab.robot.sim.cell import MatchPose
 
 Progress = Callable[[str, dict], None]
 
@@ -122,9 +122,15 @@ def _stage(state: StudyState, key: str, progress: Progress | None, fn: Callable[
     return state.stage(key)
 
 
-def run_study(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str | None = None,
-              progress: Progress | None = None, database_url: str | None = None,
-              only: tuple[str, ...] | None = None) -> dict:
+def run_study(
+    data_dir: Path,
+    sessions: sessionmaker,
+    plan: StudyPlan,
+    name: str | None = None,
+    progress: Progress | None = None,
+    database_url: str | None = None,
+    only: tuple[str, ...] | None = None,
+) -> dict:
     """Run (or continue) the study; returns its state (stage records).
 
     ``only``: combination slugs (``RS-GS``) to work on this time, in the plan's order; the
@@ -137,8 +143,15 @@ def run_study(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str
         return _run_stages(Path(data_dir), sessions, plan, name, combinations, progress, database_url)
 
 
-def _run_stages(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str, combinations, progress: Progress | None,
-                database_url: str | None) -> dict:
+def _run_stages(
+    data_dir: Path,
+    sessions: sessionmaker,
+    plan: StudyPlan,
+    name: str,
+    combinations,
+    progress: Progress | None,
+    database_url: str | None,
+) -> dict:
     state = StudyState(data_dir / "studies" / name, plan)
     # A later run with more seeds extends the study; the report reads how many were asked for here.
     state.data["plan"]["seeds"] = max(int(state.data["plan"].get("seeds", 1)), plan.seeds)
@@ -163,8 +176,16 @@ class _StudyRun:
     """The stages of one combination and training seed: train → export → evaluate (→ at its own
     latency → robustness → pose recovery, seed 0 only)."""
 
-    def __init__(self, data_dir: Path, sessions: sessionmaker, plan: StudyPlan, name: str, state: StudyState,
-                 progress: Progress | None, database_url: str | None):
+    def __init__(
+        self,
+        data_dir: Path,
+        sessions: sessionmaker,
+        plan: StudyPlan,
+        name: str,
+        state: StudyState,
+        progress: Progress | None,
+        database_url: str | None,
+    ):
         self.data_dir, self.sessions, self.plan, self.name = data_dir, sessions, plan, name
         self.state, self.progress, self.database_url = state, progress, database_url
         self.dataset = f"study-{name}"
@@ -184,36 +205,66 @@ class _StudyRun:
             latency_ms = evaluated.get("median_inference_ms") or self._median_inference_ms(keys.eval) or 0.0
             self.state.stage(keys.eval_latency)["latency_ms"] = latency_ms  # the report shows it while the stage runs
             self.state.save()
-            _stage(self.state, keys.eval_latency, self.progress, lambda _st: {
-                **self._trials(keys.eval_latency, policy_id, export_dir, jobs, latency_s=latency_ms / 1e3),
-                "latency_ms": latency_ms})
+            _stage(
+                self.state,
+                keys.eval_latency,
+                self.progress,
+                lambda _st: {
+                    **self._trials(keys.eval_latency, policy_id, export_dir, jobs, latency_s=latency_ms / 1e3),
+                    "latency_ms": latency_ms,
+                },
+            )
         for kind in plan.perturbations:
             rjobs = [(plan.eval_poses[k % len(plan.eval_poses)], 500_000 + k, kind) for k in range(plan.robustness_trials)]
-            _stage(self.state, keys.robust(kind), self.progress,
-                   lambda _st, rjobs=rjobs, key=keys.robust(kind): self._trials(key, policy_id, export_dir, rjobs))
+            _stage(
+                self.state,
+                keys.robust(kind),
+                self.progress,
+                lambda _st, rjobs=rjobs, key=keys.robust(kind): self._trials(key, policy_id, export_dir, rjobs),
+            )
         if plan.pose_recovery:
             _stage(self.state, keys.pose_recovery, self.progress, lambda _st: _pose_recovery(export_dir))
 
     def _train(self, sensors: tuple[str, ...], seed: int, run_dir: Path, keys: ComboStages) -> dict:
-        from tactilab.policy.train.trainer import TrainConfig, train
         from tactilab.backend.training.demo_source import demos_for
+        from tactilab.policy.train.trainer import TrainConfig, train
 
         plan = self.plan
-        config = TrainConfig(dataset=self.dataset, sensors=sensors, preset=plan.preset, epochs=plan.train_epochs,
-                             max_steps=plan.train_max_steps, split=plan.train_split, data_dir=str(self.data_dir),
-                             database_url=self.database_url, run_dir=str(run_dir), preset_overrides=plan.train_overrides(),
-                             seed=seed, **plan.train_options)
+        config = TrainConfig(
+            dataset=self.dataset,
+            sensors=sensors,
+            preset=plan.preset,
+            epochs=plan.train_epochs,
+            max_steps=plan.train_max_steps,
+            split=plan.train_split,
+            data_dir=str(self.data_dir),
+            database_url=self.database_url,
+            run_dir=str(run_dir),
+            preset_overrides=plan.train_overrides(),
+            seed=seed,
+            **plan.train_options,
+        )
         resume = (run_dir / "latest.pt").exists()
 
         def report(event: dict) -> None:
             if self.progress and event.get("kind") == "epoch":
-                self.progress("epoch", {"stage": keys.train, **{k: event.get(k) for k in ("epoch", "epochs", "train_loss", "test_action_err_mm")}})
+                self.progress(
+                    "epoch",
+                    {"stage": keys.train, **{k: event.get(k) for k in ("epoch", "epochs", "train_loss", "test_action_err_mm")}},
+                )
 
         summary = train(config, report, demos=demos_for(config), resume=resume)
         final = summary.get("final") or {}
-        return {"run_dir": str(run_dir), "seed": seed, "best_epoch": summary.get("best_epoch"), "epochs": summary.get("epochs"),
-                "steps": summary.get("steps"), "train_wall_s": summary.get("wall_s"),
-                "test_action_err_mm": final.get("test_action_err_mm"), "test_action_err_deg": final.get("test_action_err_deg")}
+        return {
+            "run_dir": str(run_dir),
+            "seed": seed,
+            "best_epoch": summary.get("best_epoch"),
+            "epochs": summary.get("epochs"),
+            "steps": summary.get("steps"),
+            "train_wall_s": summary.get("wall_s"),
+            "test_action_err_mm": final.get("test_action_err_mm"),
+            "test_action_err_deg": final.get("test_action_err_deg"),
+        }
 
     def _export(self, run_dir: Path, keys: ComboStages) -> dict:
         from tactilab.policy.export import export_policy
@@ -224,16 +275,27 @@ class _StudyRun:
         return {"policy_id": info.id, "export_dir": str(out)}
 
     def _trials(self, stage: str, policy_id: int, export_dir: str, jobs, latency_s: float = 0.0) -> dict:
-        out = _run_trials(self.data_dir, self.sessions, self.plan, self.name, stage, policy_id, export_dir, jobs,
-                          self.progress, latency_s=latency_s)
+        out = _run_trials(
+            self.data_dir,
+            self.sessions,
+            self.plan,
+            self.name,
+            stage,
+            policy_id,
+            export_dir,
+            jobs,
+            self.progress,
+            latency_s=latency_s,
+        )
         return {**out, "median_inference_ms": self._median_inference_ms(stage)}
 
     def _median_inference_ms(self, stage: str) -> float | None:
         """Median over the stage's trials of each trial's median inference time (observation to chunk), ms:
         the policy's own latency on this machine, measured while the trials ran."""
         with self.sessions() as session:
-            rows = session.scalars(select(TrialRow).where(TrialRow.plan_key.like(f"study:{self.name}:{stage}:%"),
-                                                          TrialRow.status == "complete")).all()
+            rows = session.scalars(
+                select(TrialRow).where(TrialRow.plan_key.like(f"study:{self.name}:{stage}:%"), TrialRow.status == "complete")
+            ).all()
             totals = [float(t) for r in rows if (t := ((r.timing or {}).get("median_ms") or {}).get("total")) is not None]
         return round(float(np.median(totals)), 3) if totals else None
 
@@ -261,29 +323,50 @@ def _plan_key(study: str, stage: str, index: int) -> str:
 
 def _mark_interrupted(sessions: sessionmaker, study: str) -> None:
     with sessions() as session, session.begin():
-        for row in session.scalars(select(TrialRow).where(TrialRow.plan_key.like(f"study:{study}:%"), TrialRow.status == "running")):
+        for row in session.scalars(
+            select(TrialRow).where(TrialRow.plan_key.like(f"study:{study}:%"), TrialRow.status == "running")
+        ):
             row.status = "failed"
             row.operator_note = "interrupted (the study process died)"
 
 
-def _run_trials(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, study: str, stage: str, policy_id: int,
-                export_dir: str, jobs: list[tuple[MatchPose, int, str | None]], progress: Progress | None,
-                latency_s: float = 0.0) -> dict:
+def _run_trials(
+    data_dir: Path,
+    sessions: sessionmaker,
+    plan: StudyPlan,
+    study: str,
+    stage: str,
+    policy_id: int,
+    export_dir: str,
+    jobs: list[tuple[MatchPose, int, str | None]],
+    progress: Progress | None,
+    latency_s: float = 0.0,
+) -> dict:
     """Run the trials of ``stage`` that have no finished row (with ``latency_s`` of simulated
     inference latency); returns counts and the rate."""
     prefix = f"study:{study}:{stage}:"
     with sessions() as session:
-        finished = set(session.scalars(select(TrialRow.plan_key).where(TrialRow.plan_key.like(prefix + "%"),
-                                                                        TrialRow.status == "complete")))
+        finished = set(
+            session.scalars(select(TrialRow.plan_key).where(TrialRow.plan_key.like(prefix + "%"), TrialRow.status == "complete"))
+        )
     todo = [(i, job) for i, job in enumerate(jobs) if _plan_key(study, stage, i) not in finished]
     started = time.perf_counter()
     if todo:
-        rollout = replace(RolloutConfig(), time_limit_s=plan.trial_time_limit_s, **{**plan.rollout_options, "latency_s": latency_s})
+        rollout = replace(
+            RolloutConfig(), time_limit_s=plan.trial_time_limit_s, **{**plan.rollout_options, "latency_s": latency_s}
+        )
         workers = CampaignWorkers(export_dir, data_dir, min(plan.workers, len(todo)), rollout, live_feed=False)
         try:
             for i, (pose, seed, kind) in todo:
-                tid = store.create_trial(sessions, policy_id, pose.coverage_mm, pose.angle_deg, seed,
-                                         perturbation_kind=kind, plan_key=_plan_key(study, stage, i))
+                tid = store.create_trial(
+                    sessions,
+                    policy_id,
+                    pose.coverage_mm,
+                    pose.angle_deg,
+                    seed,
+                    perturbation_kind=kind,
+                    plan_key=_plan_key(study, stage, i),
+                )
                 workers.submit(tid, pose.coverage_mm, pose.angle_deg, seed, kind)
             done = [0]
 
@@ -299,5 +382,10 @@ def _run_trials(data_dir: Path, sessions: sessionmaker, plan: StudyPlan, study: 
     with sessions() as session:
         rows = session.scalars(select(TrialRow).where(TrialRow.plan_key.like(prefix + "%"), TrialRow.status == "complete")).all()
         n, wins = len(rows), sum(bool(r.success) for r in rows)
-    return {"trials": n, "successes": wins, "success_rate": wins / n if n else None, "ran_now": len(todo),
-            "trials_per_hour": round(len(todo) / wall * 3600.0, 1) if todo and wall > 0 else None}
+    return {
+        "trials": n,
+        "successes": wins,
+        "success_rate": wins / n if n else None,
+        "ran_now": len(todo),
+        "trials_per_hour": round(len(todo) / wall * 3600.0, 1) if todo and wall > 0 else None,
+    }

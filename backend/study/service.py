@@ -42,14 +42,31 @@ class StudyService:
         if holder is not None:  # e.g. started by `tactilab study` in a terminal
             raise StudyRunning(f"study {name!r} is already running ({holder})")
         folder.mkdir(parents=True, exist_ok=True)
-        cmd = [sys.executable, "-m", "tactilab.app.cli", "study", "--plan", plan, "--name", name, "--data-dir", str(self.data_dir)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "tactilab.app.cli",
+            "study",
+            "--plan",
+            plan,
+            "--name",
+            name,
+            "--data-dir",
+            str(self.data_dir),
+        ]
         if self.database_url:
             cmd += ["--database-url", self.database_url]
         if workers:
             cmd += ["--workers", str(workers)]
         with open(folder / "study.log", "ab") as log:
-            self._procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                                 start_new_session=True, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+            self._procs[name] = subprocess.Popen(
+                cmd,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+                env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"},
+            )
         return self.get(name)
 
     def get(self, name: str) -> dict:

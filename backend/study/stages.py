@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from tactilab.backend.training.policies import combo_label
 from tactilab.backend.study.plan import StudyPlan
+from tactilab.backend.training.policies import combo_label
 
 
 def combo_slug(sensors) -> str:
@@ -74,5 +74,6 @@ class ComboStages:
 
 def stage_keys(plan: StudyPlan) -> list[str]:
     """Every stage of ``plan`` in the order a full run works through them."""
-    return ["collect"] + [key for sensors in plan.combinations for seed in range(plan.seeds)
-                          for key in ComboStages.of(sensors, seed).in_order(plan)]
+    return ["collect"] + [
+        key for sensors in plan.combinations for seed in range(plan.seeds) for key in ComboStages.of(sensors, seed).in_order(plan)
+    ]

@@ -38,11 +38,17 @@ def seed_statistics(plan: StudyPlan, seeds: int, stages: dict, rows_of: Rows) ->
         ci95[key] = pooled[key]["ci95"]
         by_seed[key] = [rate_with_interval(w, k)["rate"] for w, k in counts]
         spread[key] = seed_spread(by_seed[key])
-        minutes[key] = [stages.get(k.train, {}).get("minutes") if stages.get(k.train, {}).get("done") else None
-                        for k in per_seed]
+        minutes[key] = [stages.get(k.train, {}).get("minutes") if stages.get(k.train, {}).get("done") else None for k in per_seed]
         at_latency[key] = _at_latency(per_seed[0], stages, rows_of)
-    return {"seeds": seeds, "success_ci95": ci95, "success_by_seed": by_seed, "success_seed_spread": spread,
-            "success_pooled": pooled, "success_at_latency": at_latency, "train_minutes": minutes}
+    return {
+        "seeds": seeds,
+        "success_ci95": ci95,
+        "success_by_seed": by_seed,
+        "success_seed_spread": spread,
+        "success_pooled": pooled,
+        "success_at_latency": at_latency,
+        "train_minutes": minutes,
+    }
 
 
 def _at_latency(keys: ComboStages, stages: dict, rows_of: Rows) -> dict | None:
@@ -57,5 +63,9 @@ def _at_latency(keys: ComboStages, stages: dict, rows_of: Rows) -> dict | None:
     zero = rate_with_interval(*_wins([r for r in rows_of(keys.eval) if _trial_index(r) in done]))
     lagged = rate_with_interval(*_wins(late))
     drop = None if zero["rate"] is None or lagged["rate"] is None else round(zero["rate"] - lagged["rate"], 4)
-    return {"latency_ms": stage.get("latency_ms"), "zero_latency": zero, "at_latency": lagged,
-            "drop_points": None if drop is None else round(100 * drop, 2)}
+    return {
+        "latency_ms": stage.get("latency_ms"),
+        "zero_latency": zero,
+        "at_latency": lagged,
+        "drop_points": None if drop is None else round(100 * drop, 2),
+    }

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tactilab.backend.errors import NotFound
 from tactilab.backend.demos.catalog import list_demos
+from tactilab.backend.errors import NotFound
 from tactilab.backend.storage.db import default_database_url, init_db
 from tactilab.policy.data.recorded import RecordedDemo
 

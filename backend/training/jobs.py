@@ -19,8 +19,8 @@ from sqlalchemy.orm import sessionmaker
 
 from tactilab.backend.errors import Conflict, Gone, Invalid, NotFound
 from tactilab.backend.naming import checked_name
-from tactilab.backend.training.policies import combo_label, register_policy
 from tactilab.backend.storage.models import JobRow, PolicyRow, iso_utc
+from tactilab.backend.training.policies import combo_label, register_policy
 
 
 class UnknownJob(NotFound):
@@ -35,8 +35,16 @@ class JobService:
         self._exports: dict[int, dict] = {}
         self._lock = threading.Lock()
 
-    def start_training(self, dataset: str, sensors: list[str], preset: str = "cpu", epochs: int | None = None,
-                       max_steps: int | None = None, seed: int = 0, preset_overrides: dict | None = None) -> dict:
+    def start_training(
+        self,
+        dataset: str,
+        sensors: list[str],
+        preset: str = "cpu",
+        epochs: int | None = None,
+        max_steps: int | None = None,
+        seed: int = 0,
+        preset_overrides: dict | None = None,
+    ) -> dict:
         """Validate and start a training job; Invalid / NotFound (no dataset) before anything runs.
 
         The dataset name is checked as a folder name: the run folder is named after it.
@@ -46,9 +54,17 @@ class JobService:
 
         checked_name(dataset, "dataset")
         try:
-            config = TrainConfig(dataset=dataset, sensors=tuple(sensors), preset=preset, epochs=epochs, max_steps=max_steps,
-                                 seed=seed, preset_overrides=dict(preset_overrides or {}), data_dir=str(self.data_dir),
-                                 database_url=self.database_url)
+            config = TrainConfig(
+                dataset=dataset,
+                sensors=tuple(sensors),
+                preset=preset,
+                epochs=epochs,
+                max_steps=max_steps,
+                seed=seed,
+                preset_overrides=dict(preset_overrides or {}),
+                data_dir=str(self.data_dir),
+                database_url=self.database_url,
+            )
         except TypeError as exc:  # e.g. a text where the preset has a number
             raise Invalid(f"preset_overrides: a value of the wrong type ({exc})", field="preset_overrides") from None
         except ValueError as exc:  # the training config's own checks, before any process starts
@@ -129,10 +145,17 @@ class JobService:
         with self._lock:
             export = dict(self._exports.get(row.id, {}))
         return {
-            "id": row.id, "kind": row.kind, "run_dir": row.run_dir, "dataset": cfg.get("dataset"),
-            "sensors": cfg.get("sensors"), "combo": combo_label(cfg.get("sensors") or []), "preset": cfg.get("preset"),
+            "id": row.id,
+            "kind": row.kind,
+            "run_dir": row.run_dir,
+            "dataset": cfg.get("dataset"),
+            "sensors": cfg.get("sensors"),
+            "combo": combo_label(cfg.get("sensors") or []),
+            "preset": cfg.get("preset"),
             "status": self.status(row.run_dir) or {"state": "starting", "progress": 0.0},
-            "policy_id": row.policy_id, "export": export or None, "created_at": iso_utc(row.created_at),
+            "policy_id": row.policy_id,
+            "export": export or None,
+            "created_at": iso_utc(row.created_at),
         }
 
     # --- export -------------------------------------------------------------------------------
@@ -171,8 +194,9 @@ class JobService:
                 metrics = {k: best[-1].get(k) for k in ("epoch", "test_action_err_mm", "test_action_err_deg")} if best else {}
             except Exception:  # metrics are informative only
                 pass
-            info = register_policy(self.sessions, summary["out_dir"], name=name, run_dir=run_dir, dataset=cfg.get("dataset"),
-                                   metrics=metrics)
+            info = register_policy(
+                self.sessions, summary["out_dir"], name=name, run_dir=run_dir, dataset=cfg.get("dataset"), metrics=metrics
+            )
             with self.sessions() as session, session.begin():
                 session.get(JobRow, job_id).policy_id = info.id
             state.update(state="finished", message=f"policy {info.id} ({info.name})", policy_id=info.id)

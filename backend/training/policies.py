@@ -41,15 +41,31 @@ class PolicyInfo:
 
     @classmethod
     def of(cls, row: PolicyRow) -> "PolicyInfo":
-        return cls(row.id, row.name, list(row.sensors), combo_label(row.sensors), row.preset, row.dataset,
-                   row.run_dir, row.export_dir, dict(row.metrics or {}), iso_utc(row.created_at))
+        return cls(
+            row.id,
+            row.name,
+            list(row.sensors),
+            combo_label(row.sensors),
+            row.preset,
+            row.dataset,
+            row.run_dir,
+            row.export_dir,
+            dict(row.metrics or {}),
+            iso_utc(row.created_at),
+        )
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
 
 
-def register_policy(sessions: sessionmaker, export_dir: str | Path, name: str | None = None,
-                    run_dir: str | Path | None = None, dataset: str | None = None, metrics: dict | None = None) -> PolicyInfo:
+def register_policy(
+    sessions: sessionmaker,
+    export_dir: str | Path,
+    name: str | None = None,
+    run_dir: str | Path | None = None,
+    dataset: str | None = None,
+    metrics: dict | None = None,
+) -> PolicyInfo:
     """Add (or update, by name) the export in ``export_dir``; its manifest gives sensors and preset.
 
     Invalid if the folder holds no valid export; Conflict if another policy owns the folder
@@ -68,8 +84,10 @@ def register_policy(sessions: sessionmaker, export_dir: str | Path, name: str | 
     with sessions() as session, session.begin():
         owner = session.scalars(select(PolicyRow).where(PolicyRow.export_dir == str(export_dir), PolicyRow.name != name)).first()
         if owner is not None:
-            raise Conflict(f"export folder {export_dir} belongs to policy {owner.id} ({owner.name!r}); "
-                           "register it under that name or export again to a new folder")
+            raise Conflict(
+                f"export folder {export_dir} belongs to policy {owner.id} ({owner.name!r}); "
+                "register it under that name or export again to a new folder"
+            )
         row = session.scalars(select(PolicyRow).where(PolicyRow.name == name)).first()
         if row is None:
             row = PolicyRow(name=name, sensors=sensors, preset=preset, export_dir=str(export_dir))

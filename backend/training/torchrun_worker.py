@@ -50,7 +50,9 @@ def _env_int(name: str, default: int) -> int:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     from tactilab.policy.train.args import add_train_arguments
 
-    parser = argparse.ArgumentParser(prog="torchrun … -m tactilab.backend.training.torchrun_worker", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="torchrun … -m tactilab.backend.training.torchrun_worker", description=__doc__.splitlines()[0]
+    )
     add_train_arguments(parser)
     parser.add_argument("--backend", choices=["nccl", "gloo"], default=None, help="default: nccl on CUDA, gloo on CPU")
     return parser.parse_args(argv)
@@ -60,8 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     import torch.distributed as dist
 
-    from tactilab.policy.train.args import config_from_args
     from tactilab.backend.training.demo_source import demos_for
+    from tactilab.policy.train.args import config_from_args
     from tactilab.policy.train.trainer import DistContext, TrainingCancelled, train
 
     args = parse_args(argv)
@@ -85,18 +87,28 @@ def main(argv: list[str] | None = None) -> int:
             torch.cuda.set_device(ctx.local_rank)
             kwargs["device_id"] = torch.device("cuda", ctx.local_rank)
         dist.init_process_group(backend=backend, timeout=timedelta(minutes=30), **kwargs)
+
     def report(event: dict) -> None:
         if event["kind"] == "epoch":
-            print(f"epoch {event['epoch']}/{event['epochs']} loss {event['train_loss']} "
-                  f"test {event.get('test_action_err_mm')} mm {event.get('test_action_err_deg')} deg", file=sys.stderr, flush=True)
+            print(
+                f"epoch {event['epoch']}/{event['epochs']} loss {event['train_loss']} "
+                f"test {event.get('test_action_err_mm')} mm {event.get('test_action_err_deg')} deg",
+                file=sys.stderr,
+                flush=True,
+            )
 
     progress = report if ctx.rank == 0 and not args.json else None
     code = 0
     try:
         summary = train(config, progress, demos=demos_for(config), resume=resume, dist=ctx)
-        rank_line = {"ddp_rank": ctx.rank, "world_size": ctx.world_size, "backend": backend if ctx.world_size > 1 else None,
-                     "steps": summary["steps"], "rank_samples": summary.get("rank_samples"),
-                     "param_checksum": summary.get("param_checksum")}
+        rank_line = {
+            "ddp_rank": ctx.rank,
+            "world_size": ctx.world_size,
+            "backend": backend if ctx.world_size > 1 else None,
+            "steps": summary["steps"],
+            "rank_samples": summary.get("rank_samples"),
+            "param_checksum": summary.get("param_checksum"),
+        }
         # Ranks share one stdout pipe; gathering to rank 0 keeps the JSON lines whole.
         rank_lines = [rank_line]
         if ctx.world_size > 1:
@@ -108,7 +120,10 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"state": "finished", **summary}, default=str), flush=True)
     except (TrainingCancelled, KeyboardInterrupt) as exc:
         if ctx.rank == 0:
-            print(json.dumps({"state": "cancelled", "run_dir": str(config.run_dir), "message": str(exc) or "interrupted"}), flush=True)
+            print(
+                json.dumps({"state": "cancelled", "run_dir": str(config.run_dir), "message": str(exc) or "interrupted"}),
+                flush=True,
+            )
         code = 130
     except (ValueError, KeyError) as exc:
         if ctx.rank == 0:

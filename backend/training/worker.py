@@ -88,8 +88,12 @@ def start_job(config, resume: bool = False, env: dict | None = None) -> TrainJob
     log = open(run_dir / "train.log", "ab")
     try:
         process = subprocess.Popen(
-            cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True, env=job_env(env),
+            cmd,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+            env=job_env(env),
         )
     finally:
         log.close()

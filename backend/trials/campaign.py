@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from tactilab.backend.trials.rollout import RolloutConfig
 from tactilab.robot.sim.cell import MatchPose
 from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind, Phase
-from tactilab.backend.trials.rollout import RolloutConfig
 
 FEED_HZ = 30.0
 
@@ -43,12 +43,18 @@ def standard_perturbation(kind: str, seed: int) -> Perturbation:
     def draw(v):
         return float(rng.uniform(*v)) if isinstance(v, tuple) else float(v)
 
-    return Perturbation(PerturbationKind(kind), duration_s=draw(spec["duration_s"]), magnitude=draw(spec["magnitude"]),
-                        phase=Phase.APPROACH, after_s=draw(spec["after_s"]))
+    return Perturbation(
+        PerturbationKind(kind),
+        duration_s=draw(spec["duration_s"]),
+        magnitude=draw(spec["magnitude"]),
+        phase=Phase.APPROACH,
+        after_s=draw(spec["after_s"]),
+    )
 
 
-def _worker(index: int, parent_pid: int, export_dir: str, data_dir: str, rollout: dict, jobs, results, feed, estop_flag,
-            cancel_flag) -> None:
+def _worker(
+    index: int, parent_pid: int, export_dir: str, data_dir: str, rollout: dict, jobs, results, feed, estop_flag, cancel_flag
+) -> None:
     import os
 
     from tactilab.robot.processes import exit_with_parent
@@ -56,10 +62,10 @@ def _worker(index: int, parent_pid: int, export_dir: str, data_dir: str, rollout
     exit_with_parent(parent_pid)
     os.nice(19)  # batch work: the operator API and the e-stop keep the CPU when they need it (p99 67 → 20 ms)
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    from tactilab.policy.runtime.onnx_policy import OnnxPolicy
-    from tactilab.backend.views.live_sources import cell_state, encode_jpeg
     from tactilab.backend.trials.rollout import run_policy_trial
     from tactilab.backend.trials.store import save_artifact
+    from tactilab.backend.views.live_sources import cell_state, encode_jpeg
+    from tactilab.policy.runtime.onnx_policy import OnnxPolicy
 
     policy = OnnxPolicy(export_dir, threads=1)
     config = RolloutConfig(**rollout)
@@ -90,8 +96,15 @@ def _worker(index: int, parent_pid: int, export_dir: str, data_dir: str, rollout
             continue
         perturbations = [standard_perturbation(kind, seed)] if kind else []
         try:
-            rec = run_policy_trial(policy, MatchPose(coverage, angle), seed, perturbations, config,
-                                   stop=lambda: bool(estop_flag.value), on_progress=publish if feed is not None else None)
+            rec = run_policy_trial(
+                policy,
+                MatchPose(coverage, angle),
+                seed,
+                perturbations,
+                config,
+                stop=lambda: bool(estop_flag.value),
+                on_progress=publish if feed is not None else None,
+            )
             rel = save_artifact(Path(data_dir), trial_id, rec.arrays())
             results.put(("done", trial_id, rec.summary(), rel))
         except Exception as exc:  # reported, the worker goes on with the next trial
@@ -101,8 +114,14 @@ def _worker(index: int, parent_pid: int, export_dir: str, data_dir: str, rollout
 class CampaignWorkers:
     """A pool of trial workers for one policy; :meth:`submit` trials, :meth:`results` as they finish."""
 
-    def __init__(self, export_dir: str, data_dir: str | Path, workers: int = 2, rollout: RolloutConfig | None = None,
-                 live_feed: bool = True):
+    def __init__(
+        self,
+        export_dir: str,
+        data_dir: str | Path,
+        workers: int = 2,
+        rollout: RolloutConfig | None = None,
+        live_feed: bool = True,
+    ):
         ctx = mp.get_context("spawn")
         self.jobs = ctx.Queue()
         self.results_queue = ctx.Queue()
@@ -113,9 +132,23 @@ class CampaignWorkers:
         self.procs = []
         for i in range(max(1, workers)):
             feed_cfg = asdict(rollout) | ({"step_block_s": 0.02} if i == 0 and live_feed else {})
-            p = ctx.Process(target=_worker, name=f"trial-worker-{i}", daemon=True,
-                            args=(i, os.getpid(), str(export_dir), str(data_dir), feed_cfg, self.jobs, self.results_queue,
-                                  self.feed if i == 0 else None, self.estop_flag, self.cancel_flag))
+            p = ctx.Process(
+                target=_worker,
+                name=f"trial-worker-{i}",
+                daemon=True,
+                args=(
+                    i,
+                    os.getpid(),
+                    str(export_dir),
+                    str(data_dir),
+                    feed_cfg,
+                    self.jobs,
+                    self.results_queue,
+                    self.feed if i == 0 else None,
+                    self.estop_flag,
+                    self.cancel_flag,
+                ),
+            )
             p.start()
             self.procs.append(p)
         self.pending = 0

@@ -18,15 +18,14 @@ from pathlib import Path
 from sqlalchemy import select, update
 from sqlalchemy.orm import sessionmaker
 
-from tactilab.backend.errors import Invalid
-
-from tactilab.robot.sim.cell import MatchPose
 from tactilab.backend.cell.supervisor import Activity, CellSupervisor
+from tactilab.backend.errors import Invalid
 from tactilab.backend.storage.models import CampaignRow, TrialRow
 from tactilab.backend.trials import store
 from tactilab.backend.trials.campaign import CampaignWorkers
 from tactilab.backend.trials.rollout import RolloutConfig
 from tactilab.backend.views.live_sources import FeedSource
+from tactilab.robot.sim.cell import MatchPose
 
 WINDOW_PER_WORKER = 2
 """Trials created and queued ahead, per worker: enough that no worker waits for the next row."""
@@ -46,8 +45,11 @@ class Slot:
 
 def plan_slots(poses: list[list[float]], trials_per_pose: int, seed: int) -> list[Slot]:
     """Every slot of a plan, in the order they run (all poses once, then again …)."""
-    return [Slot(k * len(poses) + i, float(c), float(a), seed + 1000 * k + i)
-            for k in range(trials_per_pose) for i, (c, a) in enumerate(poses)]
+    return [
+        Slot(k * len(poses) + i, float(c), float(a), seed + 1000 * k + i)
+        for k in range(trials_per_pose)
+        for i, (c, a) in enumerate(poses)
+    ]
 
 
 def slot_key(campaign_id: int, index: int) -> str:
@@ -57,8 +59,9 @@ def slot_key(campaign_id: int, index: int) -> str:
 def missing_slots(sessions: sessionmaker, campaign_id: int, slots: list[Slot]) -> list[Slot]:
     """The slots without a ``complete`` trial (what a resume runs)."""
     with sessions() as session:
-        done = set(session.scalars(select(TrialRow.plan_key).where(TrialRow.campaign_id == campaign_id,
-                                                                    TrialRow.status == "complete")))
+        done = set(
+            session.scalars(select(TrialRow.plan_key).where(TrialRow.campaign_id == campaign_id, TrialRow.status == "complete"))
+        )
     return [s for s in slots if slot_key(campaign_id, s.index) not in done]
 
 
@@ -71,8 +74,10 @@ def check_campaign_limits(poses: int, trials_per_pose: int) -> None:
     if trials_per_pose > MAX_TRIALS_PER_POSE:
         raise Invalid(f"trials_per_pose: at most {MAX_TRIALS_PER_POSE}, got {trials_per_pose}", field="trials_per_pose")
     if poses * trials_per_pose > MAX_CAMPAIGN_TRIALS:
-        raise Invalid(f"poses × trials_per_pose: at most {MAX_CAMPAIGN_TRIALS} trials per campaign, got {poses * trials_per_pose}",
-                      field="trials_per_pose")
+        raise Invalid(
+            f"poses × trials_per_pose: at most {MAX_CAMPAIGN_TRIALS} trials per campaign, got {poses * trials_per_pose}",
+            field="trials_per_pose",
+        )
 
 
 @dataclass
@@ -104,8 +109,13 @@ class CampaignRun:
         return len(self.slots)
 
     def summary(self) -> dict:
-        return {"id": self.campaign_id, "total": self.total, "finished": self.finished, "successes": self.successes,
-                "final": self.final}
+        return {
+            "id": self.campaign_id,
+            "total": self.total,
+            "finished": self.finished,
+            "successes": self.successes,
+            "final": self.final,
+        }
 
     def run(self, on_end) -> None:
         """Run every slot; ``on_end()`` after the campaign's state is stored and the robot given back."""
@@ -135,8 +145,16 @@ class CampaignRun:
         window = WINDOW_PER_WORKER * len(self._pool.procs)
         while self._next < len(self.slots) and self._pool.pending < window and self._stopping() is None:
             slot = self.slots[self._next]
-            tid = store.create_trial(self.sessions, self.policy_id, slot.coverage_mm, slot.angle_deg, slot.seed,
-                                     self.campaign_id, self.perturbation, plan_key=slot_key(self.campaign_id, slot.index))
+            tid = store.create_trial(
+                self.sessions,
+                self.policy_id,
+                slot.coverage_mm,
+                slot.angle_deg,
+                slot.seed,
+                self.campaign_id,
+                self.perturbation,
+                plan_key=slot_key(self.campaign_id, slot.index),
+            )
             self._pool.submit(tid, slot.coverage_mm, slot.angle_deg, slot.seed, self.perturbation)
             self._queued[tid] = slot
             self._next += 1
@@ -187,10 +205,14 @@ class CampaignRun:
         status = "stopped" if final == "stopped" else "cancelled" if final == "cancelled" else "interrupted"
         with self.sessions() as session, session.begin():
             for start in range(0, len(unrun), 500):
-                session.execute(update(TrialRow).where(TrialRow.id.in_(unrun[start:start + 500]), TrialRow.status == "running")
-                                .values(status=status, owner_pid=None))
-            session.execute(update(CampaignRow).where(CampaignRow.id == self.campaign_id)
-                            .values(state=final.split(":")[0], owner_pid=None))
+                session.execute(
+                    update(TrialRow)
+                    .where(TrialRow.id.in_(unrun[start : start + 500]), TrialRow.status == "running")
+                    .values(status=status, owner_pid=None)
+                )
+            session.execute(
+                update(CampaignRow).where(CampaignRow.id == self.campaign_id).values(state=final.split(":")[0], owner_pid=None)
+            )
         self.final = final
         self.runtime.release(self.activity)
         self.done.set()

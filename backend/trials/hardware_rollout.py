@@ -13,13 +13,12 @@ from __future__ import annotations
 import time
 from typing import Callable
 
-
+from tactilab.backend.trials.rollout import RolloutConfig, RolloutLog, TrialRecording, cell_observation, inference_rng
 from tactilab.policy.runtime.ensemble import ChunkEnsemble
 from tactilab.robot.control.interpolation import interpolate_chunk
 from tactilab.robot.interfaces import RobotMode, WorkCell
 from tactilab.robot.sim.cell import MatchPose
 from tactilab.robot.sim.outcome import Outcome, TrialResult
-from tactilab.backend.trials.rollout import RolloutConfig, RolloutLog, TrialRecording, cell_observation, inference_rng
 
 
 def run_policy_trial_on_cell(
@@ -78,16 +77,7 @@ def run_policy_trial_on_cell(
         if obs is not None:
             policy.observe(obs)
             if step % config.replan_steps == 0:
-                last = policy.infer(rng=noise())
-                log.inferred(now - t0, last)
-                start_pose = robot.state().target_pose
-                actions = ensemble.follow(step, last.actions) if ensemble is not None else last.actions
-                # actions[0] is the pose for now: the chunk is followed from actions[1], one period on;
-                # the points the inference took to compute are already in the past and are skipped.
-                points = interpolate_chunk(actions[1:], policy.f_ds_hz, control_rate_hz, start_pose=start_pose)
-                late = int((cell.time_s() - now) * control_rate_hz)
-                robot.command_trajectory(points[min(late, len(points) - 1):], replace=True)
-                log.commanded(cell.time_s() - t0)
+                last = _infer_and_command(policy, cell, noise(), ensemble, step, now, t0, control_rate_hz, log)
             step += 1
         if on_progress is not None:
             on_progress(cell, last)
@@ -96,5 +86,29 @@ def run_policy_trial_on_cell(
         time.sleep(max(0.0, next_t - cell.time_s()))
     if robot.mode is RobotMode.IMPEDANCE:
         robot.command_target(robot.state().ee_pose)  # hold here: drops what the last chunk still had queued
-    return log.recording(result, pose.coverage_mm, pose.angle_deg, getattr(policy, "action_horizon", 8),
-                         wall_s=time.perf_counter() - started, stopped_early=stopped_early)
+    return log.recording(
+        result,
+        pose.coverage_mm,
+        pose.angle_deg,
+        getattr(policy, "action_horizon", 8),
+        wall_s=time.perf_counter() - started,
+        stopped_early=stopped_early,
+    )
+
+
+def _infer_and_command(
+    policy, cell: WorkCell, rng, ensemble, step: int, now: float, t0: float, control_rate_hz: float, log: RolloutLog
+):
+    """One inference; its chunk interpolated to ``control_rate_hz`` and sent to the robot (the
+    points the inference took to compute are already in the past and are skipped)."""
+    robot = cell.robot
+    last = policy.infer(rng=rng)
+    log.inferred(now - t0, last)
+    start_pose = robot.state().target_pose
+    actions = ensemble.follow(step, last.actions) if ensemble is not None else last.actions
+    # actions[0] is the pose for now: the chunk is followed from actions[1], one period on.
+    points = interpolate_chunk(actions[1:], policy.f_ds_hz, control_rate_hz, start_pose=start_pose)
+    late = int((cell.time_s() - now) * control_rate_hz)
+    robot.command_trajectory(points[min(late, len(points) - 1) :], replace=True)
+    log.commanded(cell.time_s() - t0)
+    return last

@@ -15,8 +15,8 @@ import os
 from sqlalchemy import select, update
 from sqlalchemy.orm import sessionmaker
 
-from tactilab.robot.processes import pid_alive
 from tactilab.backend.storage.models import CampaignRow, TrialRow
+from tactilab.robot.processes import pid_alive
 
 INTERRUPTED = "interrupted"
 
@@ -35,7 +35,9 @@ def recover_interrupted_trials(sessions: sessionmaker) -> dict[str, list[int]]:
             rows = session.execute(select(table.id, table.owner_pid).where(state_column == "running")).all()
             dead = [row_id for row_id, pid in rows if owner_gone(pid)]
             for start in range(0, len(dead), 500):  # SQLite caps the parameters of one statement
-                chunk = dead[start:start + 500]
-                session.execute(update(table).where(table.id.in_(chunk)).values({state_column.key: INTERRUPTED, "owner_pid": None}))
+                chunk = dead[start : start + 500]
+                session.execute(
+                    update(table).where(table.id.in_(chunk)).values({state_column.key: INTERRUPTED, "owner_pid": None})
+                )
             recovered[key] = dead
     return recovered

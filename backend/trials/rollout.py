@@ -103,9 +103,19 @@ class TrialRecording:
     def summary(self) -> dict:
         """JSON-ready outcome, event times and timing medians (ms)."""
         med = {k: float(np.median(v)) for k, v in self.timing_ms.items() if len(v)}
-        outcome = self.result.as_dict() if self.result is not None else {
-            "outcome": UNLABELLED, "success": None, "first_contact_t_s": None, "ignition_t_s": None, "break_t_s": None,
-            "end_t_s": float(self.executed_t_s[-1]) if len(self.executed_t_s) else 0.0, "safety_reason": None}
+        outcome = (
+            self.result.as_dict()
+            if self.result is not None
+            else {
+                "outcome": UNLABELLED,
+                "success": None,
+                "first_contact_t_s": None,
+                "ignition_t_s": None,
+                "break_t_s": None,
+                "end_t_s": float(self.executed_t_s[-1]) if len(self.executed_t_s) else 0.0,
+                "safety_reason": None,
+            }
+        )
         return {
             **outcome,
             "true_coverage_mm": self.true_coverage_mm,
@@ -164,8 +174,16 @@ class RolloutLog:
         for k, v in inference.timing_ms.items():
             self.timing.setdefault(k, []).append(v)
 
-    def recording(self, result: TrialResult | None, true_coverage_mm: float, true_angle_deg: float, action_horizon: int,
-                  perturbations: list[dict] | None = None, wall_s: float = 0.0, stopped_early: bool = False) -> "TrialRecording":
+    def recording(
+        self,
+        result: TrialResult | None,
+        true_coverage_mm: float,
+        true_angle_deg: float,
+        action_horizon: int,
+        perturbations: list[dict] | None = None,
+        wall_s: float = 0.0,
+        stopped_early: bool = False,
+    ) -> "TrialRecording":
         return TrialRecording(
             result=result,
             true_coverage_mm=true_coverage_mm,
@@ -366,6 +384,12 @@ def run_policy_trial(
 
     if not stopped_early and stop is not None and stop():  # the e-stop reached the robot before the check above
         stopped_early = True
-    return log.recording(cell.result(), cell.true_coverage_m * 1e3, math.degrees(cell.true_angle_rad),
-                         getattr(policy, "action_horizon", 8), perturbations=cell.perturbations.log(),
-                         wall_s=time.perf_counter() - started, stopped_early=stopped_early)
+    return log.recording(
+        cell.result(),
+        cell.true_coverage_m * 1e3,
+        math.degrees(cell.true_angle_rad),
+        getattr(policy, "action_horizon", 8),
+        perturbations=cell.perturbations.log(),
+        wall_s=time.perf_counter() - started,
+        stopped_early=stopped_early,
+    )

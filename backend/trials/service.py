@@ -16,18 +16,18 @@ from pathlib import Path
 
 from sqlalchemy.orm import sessionmaker
 
-from tactilab.backend.errors import Conflict, Invalid
-from tactilab.robot.sim.cell import MatchPose, THESIS_POSES
-from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
-from tactilab.backend.demos.catalog import validate_pose_label
 from tactilab.backend.cell.hardware_link import SimulatorOnly
-from tactilab.backend.training.policies import PolicyCache, get_policy, require_export
 from tactilab.backend.cell.supervisor import CellSupervisor
+from tactilab.backend.demos.catalog import validate_pose_label
+from tactilab.backend.errors import Conflict, Invalid
+from tactilab.backend.training.policies import PolicyCache, get_policy, require_export
 from tactilab.backend.trials import store
 from tactilab.backend.trials.campaign import STANDARD_PERTURBATIONS
 from tactilab.backend.trials.campaign_run import CampaignRun, campaign_pose_list, check_campaign_limits, missing_slots, plan_slots
 from tactilab.backend.trials.hardware_rollout import run_policy_trial_on_cell
 from tactilab.backend.trials.rollout import RolloutConfig, run_policy_trial
+from tactilab.robot.sim.cell import THESIS_POSES, MatchPose
+from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind
 
 
 @dataclass(frozen=True)
@@ -63,8 +63,14 @@ class _Live:
 
 
 class TrialService:
-    def __init__(self, runtime: CellSupervisor, sessions: sessionmaker, data_dir: Path, policies: PolicyCache | None = None,
-                 rollout: RolloutConfig | None = None):
+    def __init__(
+        self,
+        runtime: CellSupervisor,
+        sessions: sessionmaker,
+        data_dir: Path,
+        policies: PolicyCache | None = None,
+        rollout: RolloutConfig | None = None,
+    ):
         self.runtime = runtime
         self.sessions = sessions
         self.data_dir = Path(data_dir)
@@ -115,11 +121,21 @@ class TrialService:
             try:
                 pose = MatchPose(request.coverage_mm, request.angle_deg)
                 if self.runtime.on_hardware:
-                    rec = run_policy_trial_on_cell(policy, self.runtime.hardware_cell(), pose, seed, self.rollout,
-                                                   stop=stopped, on_progress=on_progress)
+                    rec = run_policy_trial_on_cell(
+                        policy, self.runtime.hardware_cell(), pose, seed, self.rollout, stop=stopped, on_progress=on_progress
+                    )
                 else:
-                    rec = run_policy_trial(policy, pose, seed, request.perturbations, self.rollout, stop=stopped,
-                                           on_cell=on_cell, on_progress=on_progress, realtime=realtime)
+                    rec = run_policy_trial(
+                        policy,
+                        pose,
+                        seed,
+                        request.perturbations,
+                        self.rollout,
+                        stop=stopped,
+                        on_cell=on_cell,
+                        on_progress=on_progress,
+                        realtime=realtime,
+                    )
                 rel = store.save_artifact(self.data_dir, live.trial_id, rec.arrays())
                 store.finish_trial(self.sessions, live.trial_id, rec.summary(), rel)
             except Exception as exc:
@@ -149,8 +165,9 @@ class TrialService:
         if live is not None:
             live.stop.set()
 
-    def apply_perturbation(self, trial_id: int, kind: str, start_s: float | None, duration_s: float, magnitude: float,
-                           source: str = "api") -> dict:
+    def apply_perturbation(
+        self, trial_id: int, kind: str, start_s: float | None, duration_s: float, magnitude: float, source: str = "api"
+    ) -> dict:
         """Log a perturbation; on the live simulated trial it is also applied (from ``start_s``, default now).
 
         On hardware the operator performs the perturbation; it is logged (``applied`` False: the
@@ -168,8 +185,9 @@ class TrialService:
         if self.runtime.on_hardware:
             activity = self.runtime.activity or {}
             now = float(activity.get("progress", {}).get("t_s", 0.0))
-            return store.log_perturbation(self.sessions, trial_id, kind, now if start_s is None else start_s, duration_s,
-                                          magnitude, source=source)
+            return store.log_perturbation(
+                self.sessions, trial_id, kind, now if start_s is None else start_s, duration_s, magnitude, source=source
+            )
         with self._lock:
             cell = live.cell
             now = cell.time_s() if cell is not None else 0.0
@@ -179,8 +197,7 @@ class TrialService:
                 cell.perturbations.add(p)
             else:  # the trial is still building its cell
                 live.pending.append(p)
-        return store.log_perturbation(self.sessions, trial_id, kind, start_s, duration_s, magnitude, source=source,
-                                      applied=True)
+        return store.log_perturbation(self.sessions, trial_id, kind, start_s, duration_s, magnitude, source=source, applied=True)
 
     # --- campaigns ----------------------------------------------------------------------------
     def start_campaign(self, request: CampaignRequest) -> int:
@@ -191,24 +208,44 @@ class TrialService:
         for pose in request.poses:
             validate_pose_label(pose.coverage_mm, pose.angle_deg)
         if request.perturbation is not None and request.perturbation not in STANDARD_PERTURBATIONS:
-            raise Invalid(f"perturbation must be one of {', '.join(STANDARD_PERTURBATIONS)}, got {request.perturbation!r}",
-                          field="perturbation")
+            raise Invalid(
+                f"perturbation must be one of {', '.join(STANDARD_PERTURBATIONS)}, got {request.perturbation!r}",
+                field="perturbation",
+            )
         if request.trials_per_pose < 1:
             raise Invalid("trials_per_pose must be >= 1", field="trials_per_pose")
         info = require_export(get_policy(self.sessions, request.policy_id))
         cancel = threading.Event()
         activity = self.runtime.claim("campaign", "campaign (starting)", stop=cancel.set)
         try:
-            plan = {"poses": campaign_pose_list(request.poses), "trials_per_pose": request.trials_per_pose,
-                    "perturbation": request.perturbation, "seed": request.seed, "workers": request.workers}
+            plan = {
+                "poses": campaign_pose_list(request.poses),
+                "trials_per_pose": request.trials_per_pose,
+                "perturbation": request.perturbation,
+                "seed": request.seed,
+                "workers": request.workers,
+            }
             campaign_id = store.create_campaign(self.sessions, request.policy_id, plan, request.name)
         except BaseException:
             self.runtime.release(activity)
             raise
         slots = plan_slots(plan["poses"], request.trials_per_pose, request.seed)
-        return self._launch(CampaignRun(self.runtime, self.sessions, self.data_dir, self.rollout, info.export_dir,
-                                        request.policy_id, campaign_id, request.perturbation, slots, request.workers,
-                                        activity, cancel=cancel))
+        return self._launch(
+            CampaignRun(
+                self.runtime,
+                self.sessions,
+                self.data_dir,
+                self.rollout,
+                info.export_dir,
+                request.policy_id,
+                campaign_id,
+                request.perturbation,
+                slots,
+                request.workers,
+                activity,
+                cancel=cancel,
+            )
+        )
 
     def resume_campaign(self, campaign_id: int, workers: int | None = None) -> dict:
         """Run the missing trials of a campaign that is not running (interrupted, cancelled, stopped, failed).
@@ -224,9 +261,22 @@ class TrialService:
         cancel = threading.Event()
         activity = self.runtime.claim("campaign", f"campaign {campaign_id}", stop=cancel.set)
         store.set_campaign_state(self.sessions, campaign_id, "running")
-        self._launch(CampaignRun(self.runtime, self.sessions, self.data_dir, self.rollout, info.export_dir, campaign["policy_id"],
-                                 campaign_id, plan.get("perturbation"), slots, workers or int(plan.get("workers", 2)),
-                                 activity, cancel=cancel))
+        self._launch(
+            CampaignRun(
+                self.runtime,
+                self.sessions,
+                self.data_dir,
+                self.rollout,
+                info.export_dir,
+                campaign["policy_id"],
+                campaign_id,
+                plan.get("perturbation"),
+                slots,
+                workers or int(plan.get("workers", 2)),
+                activity,
+                cancel=cancel,
+            )
+        )
         return {"id": campaign_id, "missing": len(slots)}
 
     def _launch(self, run: CampaignRun) -> int:
@@ -263,7 +313,9 @@ def _after_the_fact_start(trial: dict, start_s: float | None) -> float:
     end_s = (trial.get("events") or {}).get("end_t_s")
     if start_s is None:
         ended = f"ended at {end_s:.2f} s" if end_s is not None else f"is {trial['status']}"
-        raise Invalid(f"start: trial {trial['id']} {ended}; give the time the perturbation began (s on the trial's clock)", field="start")
+        raise Invalid(
+            f"start: trial {trial['id']} {ended}; give the time the perturbation began (s on the trial's clock)", field="start"
+        )
     if end_s is not None and start_s > end_s:
         raise Invalid(f"start: {start_s:g} s is after trial {trial['id']} ended ({end_s:.2f} s)", field="start")
     return start_s

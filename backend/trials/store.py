@@ -14,12 +14,12 @@ import numpy as np
 from sqlalchemy import case, func, select
 from sqlalchemy.orm import sessionmaker
 
+from tactilab.backend.demos.catalog import validate_pose_label
 from tactilab.backend.errors import Invalid, NotFound
+from tactilab.backend.storage.models import CampaignRow, OutcomeLogRow, PerturbationRow, PolicyRow, TrialRow, iso_utc
+from tactilab.backend.training.policies import UnknownPolicy
 from tactilab.robot.sim.outcome import FAILURE_MODES
 from tactilab.robot.sim.perturbation import PerturbationKind
-from tactilab.backend.demos.catalog import validate_pose_label
-from tactilab.backend.training.policies import UnknownPolicy
-from tactilab.backend.storage.models import CampaignRow, OutcomeLogRow, PerturbationRow, PolicyRow, TrialRow, iso_utc
 
 OPERATOR_OUTCOMES = ("success",) + tuple(o.value for o in FAILURE_MODES)
 """What an operator can log: success or one failure mode."""
@@ -33,13 +33,24 @@ class UnknownTrial(NotFound):
 def trial_dict(row: TrialRow, with_perturbations: bool = True) -> dict:
     """JSON-ready view of a trial row."""
     d = {
-        "id": row.id, "policy_id": row.policy_id, "campaign_id": row.campaign_id,
-        "coverage_mm": row.coverage_class_mm, "angle_deg": row.angle_class_deg, "seed": row.seed,
-        "status": row.status, "outcome": row.outcome, "operator_outcome": row.operator_outcome,
-        "operator_note": row.operator_note, "success": row.success,
-        "true_coverage_mm": row.true_coverage_mm, "true_angle_deg": row.true_angle_deg,
-        "events": row.events or {}, "timing": row.timing or {}, "perturbation_kind": row.perturbation_kind,
-        "has_artifact": row.artifact_path is not None, "created_at": iso_utc(row.created_at),
+        "id": row.id,
+        "policy_id": row.policy_id,
+        "campaign_id": row.campaign_id,
+        "coverage_mm": row.coverage_class_mm,
+        "angle_deg": row.angle_class_deg,
+        "seed": row.seed,
+        "status": row.status,
+        "outcome": row.outcome,
+        "operator_outcome": row.operator_outcome,
+        "operator_note": row.operator_note,
+        "success": row.success,
+        "true_coverage_mm": row.true_coverage_mm,
+        "true_angle_deg": row.true_angle_deg,
+        "events": row.events or {},
+        "timing": row.timing or {},
+        "perturbation_kind": row.perturbation_kind,
+        "has_artifact": row.artifact_path is not None,
+        "created_at": iso_utc(row.created_at),
     }
     if with_perturbations:
         d["perturbations"] = [perturbation_dict(p) for p in row.perturbations]
@@ -47,20 +58,43 @@ def trial_dict(row: TrialRow, with_perturbations: bool = True) -> dict:
 
 
 def perturbation_dict(p: PerturbationRow) -> dict:
-    return {"id": p.id, "trial_id": p.trial_id, "kind": p.kind, "start_s": p.start_s, "duration_s": p.duration_s,
-            "magnitude": p.magnitude, "source": p.source, "applied": p.applied}
+    return {
+        "id": p.id,
+        "trial_id": p.trial_id,
+        "kind": p.kind,
+        "start_s": p.start_s,
+        "duration_s": p.duration_s,
+        "magnitude": p.magnitude,
+        "source": p.source,
+        "applied": p.applied,
+    }
 
 
-def create_trial(sessions: sessionmaker, policy_id: int, coverage_mm: float, angle_deg: float, seed: int,
-                 campaign_id: int | None = None, perturbation_kind: str | None = None, plan_key: str | None = None) -> int:
+def create_trial(
+    sessions: sessionmaker,
+    policy_id: int,
+    coverage_mm: float,
+    angle_deg: float,
+    seed: int,
+    campaign_id: int | None = None,
+    perturbation_kind: str | None = None,
+    plan_key: str | None = None,
+) -> int:
     """Insert a ``running`` trial; raises UnknownPoseLabel / UnknownPolicy first."""
     validate_pose_label(coverage_mm, angle_deg)
     with sessions() as session, session.begin():
         if session.get(PolicyRow, policy_id) is None:
             raise UnknownPolicy(f"no policy {policy_id}")
-        row = TrialRow(policy_id=policy_id, campaign_id=campaign_id, coverage_class_mm=coverage_mm,
-                       angle_class_deg=angle_deg, seed=seed, perturbation_kind=perturbation_kind, plan_key=plan_key,
-                       owner_pid=os.getpid())
+        row = TrialRow(
+            policy_id=policy_id,
+            campaign_id=campaign_id,
+            coverage_class_mm=coverage_mm,
+            angle_class_deg=angle_deg,
+            seed=seed,
+            perturbation_kind=perturbation_kind,
+            plan_key=plan_key,
+            owner_pid=os.getpid(),
+        )
         session.add(row)
         session.flush()
         return row.id
@@ -106,16 +140,27 @@ def finish_trial(sessions: sessionmaker, trial_id: int, summary: dict, artifact_
         row.true_coverage_mm = summary.get("true_coverage_mm")
         row.true_angle_deg = summary.get("true_angle_deg")
         row.events = {k: summary.get(k) for k in ("first_contact_t_s", "ignition_t_s", "break_t_s", "end_t_s", "safety_reason")}
-        row.timing = {"median_ms": summary.get("median_timing_ms", {}), "inferences": summary.get("inferences"),
-                      "wall_s": summary.get("wall_s")}
+        row.timing = {
+            "median_ms": summary.get("median_timing_ms", {}),
+            "inferences": summary.get("inferences"),
+            "wall_s": summary.get("wall_s"),
+        }
         row.artifact_path = artifact_path
         logged = {(p.kind, round(p.start_s, 3)) for p in row.perturbations}
         for p in summary.get("perturbations", []):
             start = p.get("start_t_s")
             if p.get("skipped") or start is None or (p["kind"], round(start, 3)) in logged:
                 continue
-            row.perturbations.append(PerturbationRow(kind=p["kind"], start_s=start, duration_s=p["duration_s"],
-                                                     magnitude=p["magnitude"], source="schedule", applied=True))
+            row.perturbations.append(
+                PerturbationRow(
+                    kind=p["kind"],
+                    start_s=start,
+                    duration_s=p["duration_s"],
+                    magnitude=p["magnitude"],
+                    source="schedule",
+                    applied=True,
+                )
+            )
         session.flush()
         return trial_dict(row)
 
@@ -137,8 +182,9 @@ def get_trial(sessions: sessionmaker, trial_id: int) -> dict:
         return trial_dict(row)
 
 
-def list_trials(sessions: sessionmaker, policy_id: int | None = None, campaign_id: int | None = None,
-                limit: int = 200, offset: int = 0) -> list[dict]:
+def list_trials(
+    sessions: sessionmaker, policy_id: int | None = None, campaign_id: int | None = None, limit: int = 200, offset: int = 0
+) -> list[dict]:
     q = select(TrialRow).order_by(TrialRow.id.desc()).limit(limit).offset(offset)
     if policy_id is not None:
         q = q.where(TrialRow.policy_id == policy_id)
@@ -163,8 +209,9 @@ def log_outcome(sessions: sessionmaker, trial_id: int, outcome: str, note: str =
         session.add(entry)
         session.flush()
         # The write lock is held from the insert to the commit, so the highest id is the latest verdict.
-        latest = session.scalars(select(OutcomeLogRow).where(OutcomeLogRow.trial_id == trial_id)
-                                 .order_by(OutcomeLogRow.id.desc()).limit(1)).one()
+        latest = session.scalars(
+            select(OutcomeLogRow).where(OutcomeLogRow.trial_id == trial_id).order_by(OutcomeLogRow.id.desc()).limit(1)
+        ).one()
         row.operator_outcome = latest.outcome
         row.success = latest.outcome == "success"
         if latest.note:
@@ -174,8 +221,14 @@ def log_outcome(sessions: sessionmaker, trial_id: int, outcome: str, note: str =
 
 
 def outcome_entry_dict(entry: OutcomeLogRow) -> dict:
-    return {"id": entry.id, "trial_id": entry.trial_id, "outcome": entry.outcome, "note": entry.note,
-            "source": entry.source, "at": iso_utc(entry.created_at)}
+    return {
+        "id": entry.id,
+        "trial_id": entry.trial_id,
+        "outcome": entry.outcome,
+        "note": entry.note,
+        "source": entry.source,
+        "at": iso_utc(entry.created_at),
+    }
 
 
 def outcome_log(sessions: sessionmaker, trial_id: int) -> list[dict]:
@@ -187,8 +240,16 @@ def outcome_log(sessions: sessionmaker, trial_id: int) -> list[dict]:
         return [outcome_entry_dict(r) for r in rows]
 
 
-def log_perturbation(sessions: sessionmaker, trial_id: int, kind: str, start_s: float, duration_s: float,
-                     magnitude: float, source: str = "api", applied: bool = False) -> dict:
+def log_perturbation(
+    sessions: sessionmaker,
+    trial_id: int,
+    kind: str,
+    start_s: float,
+    duration_s: float,
+    magnitude: float,
+    source: str = "api",
+    applied: bool = False,
+) -> dict:
     """Store a perturbation at ``start_s`` s of the trial's clock (finite, ≥ 0)."""
     if kind not in PERTURBATION_KINDS:
         raise Invalid(f"type must be one of {', '.join(PERTURBATION_KINDS)}, got {kind!r}", field="type")
@@ -198,8 +259,15 @@ def log_perturbation(sessions: sessionmaker, trial_id: int, kind: str, start_s: 
         row = session.get(TrialRow, trial_id)
         if row is None:
             raise UnknownTrial(f"no trial {trial_id}")
-        p = PerturbationRow(trial_id=trial_id, kind=kind, start_s=start_s, duration_s=duration_s,
-                            magnitude=magnitude, source=source, applied=applied)
+        p = PerturbationRow(
+            trial_id=trial_id,
+            kind=kind,
+            start_s=start_s,
+            duration_s=duration_s,
+            magnitude=magnitude,
+            source=source,
+            applied=applied,
+        )
         session.add(p)
         session.flush()
         return perturbation_dict(p)
@@ -208,8 +276,14 @@ def log_perturbation(sessions: sessionmaker, trial_id: int, kind: str, start_s: 
 def tallies(sessions: sessionmaker, campaign_id: int | None = None) -> list[dict]:
     """Success per policy × pose over decided trials (``success`` not null)."""
     q = (
-        select(TrialRow.policy_id, TrialRow.perturbation_kind, TrialRow.coverage_class_mm, TrialRow.angle_class_deg,
-               func.count(), func.sum(case((TrialRow.success.is_(True), 1), else_=0)))
+        select(
+            TrialRow.policy_id,
+            TrialRow.perturbation_kind,
+            TrialRow.coverage_class_mm,
+            TrialRow.angle_class_deg,
+            func.count(),
+            func.sum(case((TrialRow.success.is_(True), 1), else_=0)),
+        )
         .where(TrialRow.success.is_not(None))
         .group_by(TrialRow.policy_id, TrialRow.perturbation_kind, TrialRow.coverage_class_mm, TrialRow.angle_class_deg)
     )
@@ -217,8 +291,15 @@ def tallies(sessions: sessionmaker, campaign_id: int | None = None) -> list[dict
         q = q.where(TrialRow.campaign_id == campaign_id)
     with sessions() as session:
         return [
-            {"policy_id": pid, "perturbation": kind, "coverage_mm": c, "angle_deg": a, "n": int(n), "successes": int(s or 0),
-             "rate": (s or 0) / n if n else None}
+            {
+                "policy_id": pid,
+                "perturbation": kind,
+                "coverage_mm": c,
+                "angle_deg": a,
+                "n": int(n),
+                "successes": int(s or 0),
+                "rate": (s or 0) / n if n else None,
+            }
             for pid, kind, c, a, n, s in session.execute(q)
         ]
 
@@ -244,17 +325,33 @@ def set_campaign_state(sessions: sessionmaker, campaign_id: int, state: str) -> 
 
 def campaign_dict(row: CampaignRow, done: int, complete: int) -> dict:
     plan = row.plan or {}
-    return {"id": row.id, "policy_id": row.policy_id, "name": row.name, "plan": plan, "state": row.state,
-            "trials_done": done, "trials_complete": complete,
-            "trials_planned": len(plan.get("poses", [])) * int(plan.get("trials_per_pose", 0)),
-            "resumable": row.state not in ("running", "complete"), "created_at": iso_utc(row.created_at)}
+    return {
+        "id": row.id,
+        "policy_id": row.policy_id,
+        "name": row.name,
+        "plan": plan,
+        "state": row.state,
+        "trials_done": done,
+        "trials_complete": complete,
+        "trials_planned": len(plan.get("poses", [])) * int(plan.get("trials_per_pose", 0)),
+        "resumable": row.state not in ("running", "complete"),
+        "created_at": iso_utc(row.created_at),
+    }
 
 
 def _campaign_counts(session, where=()) -> tuple[dict, dict]:
-    done = dict(session.execute(select(TrialRow.campaign_id, func.count()).where(TrialRow.status != "running", *where)
-                                .group_by(TrialRow.campaign_id)).all())
-    complete = dict(session.execute(select(TrialRow.campaign_id, func.count(func.distinct(TrialRow.plan_key)))
-                                    .where(TrialRow.status == "complete", *where).group_by(TrialRow.campaign_id)).all())
+    done = dict(
+        session.execute(
+            select(TrialRow.campaign_id, func.count()).where(TrialRow.status != "running", *where).group_by(TrialRow.campaign_id)
+        ).all()
+    )
+    complete = dict(
+        session.execute(
+            select(TrialRow.campaign_id, func.count(func.distinct(TrialRow.plan_key)))
+            .where(TrialRow.status == "complete", *where)
+            .group_by(TrialRow.campaign_id)
+        ).all()
+    )
     return done, complete
 
 

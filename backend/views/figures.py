@@ -209,21 +209,39 @@ def success_heatmap(records: Iterable[Mapping], sensors=None, title: str | None 
     text, hover = [], []
     for i, row in enumerate(g["rates"]):
         text.append([f"{_pct(r)}<br>n={g['n'][i][j]}" if r is not None else "" for j, r in enumerate(row)])
-        hover.append([
-            f"{y[i]} ({COVERAGES_MM[i]:g} mm), {x[j]}<br>"
-            + (f"success {_pct(r)} ({g['successes'][i][j]:g}/{g['n'][i][j]})" if r is not None else "no trials")
-            for j, r in enumerate(row)
-        ])
-    fig = go.Figure(go.Heatmap(
-        z=g["rates"], x=x, y=y, zmin=0.0, zmax=1.0, colorscale="RdYlGn",
-        text=text, texttemplate="%{text}", hovertext=hover, hoverinfo="text",
-        colorbar={"title": {"text": "success"}, "tickformat": ".0%"},
-        hoverongaps=True, xgap=2, ygap=2,
-    ))
+        hover.append(
+            [
+                f"{y[i]} ({COVERAGES_MM[i]:g} mm), {x[j]}<br>"
+                + (f"success {_pct(r)} ({g['successes'][i][j]:g}/{g['n'][i][j]})" if r is not None else "no trials")
+                for j, r in enumerate(row)
+            ]
+        )
+    fig = go.Figure(
+        go.Heatmap(
+            z=g["rates"],
+            x=x,
+            y=y,
+            zmin=0.0,
+            zmax=1.0,
+            colorscale="RdYlGn",
+            text=text,
+            texttemplate="%{text}",
+            hovertext=hover,
+            hoverinfo="text",
+            colorbar={"title": {"text": "success"}, "tickformat": ".0%"},
+            hoverongaps=True,
+            xgap=2,
+            ygap=2,
+        )
+    )
     name = title or ("Success rate per pose" + (f" — {combination_label(sensors)}" if sensors is not None else ""))
-    fig.update_layout(title={"text": name}, xaxis={"title": {"text": "match angle"}},
-                      yaxis={"title": {"text": "coverage"}, "autorange": "reversed"},
-                      plot_bgcolor="#E5E5E5", margin={"t": 60})  # grey: cells without trials stand out
+    fig.update_layout(
+        title={"text": name},
+        xaxis={"title": {"text": "match angle"}},
+        yaxis={"title": {"text": "coverage"}, "autorange": "reversed"},
+        plot_bgcolor="#E5E5E5",
+        margin={"t": 60},
+    )  # grey: cells without trials stand out
     return _to_dict(fig)
 
 
@@ -245,22 +263,41 @@ def mean_success_bars(measured: Mapping, include_thesis: bool = True, title: str
     sim = [values.get(k, (None, None))[0] for k in keys]
     bar_counts = [counts.get(k) for k in keys]
     n = [values.get(k, (None, None))[1] for k in keys]
-    fig = go.Figure(go.Bar(
-        name="simulation", x=x, y=visible_heights(sim), marker={"color": colors}, text=[_pct(v) for v in sim],
-        textposition="outside", error_y=error_bars(sim, bar_counts),
-        customdata=[[_pct(v), ("" if k is None else f" (n={k})") + ci] for v, k, ci in zip(sim, n, interval_labels(bar_counts))],
-        hovertemplate="%{x}<br>simulation %{customdata[0]}%{customdata[1]}<extra></extra>",
-    ))
+    fig = go.Figure(
+        go.Bar(
+            name="simulation",
+            x=x,
+            y=visible_heights(sim),
+            marker={"color": colors},
+            text=[_pct(v) for v in sim],
+            textposition="outside",
+            error_y=error_bars(sim, bar_counts),
+            customdata=[
+                [_pct(v), ("" if k is None else f" (n={k})") + ci] for v, k, ci in zip(sim, n, interval_labels(bar_counts))
+            ],
+            hovertemplate="%{x}<br>simulation %{customdata[0]}%{customdata[1]}<extra></extra>",
+        )
+    )
     if include_thesis:
         th = [THESIS_MEAN_SUCCESS.get(k) for k in keys]
-        fig.add_trace(go.Bar(
-            name="thesis (real robot, Fig. 6.1)", x=x, y=th, text=[_pct(v) for v in th], textposition="outside",
-            marker={"color": colors, "opacity": 0.45, "pattern": {"shape": "/"}},
-            hovertemplate="%{x}<br>thesis %{y:.0%}<extra></extra>",
-        ))
-    fig.update_layout(title={"text": title or "Mean success over all poses"}, barmode="group",
-                      yaxis={"title": {"text": "success rate"}, "tickformat": ".0%", "range": [0, 1.05]},
-                      legend={"orientation": "h", "y": -0.2}, plot_bgcolor="white")
+        fig.add_trace(
+            go.Bar(
+                name="thesis (real robot, Fig. 6.1)",
+                x=x,
+                y=th,
+                text=[_pct(v) for v in th],
+                textposition="outside",
+                marker={"color": colors, "opacity": 0.45, "pattern": {"shape": "/"}},
+                hovertemplate="%{x}<br>thesis %{y:.0%}<extra></extra>",
+            )
+        )
+    fig.update_layout(
+        title={"text": title or "Mean success over all poses"},
+        barmode="group",
+        yaxis={"title": {"text": "success rate"}, "tickformat": ".0%", "range": [0, 1.05]},
+        legend={"orientation": "h", "y": -0.2},
+        plot_bgcolor="white",
+    )
     return _to_dict(fig)
 
 
@@ -271,30 +308,64 @@ def marginal_success_bars(per_combination: Mapping, title: str | None = None) ->
     light-blue bar (Fig. 6.3). ``per_combination``: combination → trial records."""
     stats = {combination_key(k): marginals(v) for k, v in per_combination.items()}
     keys = _ordered_combinations(stats)
-    fig = make_subplots(rows=2, cols=1, vertical_spacing=0.14,
-                        subplot_titles=("per angle (mean over coverages)", "per coverage (mean over angles)"))
+    fig = make_subplots(
+        rows=2,
+        cols=1,
+        vertical_spacing=0.14,
+        subplot_titles=("per angle (mean over coverages)", "per coverage (mean over angles)"),
+    )
     ang_x = [f"{a:g}°" for a in ANGLES_DEG]
     cov_x = [COVERAGE_LABELS[c] for c in COVERAGES_MM]
     for k in keys:
         m, color, label = stats[k], combination_color(k), combination_label(k)
-        fig.add_trace(go.Bar(name=label, legendgroup=k, x=ang_x, y=visible_heights(m["by_angle"]), marker={"color": color},
-                             customdata=list(zip(map(_pct, m["by_angle"]), m["n_by_angle"])),
-                             hovertemplate=label + " %{x}: %{customdata[0]} (n=%{customdata[1]})<extra></extra>"),
-                      row=1, col=1)
-        fig.add_trace(go.Bar(name=label, legendgroup=k, showlegend=False, x=cov_x, y=visible_heights(m["by_coverage"]), marker={"color": color},
-                             customdata=list(zip(map(_pct, m["by_coverage"]), m["n_by_coverage"])),
-                             hovertemplate=label + " %{x}: %{customdata[0]} (n=%{customdata[1]})<extra></extra>"),
-                      row=2, col=1)
+        fig.add_trace(
+            go.Bar(
+                name=label,
+                legendgroup=k,
+                x=ang_x,
+                y=visible_heights(m["by_angle"]),
+                marker={"color": color},
+                customdata=list(zip(map(_pct, m["by_angle"]), m["n_by_angle"])),
+                hovertemplate=label + " %{x}: %{customdata[0]} (n=%{customdata[1]})<extra></extra>",
+            ),
+            row=1,
+            col=1,
+        )
+        fig.add_trace(
+            go.Bar(
+                name=label,
+                legendgroup=k,
+                showlegend=False,
+                x=cov_x,
+                y=visible_heights(m["by_coverage"]),
+                marker={"color": color},
+                customdata=list(zip(map(_pct, m["by_coverage"]), m["n_by_coverage"])),
+                hovertemplate=label + " %{x}: %{customdata[0]} (n=%{customdata[1]})<extra></extra>",
+            ),
+            row=2,
+            col=1,
+        )
     if keys:
         mean_ang = [_mean(stats[k]["by_angle"][j] for k in keys) for j in range(len(ANGLES_DEG))]
         mean_cov = [_mean(stats[k]["by_coverage"][i] for k in keys) for i in range(len(COVERAGES_MM))]
         for row, x, y, show in ((1, ang_x, mean_ang, True), (2, cov_x, mean_cov, False)):
-            fig.add_trace(go.Bar(name="mean of combinations", legendgroup="mean", showlegend=show, x=x, y=y,
-                                 marker={"color": "#A6CEE3"}, hovertemplate="mean %{x}: %{y:.0%}<extra></extra>"),
-                          row=row, col=1)
+            fig.add_trace(
+                go.Bar(
+                    name="mean of combinations",
+                    legendgroup="mean",
+                    showlegend=show,
+                    x=x,
+                    y=y,
+                    marker={"color": "#A6CEE3"},
+                    hovertemplate="mean %{x}: %{y:.0%}<extra></extra>",
+                ),
+                row=row,
+                col=1,
+            )
     fig.update_yaxes(tickformat=".0%", range=[0, 1.05], title_text="success rate")
-    fig.update_layout(title={"text": title or "Success per angle and per coverage"}, barmode="group",
-                      plot_bgcolor="white", height=650)
+    fig.update_layout(
+        title={"text": title or "Success per angle and per coverage"}, barmode="group", plot_bgcolor="white", height=650
+    )
     return _to_dict(fig)
 
 
@@ -303,9 +374,7 @@ def _verdict(value, combo: str, kind: str) -> tuple[str, str | None]:
     """(text, "robust" / "not" / None) of one robustness entry."""
     sensors = combo.split("+")
     if value is None:
-        if (kind == "visual" and "realsense" not in sensors) or (
-            kind == "tactile" and not {"gelsight", "evetac"} & set(sensors)
-        ):
+        if (kind == "visual" and "realsense" not in sensors) or (kind == "tactile" and not {"gelsight", "evetac"} & set(sensors)):
             return "N/A", None  # the perturbed sensor is not observed (as in Table 6.1)
         return "—", None
     if isinstance(value, bool):
@@ -317,7 +386,9 @@ def _verdict(value, combo: str, kind: str) -> tuple[str, str | None]:
     if rate is None:
         return "—", None
     robust = rate >= ROBUST_THRESHOLD
-    return f"{'Robust' if robust else 'Not Robust'} ({_pct(rate)}{'' if n is None else f', n={n}'})", ("robust" if robust else "not")
+    return f"{'Robust' if robust else 'Not Robust'} ({_pct(rate)}{'' if n is None else f', n={n}'})", (
+        "robust" if robust else "not"
+    )
 
 
 def robustness_table(results: Mapping, include_thesis: bool = True, title: str | None = None) -> dict:
@@ -346,19 +417,29 @@ def robustness_table(results: Mapping, include_thesis: bool = True, title: str |
             header.append(PERTURBATION_LABELS[kind] + " — thesis")
             columns.append([t for t, _ in th])
             fills.append([tint[c] for _, c in th])
-    fig = go.Figure(go.Table(
-        header={"values": header, "fill": {"color": "#E8EEF7"}, "align": "left"},
-        cells={"values": columns, "fill": {"color": fills}, "align": "left", "height": 26},
-    ))
-    fig.update_layout(title={"text": title or "Robustness against perturbations (approach phase)"},
-                      margin={"t": 60, "l": 10, "r": 10})
+    fig = go.Figure(
+        go.Table(
+            header={"values": header, "fill": {"color": "#E8EEF7"}, "align": "left"},
+            cells={"values": columns, "fill": {"color": fills}, "align": "left", "height": 26},
+        )
+    )
+    fig.update_layout(
+        title={"text": title or "Robustness against perturbations (approach phase)"}, margin={"t": 60, "l": 10, "r": 10}
+    )
     return _to_dict(fig)
 
 
 # --- why trials fail: outcome shares per combination --------------------------------------
 OUTCOME_ORDER = ("lit", "weak_strike", "no_contact", "missed_strip", "broken", "timeout", "safety_stop")
-OUTCOME_COLORS = {"lit": "#2CA02C", "weak_strike": "#FFBF00", "no_contact": "#9EADC8", "missed_strip": "#FF7F0E",
-                  "broken": "#D62728", "timeout": "#8C564B", "safety_stop": "#000000"}
+OUTCOME_COLORS = {
+    "lit": "#2CA02C",
+    "weak_strike": "#FFBF00",
+    "no_contact": "#9EADC8",
+    "missed_strip": "#FF7F0E",
+    "broken": "#D62728",
+    "timeout": "#8C564B",
+    "safety_stop": "#000000",
+}
 
 
 def outcome_bars(outcomes: Mapping[str, Mapping[str, int]], title: str | None = None) -> dict:
@@ -378,12 +459,23 @@ def outcome_bars(outcomes: Mapping[str, Mapping[str, int]], title: str | None = 
         if not any(n):
             continue
         label = name.replace("_", " ")
-        fig.add_trace(go.Bar(
-            name=label, orientation="h", y=y, x=[c / t for c, t in zip(n, totals)], customdata=n,
-            marker={"color": OUTCOME_COLORS.get(name, OTHER_COLOR)},
-            hovertemplate="%{y}<br>" + label + ": %{customdata} trials (%{x:.0%})<extra></extra>",
-        ))
-    fig.update_layout(title={"text": title or "How the evaluation trials ended"}, barmode="stack",
-                      xaxis={"title": {"text": "share of trials"}, "tickformat": ".0%", "range": [0, 1]},
-                      yaxis={"autorange": "reversed"}, legend={"orientation": "h", "y": -0.25}, plot_bgcolor="white")
+        fig.add_trace(
+            go.Bar(
+                name=label,
+                orientation="h",
+                y=y,
+                x=[c / t for c, t in zip(n, totals)],
+                customdata=n,
+                marker={"color": OUTCOME_COLORS.get(name, OTHER_COLOR)},
+                hovertemplate="%{y}<br>" + label + ": %{customdata} trials (%{x:.0%})<extra></extra>",
+            )
+        )
+    fig.update_layout(
+        title={"text": title or "How the evaluation trials ended"},
+        barmode="stack",
+        xaxis={"title": {"text": "share of trials"}, "tickformat": ".0%", "range": [0, 1]},
+        yaxis={"autorange": "reversed"},
+        legend={"orientation": "h", "y": -0.25},
+        plot_bgcolor="white",
+    )
     return _to_dict(fig)

@@ -46,24 +46,40 @@ EVENT_LABEL_STEP_PX = 16
 def _add_event_markers(fig, events: Mapping) -> list[tuple[str, float]]:
     """Dotted lines through every row at each event, labelled above the plot one label per line
     (in time order, so that close events do not print over each other); returns (name, time) drawn."""
-    marked = sorted(((name, when) for name in EVENT_STYLES if (when := _event_time(events, name)) is not None), key=lambda e: e[1])
+    marked = sorted(
+        ((name, when) for name in EVENT_STYLES if (when := _event_time(events, name)) is not None), key=lambda e: e[1]
+    )
     for k, (name, when) in enumerate(marked):
         label, color = EVENT_STYLES[name]
         # One shape in paper y spans every row: the rows share (match) the first x axis.
-        fig.add_shape(type="line", xref="x", yref="paper", x0=when, x1=when, y0=0, y1=1,
-                      line={"color": color, "dash": "dot", "width": 1.5})
+        fig.add_shape(
+            type="line", xref="x", yref="paper", x0=when, x1=when, y0=0, y1=1, line={"color": color, "dash": "dot", "width": 1.5}
+        )
         # Above the subplot titles: 22 px clears the first row's title, then one line per label.
-        fig.add_annotation(x=when, xref="x", y=1.0, yref="paper", yanchor="bottom", yshift=22 + EVENT_LABEL_STEP_PX * k,
-                           text=f"{label} {when:.2f} s", showarrow=False, font={"color": color, "size": 11},
-                           name=f"event-{name}")
+        fig.add_annotation(
+            x=when,
+            xref="x",
+            y=1.0,
+            yref="paper",
+            yanchor="bottom",
+            yshift=22 + EVENT_LABEL_STEP_PX * k,
+            text=f"{label} {when:.2f} s",
+            showarrow=False,
+            font={"color": color, "size": 11},
+            name=f"event-{name}",
+        )
         # An invisible trace gives the event a legend entry.
-        fig.add_trace(go.Scatter(x=[None], y=[None], mode="lines", name=f"{label} ({when:.2f} s)",
-                                 line={"color": color, "dash": "dot"}), row=1, col=1)
+        fig.add_trace(
+            go.Scatter(x=[None], y=[None], mode="lines", name=f"{label} ({when:.2f} s)", line={"color": color, "dash": "dot"}),
+            row=1,
+            col=1,
+        )
     return marked
 
 
-def responsiveness_figure(t_s, lambdas: Mapping[str, Sequence[float]], events: Mapping | None = None,
-                          title: str | None = None) -> dict:
+def responsiveness_figure(
+    t_s, lambdas: Mapping[str, Sequence[float]], events: Mapping | None = None, title: str | None = None
+) -> dict:
     """λ per modality vs time (Fig. 6.4): one row per sensor (Evetac, GelSight, RealSense
     first, as in the thesis), shared time axis.
 
@@ -79,14 +95,27 @@ def responsiveness_figure(t_s, lambdas: Mapping[str, Sequence[float]], events: M
             raise ValueError(f"lambdas[{s!r}]: {len(np.asarray(lam).reshape(-1))} values for {len(t)} times")
     order = [s for s in RESPONSIVENESS_ORDER if s in lambdas] + [s for s in lambdas if s not in RESPONSIVENESS_ORDER]
     rows = max(len(order), 1)
-    fig = make_subplots(rows=rows, cols=1, shared_xaxes=True, vertical_spacing=0.06,
-                        subplot_titles=[SENSOR_LABELS.get(s, s) for s in order] or None)
+    fig = make_subplots(
+        rows=rows,
+        cols=1,
+        shared_xaxes=True,
+        vertical_spacing=0.06,
+        subplot_titles=[SENSOR_LABELS.get(s, s) for s in order] or None,
+    )
     for i, s in enumerate(order, start=1):
         label = SENSOR_LABELS.get(s, s)
-        fig.add_trace(go.Scatter(x=t, y=_clean(lambdas[s]), mode="lines", name=label,
-                                 line={"color": SENSOR_COLORS.get(s, OTHER_COLOR), "width": 1.6},
-                                 hovertemplate=label + " t=%{x:.2f} s λ=%{y:.3g}<extra></extra>"),
-                      row=i, col=1)
+        fig.add_trace(
+            go.Scatter(
+                x=t,
+                y=_clean(lambdas[s]),
+                mode="lines",
+                name=label,
+                line={"color": SENSOR_COLORS.get(s, OTHER_COLOR), "width": 1.6},
+                hovertemplate=label + " t=%{x:.2f} s λ=%{y:.3g}<extra></extra>",
+            ),
+            row=i,
+            col=1,
+        )
         fig.update_yaxes(title_text="λ", rangemode="tozero", row=i, col=1)
     times = [v for v in t if v is not None]
     marked = _add_event_markers(fig, events or {})
@@ -95,14 +124,19 @@ def responsiveness_figure(t_s, lambdas: Mapping[str, Sequence[float]], events: M
     # The axis covers the data and every marker: an event after the last inference (the end) stays visible.
     fig.update_xaxes(range=[span[0] - pad, span[1] + pad])
     fig.update_xaxes(title_text="time (s)", row=rows, col=1)
-    fig.update_layout(title={"text": title or "Temporal responsiveness λ"}, plot_bgcolor="white",
-                      height=max(300, 180 * rows + 140), margin={"t": 90 + 16 * len(marked)})
+    fig.update_layout(
+        title={"text": title or "Temporal responsiveness λ"},
+        plot_bgcolor="white",
+        height=max(300, 180 * rows + 140),
+        margin={"t": 90 + 16 * len(marked)},
+    )
     return _to_dict(fig)
 
 
 # --- (f) Fig. 6.5: pose similarity -----------------------------------------------------------
-def pose_similarity_heatmap(similarity, labels: Sequence[str], sensors=None, title: str | None = None,
-                            zmin: float = -1.0, zmax: float = 1.0) -> dict:
+def pose_similarity_heatmap(
+    similarity, labels: Sequence[str], sensors=None, title: str | None = None, zmin: float = -1.0, zmax: float = 1.0
+) -> dict:
     """Pairwise cosine similarity of the pose embeddings (Fig. 6.5): (P, P) matrix with pose
     labels like ``"S,-20"`` on both axes (first pose top-left), dark blue low, white high.
     ``sensors``: the combination (title only); ``zmin`` / ``zmax``: colour range (default
@@ -114,16 +148,25 @@ def pose_similarity_heatmap(similarity, labels: Sequence[str], sensors=None, tit
     if len(labels) != m.shape[0]:
         raise ValueError(f"labels: {len(labels)} labels for a {m.shape[0]} × {m.shape[0]} matrix")
     z = [_clean(row) for row in m]
-    fig = go.Figure(go.Heatmap(
-        z=z, x=labels, y=labels, zmin=zmin, zmax=zmax,
-        colorscale=[[0.0, "#08306B"], [0.5, "#6BAED6"], [1.0, "#FFFFFF"]],
-        colorbar={"title": {"text": "cos sim."}},
-        hovertemplate="%{y} vs %{x}: %{z:.3f}<extra></extra>",
-    ))
+    fig = go.Figure(
+        go.Heatmap(
+            z=z,
+            x=labels,
+            y=labels,
+            zmin=zmin,
+            zmax=zmax,
+            colorscale=[[0.0, "#08306B"], [0.5, "#6BAED6"], [1.0, "#FFFFFF"]],
+            colorbar={"title": {"text": "cos sim."}},
+            hovertemplate="%{y} vs %{x}: %{z:.3f}<extra></extra>",
+        )
+    )
     name = title or ("Pose similarity" + (f" — {combination_label(sensors)}" if sensors is not None else ""))
-    fig.update_layout(title={"text": name}, xaxis={"title": {"text": "match pose"}, "tickangle": -60},
-                      yaxis={"title": {"text": "match pose"}, "autorange": "reversed", "scaleanchor": "x"},
-                      plot_bgcolor="white")
+    fig.update_layout(
+        title={"text": name},
+        xaxis={"title": {"text": "match pose"}, "tickangle": -60},
+        yaxis={"title": {"text": "match pose"}, "autorange": "reversed", "scaleanchor": "x"},
+        plot_bgcolor="white",
+    )
     return _to_dict(fig)
 
 
@@ -149,22 +192,42 @@ def training_curves(metrics: Sequence[Mapping], title: str | None = None, log_lo
     Top: train and test loss (noise-prediction MSE, log scale when ``log_loss``); bottom:
     test action position error (mm, left axis) and rotation error (deg, right axis) vs epoch.
     """
-    fig = make_subplots(rows=2, cols=1, shared_xaxes=True, vertical_spacing=0.08,
-                        specs=[[{}], [{"secondary_y": True}]], subplot_titles=("loss", "test action error"))
+    fig = make_subplots(
+        rows=2,
+        cols=1,
+        shared_xaxes=True,
+        vertical_spacing=0.08,
+        specs=[[{}], [{"secondary_y": True}]],
+        subplot_titles=("loss", "test action error"),
+    )
     for key, name, color, dash in (("train_loss", "train loss", "#4C72B0", None), ("test_loss", "test loss", "#C44E52", "dash")):
         x, y = _series(metrics, key)
-        fig.add_trace(go.Scatter(x=x, y=y, name=name, mode="lines" if key == "train_loss" else "lines+markers",
-                                 line={"color": color, "dash": dash}), row=1, col=1)
+        fig.add_trace(
+            go.Scatter(
+                x=x, y=y, name=name, mode="lines" if key == "train_loss" else "lines+markers", line={"color": color, "dash": dash}
+            ),
+            row=1,
+            col=1,
+        )
     x, y = _series(metrics, "test_action_err_mm")
-    fig.add_trace(go.Scatter(x=x, y=y, name="position error (mm)", mode="lines+markers", line={"color": "#55A868"}),
-                  row=2, col=1, secondary_y=False)
+    fig.add_trace(
+        go.Scatter(x=x, y=y, name="position error (mm)", mode="lines+markers", line={"color": "#55A868"}),
+        row=2,
+        col=1,
+        secondary_y=False,
+    )
     x, y = _series(metrics, "test_action_err_deg")
-    fig.add_trace(go.Scatter(x=x, y=y, name="rotation error (deg)", mode="lines+markers", line={"color": "#8172B3", "dash": "dot"}),
-                  row=2, col=1, secondary_y=True)
+    fig.add_trace(
+        go.Scatter(x=x, y=y, name="rotation error (deg)", mode="lines+markers", line={"color": "#8172B3", "dash": "dot"}),
+        row=2,
+        col=1,
+        secondary_y=True,
+    )
     fig.update_yaxes(title_text="loss", type="log" if log_loss else "linear", row=1, col=1)
     fig.update_yaxes(title_text="mm", rangemode="tozero", row=2, col=1, secondary_y=False)
     fig.update_yaxes(title_text="deg", rangemode="tozero", row=2, col=1, secondary_y=True)
     fig.update_xaxes(title_text="epoch", row=2, col=1)
-    fig.update_layout(title={"text": title or "Training"}, plot_bgcolor="white", height=600,
-                      legend={"orientation": "h", "y": -0.15})
+    fig.update_layout(
+        title={"text": title or "Training"}, plot_bgcolor="white", height=600, legend={"orientation": "h", "y": -0.15}
+    )
     return _to_dict(fig)

@@ -39,8 +39,16 @@ def error_bars(rates: Sequence[float | None], counts: Sequence[tuple[float, int]
         ci = wilson_interval(*c) if c is not None and rate is not None else None
         plus.append(None if ci is None else max(ci[1] - rate, 0.0))
         minus.append(None if ci is None else max(rate - ci[0], 0.0))
-    return {"type": "data", "symmetric": False, "array": plus, "arrayminus": minus, "visible": True,
-            "color": "#333333", "thickness": 1.2, "width": 4}
+    return {
+        "type": "data",
+        "symmetric": False,
+        "array": plus,
+        "arrayminus": minus,
+        "visible": True,
+        "color": "#333333",
+        "thickness": 1.2,
+        "width": 4,
+    }
 
 
 def interval_labels(counts: Sequence[tuple[float, int] | None]) -> list[str]:

@@ -7,9 +7,9 @@ from collections import defaultdict
 from sqlalchemy.orm import sessionmaker
 
 from tactilab.backend.analysis.intervals import rate_with_interval
-from tactilab.backend.views import figures
 from tactilab.backend.training.policies import list_policies
 from tactilab.backend.trials.store import tallies
+from tactilab.backend.views import figures
 
 
 def results_by_combination(sessions: sessionmaker, policy_ids: set[int] | None = None) -> dict:
@@ -20,8 +20,9 @@ def results_by_combination(sessions: sessionmaker, policy_ids: set[int] | None =
     Trials of policies with the same sensor combination are pooled; unperturbed trials make
     the success grid, perturbed ones the robustness rates (per type).
     """
-    combo_of = {p.id: figures.combination_key(p.sensors) for p in list_policies(sessions)
-                if policy_ids is None or p.id in policy_ids}
+    combo_of = {
+        p.id: figures.combination_key(p.sensors) for p in list_policies(sessions) if policy_ids is None or p.id in policy_ids
+    }
     combos: dict[str, dict] = defaultdict(lambda: {"policies": set(), "records": [], "robustness": {}})
     for row in tallies(sessions):
         key = combo_of.get(row["policy_id"])
@@ -30,8 +31,9 @@ def results_by_combination(sessions: sessionmaker, policy_ids: set[int] | None =
         entry = combos[key]
         entry["policies"].add(row["policy_id"])
         if row["perturbation"] is None:
-            entry["records"].append({"coverage_mm": row["coverage_mm"], "angle_deg": row["angle_deg"],
-                                     "successes": row["successes"], "n": row["n"]})
+            entry["records"].append(
+                {"coverage_mm": row["coverage_mm"], "angle_deg": row["angle_deg"], "successes": row["successes"], "n": row["n"]}
+            )
         else:
             r = entry["robustness"].setdefault(row["perturbation"], {"successes": 0, "n": 0})
             r["successes"] += row["successes"]
@@ -59,9 +61,12 @@ def results_figures(results: dict) -> dict:
     combos = results["combos"]
     with_trials = {k: v for k, v in combos.items() if v["records"]}
     return {
-        "mean_success": figures.mean_success_bars({k: {"successes": v["successes"], "n": v["n"]} for k, v in with_trials.items()}),
+        "mean_success": figures.mean_success_bars(
+            {k: {"successes": v["successes"], "n": v["n"]} for k, v in with_trials.items()}
+        ),
         "heatmaps": {k: figures.success_heatmap(v["records"], sensors=k) for k, v in with_trials.items()},
         "marginals": figures.marginal_success_bars({k: v["records"] for k, v in with_trials.items()}) if with_trials else None,
-        "robustness": figures.robustness_table({k: {t: r for t, r in v["robustness"].items()} for k, v in combos.items()
-                                                if v["robustness"]}),
+        "robustness": figures.robustness_table(
+            {k: {t: r for t, r in v["robustness"].items()} for k, v in combos.items() if v["robustness"]}
+        ),
     }

@@ -28,11 +28,10 @@ import numpy as np
 import pinocchio as pin
 import viser
 
+from tactilab.backend.views import viser_scene as scene
 from tactilab.robot.sim.arm import load_panda, solve_ik
 from tactilab.robot.sim.cell import HOME_SEED_Q, SimCellConfig, hand_rotation
 from tactilab.robot.sim.sensor_scene import GraspGeometry, PlateGeometry
-
-from tactilab.backend.views import viser_scene as scene
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +139,9 @@ class LiveView:
         model, visual, tcp = load_panda(self._home_config.arm)
         self._home_kin = _Kinematics(model, visual, tcp)
         c = self._home_config
-        self._home_q = solve_ik(model, tcp, np.array(c.home_position_m), hand_rotation(math.radians(c.home_pitch_deg)), HOME_SEED_Q)
+        self._home_q = solve_ik(
+            model, tcp, np.array(c.home_position_m), hand_rotation(math.radians(c.home_pitch_deg)), HOME_SEED_Q
+        )
         server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
         try:
             if server.get_port() != self.requested_port and self.requested_port != 0:

@@ -199,7 +199,8 @@ def pose_recovery(
     )
 
 
-def pose_similarity_matrix(latents_per_pose: Sequence[Mapping[str, np.ndarray]], n_pca: int = 1,
-                           sensors: Sequence[str] | None = None) -> np.ndarray:
+def pose_similarity_matrix(
+    latents_per_pose: Sequence[Mapping[str, np.ndarray]], n_pca: int = 1, sensors: Sequence[str] | None = None
+) -> np.ndarray:
     """Just the (P, P) matrix of :func:`pose_recovery`."""
     return pose_recovery(latents_per_pose, n_pca, sensors).similarity

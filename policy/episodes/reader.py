@@ -8,7 +8,17 @@ import numpy as np
 import zarr
 
 from tactilab.policy.episodes.format import StreamSpec
-from tactilab.policy.episodes.zarr_layout import FORMAT_NAME, FORMAT_VERSION, STATUS_COMPLETE, STATUS_RECORDING, EpisodeError, open_root, spec_from_json, valid_prefix
+from tactilab.policy.episodes.zarr_layout import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    STATUS_COMPLETE,
+    STATUS_RECORDING,
+    EpisodeError,
+    open_root,
+    spec_from_json,
+    valid_prefix,
+)
+
 
 class EpisodeReader:
     """Read one episode (implements :class:`~.episode_format.EpisodeSource`).
@@ -126,9 +136,7 @@ class EpisodeReader:
                 return array[selection]
             return _read_sorted(array, selection)
         except Exception as exc:  # noqa: BLE001
-            raise EpisodeError(
-                f"episode {self.path}: cannot read {stream}/{field}: {type(exc).__name__}: {exc}"
-            ) from exc
+            raise EpisodeError(f"episode {self.path}: cannot read {stream}/{field}: {type(exc).__name__}: {exc}") from exc
 
     def _spec(self, stream: str) -> StreamSpec:
         try:

@@ -8,9 +8,9 @@ import socket
 import threading
 from pathlib import Path
 
-from tactilab.robot.processes import pid_alive
 from tactilab.policy.episodes.reader import EpisodeReader
 from tactilab.policy.episodes.zarr_layout import STATUS_INCOMPLETE, STATUS_RECORDING, EpisodeError, open_root
+from tactilab.robot.processes import pid_alive
 
 LIVE_WRITERS: set[str] = set()
 """Episodes this process is recording now (their writer thread runs)."""
@@ -67,9 +67,7 @@ def recover_episode(path: Path, *, force: bool = False) -> dict[str, int]:
             for fname in files:
                 if fname.endswith(".partial"):
                     os.unlink(os.path.join(dirpath, fname))
-        root.update_attributes(
-            {"frame_counts": counts, "t_last": t_last, "status": STATUS_INCOMPLETE, "recovered": True}
-        )
+        root.update_attributes({"frame_counts": counts, "t_last": t_last, "status": STATUS_INCOMPLETE, "recovered": True})
     except EpisodeError:
         raise
     except Exception as exc:  # noqa: BLE001

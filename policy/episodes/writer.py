@@ -100,15 +100,45 @@ import zarr
 from zarr.codecs import ZstdCodec
 from zarr.storage import LocalStore
 
-from tactilab.robot.interfaces import RobotState, SensorFrame
 from tactilab.policy.episodes.format import FieldSpec, StreamSpec
 from tactilab.policy.episodes.reader import EpisodeReader
 from tactilab.policy.episodes.recovery import LIVE_LOCK, LIVE_WRITERS, live_key, recover_episode
-from tactilab.policy.episodes.zarr_layout import FORMAT_NAME, FORMAT_VERSION, RESERVED_ATTRS, STATUS_COMPLETE, STATUS_DISCARDED, STATUS_INCOMPLETE, STATUS_RECORDING, ZSTD_LEVEL, ChunkWriter, EpisodeError, EpisodeWriteError, dir_bytes, fill_value, open_root, set_array_rows, spec_to_json, write_group_attrs
+from tactilab.policy.episodes.zarr_layout import (
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    RESERVED_ATTRS,
+    STATUS_COMPLETE,
+    STATUS_DISCARDED,
+    STATUS_INCOMPLETE,
+    STATUS_RECORDING,
+    ZSTD_LEVEL,
+    ChunkWriter,
+    EpisodeError,
+    EpisodeWriteError,
+    dir_bytes,
+    fill_value,
+    open_root,
+    set_array_rows,
+    spec_to_json,
+    write_group_attrs,
+)
+from tactilab.robot.interfaces import RobotState, SensorFrame
 
-__all__ = ["EpisodeReader", "EpisodeWriter", "EpisodeError", "EpisodeWriteError", "recover_episode",
-           "STATUS_RECORDING", "STATUS_COMPLETE", "STATUS_INCOMPLETE", "STATUS_DISCARDED", "FORMAT_NAME",
-           "FORMAT_VERSION", "RESERVED_ATTRS", "ZSTD_LEVEL"]
+__all__ = [
+    "EpisodeReader",
+    "EpisodeWriter",
+    "EpisodeError",
+    "EpisodeWriteError",
+    "recover_episode",
+    "STATUS_RECORDING",
+    "STATUS_COMPLETE",
+    "STATUS_INCOMPLETE",
+    "STATUS_DISCARDED",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "RESERVED_ATTRS",
+    "ZSTD_LEVEL",
+]
 
 PROPRIO_ATTRIBUTES = {
     "q": "q_rad",
@@ -315,9 +345,7 @@ class EpisodeWriter:
             else:
                 t_s = float(t_s)
                 if not buf.t_last <= t_s < math.inf:
-                    raise ValueError(
-                        f"stream {stream!r}: time stamp {t_s!r} is not finite or goes back (last {buf.t_last!r})"
-                    )
+                    raise ValueError(f"stream {stream!r}: time stamp {t_s!r} is not finite or goes back (last {buf.t_last!r})")
                 if kind == "robot":
                     if not isinstance(payload, RobotState):
                         raise TypeError(f"stream {stream!r}: expected a RobotState, got {type(payload).__name__}")
@@ -506,9 +534,7 @@ class EpisodeWriter:
         try:
             self._write(stream, start, n, data)
         except BaseException as exc:  # noqa: BLE001 - surfaced on the caller's next call
-            error = EpisodeWriteError(
-                f"episode writer failed on stream {stream!r} of {self.path}: {type(exc).__name__}: {exc}"
-            )
+            error = EpisodeWriteError(f"episode writer failed on stream {stream!r} of {self.path}: {type(exc).__name__}: {exc}")
             error.__cause__ = exc
             self._error = error
 

@@ -36,7 +36,15 @@ STATUS_DISCARDED = "discarded"
 STATUSES = (STATUS_RECORDING, STATUS_COMPLETE, STATUS_INCOMPLETE, STATUS_DISCARDED)
 
 RESERVED_ATTRS = (
-    "format", "format_version", "status", "streams", "frame_counts", "rates_hz", "t_last", "writer", "recovered",
+    "format",
+    "format_version",
+    "status",
+    "streams",
+    "frame_counts",
+    "rates_hz",
+    "t_last",
+    "writer",
+    "recovered",
 )
 """Root attribute names owned by the store; user attrs may not use them."""
 

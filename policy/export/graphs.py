@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+
 class EncoderGraph(nn.Module):
     def __init__(self, encoder: nn.Module):
         super().__init__()
@@ -81,8 +82,9 @@ def quiet(root_logger: bool = False):
             lg.setLevel(lv)
 
 
-def export_graph(module: nn.Module, args: tuple, path: Path, input_names, output_names, batch_axes: dict,
-                 exporter: str, opset: int | None) -> None:
+def export_graph(
+    module: nn.Module, args: tuple, path: Path, input_names, output_names, batch_axes: dict, exporter: str, opset: int | None
+) -> None:
     """Export ``module`` on ``args`` to ``path``; ``batch_axes``: input name → dim name of axis 0."""
     module.eval()
     with quiet(), torch.no_grad():
@@ -90,16 +92,31 @@ def export_graph(module: nn.Module, args: tuple, path: Path, input_names, output
             dims = {d: torch.export.Dim(d) for d in set(batch_axes.values())}
             shapes = tuple({0: dims[batch_axes[n]]} if n in batch_axes else None for n in input_names)
             program = torch.onnx.export(
-                module, args, dynamo=True, input_names=list(input_names), output_names=list(output_names),
-                dynamic_shapes=shapes, opset_version=opset, external_data=False, optimize=True, verbose=False,
+                module,
+                args,
+                dynamo=True,
+                input_names=list(input_names),
+                output_names=list(output_names),
+                dynamic_shapes=shapes,
+                opset_version=opset,
+                external_data=False,
+                optimize=True,
+                verbose=False,
             )
             program.save(str(path), external_data=False)
         else:
             axes = {n: {0: d} for n, d in batch_axes.items()}
             axes.update({n: {0: next(iter(batch_axes.values()))} for n in output_names})
             torch.onnx.export(
-                module, args, str(path), dynamo=False, input_names=list(input_names), output_names=list(output_names),
-                dynamic_axes=axes, opset_version=opset or 17, do_constant_folding=True,
+                module,
+                args,
+                str(path),
+                dynamo=False,
+                input_names=list(input_names),
+                output_names=list(output_names),
+                dynamic_axes=axes,
+                opset_version=opset or 17,
+                do_constant_folding=True,
             )
 
 

@@ -51,12 +51,12 @@ from typing import Any, Callable, Mapping, Sequence
 import torch
 
 from tactilab.policy.data.preprocess import DEFAULT_IMAGE_SPECS, ImageSpec
+from tactilab.policy.export.graphs import CONDITIONS, DenoiserGraph, EncoderGraph, export_graph, opset_of, to_fp16, to_int8
+from tactilab.policy.export.parity import PARITY_BATCH, PARITY_TOLERANCE, ParityCheck, policy_shape
 from tactilab.policy.model.presets import HEAD_SAMPLERS
 from tactilab.policy.runtime.manifest_format import format_fields
 from tactilab.policy.runtime.onnx_policy import step_coefficient_row
 from tactilab.policy.runtime.sessions import MANIFEST_FILE, MANIFEST_FORMAT
-from tactilab.policy.export.graphs import CONDITIONS, DenoiserGraph, EncoderGraph, export_graph, opset_of, to_fp16, to_int8
-from tactilab.policy.export.parity import PARITY_BATCH, PARITY_TOLERANCE, ParityCheck, ParityError, policy_shape
 
 EXTRA_SAMPLERS = {"ddpm": (("ddpm", 30), ("ddim", 10)), "flow": (("flow", 1), ("flow", 2), ("flow", 4), ("flow", 10))}
 """Exported besides the preset's own sampler, per action head: the thesis sampler (DDPM 30) and DDIM 10
@@ -326,32 +326,65 @@ def _export_graphs(policy, specs: dict, tmp: Path, exporter: str, opset: int | N
         say(f"exporting encoder_{s}")
         files["encoders"][s] = f"encoder_{s}.onnx"
         x = torch.randn((B, *policy_shape(specs[s])), generator=gen)
-        export_graph(EncoderGraph(policy.encoders[s]), (x,), tmp / files["encoders"][s], [ENC_IN], [ENC_OUT],
-                     {ENC_IN: "n"}, exporter, opset)
+        export_graph(
+            EncoderGraph(policy.encoders[s]),
+            (x,),
+            tmp / files["encoders"][s],
+            [ENC_IN],
+            [ENC_OUT],
+            {ENC_IN: "n"},
+            exporter,
+            opset,
+        )
     say("exporting condition")
     cond_names = [f"latent_{s}" for s in policy.sensors] + [COND_POSE]
     cond_args = tuple(torch.randn((B, To, p.latent_dim), generator=gen) for _ in policy.sensors) + (
         torch.rand((B, To, 7), generator=gen) * 2 - 1,
     )
-    export_graph(CONDITIONS[len(policy.sensors)](policy.denoiser), cond_args, tmp / files["condition"], cond_names,
-                 [COND_OUT], {n: "batch" for n in cond_names}, exporter, opset)
+    export_graph(
+        CONDITIONS[len(policy.sensors)](policy.denoiser),
+        cond_args,
+        tmp / files["condition"],
+        cond_names,
+        [COND_OUT],
+        {n: "batch" for n in cond_names},
+        exporter,
+        opset,
+    )
     say("exporting denoiser")
     with torch.no_grad():
         memory = policy.denoiser.encode_condition(torch.cat(list(cond_args), dim=-1))
     den_args = (torch.randn((B, Tp, 7), generator=gen), torch.tensor([p.train_timesteps - 1, 0]), memory)
-    export_graph(DenoiserGraph(policy.denoiser, p.train_timesteps), den_args, tmp / files["denoiser"],
-                 [DEN_NOISY, DEN_T, DEN_MEM], [DEN_OUT], {DEN_NOISY: "batch", DEN_T: "batch", DEN_MEM: "batch"},
-                 exporter, opset)
+    export_graph(
+        DenoiserGraph(policy.denoiser, p.train_timesteps),
+        den_args,
+        tmp / files["denoiser"],
+        [DEN_NOISY, DEN_T, DEN_MEM],
+        [DEN_OUT],
+        {DEN_NOISY: "batch", DEN_T: "batch", DEN_MEM: "batch"},
+        exporter,
+        opset,
+    )
     return files
 
 
 def _head_section(preset) -> dict:
     """What the denoiser's output means and how the runtime turns it into a chunk (see docs/flow-head.md)."""
     if preset.head == "flow":
-        return {"kind": "flow", "prediction": "velocity", "time": "tau = timestep / train_timesteps",
-                "update": "euler", "train_timesteps": int(preset.train_timesteps)}
-    return {"kind": "ddpm", "prediction": "epsilon", "time": "diffusion step", "update": "ddpm / ddim",
-            "train_timesteps": int(preset.train_timesteps)}
+        return {
+            "kind": "flow",
+            "prediction": "velocity",
+            "time": "tau = timestep / train_timesteps",
+            "update": "euler",
+            "train_timesteps": int(preset.train_timesteps),
+        }
+    return {
+        "kind": "ddpm",
+        "prediction": "epsilon",
+        "time": "diffusion step",
+        "update": "ddpm / ddim",
+        "train_timesteps": int(preset.train_timesteps),
+    }
 
 
 def _manifest(policy, specs: dict, files: dict, sampler_list, source: dict, f_ds_hz, exporter: str, tmp: Path) -> dict:
@@ -382,11 +415,22 @@ def _manifest(policy, specs: dict, files: dict, sampler_list, source: dict, f_ds
         "normalizers": NORMALIZERS_FILE,
         "scheduler": SCHEDULER_FILE,
         "io": {
-            "encoder": {"input": ENC_IN, "output": ENC_OUT, "input_shape": ["N", "C", "H", "W"], "output_shape": ["N", p.latent_dim]},
-            "condition": {"inputs": {**{s: f"latent_{s}" for s in policy.sensors}, "ee_pose": COND_POSE}, "output": COND_OUT,
-                          "output_shape": ["B", p.n_layers, 2, To, p.d_model]},
-            "denoiser": {"inputs": {"noisy": DEN_NOISY, "timestep": DEN_T, "memory": DEN_MEM}, "output": DEN_OUT,
-                         "output_shape": ["B", Tp, 7]},
+            "encoder": {
+                "input": ENC_IN,
+                "output": ENC_OUT,
+                "input_shape": ["N", "C", "H", "W"],
+                "output_shape": ["N", p.latent_dim],
+            },
+            "condition": {
+                "inputs": {**{s: f"latent_{s}" for s in policy.sensors}, "ee_pose": COND_POSE},
+                "output": COND_OUT,
+                "output_shape": ["B", p.n_layers, 2, To, p.d_model],
+            },
+            "denoiser": {
+                "inputs": {"noisy": DEN_NOISY, "timestep": DEN_T, "memory": DEN_MEM},
+                "output": DEN_OUT,
+                "output_shape": ["B", Tp, 7],
+            },
         },
         "opset": opset_of(tmp / files["denoiser"]),
         "exporter": exporter,

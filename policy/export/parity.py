@@ -108,16 +108,26 @@ class ParityCheck:
         for v in fp32.values():
             v["passed"] = bool(v["max_abs_diff"] <= tol)
         if failed:
-            worst = max(failed.items(), key=lambda kv: kv[1]["max_abs_diff"] if math.isfinite(kv[1]["max_abs_diff"]) else math.inf)
+            worst = max(
+                failed.items(), key=lambda kv: kv[1]["max_abs_diff"] if math.isfinite(kv[1]["max_abs_diff"]) else math.inf
+            )
             why = f" ({worst[1]['error']})" if "error" in worst[1] else ""
             raise ParityError(
                 f"parity check failed: max abs diff {worst[1]['max_abs_diff']:.3g} (sampler {worst[0]}) > tolerance "
                 f"{tol:g} between onnxruntime and PyTorch{why}; nothing written",
                 fp32,
             )
-        return {"tolerance": tol, "units": "normalised action ([-1, 1])", "batch": PARITY_BATCH, "seed": self.seed,
-                "provider": "CPUExecutionProvider", "reference": "PyTorch uncached path (condition + denoiser.forward each step)",
-                "gated": ["fp32"], "passed": True, "fp32": fp32}
+        return {
+            "tolerance": tol,
+            "units": "normalised action ([-1, 1])",
+            "batch": PARITY_BATCH,
+            "seed": self.seed,
+            "provider": "CPUExecutionProvider",
+            "reference": "PyTorch uncached path (condition + denoiser.forward each step)",
+            "gated": ["fp32"],
+            "passed": True,
+            "fp32": fp32,
+        }
 
     def measure(self, folder: Path, precision: str) -> dict:
         try:

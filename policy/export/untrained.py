@@ -72,8 +72,16 @@ def sim_normalizers(sensors=SENSORS, position_half_range_m: float = 0.005, quat_
     )
 
 
-def cached_export(root: Path, sensors=SENSORS, exporter: str = "dynamo", fp16: bool = False, int8: bool = False,
-                  seed: int = 0, threads: int | None = None, head: str = "ddpm") -> tuple[Path, dict]:
+def cached_export(
+    root: Path,
+    sensors=SENSORS,
+    exporter: str = "dynamo",
+    fp16: bool = False,
+    int8: bool = False,
+    seed: int = 0,
+    threads: int | None = None,
+    head: str = "ddpm",
+) -> tuple[Path, dict]:
     """``(export_dir, manifest)`` of a tiny policy with action ``head`` ("ddpm" or "flow"), exported
     under ``root`` on the first call with these parameters in this process and reused afterwards;
     ``threads``: torch threads of the export (None: as set)."""
@@ -83,11 +91,18 @@ def cached_export(root: Path, sensors=SENSORS, exporter: str = "dynamo", fp16: b
     hit = _CACHE.get(key)
     if hit is not None and (hit[0] / "manifest.json").exists():
         return hit
-    out = Path(root) / ("tiny-" + "-".join(sensors) + f"-{exporter}-{seed}" + ("" if head == "ddpm" else f"-{head}")
-                        + ("-fp16" if fp16 else "") + ("-int8" if int8 else ""))
+    out = Path(root) / (
+        "tiny-"
+        + "-".join(sensors)
+        + f"-{exporter}-{seed}"
+        + ("" if head == "ddpm" else f"-{head}")
+        + ("-fp16" if fp16 else "")
+        + ("-int8" if int8 else "")
+    )
     preset = TINY if head == "ddpm" else TINY.replace(head=head)
     with torch_threads(threads) if threads else contextlib.nullcontext():
-        manifest = export_policy(tiny_policy(sensors, seed, preset), sim_normalizers(sensors), out, fp16=fp16, int8=int8,
-                                 exporter=exporter)
+        manifest = export_policy(
+            tiny_policy(sensors, seed, preset), sim_normalizers(sensors), out, fp16=fp16, int8=int8, exporter=exporter
+        )
     _CACHE[key] = (out, manifest)
     return out, manifest

@@ -214,8 +214,7 @@ class NoisePredictionTransformer(nn.Module):
         B = noisy_actions.shape[0]
         if memory_obs.shape[1:] != (self.n_layers, 2, self.obs_horizon, self.d_model):
             raise ValueError(
-                f"memory_obs: expected (B, {self.n_layers}, 2, {self.obs_horizon}, {self.d_model}), "
-                f"got {tuple(memory_obs.shape)}"
+                f"memory_obs: expected (B, {self.n_layers}, 2, {self.obs_horizon}, {self.d_model}), got {tuple(memory_obs.shape)}"
             )
         if time_kv is None:
             time_kv = self.time_kv(self._steps(timesteps, B, noisy_actions.device))

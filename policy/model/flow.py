@@ -51,8 +51,10 @@ class FlowMatchingScheduler:
         """Use K Euler steps (:func:`flow_timesteps`) for :meth:`step`."""
         self.timesteps: list[int] = flow_timesteps(self.num_train_timesteps, num_inference_steps)
         self.num_inference_steps = len(self.timesteps)
-        self._next = {t: (self.timesteps[i + 1] if i + 1 < len(self.timesteps) else self.num_train_timesteps)
-                      for i, t in enumerate(self.timesteps)}
+        self._next = {
+            t: (self.timesteps[i + 1] if i + 1 < len(self.timesteps) else self.num_train_timesteps)
+            for i, t in enumerate(self.timesteps)
+        }
         return self
 
     def prev_timestep(self, t: int) -> int:

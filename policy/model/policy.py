@@ -28,8 +28,8 @@ from tactilab.policy.data.sequence_dataset import SENSORS, validate_sensors
 from tactilab.policy.model.denoiser import NoisePredictionTransformer
 from tactilab.policy.model.presets import PolicyPreset, get_preset
 from tactilab.policy.model.resnet import ResNet18
-from tactilab.policy.model.stems import STEM_SPECS, LightStem
 from tactilab.policy.model.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler, training_scheduler
+from tactilab.policy.model.stems import STEM_SPECS, LightStem
 
 """Image modalities, in the order their latents are concatenated."""
 SENSOR_CHANNELS = {"realsense": 3, "gelsight": 3, "evetac": 1}
@@ -59,7 +59,9 @@ class ImageEncoder(nn.Module):
         inv = 1.0 / self.image_scale
         self.pool = int(round(inv)) if self.image_scale < 1.0 and abs(inv - round(inv)) < 1e-9 else 0
         # ``resnet``: the module's name in checkpoints, kept for the light stems too.
-        self.resnet = ResNet18(in_channels, latent_dim, width) if stem is None else LightStem(in_channels, latent_dim, STEM_SPECS[stem])
+        self.resnet = (
+            ResNet18(in_channels, latent_dim, width) if stem is None else LightStem(in_channels, latent_dim, STEM_SPECS[stem])
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.pool:
@@ -80,10 +82,14 @@ class DiffusionPolicy(nn.Module):
         super().__init__()
         self.preset = p = get_preset(preset)
         self.sensors = canonical_sensors(sensors)
-        self.encoders = nn.ModuleDict({
-            s: ImageEncoder(SENSOR_CHANNELS[s], p.latent_dim, p.encoder_width, p.image_scale, s if p.encoder == "light" else None)
-            for s in self.sensors
-        })
+        self.encoders = nn.ModuleDict(
+            {
+                s: ImageEncoder(
+                    SENSOR_CHANNELS[s], p.latent_dim, p.encoder_width, p.image_scale, s if p.encoder == "light" else None
+                )
+                for s in self.sensors
+            }
+        )
         self.cond_dim = len(self.sensors) * p.latent_dim + ACTION_DIM
         self.denoiser = NoisePredictionTransformer(
             cond_dim=self.cond_dim,
@@ -143,9 +149,7 @@ class DiffusionPolicy(nn.Module):
         for s in self.sensors:
             x = self._get(batch, f"obs.{s}")
             if x.dim() != 5 or x.shape[1] != self.obs_horizon or x.shape[2] != SENSOR_CHANNELS[s]:
-                raise ValueError(
-                    f"obs.{s}: expected (B, {self.obs_horizon}, {SENSOR_CHANNELS[s]}, H, W), got {tuple(x.shape)}"
-                )
+                raise ValueError(f"obs.{s}: expected (B, {self.obs_horizon}, {SENSOR_CHANNELS[s]}, H, W), got {tuple(x.shape)}")
             B, T = x.shape[:2]
             out[s] = self.encoders[s](x.flatten(0, 1)).reshape(B, T, -1)
         return out

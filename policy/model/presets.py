@@ -25,8 +25,10 @@ ENCODERS = ("resnet18", "light")
 HEAD_SAMPLERS = {"ddpm": ("ddpm", "ddim"), "flow": ("flow",)}
 """Action head → the samplers that can draw from it: the ε-prediction diffusion head samples with DDPM
 or DDIM, the flow-matching head (:mod:`.flow`) with Euler steps."""
-HEAD_DEFAULTS = {"ddpm": {"inference_sampler": "ddim", "inference_steps": 10},
-                 "flow": {"inference_sampler": "flow", "inference_steps": 4}}
+HEAD_DEFAULTS = {
+    "ddpm": {"inference_sampler": "ddim", "inference_steps": 10},
+    "flow": {"inference_sampler": "flow", "inference_steps": 4},
+}
 """The sampler a run gets when it changes the head and names no sampler."""
 
 
@@ -100,9 +102,21 @@ class PolicyPreset:
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
 
-        for n in ("encoder_width", "latent_dim", "n_layers", "n_heads", "d_model", "ffn_mult",
-                  "obs_horizon", "pred_horizon", "action_horizon", "train_timesteps",
-                  "inference_steps", "epochs", "batch_size"):
+        for n in (
+            "encoder_width",
+            "latent_dim",
+            "n_layers",
+            "n_heads",
+            "d_model",
+            "ffn_mult",
+            "obs_horizon",
+            "pred_horizon",
+            "action_horizon",
+            "train_timesteps",
+            "inference_steps",
+            "epochs",
+            "batch_size",
+        ):
             pos_int(n)
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
@@ -126,15 +140,16 @@ class PolicyPreset:
         if self.head not in HEAD_SAMPLERS:
             raise ValueError(f"head must be one of {tuple(HEAD_SAMPLERS)}, got {self.head!r}")
         if self.inference_sampler not in HEAD_SAMPLERS[self.head]:
-            raise ValueError(f"inference_sampler must be one of {HEAD_SAMPLERS[self.head]} for head {self.head!r}, "
-                             f"got {self.inference_sampler!r}")
-        if self.head == "flow" and self.train_timesteps % self.inference_steps:
-            raise ValueError(f"inference_steps ({self.inference_steps}) must divide train_timesteps "
-                             f"({self.train_timesteps}) for the flow head")
-        if self.inference_steps > self.train_timesteps:
             raise ValueError(
-                f"inference_steps ({self.inference_steps}) must be <= train_timesteps ({self.train_timesteps})"
+                f"inference_sampler must be one of {HEAD_SAMPLERS[self.head]} for head {self.head!r}, "
+                f"got {self.inference_sampler!r}"
             )
+        if self.head == "flow" and self.train_timesteps % self.inference_steps:
+            raise ValueError(
+                f"inference_steps ({self.inference_steps}) must divide train_timesteps ({self.train_timesteps}) for the flow head"
+            )
+        if self.inference_steps > self.train_timesteps:
+            raise ValueError(f"inference_steps ({self.inference_steps}) must be <= train_timesteps ({self.train_timesteps})")
         if self.ddim_eta < 0:
             raise ValueError(f"ddim_eta must be >= 0, got {self.ddim_eta!r}")
         if self.lr <= 0 or self.weight_decay < 0 or self.warmup_steps < 0 or self.grad_clip_norm <= 0:

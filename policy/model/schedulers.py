@@ -126,8 +126,7 @@ class _CosineScheduler:
         """Use K evenly spaced steps (:func:`evenly_spaced_timesteps`) for :meth:`step`."""
         self.timesteps: list[int] = evenly_spaced_timesteps(self.num_train_timesteps, num_inference_steps)
         self.num_inference_steps = len(self.timesteps)
-        self._prev = {t: (self.timesteps[i + 1] if i + 1 < len(self.timesteps) else -1)
-                      for i, t in enumerate(self.timesteps)}
+        self._prev = {t: (self.timesteps[i + 1] if i + 1 < len(self.timesteps) else -1) for i, t in enumerate(self.timesteps)}
         return self
 
     def prev_timestep(self, t: int) -> int:
@@ -279,5 +278,12 @@ def training_scheduler(preset):
 
 
 __all__: Sequence[str] = (
-    "DDPMScheduler", "DDIMScheduler", "FlowMatchingScheduler", "make_scheduler", "training_scheduler", "cosine_betas", "cosine_f", "evenly_spaced_timesteps",
+    "DDPMScheduler",
+    "DDIMScheduler",
+    "FlowMatchingScheduler",
+    "make_scheduler",
+    "training_scheduler",
+    "cosine_betas",
+    "cosine_f",
+    "evenly_spaced_timesteps",
 )

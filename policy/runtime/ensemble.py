@@ -46,7 +46,7 @@ class ChunkEnsemble:
 
     def blend(self, step: int) -> np.ndarray:
         newest_step, newest = self._chunks[-1]
-        out = newest[step - newest_step:].copy()
+        out = newest[step - newest_step :].copy()
         for j in range(len(out)):
             s = step + j
             covering = [(c_step, c) for c_step, c in self._chunks if c_step <= s < c_step + len(c)]

@@ -250,14 +250,18 @@ def _bench_cpu_presets(root: Path, observations: list, threads: int, seed: int, 
     result = _cpu_figures(t, manifest, default, threads, dict(rt_full.threads), export_s)
     hz = {k: _r(1e3 / t[f"flow-{k}"]["ms"], 2) for k in FLOW_STEPS}
     flow_default = flow_manifest["sampler"]
-    result.update({
-        "hz_by_head": {"ddpm": {default["key"]: result["hz"], "ddpm-30": result["hz_ddpm30"]},
-                       "flow": {f"flow-{k}": v for k, v in hz.items()}},
-        "hz_flow": hz[flow_default["steps"]] if flow_default["steps"] in hz else None,
-        "flow_sampler": flow_default["key"],
-        "flow_ms_per_step": _r(t[f"flow-{FLOW_STEPS[-1]}"]["ms_per_denoise_step"]),
-        "flow_parity_fp32_max_abs_diff": max(v["max_abs_diff"] for v in flow_manifest["parity"]["fp32"].values()),
-    })
+    result.update(
+        {
+            "hz_by_head": {
+                "ddpm": {default["key"]: result["hz"], "ddpm-30": result["hz_ddpm30"]},
+                "flow": {f"flow-{k}": v for k, v in hz.items()},
+            },
+            "hz_flow": hz[flow_default["steps"]] if flow_default["steps"] in hz else None,
+            "flow_sampler": flow_default["key"],
+            "flow_ms_per_step": _r(t[f"flow-{FLOW_STEPS[-1]}"]["ms_per_denoise_step"]),
+            "flow_parity_fp32_max_abs_diff": max(v["max_abs_diff"] for v in flow_manifest["parity"]["fp32"].values()),
+        }
+    )
     return result
 
 

@@ -28,13 +28,13 @@ CONVENTIONS: dict[str, str] = {
     "pose": "[x, y, z, qx, qy, qz, qw]: TCP position (m) in the robot base frame, unit quaternion (scalar last)",
     "quaternion_hemisphere": "before scaling, q becomes -q when q . quat_reference < 0 (normalizers.json quat_reference; none: unchanged)",
     "lowdim_scaling": "v_norm = (v - (max + min) / 2) / ((max - min) / 2) per dimension, [min, max] -> [-1, 1]; "
-                      "where max - min < eps the half range is 1 (normalizers.json lowdim.<key>)",
+    "where max - min < eps the half range is 1 (normalizers.json lowdim.<key>)",
     "image_crop": "roi_hw (h, w) box at y0 = (H - h) // 2 + roi_offset[0], x0 = (W - w) // 2 + roi_offset[1] of the "
-                  "recorded H x W frame (none: the whole frame), then resized to out_hw with the named OpenCV interpolation",
+    "recorded H x W frame (none: the whole frame), then resized to out_hw with the named OpenCV interpolation",
     "image_scaling": "x = (u8 / 255 - mean[c]) / std[c] per channel, NCHW float32; where std < eps it is 1 "
-                     "(normalizers.json images.<sensor>)",
+    "(normalizers.json images.<sensor>)",
     "action_output": "chunk (T_p, 7) in normalised units -> inverse lowdim_scaling with lowdim.action -> rows "
-                     "action_start .. action_start + T_a - 1 -> quaternions divided by their norm",
+    "action_start .. action_start + T_a - 1 -> quaternions divided by their norm",
 }
 """What a consumer must do, by name, in every manifest (``docs/policy-format.md`` has the detail)."""
 

@@ -9,6 +9,7 @@ import numpy as np
 
 from tactilab.policy.runtime.manifest_format import interpolation_flag
 
+
 def canonicalize_quaternion(pose: np.ndarray, reference) -> np.ndarray:
     """(…, 7) poses with each quaternion flipped into the hemisphere of ``reference``
     (``q · ref ≥ 0``) — numpy twin of ``sequence_dataset.canonicalize_quaternions``."""

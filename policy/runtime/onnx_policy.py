@@ -50,6 +50,7 @@ from tactilab.policy.runtime.sessions import PRECISIONS, load_manifest, resolve_
 
 __all__ = ["OnnxPolicy", "InferenceResult", "step_coefficient_row", "load_manifest"]
 
+
 @dataclass
 class InferenceResult:
     """One chunk.
@@ -297,7 +298,11 @@ class OnnxPolicy:
             else:
                 x = c["c_x0"] * x0 + c["c_eps"] * eps
             if c["sigma"] > 0.0:
-                z = gen.standard_normal(shape, dtype=np.float32) if step_noise is None else np.asarray(step_noise[i], np.float32).reshape(shape)
+                z = (
+                    gen.standard_normal(shape, dtype=np.float32)
+                    if step_noise is None
+                    else np.asarray(step_noise[i], np.float32).reshape(shape)
+                )
                 x = x + c["sigma"] * z
             x = x.astype(np.float32, copy=False)
         return x, key, len(table["coefficients"])

@@ -44,42 +44,103 @@ def preset_assignment(text: str) -> tuple[str, object]:
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Every ``tactilab train`` option on ``parser``: what to train, how long, the data recipe, where it runs."""
+    _add_model_arguments(parser)
+    _add_schedule_arguments(parser)
+    _add_data_arguments(parser)
+    _add_runtime_arguments(parser)
+    return parser
+
+
+def _add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default=None, help="recorded dataset to train on (required unless --resume)")
-    parser.add_argument("--sensors", default=None, help="comma-separated subset of realsense,gelsight,evetac (default: all three)")
-    parser.add_argument("--preset", default=None, help="policy preset: cpu (default), cpu-flow (the cpu preset with the flow head) or thesis")
-    parser.add_argument("--set", dest="preset_set", action="append", type=preset_assignment, default=[], metavar="KEY=VALUE",
-                        help="change one preset field for this run (repeatable), e.g. --set lr=3e-4")
-    parser.add_argument("--head", choices=["ddpm", "flow"], default=None,
-                        help="action head: ddpm (diffusion, sampled with DDPM / DDIM) or flow (flow matching, Euler steps); "
-                             "default: the preset's")
+    parser.add_argument(
+        "--sensors", default=None, help="comma-separated subset of realsense,gelsight,evetac (default: all three)"
+    )
+    parser.add_argument(
+        "--preset", default=None, help="policy preset: cpu (default), cpu-flow (the cpu preset with the flow head) or thesis"
+    )
+    parser.add_argument(
+        "--set",
+        dest="preset_set",
+        action="append",
+        type=preset_assignment,
+        default=[],
+        metavar="KEY=VALUE",
+        help="change one preset field for this run (repeatable), e.g. --set lr=3e-4",
+    )
+    parser.add_argument(
+        "--head",
+        choices=["ddpm", "flow"],
+        default=None,
+        help="action head: ddpm (diffusion, sampled with DDPM / DDIM) or flow (flow matching, Euler steps); "
+        "default: the preset's",
+    )
+
+
+def _add_schedule_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", type=positive_int, default=None, help="epochs (default: the preset's)")
     parser.add_argument("--max-steps", type=positive_int, default=None, help="stop after this many optimiser steps")
     parser.add_argument("--batch-size", type=positive_int, default=None, help="batch size per process (default: the preset's)")
     parser.add_argument("--seed", type=non_negative_int, default=None, help="seed of everything (default 0)")
-    parser.add_argument("--run-dir", default=None, help="run folder (default <data-dir>/runs/<dataset>-<preset>-<sensors>-<time>)")
+    parser.add_argument(
+        "--run-dir", default=None, help="run folder (default <data-dir>/runs/<dataset>-<preset>-<sensors>-<time>)"
+    )
     parser.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint")
     parser.add_argument("--eval-every", type=positive_int, default=None, help="evaluate every N epochs (default 1)")
     parser.add_argument("--eval-samples", type=positive_int, default=None, help="test samples per evaluation (default 512)")
-    parser.add_argument("--action", dest="action_field", choices=["target_pose", "ee_pose"], default=None,
-                        help="what the policy commands: the impedance target (default) or the measured EE pose (thesis)")
-    parser.add_argument("--relative-actions", action="store_true", default=None,
-                        help="action positions relative to the current EE position (orientations absolute)")
-    parser.add_argument("--trim-after-contact", dest="trim_after_contact_s", type=float, default=None, metavar="S",
-                        help="train only up to S seconds after each demo's last contact (drops lift / retreat / wait)")
-    parser.add_argument("--ee-noise-mm", type=float, default=None, metavar="MM",
-                        help="training only: Gaussian noise (std, mm) on each observed EE position, per step "
-                             "(breaks the policy's reliance on the EE-pose history; default 0)")
-    parser.add_argument("--realsense-roi", type=_roi, default=None, metavar="H,W[,DY,DX]",
-                        help="RealSense crop (px of the recorded frame) before the resize; default the centre 180 px "
-                             "square of the simulator's 240x320 frame (a real 640x480 camera: e.g. 360,360)")
+
+
+def _add_data_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--action",
+        dest="action_field",
+        choices=["target_pose", "ee_pose"],
+        default=None,
+        help="what the policy commands: the impedance target (default) or the measured EE pose (thesis)",
+    )
+    parser.add_argument(
+        "--relative-actions",
+        action="store_true",
+        default=None,
+        help="action positions relative to the current EE position (orientations absolute)",
+    )
+    parser.add_argument(
+        "--trim-after-contact",
+        dest="trim_after_contact_s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="train only up to S seconds after each demo's last contact (drops lift / retreat / wait)",
+    )
+    parser.add_argument(
+        "--ee-noise-mm",
+        type=float,
+        default=None,
+        metavar="MM",
+        help="training only: Gaussian noise (std, mm) on each observed EE position, per step "
+        "(breaks the policy's reliance on the EE-pose history; default 0)",
+    )
+    parser.add_argument(
+        "--realsense-roi",
+        type=_roi,
+        default=None,
+        metavar="H,W[,DY,DX]",
+        help="RealSense crop (px of the recorded frame) before the resize; default the centre 180 px "
+        "square of the simulator's 240x320 frame (a real 640x480 camera: e.g. 360,360)",
+    )
     parser.add_argument("--split", choices=["auto", "thesis", "none"], default=None, help="train/test split (default auto)")
+
+
+def _add_runtime_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None, help="default auto: CUDA when present")
     parser.add_argument("--num-workers", type=non_negative_int, default=None, help="DataLoader worker processes (default 0)")
-    parser.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (default: usable cores / local processes)")
+    parser.add_argument(
+        "--threads", type=positive_int, default=None, help="torch CPU threads (default: usable cores / local processes)"
+    )
     parser.add_argument("--data-dir", default=None, help="data folder (default ./data or $TACTILAB_DATA_DIR)")
     parser.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite in the data folder)")
     parser.add_argument("--json", action="store_true", help="only the JSON line on stdout")
-    return parser
 
 
 def _roi(text: str) -> tuple[int, ...]:
@@ -107,8 +168,19 @@ def config_from_args(args: argparse.Namespace):
         "num_threads": args.threads,
     }
     if args.resume:
-        for name in ("dataset", "sensors", "preset", "head", "seed", "split", "action_field", "relative_actions", "trim_after_contact_s",
-                     "realsense_roi", "ee_noise_mm"):
+        for name in (
+            "dataset",
+            "sensors",
+            "preset",
+            "head",
+            "seed",
+            "split",
+            "action_field",
+            "relative_actions",
+            "trim_after_contact_s",
+            "realsense_roi",
+            "ee_noise_mm",
+        ):
             if getattr(args, name) is not None:
                 raise ValueError(f"--{name} cannot change on --resume (the run folder fixes it)")
         if args.preset_set:

@@ -62,7 +62,9 @@ def capture_rng(device: torch.device, loader_generator: torch.Generator | None, 
     return state
 
 
-def restore_rng(state: dict, device: torch.device, loader_generator: torch.Generator | None, noise_generator: torch.Generator | None) -> None:
+def restore_rng(
+    state: dict, device: torch.device, loader_generator: torch.Generator | None, noise_generator: torch.Generator | None
+) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])

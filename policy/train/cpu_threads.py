@@ -1,4 +1,5 @@
 """How many CPU threads torch trains on, and the oneDNN setting that goes with that count."""
+
 from __future__ import annotations
 
 import os

@@ -11,6 +11,7 @@ from typing import Iterator
 import torch
 from torch.utils.data import Sampler
 
+
 @dataclass(frozen=True)
 class DistContext:
     """Where this process sits in a distributed run (single process: the defaults)."""

@@ -121,7 +121,9 @@ def evaluate_sums(
 def finalize(sums: dict[str, float]) -> dict[str, float | None]:
     """Means from :func:`evaluate_sums` sums: ``test_loss``, ``test_action_mse_mm``, ``_err_mm``, ``_err_deg``, ``_score``."""
     if sums["steps_n"] <= 0 or sums["loss_n"] <= 0:
-        return {k: None for k in ("test_loss", "test_action_mse_mm", "test_action_err_mm", "test_action_err_deg", "test_action_score")}
+        return {
+            k: None for k in ("test_loss", "test_action_mse_mm", "test_action_err_mm", "test_action_err_deg", "test_action_score")
+        }
     err_mm = sums["mm_sum"] / sums["steps_n"]
     err_deg = sums["deg_sum"] / sums["steps_n"]
     out = {

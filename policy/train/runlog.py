@@ -36,6 +36,7 @@ def counted(n: int, noun: str) -> str:
     """``"1 epoch"``, ``"3 epochs"``: a count with its noun in the right number (status messages)."""
     return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
+
 STATES = ("starting", "running", "finished", "failed", "cancelled")
 METRICS_FILE = "metrics.jsonl"
 STATUS_FILE = "status.json"
@@ -167,10 +168,13 @@ def read_status(run_dir: Path) -> dict | None:
     if status is None:
         return None
     if status.get("state") in ("starting", "running") and not pid_alive(status.get("pid")):
-        status = {**status, "state": "failed", "stale": True, "message": f"process {status.get('pid')} is gone (killed?); resume with --resume"}
+        status = {
+            **status,
+            "state": "failed",
+            "stale": True,
+            "message": f"process {status.get('pid')} is gone (killed?); resume with --resume",
+        }
     return status
-
-
 
 
 def request_cancel(run_dir: Path) -> None:

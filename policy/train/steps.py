@@ -86,9 +86,13 @@ def open_datasets(config: TrainConfig, preset, demos: Sequence[RecordedDemo]):
     from tactilab.policy.data.sequence_dataset import SequenceConfig
 
     seq = SequenceConfig(
-        sensors=tuple(config.sensors), obs_horizon=preset.obs_horizon, pred_horizon=preset.pred_horizon,
-        action_field=config.action_field, relative_position=bool(config.relative_actions),
-        trim_after_contact_s=config.trim_after_contact_s, image_specs=image_specs_for(config),
+        sensors=tuple(config.sensors),
+        obs_horizon=preset.obs_horizon,
+        pred_horizon=preset.pred_horizon,
+        action_field=config.action_field,
+        relative_position=bool(config.relative_actions),
+        trim_after_contact_s=config.trim_after_contact_s,
+        image_specs=image_specs_for(config),
         ee_pose_noise_m=float(config.ee_pose_noise_m),
     )
     notes: list[str] = []

@@ -53,9 +53,12 @@ class _PresetBench:
         self.sensors, self.bs, self.dev = tuple(sensors), int(batch_size or p.batch_size), torch.device(device)
         seed_everything(seed)
         t0 = time.perf_counter()
-        self.ds = SequenceDataset(_LazyEpisodes(n_episodes, episode_s, seed),
-                                  SequenceConfig(sensors=self.sensors, obs_horizon=p.obs_horizon, pred_horizon=p.pred_horizon),
-                                  train=True, seed=seed)
+        self.ds = SequenceDataset(
+            _LazyEpisodes(n_episodes, episode_s, seed),
+            SequenceConfig(sensors=self.sensors, obs_horizon=p.obs_horizon, pred_horizon=p.pred_horizon),
+            train=True,
+            seed=seed,
+        )
         self.build_s = time.perf_counter() - t0
         self.policy = DiffusionPolicy(p, self.sensors).to(self.dev)
         self.ema = EMA(self.policy, p.ema_decay)
@@ -77,8 +80,18 @@ class _PresetBench:
         ts = time.perf_counter()
         batch = {k: v.to(self.dev) for k, v in next(self._batches).items()}
         fetch = time.perf_counter() - ts
-        train_step(self.loss_module, batch, self.gen, self.opt, self.sched, self.ema, self.policy, self.params,
-                   self.preset.grad_clip_norm, self.bf16)
+        train_step(
+            self.loss_module,
+            batch,
+            self.gen,
+            self.opt,
+            self.sched,
+            self.ema,
+            self.policy,
+            self.params,
+            self.preset.grad_clip_norm,
+            self.bf16,
+        )
         if self.bf16:
             torch.cuda.synchronize()
         if timed:
@@ -161,10 +174,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     a = ap.parse_args(argv)
-    r = bench_train(a.preset, steps=a.steps, num_threads=a.threads, device=a.device,
-                    compare=tuple(x for x in a.compare.split(",") if x))
+    r = bench_train(
+        a.preset, steps=a.steps, num_threads=a.threads, device=a.device, compare=tuple(x for x in a.compare.split(",") if x)
+    )
     if not a.json:
-        print(f"samples_per_s {r['samples_per_s']} ({r['ms_per_step']} ms/step, batch {r['batch_size']}, {r['num_threads']} threads)")
+        print(
+            f"samples_per_s {r['samples_per_s']} ({r['ms_per_step']} ms/step, batch {r['batch_size']}, {r['num_threads']} threads)"
+        )
     print(json.dumps(r))
     return 0
 

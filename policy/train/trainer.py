@@ -50,8 +50,16 @@ from tactilab.policy.train.distributed import DistContext, derive_seed, gather
 from tactilab.policy.train.steps import TrainingCancelled, image_specs_for, open_datasets, resolve_device, train_step
 from tactilab.policy.train.training_run import TrainingRun
 
-__all__ = ["train", "train_step", "open_datasets", "image_specs_for", "TrainConfig",
-           "TrainingCancelled", "DistContext", "derive_seed"]
+__all__ = [
+    "train",
+    "train_step",
+    "open_datasets",
+    "image_specs_for",
+    "TrainConfig",
+    "TrainingCancelled",
+    "DistContext",
+    "derive_seed",
+]
 
 
 def _final_status(run_dir: Path, state: str, message: str) -> None:
@@ -135,7 +143,11 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
     run = TrainingRun(config, preset, device, run_dir, dist, demos, emit)
     resumed = run.resume(resume)
     run.write_config()
-    first = f"starting epoch {run.start_epoch + 1}/{run.n_epochs}" if run.start_epoch < run.n_epochs else f"epoch {run.start_epoch}/{run.n_epochs} done"
+    first = (
+        f"starting epoch {run.start_epoch + 1}/{run.n_epochs}"
+        if run.start_epoch < run.n_epochs
+        else f"epoch {run.start_epoch}/{run.n_epochs} done"
+    )
     run.status("running", f"{first}, step {run.global_step}/{run.total_steps}", run.start_epoch)
     for epoch in range(run.start_epoch, run.n_epochs):
         if run.global_step >= run.total_steps:

@@ -52,9 +52,12 @@ class TrainingRun:
         self.datasets = datasets
         seq = datasets.train.config
         # The export reads these back, so a policy is run with the preprocessing it was trained on.
-        self.data_spec = {"f_ds_hz": float(seq.f_ds_hz), "action_field": seq.action_field,
-                          "action_frame": "relative_position" if seq.relative_position else "absolute",
-                          "image_specs": {s: seq.image_specs[s].to_dict() for s in seq.sensors}}
+        self.data_spec = {
+            "f_ds_hz": float(seq.f_ds_hz),
+            "action_field": seq.action_field,
+            "action_frame": "relative_position" if seq.relative_position else "absolute",
+            "image_specs": {s: seq.image_specs[s].to_dict() for s in seq.sensors},
+        }
         self.train_ds = datasets.train
         self.eval_ds = datasets.test if datasets.test is not None else self.train_ds
         self.eval_on = "test" if datasets.test is not None else "train"
@@ -83,8 +86,13 @@ class TrainingRun:
         self.batch_size = int(preset.batch_size)
         self.sampler = EpochShardSampler(len(self.train_ds), config.seed, dist.rank, dist.world_size)
         self.loader = make_loader(
-            self.train_ds, batch_size=self.batch_size, shuffle=False, sampler=self.sampler, num_workers=config.num_workers,
-            seed=config.seed, drop_last=self.sampler.per_rank >= self.batch_size,
+            self.train_ds,
+            batch_size=self.batch_size,
+            shuffle=False,
+            sampler=self.sampler,
+            num_workers=config.num_workers,
+            seed=config.seed,
+            drop_last=self.sampler.per_rank >= self.batch_size,
             persistent_workers=False,  # workers reseeded every epoch (exact resume)
             pin_memory=self.use_cuda,
         )
@@ -149,24 +157,53 @@ class TrainingRun:
         """``config.json`` + ``normalizers.json`` of the run, and the ``start`` event."""
         config, dist = self.config, self.dist
         payload = {
-            "train_config": config.to_dict(), "preset": self.preset.to_dict(), "sensors": list(config.sensors),
-            "model_config": self.model_config, "split": self.split_used, "eval_on": self.eval_on,
-            "train_demo_ids": [d.id for d in self.datasets.train_demos], "test_demo_ids": [d.id for d in self.datasets.test_demos],
-            "train_samples": len(self.train_ds), "eval_samples": int(len(self.eval_idx)), "steps_per_epoch": self.steps_per_epoch,
-            "total_steps": self.total_steps, "epochs": self.n_epochs, "warmup_steps": self.warmup, "world_size": dist.world_size,
-            "device": str(self.device), "autocast": "bf16" if self.use_cuda else None, "notes": self.notes,
+            "train_config": config.to_dict(),
+            "preset": self.preset.to_dict(),
+            "sensors": list(config.sensors),
+            "model_config": self.model_config,
+            "split": self.split_used,
+            "eval_on": self.eval_on,
+            "train_demo_ids": [d.id for d in self.datasets.train_demos],
+            "test_demo_ids": [d.id for d in self.datasets.test_demos],
+            "train_samples": len(self.train_ds),
+            "eval_samples": int(len(self.eval_idx)),
+            "steps_per_epoch": self.steps_per_epoch,
+            "total_steps": self.total_steps,
+            "epochs": self.n_epochs,
+            "warmup_steps": self.warmup,
+            "world_size": dist.world_size,
+            "device": str(self.device),
+            "autocast": "bf16" if self.use_cuda else None,
+            "notes": self.notes,
             "parameters": sum(p.numel() for p in self.policy.parameters()),
         }
         if dist.is_main:
             runlog.atomic_write_json(self.run_dir / "config.json", payload)
             runlog.atomic_write_json(self.run_dir / "normalizers.json", self.normalizers.to_dict())
-        self.emit({"kind": "start", "run_dir": str(self.run_dir), "start_epoch": self.start_epoch,
-                   **{k: payload[k] for k in ("epochs", "total_steps", "steps_per_epoch", "train_samples", "split", "notes", "device")}})
+        self.emit(
+            {
+                "kind": "start",
+                "run_dir": str(self.run_dir),
+                "start_epoch": self.start_epoch,
+                **{
+                    k: payload[k]
+                    for k in ("epochs", "total_steps", "steps_per_epoch", "train_samples", "split", "notes", "device")
+                },
+            }
+        )
 
     def status(self, state: str, message: str, epoch: int) -> None:
         if self.dist.is_main:
-            runlog.write_status(self.run_dir, state, self.global_step / self.total_steps, message, epoch=epoch,
-                                epochs=self.n_epochs, step=self.global_step, total_steps=self.total_steps)
+            runlog.write_status(
+                self.run_dir,
+                state,
+                self.global_step / self.total_steps,
+                message,
+                epoch=epoch,
+                epochs=self.n_epochs,
+                step=self.global_step,
+                total_steps=self.total_steps,
+            )
 
     def move(self, batch: dict) -> dict:
         return {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
@@ -189,8 +226,18 @@ class TrainingRun:
                 break
             batch = self.move(batch)
             b = int(batch["action"].shape[0])
-            loss = train_step(self.loss_module, batch, self.noise_gen, self.optimizer, self.scheduler, self.ema, self.policy,
-                              self.params, self.preset.grad_clip_norm, self.use_cuda)
+            loss = train_step(
+                self.loss_module,
+                batch,
+                self.noise_gen,
+                self.optimizer,
+                self.scheduler,
+                self.ema,
+                self.policy,
+                self.params,
+                self.preset.grad_clip_norm,
+                self.use_cuda,
+            )
             self.global_step += 1
             steps_this_epoch += 1
             loss_sum += loss.detach().double() * b
@@ -199,17 +246,31 @@ class TrainingRun:
             self._after_step(epoch, loss, should_stop, steps_this_epoch == self.steps_per_epoch)
         epoch_s = time.perf_counter() - t_epoch
         sums = all_reduce_sums({"loss_sum": float(loss_sum), "n": float(n_samples)}, dist, self.device)
-        return {"epoch": epoch + 1, "step": self.global_step, "train_loss": _round(sums["loss_sum"] / max(sums["n"], 1.0)),
-                "lr": _round(self.scheduler.get_last_lr()[0]), "epoch_s": round(epoch_s, 3),
-                "samples_per_s": round(sums["n"] / max(epoch_s, 1e-9), 2)}
+        return {
+            "epoch": epoch + 1,
+            "step": self.global_step,
+            "train_loss": _round(sums["loss_sum"] / max(sums["n"], 1.0)),
+            "lr": _round(self.scheduler.get_last_lr()[0]),
+            "epoch_s": round(epoch_s, 3),
+            "samples_per_s": round(sums["n"] / max(epoch_s, 1e-9), 2),
+        }
 
     def _after_step(self, epoch: int, loss: torch.Tensor, should_stop, last_of_epoch: bool) -> None:
         """The step event and the cancel check (a collective in a distributed run: every 10th step on CUDA)."""
         dist, step = self.dist, self.global_step
         log_every = 10 if self.use_cuda else 1
         if step % log_every == 0 or last_of_epoch:
-            self.emit({"kind": "step", "epoch": epoch + 1, "epochs": self.n_epochs, "step": step, "total_steps": self.total_steps,
-                       "loss": float(loss.detach()), "lr": self.scheduler.get_last_lr()[0]})
+            self.emit(
+                {
+                    "kind": "step",
+                    "epoch": epoch + 1,
+                    "epochs": self.n_epochs,
+                    "step": step,
+                    "total_steps": self.total_steps,
+                    "loss": float(loss.detach()),
+                    "lr": self.scheduler.get_last_lr()[0],
+                }
+            )
         if dist.distributed and step % log_every:
             return
         stop = (self.run_dir / runlog.CANCEL_FILE).exists() or (should_stop is not None and should_stop())
@@ -242,9 +303,17 @@ class TrainingRun:
     def _evaluate(self) -> dict:
         self.ema.module.eval()
         ev = evaluate_sums(
-            self.ema.module, self.eval_ds, self.eval_idx_rank, self.action_norm, self.exec_steps, self.batch_size, self.device,
+            self.ema.module,
+            self.eval_ds,
+            self.eval_idx_rank,
+            self.action_norm,
+            self.exec_steps,
+            self.batch_size,
+            self.device,
             seed=derive_seed(self.config.seed, "eval", self.dist.rank),
-            sampler=self.preset.inference_sampler, sample_steps=self.preset.inference_steps, to_device=self.move,
+            sampler=self.preset.inference_sampler,
+            sample_steps=self.preset.inference_steps,
+            to_device=self.move,
         )
         return finalize(all_reduce_sums(ev, self.dist, self.device))
 
@@ -254,17 +323,35 @@ class TrainingRun:
             return
         config = self.config
         common = {
-            "format": FORMAT, "model_config": self.model_config, "preset": self.preset.to_dict(), "sensors": list(config.sensors),
-            "normalizers": self.normalizers.to_dict(), "train_config": config.to_dict(), "dataset": config.dataset,
-            "data": self.data_spec, "epoch": epoch + 1, "global_step": self.global_step,
+            "format": FORMAT,
+            "model_config": self.model_config,
+            "preset": self.preset.to_dict(),
+            "sensors": list(config.sensors),
+            "normalizers": self.normalizers.to_dict(),
+            "train_config": config.to_dict(),
+            "dataset": config.dataset,
+            "data": self.data_spec,
+            "epoch": epoch + 1,
+            "global_step": self.global_step,
         }
         if is_best:
-            atomic_torch_save({**common, "kind": "best", "policy_state": self.ema.module.state_dict(), "metrics": row},
-                              self.run_dir / "best.pt")
+            atomic_torch_save(
+                {**common, "kind": "best", "policy_state": self.ema.module.state_dict(), "metrics": row}, self.run_dir / "best.pt"
+            )
         atomic_torch_save(
-            {**common, "kind": "latest", "total_steps": self.total_steps, "model": self.policy.state_dict(),
-             "ema": self.ema.state_dict(), "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-             "rng": rng_states, "best": self.best, "last_row": row, "world_size": self.dist.world_size},
+            {
+                **common,
+                "kind": "latest",
+                "total_steps": self.total_steps,
+                "model": self.policy.state_dict(),
+                "ema": self.ema.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(),
+                "rng": rng_states,
+                "best": self.best,
+                "last_row": row,
+                "world_size": self.dist.world_size,
+            },
             self.run_dir / "latest.pt",
         )
         runlog.append_metrics(self.run_dir, row)
@@ -277,19 +364,40 @@ class TrainingRun:
         final_epoch = rows[-1]["epoch"] if rows else (self.last_row or {}).get("epoch", self.start_epoch)
         speeds = [r["samples_per_s"] for r in rows if r["epoch"] > self.start_epoch]
         summary = {
-            "run_dir": str(run_dir), "dataset": config.dataset, "preset": self.preset.name, "sensors": list(config.sensors),
-            "epochs": final_epoch, "steps": self.global_step, "resumed_from_epoch": self.start_epoch if resumed else None,
-            "split": self.split_used, "eval_on": self.eval_on, "train_samples": len(self.train_ds), "device": str(self.device),
-            "world_size": dist.world_size, "best_epoch": self.best["epoch"], "best_score": _round(self.best["score"]),
+            "run_dir": str(run_dir),
+            "dataset": config.dataset,
+            "preset": self.preset.name,
+            "sensors": list(config.sensors),
+            "epochs": final_epoch,
+            "steps": self.global_step,
+            "resumed_from_epoch": self.start_epoch if resumed else None,
+            "split": self.split_used,
+            "eval_on": self.eval_on,
+            "train_samples": len(self.train_ds),
+            "device": str(self.device),
+            "world_size": dist.world_size,
+            "best_epoch": self.best["epoch"],
+            "best_score": _round(self.best["score"]),
             "final": rows[-1] if rows else self.last_row,
             "samples_per_s": _round(np.mean(speeds) if rows and final_epoch > self.start_epoch else None),
-            "wall_s": round(wall_s, 2), "best_path": str(run_dir / "best.pt"), "latest_path": str(run_dir / "latest.pt"),
-            "notes": self.notes, "rank": dist.rank, "rank_samples": self.rank_samples,
+            "wall_s": round(wall_s, 2),
+            "best_path": str(run_dir / "best.pt"),
+            "latest_path": str(run_dir / "latest.pt"),
+            "notes": self.notes,
+            "rank": dist.rank,
+            "rank_samples": self.rank_samples,
             "param_checksum": float(sum(p.detach().double().abs().sum() for p in self.policy.parameters())),
         }
         if dist.is_main:
-            runlog.write_status(run_dir, "finished", 1.0,
-                                f"finished: {runlog.counted(final_epoch, 'epoch')}, {runlog.counted(self.global_step, 'step')}, "
-                                f"best epoch {self.best['epoch']}",
-                                epoch=final_epoch, epochs=self.n_epochs, step=self.global_step, total_steps=self.total_steps)
+            runlog.write_status(
+                run_dir,
+                "finished",
+                1.0,
+                f"finished: {runlog.counted(final_epoch, 'epoch')}, {runlog.counted(self.global_step, 'step')}, "
+                f"best epoch {self.best['epoch']}",
+                epoch=final_epoch,
+                epochs=self.n_epochs,
+                step=self.global_step,
+                total_steps=self.total_steps,
+            )
         return summary

@@ -84,9 +84,7 @@ class CartesianImpedanceController:
         self.config = config
         self._k = np.array(config.task_stiffness, dtype=float)
         self._d = 2.0 * np.sqrt(self._k)
-        self._kn = np.broadcast_to(
-            np.asarray(config.nullspace_stiffness, dtype=float), (7,)
-        ).copy()
+        self._kn = np.broadcast_to(np.asarray(config.nullspace_stiffness, dtype=float), (7,)).copy()
         self._dn = 2.0 * np.sqrt(self._kn)
         self._eta = float(config.error_smoothing_eta)
         self._use_wrench = bool(config.use_external_wrench_feedforward)
@@ -148,9 +146,7 @@ class CartesianImpedanceController:
             r20 * ex + r21 * ey + r22 * ez,
         )
 
-    def nullspace_torque(
-        self, q: np.ndarray, dq: np.ndarray, jacobian: np.ndarray
-    ) -> np.ndarray:
+    def nullspace_torque(self, q: np.ndarray, dq: np.ndarray, jacobian: np.ndarray) -> np.ndarray:
         """Nullspace term ``(I - J^T (J^T)^+)(K_n (q_n - q) - D_n dq)`` in N·m.
 
         ``(J^T)^+ = (J J^T)^-1 J`` for a full-row-rank J, so the projection is
@@ -158,9 +154,7 @@ class CartesianImpedanceController:
         at 1 kHz. J @ result is zero up to round-off.
         """
         tau_ref = self._kn * (self.nullspace_target_q - q) - self._dn * dq
-        return tau_ref - jacobian.T @ np.linalg.solve(
-            jacobian @ jacobian.T, jacobian @ tau_ref
-        )
+        return tau_ref - jacobian.T @ np.linalg.solve(jacobian @ jacobian.T, jacobian @ tau_ref)
 
     def torque(
         self,

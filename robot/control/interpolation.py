@@ -50,10 +50,7 @@ def slerp(q0: np.ndarray, q1: np.ndarray, s: float | np.ndarray) -> np.ndarray:
     else:
         angle = np.arccos(min(dot, 1.0))
         sin_angle = np.sin(angle)
-        out = (
-            np.sin((1.0 - s_col) * angle) / sin_angle * q0
-            + np.sin(s_col * angle) / sin_angle * q1
-        )
+        out = np.sin((1.0 - s_col) * angle) / sin_angle * q0 + np.sin(s_col * angle) / sin_angle * q1
     out /= np.linalg.norm(out, axis=1, keepdims=True)
     # Exact endpoints regardless of round-off in the weights above.
     out[s_col[:, 0] == 0.0] = q0
@@ -140,11 +137,9 @@ def interpolate_chunk(
     s = np.arange(1, ticks + 1) / ticks  # (ticks,), ends at exactly 1.0
     out = np.empty((segments * ticks, 7))
     starts, ends = waypoints[:-1], waypoints[1:]
-    out[:, :3] = (
-        starts[:, None, :3] + s[None, :, None] * (ends[:, None, :3] - starts[:, None, :3])
-    ).reshape(-1, 3)
+    out[:, :3] = (starts[:, None, :3] + s[None, :, None] * (ends[:, None, :3] - starts[:, None, :3])).reshape(-1, 3)
     for i in range(segments):
-        out[i * ticks:(i + 1) * ticks, 3:] = slerp(starts[i, 3:], ends[i, 3:], s)
+        out[i * ticks : (i + 1) * ticks, 3:] = slerp(starts[i, 3:], ends[i, 3:], s)
     # Linear interpolation leaves a last-bit error at s = 1; restore exactness.
-    out[ticks - 1::ticks] = ends
+    out[ticks - 1 :: ticks] = ends
     return out

@@ -43,8 +43,7 @@ class SafetyConfig:
     def __post_init__(self) -> None:
         if any(lo >= hi for lo, hi in zip(self.workspace_min_m, self.workspace_max_m)):
             raise ValueError("workspace_min_m must be below workspace_max_m on every axis")
-        if min(self.max_target_step_m, self.max_target_rotation_step_rad,
-               self.contact_force_limit_n) <= 0:
+        if min(self.max_target_step_m, self.max_target_rotation_step_rad, self.contact_force_limit_n) <= 0:
             raise ValueError("step and force limits must be positive")
 
 
@@ -79,9 +78,7 @@ class SafetyGuard:
         self.stopped = False
         self.stop_reason = None
 
-    def filter_target(
-        self, target_pose: np.ndarray, previous_target: np.ndarray | None
-    ) -> np.ndarray:
+    def filter_target(self, target_pose: np.ndarray, previous_target: np.ndarray | None) -> np.ndarray:
         """Safe version of ``target_pose`` (7,), given the last target sent.
 
         Order: clamp the position into the box; then, if ``previous_target``
@@ -143,9 +140,6 @@ class SafetyGuard:
             return False
         if not self.stopped:
             self.stopped = True
-            self.stop_reason = (
-                f"contact force {force:.1f} N exceeds the "
-                f"{self.config.contact_force_limit_n:.1f} N limit"
-            )
+            self.stop_reason = f"contact force {force:.1f} N exceeds the {self.config.contact_force_limit_n:.1f} N limit"
             self.counters["force_stops"] += 1
         return True

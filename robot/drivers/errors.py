@@ -43,5 +43,8 @@ def import_driver_module(module: str, device: str, package: str, extra: str) -> 
             reason = f"Python package {package!r} is not installed"
         raise DeviceUnavailable(device, reason, f"pip install 'tactilab[{extra}]'") from None
     except Exception as exc:  # noqa: BLE001 — a broken native wheel raises anything (OSError, ImportError…)
-        raise DeviceUnavailable(device, f"{package!r} failed to import ({first_line(exc)})",
-                                f"reinstall with pip install 'tactilab[{extra}]' and check its system libraries") from None
+        raise DeviceUnavailable(
+            device,
+            f"{package!r} failed to import ({first_line(exc)})",
+            f"reinstall with pip install 'tactilab[{extra}]' and check its system libraries",
+        ) from None

@@ -23,9 +23,9 @@ from typing import Callable
 
 import numpy as np
 
-from tactilab.robot.evetac_frames import EVENT_DTYPE, accumulate_window
 from tactilab.robot.drivers.errors import DeviceUnavailable, import_driver_module
 from tactilab.robot.drivers.streaming import StreamingSensor
+from tactilab.robot.evetac_frames import EVENT_DTYPE, accumulate_window
 
 DEVICE = "Evetac"
 _LIVE_FLUSH_WINDOWS = 2
@@ -61,8 +61,10 @@ class EvetacConfig:
         if self.window_ms <= 0 or round(self.window_ms * 1e3) < 1:
             raise ValueError(f"window_ms must be at least 1 µs, got {self.window_ms}")
         if self.sensor_width_px % self.width_px or self.sensor_height_px % self.height_px:
-            raise ValueError(f"the sensor ({self.sensor_width_px} x {self.sensor_height_px} px) must bin by an "
-                             f"integer factor to the frame ({self.width_px} x {self.height_px} px)")
+            raise ValueError(
+                f"the sensor ({self.sensor_width_px} x {self.sensor_height_px} px) must bin by an "
+                f"integer factor to the frame ({self.width_px} x {self.height_px} px)"
+            )
 
 
 def _dv():
@@ -91,15 +93,17 @@ def _pick_camera(dv, camera_name: str | None):
     """The descriptor to open, or DeviceUnavailable saying why there is none."""
     found = list(dv.io.camera.discover())
     if not found:
-        raise DeviceUnavailable(DEVICE, "no DVXplorer camera found",
-                                "check the USB cable and the udev rules (dv.io.camera.discover() lists none)")
+        raise DeviceUnavailable(
+            DEVICE, "no DVXplorer camera found", "check the USB cable and the udev rules (dv.io.camera.discover() lists none)"
+        )
     if camera_name is None:
         return found[0]
     matching = [d for d in found if camera_name in _camera_name(d)]
     if not matching:
         names = ", ".join(_camera_name(d) for d in found)
-        raise DeviceUnavailable(DEVICE, f"no camera matching {camera_name!r} (found {names})",
-                                "set camera_name to part of one of these names")
+        raise DeviceUnavailable(
+            DEVICE, f"no camera matching {camera_name!r} (found {names})", "set camera_name to part of one of these names"
+        )
     return matching[0]
 
 
@@ -111,8 +115,9 @@ def _open_recording(dv, config: EvetacConfig):
     try:
         reader = dv.io.MonoCameraRecording(str(path))
     except Exception as exc:  # noqa: BLE001 — dv raises RuntimeError with a C++ trace for any bad file
-        raise DeviceUnavailable(DEVICE, f"cannot read {path.name} ({_dv_reason(exc)})",
-                                "pass an .aedat4 recording written by DV or dv-processing") from None
+        raise DeviceUnavailable(
+            DEVICE, f"cannot read {path.name} ({_dv_reason(exc)})", "pass an .aedat4 recording written by DV or dv-processing"
+        ) from None
     if not reader.isEventStreamAvailable():
         raise DeviceUnavailable(DEVICE, f"{path.name} has no event stream", "record the camera's events")
     return reader
@@ -122,9 +127,11 @@ def _check_resolution(reader, config: EvetacConfig, what: str) -> tuple[int, int
     resolution = reader.getEventResolution()
     expected = (config.sensor_width_px, config.sensor_height_px)
     if resolution is not None and tuple(resolution) != expected:
-        raise DeviceUnavailable(DEVICE, f"{what} is {resolution[0]} x {resolution[1]} px, the configuration "
-                                f"expects {expected[0]} x {expected[1]}",
-                                "set sensor_width_px / sensor_height_px (and the frame size) to match")
+        raise DeviceUnavailable(
+            DEVICE,
+            f"{what} is {resolution[0]} x {resolution[1]} px, the configuration expects {expected[0]} x {expected[1]}",
+            "set sensor_width_px / sensor_height_px (and the frame size) to match",
+        )
     return expected
 
 
@@ -183,13 +190,20 @@ class Evetac(StreamingSensor):
             try:
                 reader = dv.io.camera.open(descriptor)
             except Exception as exc:  # noqa: BLE001 — unplugged between discover and open, busy, no permission
-                raise DeviceUnavailable(DEVICE, f"cannot open {_camera_name(descriptor)} ({_dv_reason(exc)})",
-                                        "close other programs using the camera and check the udev rules") from None
+                raise DeviceUnavailable(
+                    DEVICE,
+                    f"cannot open {_camera_name(descriptor)} ({_dv_reason(exc)})",
+                    "close other programs using the camera and check the udev rules",
+                ) from None
             what = _camera_name(descriptor)
         resolution = _check_resolution(reader, cfg, what)
-        self._filter = (dv.noise.BackgroundActivityNoiseFilter(
-            resolution, datetime.timedelta(microseconds=round(cfg.noise_filter_duration_ms * 1e3)))
-            if cfg.noise_filter else None)
+        self._filter = (
+            dv.noise.BackgroundActivityNoiseFilter(
+                resolution, datetime.timedelta(microseconds=round(cfg.noise_filter_duration_ms * 1e3))
+            )
+            if cfg.noise_filter
+            else None
+        )
         self._reader = reader
         self._reset_stream()
 

@@ -81,8 +81,7 @@ class GelSightMiniConfig:
             raise ValueError("rate_hz, width_px and height_px must be positive")
 
 
-def discover_gelsight(sysfs_root: Path | str = SYSFS_VIDEO_ROOT,
-                      device_name: str = "GelSight Mini") -> list[tuple[int, str]]:
+def discover_gelsight(sysfs_root: Path | str = SYSFS_VIDEO_ROOT, device_name: str = "GelSight Mini") -> list[tuple[int, str]]:
     """Video devices whose kernel name contains ``device_name`` (any case): ``[(index, name)]`` by index.
 
     A Mini shows up as two nodes (capture and metadata) with the same name; only the
@@ -100,7 +99,7 @@ def to_recording_frame(raw: np.ndarray, config: GelSightMiniConfig) -> np.ndarra
     """One raw OpenCV frame (BGR, BGRA or grey) → the recorded RGB uint8 (height_px, width_px, 3)."""
     h, w = raw.shape[:2]
     rows, cols = int(h * config.border_crop_fraction), int(w * config.border_crop_fraction)
-    cropped = raw[rows:h - rows, cols:w - cols]
+    cropped = raw[rows : h - rows, cols : w - cols]
     if cropped.size == 0:
         raise RuntimeError(f"raw frame {w}x{h} is too small to crop")
     # Resizing before the colour conversion gives the same pixels (both act per channel)
@@ -139,9 +138,13 @@ class FrameRateLimiter:
         return True
 
 
-def gelsight_status(config: GelSightMiniConfig = GelSightMiniConfig(), *,
-                    sysfs_root: Path | str = SYSFS_VIDEO_ROOT, dev_root: Path | str = DEV_ROOT,
-                    capture_factory: CaptureFactory | None = None) -> tuple[bool, str]:
+def gelsight_status(
+    config: GelSightMiniConfig = GelSightMiniConfig(),
+    *,
+    sysfs_root: Path | str = SYSFS_VIDEO_ROOT,
+    dev_root: Path | str = DEV_ROOT,
+    capture_factory: CaptureFactory | None = None,
+) -> tuple[bool, str]:
     """Whether the configured GelSight Mini can be opened now, and one line saying why (for ``tactilab doctor``).
 
     Opens the device (or recording) and releases it at once; no frames are streamed.
@@ -163,10 +166,15 @@ class GelSightMini(StreamingSensor):
     listing and the camera; the defaults are the real system.
     """
 
-    def __init__(self, config: GelSightMiniConfig = GelSightMiniConfig(),
-                 clock: Callable[[], float] = time.monotonic, *,
-                 sysfs_root: Path | str = SYSFS_VIDEO_ROOT, dev_root: Path | str = DEV_ROOT,
-                 capture_factory: CaptureFactory | None = None):
+    def __init__(
+        self,
+        config: GelSightMiniConfig = GelSightMiniConfig(),
+        clock: Callable[[], float] = time.monotonic,
+        *,
+        sysfs_root: Path | str = SYSFS_VIDEO_ROOT,
+        dev_root: Path | str = DEV_ROOT,
+        capture_factory: CaptureFactory | None = None,
+    ):
         super().__init__("gelsight", config.rate_hz, (config.height_px, config.width_px, 3), np.uint8, clock)
         self.config = config
         self.sysfs_root = Path(sysfs_root)
@@ -229,6 +237,7 @@ class GelSightMini(StreamingSensor):
 
 # --- finding and opening the camera ------------------------------------------------------------
 
+
 def _video_devices(sysfs_root: Path) -> list[tuple[int, str]]:
     """Every ``video<N>`` under ``sysfs_root`` with its name, by index."""
     if not sysfs_root.is_dir():
@@ -246,8 +255,7 @@ def _video_devices(sysfs_root: Path) -> list[tuple[int, str]]:
     return sorted(devices)
 
 
-def _open_capture(config: GelSightMiniConfig, sysfs_root: Path, dev_root: Path,
-                  factory: CaptureFactory) -> tuple[object, str]:
+def _open_capture(config: GelSightMiniConfig, sysfs_root: Path, dev_root: Path, factory: CaptureFactory) -> tuple[object, str]:
     """An opened capture for the configured recording or device and a label for it; DeviceUnavailable otherwise."""
     if config.source is not None:
         return _open_recording(config.source, factory), config.source
@@ -258,10 +266,16 @@ def _open_capture(config: GelSightMiniConfig, sysfs_root: Path, dev_root: Path,
         candidates = discover_gelsight(sysfs_root, config.device_name)
         if not candidates:
             if not sysfs_root.is_dir():
-                raise DeviceUnavailable(DEVICE, f"cannot list video devices by name ({sysfs_root} does not exist)",
-                                        "set device_index in the GelSight config")
-            raise DeviceUnavailable(DEVICE, f"no video device named {config.device_name!r} found",
-                                    "check the USB cable and that your user is in the 'video' group (ls /dev/video*)")
+                raise DeviceUnavailable(
+                    DEVICE,
+                    f"cannot list video devices by name ({sysfs_root} does not exist)",
+                    "set device_index in the GelSight config",
+                )
+            raise DeviceUnavailable(
+                DEVICE,
+                f"no video device named {config.device_name!r} found",
+                "check the USB cable and that your user is in the 'video' group (ls /dev/video*)",
+            )
     api = cv2.CAP_V4L2 if sys.platform.startswith("linux") else cv2.CAP_ANY
     denied = []
     for index, name in candidates:
@@ -276,11 +290,17 @@ def _open_capture(config: GelSightMiniConfig, sysfs_root: Path, dev_root: Path,
         if capture is not None:
             capture.release()
     if denied:
-        raise DeviceUnavailable(DEVICE, f"no permission to open {', '.join(denied)}",
-                                "add your user to the 'video' group (sudo usermod -aG video $USER) and log in again")
+        raise DeviceUnavailable(
+            DEVICE,
+            f"no permission to open {', '.join(denied)}",
+            "add your user to the 'video' group (sudo usermod -aG video $USER) and log in again",
+        )
     nodes = ", ".join(str(dev_root / f"video{index}") for index, _ in candidates)
-    raise DeviceUnavailable(DEVICE, f"{nodes} would not open as a camera",
-                            "close other programs using it (another tactilab, a video call) and replug the USB cable")
+    raise DeviceUnavailable(
+        DEVICE,
+        f"{nodes} would not open as a camera",
+        "close other programs using it (another tactilab, a video call) and replug the USB cable",
+    )
 
 
 def _configure_camera(capture, config: GelSightMiniConfig) -> None:
@@ -295,12 +315,16 @@ def _open_recording(source: str, factory: CaptureFactory):
     if "%" in source:
         pattern = Path(re.sub(r"%0?\d*d", "*", source))
         if not any(pattern.parent.glob(pattern.name)):
-            raise DeviceUnavailable(DEVICE, f"no frames match the image sequence {source!r}",
-                                    "check the folder and the pattern (e.g. frames/%04d.png)")
+            raise DeviceUnavailable(
+                DEVICE,
+                f"no frames match the image sequence {source!r}",
+                "check the folder and the pattern (e.g. frames/%04d.png)",
+            )
     elif not Path(source).is_file():
         raise DeviceUnavailable(DEVICE, f"recording {source!r} not found", "check the path")
     capture = factory(source, cv2.CAP_ANY)
     if capture is None or not capture.isOpened():
-        raise DeviceUnavailable(DEVICE, f"OpenCV cannot read {source!r}",
-                                "use a video OpenCV decodes (MJPG or H.264 .avi/.mp4) or PNG frames")
+        raise DeviceUnavailable(
+            DEVICE, f"OpenCV cannot read {source!r}", "use a video OpenCV decodes (MJPG or H.264 .avi/.mp4) or PNG frames"
+        )
     return capture

@@ -30,11 +30,11 @@ from typing import Callable
 import numpy as np
 
 from tactilab.robot.control import ImpedanceConfig, SafetyConfig, SafetyGuard, TargetFeed, TrajectoryBuffer
-from tactilab.robot.interfaces import Robot, RobotMode, RobotState
 from tactilab.robot.drivers import panda_connect
 from tactilab.robot.drivers.errors import DeviceUnavailable, first_line, import_driver_module
 from tactilab.robot.drivers.panda_connect import CONNECT_FIX, DEVICE, fci_reachable, import_panda_py, open_panda
 from tactilab.robot.drivers.panda_state import active_errors, pose_from_o_t_ee, robot_state_from_libfranka
+from tactilab.robot.interfaces import Robot, RobotMode, RobotState
 
 __all__ = ["PandaConfig", "PandaRobot", "panda_status", "fci_reachable"]
 
@@ -85,9 +85,12 @@ class PandaConfig:
     def controller_kwargs(self) -> dict:
         """Keyword arguments of ``panda_py.controllers.CartesianImpedance`` for these gains."""
         kn = np.broadcast_to(np.asarray(self.impedance.nullspace_stiffness, dtype=float), (7,))
-        return {"impedance": np.diag(np.asarray(self.impedance.task_stiffness, dtype=float)),
-                "damping_ratio": float(self.damping_ratio), "nullspace_stiffness": float(kn[0]),
-                "filter_coeff": float(self.impedance.error_smoothing_eta)}
+        return {
+            "impedance": np.diag(np.asarray(self.impedance.task_stiffness, dtype=float)),
+            "damping_ratio": float(self.damping_ratio),
+            "nullspace_stiffness": float(kn[0]),
+            "filter_coeff": float(self.impedance.error_smoothing_eta),
+        }
 
 
 def panda_status(config: PandaConfig | None = None, timeout_s: float = 1.0) -> tuple[bool, str]:
@@ -98,7 +101,9 @@ def panda_status(config: PandaConfig | None = None, timeout_s: float = 1.0) -> t
     """
     config = config or PandaConfig()
     if importlib.util.find_spec("panda_py") is None:
-        return False, str(DeviceUnavailable(DEVICE, "Python package 'panda-python' is not installed", "pip install 'tactilab[panda]'"))
+        return False, str(
+            DeviceUnavailable(DEVICE, "Python package 'panda-python' is not installed", "pip install 'tactilab[panda]'")
+        )
     try:
         module = import_driver_module("panda_py", DEVICE, "panda-python", "panda")
     except DeviceUnavailable as exc:
@@ -107,8 +112,10 @@ def panda_status(config: PandaConfig | None = None, timeout_s: float = 1.0) -> t
     if ok:
         version = getattr(module, "__version__", "?")
         # Only TCP: libfranka's own handshake would claim the robot. A proxy on the way can accept too.
-        return True, (f"{DEVICE}: TCP port {panda_connect.FCI_COMMAND_PORT} at {config.robot_ip} accepts connections "
-                      f"(panda-python {version}; the libfranka handshake runs at connect)")
+        return True, (
+            f"{DEVICE}: TCP port {panda_connect.FCI_COMMAND_PORT} at {config.robot_ip} accepts connections "
+            f"(panda-python {version}; the libfranka handshake runs at connect)"
+        )
     return False, str(DeviceUnavailable(DEVICE, f"cannot connect to {config.robot_ip} ({reason})", CONNECT_FIX))
 
 
@@ -126,8 +133,13 @@ class PandaRobot(Robot):
     starts in impedance mode targeting the pose the arm is in.
     """
 
-    def __init__(self, config: PandaConfig | None = None, clock: Callable[[], float] = time.monotonic,
-                 publish: Callable[[str, float, object], None] | None = None, panda_module=None):
+    def __init__(
+        self,
+        config: PandaConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        publish: Callable[[str, float, object], None] | None = None,
+        panda_module=None,
+    ):
         self.config = config or PandaConfig()
         self.clock = clock
         self._publish = publish
@@ -143,8 +155,7 @@ class PandaRobot(Robot):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._module = panda_module if panda_module is not None else import_panda_py()
-        self._panda = open_panda(self._module, self.config.robot_ip, self.config.realtime,
-                                 self.config.connect_timeout_s)
+        self._panda = open_panda(self._module, self.config.robot_ip, self.config.realtime, self.config.connect_timeout_s)
         try:
             first = self._panda.get_state()
             q0 = self.config.nullspace_q_rad if self.config.nullspace_q_rad is not None else first.q
@@ -156,9 +167,11 @@ class PandaRobot(Robot):
                 self._mode = RobotMode.IMPEDANCE
         except Exception as exc:  # noqa: BLE001 — libfranka errors reach Python as RuntimeError of many kinds
             self._stop_controller_quietly()
-            raise DeviceUnavailable(DEVICE, f"connected to {self.config.robot_ip} but cannot start control "
-                                    f"({first_line(exc)})", "open the brakes in Desk, release the external "
-                                    "activation device and clear any error in Desk") from None
+            raise DeviceUnavailable(
+                DEVICE,
+                f"connected to {self.config.robot_ip} but cannot start control ({first_line(exc)})",
+                "open the brakes in Desk, release the external activation device and clear any error in Desk",
+            ) from None
         self._thread = threading.Thread(target=self._run, name="panda-control", daemon=True)
         self._thread.start()
 
@@ -260,8 +273,12 @@ class PandaRobot(Robot):
 
     def safety_report(self) -> dict:
         with self._lock:
-            return {**self.guard.counters, "stopped": self.guard.stopped, "stop_reason": self.guard.stop_reason,
-                    "trajectory": self.trajectory.stats.as_dict()}
+            return {
+                **self.guard.counters,
+                "stopped": self.guard.stopped,
+                "stop_reason": self.guard.stop_reason,
+                "trajectory": self.trajectory.stats.as_dict(),
+            }
 
     def estop(self, reason: str = "e-stop") -> None:
         """Stop motion now: end the controller (the robot holds where it is), drop queued points."""
@@ -358,4 +375,3 @@ class PandaRobot(Robot):
                 time.sleep(delay)
             elif delay < -MAX_LAG_S:  # far behind: drop the missed ticks rather than race through them
                 deadline = time.perf_counter()
-

@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import socket
 
-from tactilab.robot.drivers.errors import DeviceUnavailable, import_driver_module
-from tactilab.robot.drivers.errors import first_line
+from tactilab.robot.drivers.errors import DeviceUnavailable, first_line, import_driver_module
 
 __all__ = ["DEVICE", "CONNECT_FIX", "FCI_COMMAND_PORT", "fci_reachable", "import_panda_py", "open_panda"]
 
@@ -61,6 +60,9 @@ def open_panda(module, robot_ip: str, realtime: bool, timeout_s: float):
     except Exception as exc:  # noqa: BLE001 — NetworkException, IncompatibleVersion… arrive as RuntimeError
         incompatible = getattr(module, "IncompatibleVersionError", None)
         if incompatible is not None and isinstance(exc, incompatible):
-            raise DeviceUnavailable(DEVICE, f"{robot_ip} speaks another libfranka protocol ({first_line(exc)})",
-                                    "install the panda-python build for the robot's system version") from None
+            raise DeviceUnavailable(
+                DEVICE,
+                f"{robot_ip} speaks another libfranka protocol ({first_line(exc)})",
+                "install the panda-python build for the robot's system version",
+            ) from None
         raise DeviceUnavailable(DEVICE, f"cannot connect to {robot_ip} ({first_line(exc)})", CONNECT_FIX) from None

@@ -29,12 +29,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from tactilab.robot.interfaces import SampleCallback, Sensor, WorkCell
 from tactilab.robot.drivers.errors import DeviceUnavailable
 from tactilab.robot.drivers.evetac import Evetac, EvetacConfig
 from tactilab.robot.drivers.gelsight_mini import GelSightMini, GelSightMiniConfig
 from tactilab.robot.drivers.panda import PandaConfig, PandaRobot
 from tactilab.robot.drivers.realsense import RealSenseCamera, RealSenseConfig
+from tactilab.robot.interfaces import SampleCallback, Sensor, WorkCell
 
 SENSOR_DRIVERS: dict[str, tuple[type, type]] = {
     "gelsight": (GelSightMiniConfig, GelSightMini),
@@ -116,6 +116,7 @@ class RealWorkCell(WorkCell):
 
 # --- hardware description file -------------------------------------------------------------
 
+
 def load_real_cell_config(path: str | Path | None) -> RealCellConfig:
     """Read a hardware description (TOML); None or a missing default file gives the defaults.
 
@@ -174,5 +175,11 @@ def _dataclass_from_dict(config_type: type, table: dict, where: str):
         raise ValueError(f"{where}: {exc}") from None
 
 
-__all__ = ["RealCellConfig", "RealWorkCell", "SENSOR_DRIVERS", "load_real_cell_config", "real_cell_config_from_dict",
-           "DeviceUnavailable"]
+__all__ = [
+    "RealCellConfig",
+    "RealWorkCell",
+    "SENSOR_DRIVERS",
+    "load_real_cell_config",
+    "real_cell_config_from_dict",
+    "DeviceUnavailable",
+]

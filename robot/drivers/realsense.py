@@ -44,8 +44,7 @@ def load_pyrealsense2() -> ModuleType:
     return import_driver_module("pyrealsense2", DEVICE, "pyrealsense2", "realsense")
 
 
-def realsense_status(config: RealSenseConfig = RealSenseConfig(), *,
-                     rs_module: ModuleType | None = None) -> tuple[bool, str]:
+def realsense_status(config: RealSenseConfig = RealSenseConfig(), *, rs_module: ModuleType | None = None) -> tuple[bool, str]:
     """Whether the configured camera is connected, and one line saying so (for ``tactilab doctor``).
 
     Only lists devices (``rs.context().query_devices()``); no stream is started.
@@ -76,8 +75,13 @@ class RealSenseCamera(StreamingSensor):
     replaces the ``pyrealsense2`` import (tests fake the library with it).
     """
 
-    def __init__(self, config: RealSenseConfig = RealSenseConfig(),
-                 clock: Callable[[], float] = time.monotonic, *, rs_module: ModuleType | None = None):
+    def __init__(
+        self,
+        config: RealSenseConfig = RealSenseConfig(),
+        clock: Callable[[], float] = time.monotonic,
+        *,
+        rs_module: ModuleType | None = None,
+    ):
         super().__init__("realsense", config.fps, (config.height_px, config.width_px, 3), np.uint8, clock)
         self.config = config
         self._rs_module = rs_module
@@ -110,8 +114,9 @@ class RealSenseCamera(StreamingSensor):
         except RuntimeError as exc:
             if self._stop.is_set():
                 return True  # the pipeline is being stopped under us
-            raise RuntimeError(f"no colour frame within {self.config.timeout_ms} ms: {first_line(exc)}; "
-                               "check the USB 3 cable") from None
+            raise RuntimeError(
+                f"no colour frame within {self.config.timeout_ms} ms: {first_line(exc)}; check the USB 3 cable"
+            ) from None
         t_s = self.clock()
         colour = frames.get_color_frame()
         if not colour:
@@ -151,18 +156,24 @@ class RealSenseCamera(StreamingSensor):
             return DeviceUnavailable(DEVICE, "no RealSense camera connected", _NO_CAMERA_FIX)
         cfg = self.config
         return DeviceUnavailable(
-            DEVICE, f"cannot stream colour {cfg.width_px}x{cfg.height_px} rgb8 at {cfg.fps} fps ({first_line(exc)})",
+            DEVICE,
+            f"cannot stream colour {cfg.width_px}x{cfg.height_px} rgb8 at {cfg.fps} fps ({first_line(exc)})",
             "close other programs using the camera (realsense-viewer), use a USB 3 port, "
-            "and pick a mode `rs-enumerate-devices` lists")
+            "and pick a mode `rs-enumerate-devices` lists",
+        )
 
 
 def _connected_cameras(rs: ModuleType) -> list[dict[str, str]]:
     """Name, serial and USB type of every connected RealSense."""
     cameras = []
     for device in rs.context().query_devices():
-        cameras.append({"name": _device_info(rs, device, "name") or "RealSense",
-                        "serial": _device_info(rs, device, "serial_number"),
-                        "usb": _device_info(rs, device, "usb_type_descriptor")})
+        cameras.append(
+            {
+                "name": _device_info(rs, device, "name") or "RealSense",
+                "serial": _device_info(rs, device, "serial_number"),
+                "usb": _device_info(rs, device, "usb_type_descriptor"),
+            }
+        )
     return cameras
 
 
@@ -174,5 +185,8 @@ def _device_info(rs: ModuleType, device, key: str) -> str:
 
 def _serial_missing(serial: str | None, cameras: list[dict[str, str]]) -> DeviceUnavailable:
     connected = ", ".join(f"{c['name']} {c['serial']}" for c in cameras)
-    return DeviceUnavailable(DEVICE, f"no RealSense with serial {serial!r} (connected: {connected})",
-                             "set the serial that `rs-enumerate-devices` shows, or leave it empty for the first camera")
+    return DeviceUnavailable(
+        DEVICE,
+        f"no RealSense with serial {serial!r} (connected: {connected})",
+        "set the serial that `rs-enumerate-devices` shows, or leave it empty for the first camera",
+    )

@@ -15,8 +15,8 @@ from typing import Callable
 
 import numpy as np
 
-from tactilab.robot.interfaces import Sensor, SensorFrame
 from tactilab.robot.drivers.errors import first_line
+from tactilab.robot.interfaces import Sensor, SensorFrame
 
 Sink = Callable[[str, float, object], None]
 """``sink(stream_name, t_s, payload)``, the work cell's publish function."""
@@ -29,8 +29,14 @@ class StreamingSensor(Sensor):
     is stamped with it right after the read returns.
     """
 
-    def __init__(self, name: str, rate_hz: float, frame_shape: tuple[int, ...], frame_dtype=np.uint8,
-                 clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        name: str,
+        rate_hz: float,
+        frame_shape: tuple[int, ...],
+        frame_dtype=np.uint8,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.name = name
         self.rate_hz = float(rate_hz)
         self.frame_shape = tuple(frame_shape)

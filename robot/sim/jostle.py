@@ -68,6 +68,13 @@ def jostle_pushes(config: JostleConfig, plate: PlateGeometry, seed: int) -> list
         if start + duration > config.normal_until_s:
             direction -= np.dot(direction, normal) * normal
         direction /= np.linalg.norm(direction)
-        pushes.append(Perturbation(PerturbationKind.FORCE, duration_s=duration, magnitude=float(rng.uniform(*config.force_n)),
-                                   at_s=start, direction=tuple(float(v) for v in direction)))
+        pushes.append(
+            Perturbation(
+                PerturbationKind.FORCE,
+                duration_s=duration,
+                magnitude=float(rng.uniform(*config.force_n)),
+                at_s=start,
+                direction=tuple(float(v) for v in direction),
+            )
+        )
     return pushes

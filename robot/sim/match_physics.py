@@ -117,7 +117,9 @@ class MatchPhysics:
         self._along = tuple(float(v) for v in plate.strip_direction)
         self._across = tuple(float(v) for v in plate.lateral)
         self.ignition_work_j = params.ignition_work_j * math.exp(params.ignition_work_spread * rng.standard_normal())
-        self.break_moment_n_m = params.break_moment_n_m * (1.0 + params.break_moment_spread * float(np.clip(rng.standard_normal(), -2.5, 2.5)))
+        self.break_moment_n_m = params.break_moment_n_m * (
+            1.0 + params.break_moment_spread * float(np.clip(rng.standard_normal(), -2.5, 2.5))
+        )
         self.heat_j = 0.0
         self.lit = False
         self.broken = False

@@ -79,9 +79,7 @@ def _demo_outcome(args: tuple[float, float, int]) -> tuple[float, float, int, st
     return coverage_mm, angle_deg, seed, cell.result().outcome.value
 
 
-def bench_demonstrator(
-    seeds: int = 20, workers: int = 2, progress: Callable[[int, int], None] | None = None
-) -> dict:
+def bench_demonstrator(seeds: int = 20, workers: int = 2, progress: Callable[[int, int], None] | None = None) -> dict:
     """Demonstrator success over the 18 thesis poses × ``seeds`` seeds, with grasp error.
 
     Sensors are not rendered: the expert acts on the true pose and the felt

@@ -94,16 +94,33 @@ def demo_messages(store, seconds: float = 0.5, *, stamps_back: bool = False, ski
     for k in range(int(seconds * 100)):
         t = T0_S + k * 0.01
         stamp = t - 0.05 if stamps_back and k == 10 else t  # logged in order, stamped out of order
-        add("franka_state", "franka_msgs/msg/FrankaState", t, T["franka_msgs/msg/FrankaState"](
-            header=_header(store, stamp), O_T_EE=_o_t_ee(franka_pose(k)), O_F_ext_hat_K=np.arange(6.0) + k,
-            q=np.full(7, 0.1 * k), dq=np.full(7, 0.01 * k)))
+        add(
+            "franka_state",
+            "franka_msgs/msg/FrankaState",
+            t,
+            T["franka_msgs/msg/FrankaState"](
+                header=_header(store, stamp),
+                O_T_EE=_o_t_ee(franka_pose(k)),
+                O_F_ext_hat_K=np.arange(6.0) + k,
+                q=np.full(7, 0.1 * k),
+                dq=np.full(7, 0.01 * k),
+            ),
+        )
     for k in range(int(seconds * 20)):
         t = T0_S + k * 0.05
         pose = franka_pose(5 * k + 3)
         Pose, Point, Quat = T["geometry_msgs/msg/Pose"], T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"]
-        add("impedance_target", "geometry_msgs/msg/PoseStamped", t, T["geometry_msgs/msg/PoseStamped"](
-            header=_header(store, t), pose=Pose(position=Point(x=pose[0], y=pose[1], z=pose[2]),
-                                                orientation=Quat(x=pose[3], y=pose[4], z=pose[5], w=pose[6]))))
+        add(
+            "impedance_target",
+            "geometry_msgs/msg/PoseStamped",
+            t,
+            T["geometry_msgs/msg/PoseStamped"](
+                header=_header(store, t),
+                pose=Pose(
+                    position=Point(x=pose[0], y=pose[1], z=pose[2]), orientation=Quat(x=pose[3], y=pose[4], z=pose[5], w=pose[6])
+                ),
+            ),
+        )
     for k in range(int(seconds * 18)):
         t = T0_S + 0.002 + k / 18
         bgr = np.full((240, 320, 3), (10 * k % 250, 100, 200), np.uint8)
@@ -116,10 +133,16 @@ def demo_messages(store, seconds: float = 0.5, *, stamps_back: bool = False, ski
     Event = T["dv_ros_msgs/msg/Event"]
     for k in range(int(seconds * 50)):
         t = T0_S + 0.02 * (k + 1)
-        events = [Event(x=(8 * k + 4 * i) % 640, y=(4 * i) % 480, ts=_time(store, t - 0.02 + 0.004 * i), polarity=bool(i % 2))
-                  for i in range(5)]
-        add("evetac", "dv_ros_msgs/msg/EventArray", t, T["dv_ros_msgs/msg/EventArray"](
-            header=_header(store, t), height=480, width=640, events=events))
+        events = [
+            Event(x=(8 * k + 4 * i) % 640, y=(4 * i) % 480, ts=_time(store, t - 0.02 + 0.004 * i), polarity=bool(i % 2))
+            for i in range(5)
+        ]
+        add(
+            "evetac",
+            "dv_ros_msgs/msg/EventArray",
+            t,
+            T["dv_ros_msgs/msg/EventArray"](header=_header(store, t), height=480, width=640, events=events),
+        )
     out.sort(key=lambda m: m[2])
     return out
 
@@ -127,8 +150,14 @@ def demo_messages(store, seconds: float = 0.5, *, stamps_back: bool = False, ski
 def image_msg(store, t_s: float, pixels: np.ndarray, encoding: str):
     h, w, c = pixels.shape
     return store.types["sensor_msgs/msg/Image"](
-        header=_header(store, t_s), height=h, width=w, encoding=encoding, is_bigendian=0, step=w * c,
-        data=np.ascontiguousarray(pixels).reshape(-1))
+        header=_header(store, t_s),
+        height=h,
+        width=w,
+        encoding=encoding,
+        is_bigendian=0,
+        step=w * c,
+        data=np.ascontiguousarray(pixels).reshape(-1),
+    )
 
 
 def write_ros1_bag(path: Path, messages=None, **kwargs) -> Path:

@@ -133,8 +133,7 @@ class SimEvetac:
         for r in range(cfg.dot_rows):
             for c in range(cfg.dot_cols):
                 cu, cv = (c + 0.5) * w / cfg.dot_cols - 0.5, (r + 0.5) * h / cfg.dot_rows - 0.5
-                cv2.circle(ink, (round(cu * sub), round(cv * sub)), round(cfg.dot_radius_px * sub), 1.0, -1,
-                           cv2.LINE_AA, 4)
+                cv2.circle(ink, (round(cu * sub), round(cv * sub)), round(cfg.dot_radius_px * sub), 1.0, -1, cv2.LINE_AA, 4)
         ink = cv2.GaussianBlur(ink, (0, 0), cfg.dot_edge_blur_px)
         return (cfg.membrane_intensity + (cfg.dot_intensity - cfg.membrane_intensity) * ink).astype(np.float32)
 
@@ -174,8 +173,9 @@ class SimEvetac:
     def _contact_weight(self, scene: SensorScene) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """Weight around the imprint band and the pixel offsets (du, dv) from it, on the coarse grid."""
         sigma_m = self.config.contact_spread_m
-        weight, dx, dz = near_band_weight(self._coarse_x, self._coarse_z, self.grasp, float(scene.match_angle_rad),
-                                          float(scene.match_coverage_m), sigma_m)
+        weight, dx, dz = near_band_weight(
+            self._coarse_x, self._coarse_z, self.grasp, float(scene.match_angle_rad), float(scene.match_coverage_m), sigma_m
+        )
         # Pixel offsets: u runs along -x on this pad.
         return weight, -dx / self._m_per_px, dz / self._m_per_px, sigma_m / self._m_per_px
 
@@ -204,11 +204,11 @@ class SimEvetac:
         if coarse_field is None:
             return self.log_image
         cfg = self.config
-        field = cv2.resize(coarse_field.astype(np.float32), (cfg.width_px, cfg.height_px),
-                           interpolation=cv2.INTER_LINEAR)
+        field = cv2.resize(coarse_field.astype(np.float32), (cfg.width_px, cfg.height_px), interpolation=cv2.INTER_LINEAR)
         # Sample at p - d(p): the dots move by +d (small, smooth fields).
-        return cv2.remap(self.log_image, cv2.subtract(self._grid_uv, field), None, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REFLECT)
+        return cv2.remap(
+            self.log_image, cv2.subtract(self._grid_uv, field), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+        )
 
     # ----------------------------------------------------------------- render
     def render(self, scene: SensorScene) -> tuple[np.ndarray, np.ndarray]:

@@ -197,8 +197,7 @@ class SimGelSight:
         for r in range(cfg.marker_rows):
             for c in range(cfg.marker_cols):
                 cu, cv = (c + 0.5) * w / cfg.marker_cols - 0.5, (r + 0.5) * h / cfg.marker_rows - 0.5
-                cv2.circle(ink, (round(cu * sub), round(cv * sub)), round(cfg.marker_radius_px * sub),
-                           1.0, -1, cv2.LINE_AA, 4)
+                cv2.circle(ink, (round(cu * sub), round(cv * sub)), round(cfg.marker_radius_px * sub), 1.0, -1, cv2.LINE_AA, 4)
         ink = cv2.GaussianBlur(ink, (0, 0), cfg.marker_blur_px)
         return (1.0 - cfg.marker_darkness * np.clip(ink, 0.0, 1.0)).astype(np.float32)
 
@@ -211,8 +210,8 @@ class SimGelSight:
         reach = grasp.match_width_m / 2 + cfg.edge_softness_m
         xs = np.array([0.0, -inside_m * np.sin(a)])
         zs = np.array([grasp.pad_edge_z_m + 0.5 * cfg.pad_edge_softness_m, grasp.pad_edge_z_m - inside_m * np.cos(a)])
-        cols = (xs / self._m_per_px + cfg.width_px / 2 - 0.5)
-        rows = ((zs - self.view_center_z_m) / self._m_per_px + cfg.height_px / 2 - 0.5)
+        cols = xs / self._m_per_px + cfg.width_px / 2 - 0.5
+        rows = (zs - self.view_center_z_m) / self._m_per_px + cfg.height_px / 2 - 0.5
         margin = reach / self._m_per_px + 3  # +3 px: Sobel support and smooth-step tails
         r0, r1 = int(max(rows.min() - margin, 0)), int(min(rows.max() + margin + 1, cfg.height_px))
         c0, c1 = int(max(cols.min() - margin, 0)), int(min(cols.max() + margin + 1, cfg.width_px))
@@ -253,8 +252,14 @@ class SimGelSight:
         if float(np.hypot(shear[0], shear[1])) < 1e-3:
             return None
         cfg = self.config
-        weight, _, _ = near_band_weight(self._coarse_x, self._coarse_z, self.grasp, float(scene.match_angle_rad),
-                                        float(scene.match_coverage_m), cfg.shear_spread_m)
+        weight, _, _ = near_band_weight(
+            self._coarse_x,
+            self._coarse_z,
+            self.grasp,
+            float(scene.match_angle_rad),
+            float(scene.match_coverage_m),
+            cfg.shear_spread_m,
+        )
         coarse = cv2.merge([(weight * (cfg.shear_gain_px_per_n * shear[k])).astype(np.float32) for k in (0, 1)])
         return cv2.resize(coarse, (cfg.width_px, cfg.height_px), interpolation=cv2.INTER_LINEAR)
 
@@ -273,8 +278,13 @@ class SimGelSight:
             mr = slice(max(rows.start - grow, 0), min(rows.stop + grow, h))
             mc = slice(max(cols.start - grow, 0), min(cols.stop + grow, w))
             markers = self._marker_map.copy()
-            markers[mr, mc] = cv2.remap(self._marker_map, cv2.subtract(self._grid_uv[mr, mc], shift[mr, mc]), None,
-                                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            markers[mr, mc] = cv2.remap(
+                self._marker_map,
+                cv2.subtract(self._grid_uv[mr, mc], shift[mr, mc]),
+                None,
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REFLECT,
+            )
             for plane, bg in zip(planes, self._bg_planes):
                 np.multiply(bg[mr, mc], markers[mr, mc], out=plane[mr, mc])
 
@@ -304,8 +314,8 @@ class SimGelSight:
         image = cv2.convertScaleAbs(image)
         n = h * w * 3
         offset = int(self.rng.integers(0, self._noise_up.size - n))
-        cv2.add(image, self._noise_up[offset:offset + n].reshape(h, w, 3), dst=image)
-        cv2.subtract(image, self._noise_down[offset:offset + n].reshape(h, w, 3), dst=image)
+        cv2.add(image, self._noise_up[offset : offset + n].reshape(h, w, 3), dst=image)
+        cv2.subtract(image, self._noise_down[offset : offset + n].reshape(h, w, 3), dst=image)
         return image
 
 

@@ -102,8 +102,7 @@ class RealSenseConfig:
 class SimRealSense:
     """Renders :class:`SensorScene` s to wrist-camera RGB frames (uint8, H x W x 3)."""
 
-    def __init__(self, config: RealSenseConfig, grasp: GraspGeometry, plate: PlateGeometry,
-                 rng: np.random.Generator) -> None:
+    def __init__(self, config: RealSenseConfig, grasp: GraspGeometry, plate: PlateGeometry, rng: np.random.Generator) -> None:
         self.config = config
         self.grasp = grasp
         self.plate = plate
@@ -130,8 +129,9 @@ class SimRealSense:
         self._plate_world = centre + plate.radius_m * rim
         half_l, half_w = plate.strip_length_m / 2, plate.strip_width_m / 2
         lift = 0.0005 * plate.normal  # the strip lies on the plate surface
-        self._strip_world = centre + lift + np.array(
-            [s * half_l * u_axis + t * half_w * v_axis for s, t in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        self._strip_world = (
+            centre + lift + np.array([s * half_l * u_axis + t * half_w * v_axis for s, t in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        )
         self._fingers = self._finger_polygons()
         self._noise_up, self._noise_down = noise_bank(rng, h * w * 3, config.noise_sigma_dn)
         self._frame = np.empty((h, w, 3), np.uint8)
@@ -141,8 +141,9 @@ class SimRealSense:
         self._backdrop_image[:] = config.backdrop_rgb
         self._corners_px = np.array([[0, 0], [w, 0], [w, h], [0, h]], float)
         f = config.focal_length_px
-        self._corner_rays = np.column_stack([(self._corners_px[:, 0] - self._cx) / f,
-                                             (self._corners_px[:, 1] - self._cy) / f, np.ones(4)])
+        self._corner_rays = np.column_stack(
+            [(self._corners_px[:, 0] - self._cx) / f, (self._corners_px[:, 1] - self._cy) / f, np.ones(4)]
+        )
 
     # ----------------------------------------------------------- projection
     def project_ee(self, points_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -217,8 +218,8 @@ class SimRealSense:
         out = cv2.GaussianBlur(img, (cfg.blur_kernel_px, cfg.blur_kernel_px), 0)
         n = h * w * 3
         offset = int(self.rng.integers(0, self._noise_up.size - n))
-        cv2.add(out, self._noise_up[offset:offset + n].reshape(h, w, 3), dst=out)
-        cv2.subtract(out, self._noise_down[offset:offset + n].reshape(h, w, 3), dst=out)
+        cv2.add(out, self._noise_up[offset : offset + n].reshape(h, w, 3), dst=out)
+        cv2.subtract(out, self._noise_down[offset : offset + n].reshape(h, w, 3), dst=out)
         return out
 
     def _draw_background(self, img: np.ndarray, rot_world_cam: np.ndarray) -> None:
@@ -265,8 +266,9 @@ class SimRealSense:
             self._draw_stick(img, head_start, tip, cfg.head_width_m, cfg.head_rgb, rounded=True)
         return tip, head_start
 
-    def _draw_stick(self, img: np.ndarray, start: tuple, end: tuple, width_m: float,
-                    colour: tuple[int, int, int], rounded: bool = False) -> None:
+    def _draw_stick(
+        self, img: np.ndarray, start: tuple, end: tuple, width_m: float, colour: tuple[int, int, int], rounded: bool = False
+    ) -> None:
         """A straight bar of constant 3-D width, drawn as a perspective quad."""
         u0, v0, d0 = self._project_point(start)
         u1, v1, d1 = self._project_point(end)
@@ -277,8 +279,18 @@ class SimRealSense:
         f = self.config.focal_length_px
         h0, h1 = 0.5 * width_m * f / d0 * _SUB, 0.5 * width_m * f / d1 * _SUB  # half-widths, fixed point
         u0, v0, u1, v1 = u0 * _SUB, v0 * _SUB, u1 * _SUB, v1 * _SUB
-        quad = np.array([[u0 + h0 * nu, v0 + h0 * nv], [u1 + h1 * nu, v1 + h1 * nv],
-                         [u1 - h1 * nu, v1 - h1 * nv], [u0 - h0 * nu, v0 - h0 * nv]]).round().astype(np.int32)
+        quad = (
+            np.array(
+                [
+                    [u0 + h0 * nu, v0 + h0 * nv],
+                    [u1 + h1 * nu, v1 + h1 * nv],
+                    [u1 - h1 * nu, v1 - h1 * nv],
+                    [u0 - h0 * nu, v0 - h0 * nv],
+                ]
+            )
+            .round()
+            .astype(np.int32)
+        )
         cv2.fillPoly(img, [quad], colour, cv2.LINE_AA, _SHIFT)
         if rounded:
             cv2.circle(img, (round(u1), round(v1)), round(h1), colour, -1, cv2.LINE_AA, _SHIFT)
@@ -310,8 +322,9 @@ class SimRealSense:
             centre = (round((u0 + (u1 - u0) * 0.45 * size) * _SUB), round((v0 + (v1 - v0) * 0.45 * size) * _SUB))
             axis_len = 0.55 * size * reach + 1.0
             axis_w = 0.5 * size * cfg.flame_width_m * scale * cfg.focal_length_px / d0 + 1.0
-            cv2.ellipse(img, centre, (round(axis_len * _SUB), round(axis_w * _SUB)), angle, 0, 360,
-                        colour, -1, cv2.LINE_AA, _SHIFT)
+            cv2.ellipse(
+                img, centre, (round(axis_len * _SUB), round(axis_w * _SUB)), angle, 0, 360, colour, -1, cv2.LINE_AA, _SHIFT
+            )
 
 
 def _clip_polygon(points: np.ndarray, limit: float, keep: int = 2) -> np.ndarray | None:
