@@ -365,7 +365,10 @@ def test_results_heatmap_cell_follows_a_logged_outcome(server, context, fast_tri
     expect(page.locator("#fig-robustness.js-plotly-plot")).to_be_visible()
     expect(page.locator('#combo-table tr[data-combo="realsense+gelsight+evetac"]')).to_be_visible()
     # the pooled rate with its Wilson 95 % interval and n; a 0 % bar is still drawn
-    expect(page.locator('#combo-table tr[data-combo="realsense+gelsight+evetac"] td.interval')).to_contain_text("n=1")
+    # (n counts every decided trial of the combination's policies, so earlier tests' trials add to it)
+    expect(page.locator('#combo-table tr[data-combo="realsense+gelsight+evetac"] td.interval')).to_have_text(
+        re.compile(r"^\s*\d+% \[\d+–\d+%\] n=[1-9]\d*\s*$")
+    )
     bar = page.evaluate(
         "() => { const d = document.getElementById('fig-mean').data[0];"
         " return {y: d.y[d.x.indexOf('{RealSense, GelSight, Evetac}')], err: d.error_y.array.length}; }"

@@ -38,7 +38,7 @@ def _unprocessable(field: str, message: str) -> Invalid:
     return Invalid(message, field=field)
 
 
-@router.post("/{name}/import-rosbag", status_code=201, response_model=RosbagImportOut, **operator_only(404, 409, 413))
+@router.post("/{name}/import-rosbag", status_code=201, response_model=RosbagImportOut, **operator_only(400, 404, 409, 413))
 def import_rosbag(name: NamePath, body: RosbagImportIn, services: ServicesDep) -> RosbagImportOut:
     """Import each bag as a demo of dataset ``name``; every bag is checked first (422 naming the field, nothing written)."""
     try:
