@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tactilab.app.bench_server import ServerProcess, cpu_model
+from tactilab.app.bench_server import ServerProcess
+from tactilab.robot.machine import cpu_model
 
 SENSORS = ("realsense", "gelsight", "evetac")
 CAPACITY_P99_MS = 50.0

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -20,25 +19,8 @@ import time
 from pathlib import Path
 
 from tactilab.app.api_fuzz import fuzz_live_server
-
-
-def cpu_model() -> str:
-    """The CPU model from ``/proc/cpuinfo`` (``platform.processor()`` elsewhere)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+from tactilab.app.bench_server import free_port
+from tactilab.robot.machine import cpu_model
 
 
 def _serve(data_dir: Path, port: int, token: str) -> subprocess.Popen:
@@ -98,7 +80,7 @@ def record_tiny_dataset(base_url: str, token: str, timeout_s: float = 120.0) -> 
 
 
 def _one_pass(data_dir: Path, seed: int, max_examples: int, with_dataset: bool) -> dict:
-    port, token = _free_port(), "fuzz-token"
+    port, token = free_port(), "fuzz-token"
     base_url = f"http://127.0.0.1:{port}"
     proc = _serve(data_dir, port, token)
     try:

@@ -96,19 +96,6 @@ class ServerProcess:
         self.stop()
 
 
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), printed beside absolute figures."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or "unknown"
-
-
 def register_policy(server: ServerProcess, export_dir: str, name: str = "bench") -> int:
     import httpx
 

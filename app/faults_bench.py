@@ -30,7 +30,8 @@ import time
 from pathlib import Path
 
 from tactilab.app.bench_http import RawConnection, flood
-from tactilab.app.bench_server import ServerProcess, cpu_model, register_policy
+from tactilab.app.bench_server import ServerProcess, register_policy
+from tactilab.robot.machine import cpu_model
 
 
 def timed_estop(conn: RawConnection, headers: dict) -> float:

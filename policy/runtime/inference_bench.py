@@ -48,6 +48,8 @@ from typing import Callable
 
 import numpy as np
 
+from tactilab.robot.machine import cpu_model
+
 RAW_SHAPES = {"gelsight": (120, 160, 3), "evetac": (120, 160), "realsense": (240, 320, 3)}
 """Recorded frame shapes (SPEC §2): what the runtime's observe() takes."""
 SENSORS = ("realsense", "gelsight", "evetac")
@@ -169,19 +171,6 @@ def _export(preset: str, out: Path, seed: int, exporter: str, int8: bool = True)
 
 def _r(v: float, nd: int = 3) -> float:
     return round(float(v), nd)
-
-
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``; the platform's processor string elsewhere)."""
-    import platform
-
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 FLOW_STEPS = (1, 2, 4, 10)
