@@ -125,20 +125,23 @@ def _post_slowly(server: ServerProcess, body: bytes, upload_s: float, marks: dic
         f"POST /api/campaigns HTTP/1.1\r\nHost: {conn.host}\r\nContent-Type: application/json\r\n"
         f"Authorization: Bearer {server.token}\r\nContent-Length: {len(body)}\r\n\r\n"
     ).encode()
-    conn.sock.sendall(head)
     chunks = 40
     size = -(-len(body) // chunks)
-    for k in range(chunks):
-        conn.sock.sendall(body[k * size : (k + 1) * size])
-        for q in (1, 2, 3, 4):
-            if k + 1 == q * chunks // 4:
-                marks[q].set()
-        time.sleep(upload_s / chunks)
     try:
+        conn.sock.sendall(head)
+        for k in range(chunks):
+            conn.sock.sendall(body[k * size : (k + 1) * size])
+            for q in (1, 2, 3, 4):
+                if k + 1 == q * chunks // 4:
+                    marks[q].set()
+            time.sleep(upload_s / chunks)
         conn.receive()
     except (ConnectionError, OSError):
-        pass
-    conn.close()
+        pass  # refused mid-upload: the e-stops are timed all the same
+    finally:
+        for event in marks.values():
+            event.set()
+        conn.close()
 
 
 def measure_big_body(server: ServerProcess, body_mb: float = 10.0, upload_s: float = 2.0) -> dict:
@@ -192,7 +195,10 @@ def bench_faults(
         say("exporting a tiny policy")
         export_dir = str(cached_export(work / "export")[0])
     result: dict = {"cpu": cpu_model()}
-    with ServerProcess(work / "live") as server:
+    # The body limit is raised above the big body: the scenario is an e-stop while 10 MB are
+    # still being read and validated (with the default 1 MiB limit the upload is refused at once).
+    big_body_env = {"TACTILAB_MAX_BODY_BYTES": str(int((body_mb + 1) * 2**20))}
+    with ServerProcess(work / "live", extra_env=big_body_env) as server:
         policy_id = register_policy(server, export_dir)
         say(f"e-stops under a flood of {connections} connections for {flood_s:g} s")
         result.update(measure_flood(server, connections, flood_s, estops))
