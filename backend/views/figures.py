@@ -318,33 +318,21 @@ def marginal_success_bars(per_combination: Mapping, title: str | None = None) ->
     cov_x = [COVERAGE_LABELS[c] for c in COVERAGES_MM]
     for k in keys:
         m, color, label = stats[k], combination_color(k), combination_label(k)
-        fig.add_trace(
-            go.Bar(
-                name=label,
-                legendgroup=k,
-                x=ang_x,
-                y=visible_heights(m["by_angle"]),
-                marker={"color": color},
-                customdata=list(zip(map(_pct, m["by_angle"]), m["n_by_angle"])),
-                hovertemplate=label + " %{x}: %{customdata[0]} (n=%{customdata[1]})<extra></extra>",
-            ),
-            row=1,
-            col=1,
-        )
-        fig.add_trace(
-            go.Bar(
-                name=label,
-                legendgroup=k,
-                showlegend=False,
-                x=cov_x,
-                y=visible_heights(m["by_coverage"]),
-                marker={"color": color},
-                customdata=list(zip(map(_pct, m["by_coverage"]), m["n_by_coverage"])),
-                hovertemplate=label + " %{x}: %{customdata[0]} (n=%{customdata[1]})<extra></extra>",
-            ),
-            row=2,
-            col=1,
-        )
+        for row, x, axis, show in ((1, ang_x, "angle", True), (2, cov_x, "coverage", False)):
+            fig.add_trace(
+                go.Bar(
+                    name=label,
+                    legendgroup=k,
+                    showlegend=show,
+                    x=x,
+                    y=visible_heights(m[f"by_{axis}"]),
+                    marker={"color": color},
+                    customdata=list(zip(map(_pct, m[f"by_{axis}"]), m[f"n_by_{axis}"])),
+                    hovertemplate=label + " %{x}: %{customdata[0]} (n=%{customdata[1]})<extra></extra>",
+                ),
+                row=row,
+                col=1,
+            )
     if keys:
         mean_ang = [_mean(stats[k]["by_angle"][j] for k in keys) for j in range(len(ANGLES_DEG))]
         mean_cov = [_mean(stats[k]["by_coverage"][i] for k in keys) for i in range(len(COVERAGES_MM))]
