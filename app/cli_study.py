@@ -13,6 +13,7 @@ REPORT_SUMMARY_KEYS = (
     "success_by_seed",
     "success_at_latency",
     "train_minutes",
+    "policy_minutes",
     "robustness",
     "eval_trials_per_hour",
     "stage_minutes",
@@ -33,6 +34,10 @@ def plan_from_args(args: argparse.Namespace):
         changes["seeds"] = args.seeds
     if args.head is not None:
         changes["head"] = args.head
+    if args.preset is not None:
+        changes["preset"] = args.preset
+    if args.demos_from is not None:
+        changes["dataset"] = f"study-{args.demos_from}"
     if args.encoder is not None:
         changes["preset_overrides"] = {**plan.preset_overrides, "encoder": args.encoder}
     if args.epochs is not None:
@@ -164,6 +169,17 @@ def add_study_commands(sub) -> None:
         default=None,
         metavar="N",
         help="evaluate sampled actions every N training epochs (default 1; the last epoch always)",
+    )
+    study.add_argument(
+        "--preset",
+        default=None,
+        help="policy preset of every training run (default: the plan's, cpu); see `tactilab train --help`",
+    )
+    study.add_argument(
+        "--demos-from",
+        default=None,
+        metavar="STUDY",
+        help="train on the demonstrations another study collected (compare recipes on the same demos) instead of collecting",
     )
     study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     study.set_defaults(func=cmd_study)

@@ -105,7 +105,13 @@ def assert_successful_demo(cell: SimWorkCell, demo: Demonstrator) -> None:
         "break_t_s",
         "end_t_s",
         "safety_reason",
+        "stroke",
     }
+    stroke = result.stroke  # a lit stroke: heat reached the match's ignition work, inside the force window
+    assert stroke["heat_fraction"] == pytest.approx(1.0, abs=0.02) and 0.8 <= stroke["max_normal_force_n"] <= 6.0
+    assert stroke["window_slide_mm"] > 5.0 and stroke["strip_slide_mm"] >= stroke["window_slide_mm"]
+    shares = [stroke[k] for k in ("light_share", "heavy_share", "slow_share")]
+    assert all(0.0 <= v <= 1.0 for v in shares) and sum(shares) < 1.0  # some of the contact was in the window
 
 
 @pytest.mark.parametrize("pose, seed", [(MatchPose(7.0, -20.0), 1), (MatchPose(21.0, 30.0), 2)])
@@ -307,6 +313,23 @@ def test_classify(ev, finished, safety, expected):
     )
     assert result.end_t_s == 2.0 and result.safety_reason == safety
     assert result.as_dict()["outcome"] == expected.value
+
+
+def test_stroke_summary_splits_the_strip_contact_by_why_it_did_not_heat():
+    """A weak strike's diagnosis: the strip-contact time below the force window, above it, too slow."""
+    ev = MatchEvents(**STRUCK, strip_contact_s=1.0, strip_light_s=0.5, strip_heavy_s=0.1, strip_slow_s=0.25, heat_fraction=0.4)
+    stroke = classify(ev, 2.0, True).stroke
+    assert stroke == {
+        "strip_slide_mm": 50.0,
+        "window_slide_mm": 0.0,
+        "max_normal_force_n": 0.0,
+        "strip_contact_s": 1.0,
+        "light_share": 0.5,
+        "heavy_share": 0.1,
+        "slow_share": 0.25,
+        "heat_fraction": 0.4,
+    }
+    assert classify(MatchEvents(), 2.0, True).stroke["light_share"] is None  # never on the strip: no shares
 
 
 def test_pressing_the_tip_into_the_plate_breaks_the_match(fast_config):

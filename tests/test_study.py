@@ -17,6 +17,7 @@ from tactilab.backend.storage.models import TrialRow
 from tactilab.backend.study.lock import StudyRunning
 from tactilab.backend.study.plan import STUDY_PLANS
 from tactilab.backend.study.report import build_report
+from tactilab.backend.study.runner import recorded_demo_count
 from tactilab.backend.study.service import StudyService
 from tactilab.backend.study.stages import stage_keys
 
@@ -96,6 +97,8 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
         assert 0.0 <= pooled["ci95"][0] <= pooled["rate"] <= pooled["ci95"][1] <= 1.0
         assert len(report["success_by_seed"][combo]) == 2 and report["success_seed_spread"][combo]["seeds"] == 2
         assert len(report["train_minutes"][combo]) == 2 and all(m > 0 for m in report["train_minutes"][combo])
+        minutes = report["policy_minutes"][combo]  # train + export + its evaluation, per seed
+        assert len(minutes) == 2 and all(m >= t for m, t in zip(minutes, report["train_minutes"][combo]))
         latency = report["success_at_latency"][combo]
         assert latency["latency_ms"] > 0 and latency["at_latency"]["n"] == latency["zero_latency"]["n"] == 4
     assert all("n=" in e["text"] for e in report["ranking"]["explanation"])
@@ -105,6 +108,15 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     assert {"mean_success", "heatmaps", "marginals", "outcomes", "robustness", "pose_recovery"} <= set(report["figures"])
     assert {k: sum(v.values()) for k, v in report["outcomes_by_combo"].items()} == report["trials_by_combo"]
     assert report["pose_recovery"]["gelsight+evetac"]["poses"] == 18
+    assert report["targets"]["full_sensor_ge_0_6_within_20_min"] in (True, False)
+    with sessions() as session:  # every simulated trial says how its stroke met the strip (the weak-strike diagnosis)
+        strokes = [r.events.get("stroke") for r in session.query(TrialRow).filter(TrialRow.status == "complete")]
+    assert strokes and all(s is not None and "heat_fraction" in s for s in strokes)
+    assert recorded_demo_count(sessions, "study-tiny") == 3  # what `--demos-from tiny` trains another study on
+    missing = subprocess.run(
+        study_cmd(data_dir, "--name", "other", "--demos-from", "nope"), env=env, capture_output=True, text=True
+    )
+    assert missing.returncode == 2 and "'study-nope' has no recorded demos" in missing.stderr
     printed = subprocess.run(
         study_cmd(data_dir, "--json")[:3] + ["study", "report", "--plan", "tiny", "--data-dir", str(data_dir), "--json"],
         env=env,
@@ -124,6 +136,7 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
         "success_by_seed",
         "success_at_latency",
         "train_minutes",
+        "policy_minutes",
     } <= set(last)
 
 

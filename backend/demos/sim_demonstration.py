@@ -119,6 +119,7 @@ def record_sim_demonstration(
             "first_contact_t_s": result.first_contact_t_s,
             "ignition_t_s": result.ignition_t_s,
             "break_t_s": result.break_t_s,
+            "stroke": result.stroke,
         },
         frame_counts=dict(writer.frame_counts),
         status="complete",

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from tactilab.policy.model.presets import get_preset
 from tactilab.robot.sim.cell import THESIS_POSES, MatchPose
 
 THESIS_COMBINATIONS = (
@@ -66,10 +67,14 @@ class StudyPlan:
     latency_eval: bool = True
     """Run the evaluation trials of the seed-0 policy again with its own measured inference
     latency (the chunk arrives that late, its first points skipped), beside zero latency."""
+    dataset: str | None = None
+    """Train on this recorded dataset (e.g. ``study-<other study>``: compare recipes on the same
+    demonstrations) instead of collecting ``study-<name>``; None: collect."""
 
     def __post_init__(self):
         if int(self.seeds) != self.seeds or not 1 <= self.seeds <= 16:
             raise ValueError(f"seeds must be an integer 1..16, got {self.seeds!r}")
+        get_preset(self.preset)  # unknown preset → ValueError naming the known ones
 
     def as_dict(self) -> dict:
         return {
@@ -92,6 +97,7 @@ class StudyPlan:
             "head": self.head,
             "latency_eval": self.latency_eval,
             "exporter": self.exporter,
+            "dataset": self.dataset,
         }
 
     def train_overrides(self) -> dict:

@@ -40,6 +40,10 @@ def _rows_cache(sessions: sessionmaker, study: str):
     return rows_of
 
 
+POLICY_MINUTES_TARGET = 20.0
+"""Minutes from the built datasets to an evaluated full-sensor policy (train + export + 360 trials)."""
+
+
 def _ranking(values: dict[str, float | None]) -> list[str]:
     return [k for k, v in sorted(values.items(), key=lambda kv: -(kv[1] if kv[1] is not None else -1.0))]
 
@@ -88,7 +92,7 @@ def build_report(
                 measured_rank, success_by_combo, n_by_combo, outcomes, figures.THESIS_MEAN_SUCCESS, stats["success_by_seed"]
             ),
         },
-        "targets": _targets(success_by_combo, full),
+        "targets": _targets(success_by_combo, full, stats),
         "pose_recovery": {
             figures.combination_key(s): _offdiag(stages.get(ComboStages.of(s).pose_recovery, {}).get("similarity"))
             for s in plan.combinations
@@ -129,9 +133,14 @@ def _per_combination(plan: StudyPlan, seeds: int, stages: dict, rows_of) -> dict
     return out
 
 
-def _targets(success_by_combo: dict, full: str) -> dict:
+def _targets(success_by_combo: dict, full: str, stats: dict) -> dict:
     vision_only = success_by_combo.get("realsense")
+    seed_rates, seed_minutes = stats["success_by_seed"].get(full) or [], stats["policy_minutes"].get(full) or []
+    fast = None
+    if seed_rates and all(r is not None for r in seed_rates) and all(m is not None for m in seed_minutes):
+        fast = sum(seed_rates) / len(seed_rates) >= 0.6 and max(seed_minutes) <= POLICY_MINUTES_TARGET
     return {
+        "full_sensor_ge_0_6_within_20_min": fast,
         "full_sensor_success_ge_0_6": (success_by_combo.get(full) or 0.0) >= 0.6 if full in success_by_combo else None,
         "tactile_beats_vision_only": (
             all((v or 0.0) > vision_only for k, v in success_by_combo.items() if k != "realsense")

@@ -162,6 +162,8 @@ def _run_stages(
     def collect_stage(_st):
         from tactilab.backend.demos.collection import collect
 
+        if plan.dataset:
+            return {"dataset": study.dataset, "recorded": 0, "total": recorded_demo_count(sessions, study.dataset)}
         summary = collect(data_dir, sessions, study.dataset, plan.collection_plan, resume=True, workers=plan.workers)
         return {"dataset": study.dataset, "recorded": summary["recorded"], "total": summary["total"]}
 
@@ -188,7 +190,7 @@ class _StudyRun:
     ):
         self.data_dir, self.sessions, self.plan, self.name = data_dir, sessions, plan, name
         self.state, self.progress, self.database_url = state, progress, database_url
-        self.dataset = f"study-{name}"
+        self.dataset = plan.dataset or f"study-{name}"
 
     def combination(self, sensors: tuple[str, ...], seed: int) -> None:
         keys = ComboStages.of(sensors, seed)
@@ -305,6 +307,23 @@ def _pose_recovery(export_dir: str) -> dict:
 
     result = collect_pose_latents(export_dir, seed=0)
     return {"labels": result.labels, "similarity": result.similarity.round(4).tolist()}
+
+
+def recorded_demo_count(sessions: sessionmaker, dataset: str) -> int:
+    """How many kept demos ``dataset`` holds (ValueError naming it when it has none)."""
+    from sqlalchemy import func
+
+    from tactilab.backend.storage.models import DatasetRow, DemoRow, DemoStatus
+
+    with sessions() as session:
+        n = session.scalar(
+            select(func.count(DemoRow.id))
+            .join(DatasetRow)
+            .where(DatasetRow.name == dataset, DemoRow.status == DemoStatus.COMPLETE.value)
+        )
+    if not n:
+        raise ValueError(f"dataset {dataset!r} has no recorded demos: record it first (or leave out --demos-from)")
+    return n
 
 
 def _chosen_combinations(plan: StudyPlan, only: tuple[str, ...] | None) -> tuple[tuple[str, ...], ...]:

@@ -1,7 +1,8 @@
 """The study's success figures with their uncertainty: per combination the pooled rate over
 every training seed with its Wilson 95 % interval, the rate of each seed, their mean and
-spread, success at the policy's own inference latency beside zero latency, and the minutes
-each training took."""
+spread, success at the policy's own inference latency beside zero latency, the minutes
+each training took, and the minutes from the datasets to an evaluated policy (train + export +
+its 360 evaluation trials: the time a researcher waits for one result)."""
 
 from __future__ import annotations
 
@@ -27,8 +28,8 @@ def _wins(rows) -> tuple[int, int]:
 
 def seed_statistics(plan: StudyPlan, seeds: int, stages: dict, rows_of: Rows) -> dict:
     """Report keys ``seeds``, ``success_ci95``, ``success_by_seed``, ``success_seed_spread``,
-    ``success_pooled``, ``success_at_latency`` and ``train_minutes`` (per combination key)."""
-    ci95, by_seed, spread, pooled, at_latency, minutes = {}, {}, {}, {}, {}, {}
+    ``success_pooled``, ``success_at_latency``, ``train_minutes`` and ``policy_minutes`` (per combination key)."""
+    ci95, by_seed, spread, pooled, at_latency, minutes, policy_minutes = {}, {}, {}, {}, {}, {}, {}
     for sensors in plan.combinations:
         key = figures.combination_key(sensors)
         per_seed = [ComboStages.of(sensors, s) for s in range(seeds)]
@@ -39,6 +40,7 @@ def seed_statistics(plan: StudyPlan, seeds: int, stages: dict, rows_of: Rows) ->
         by_seed[key] = [rate_with_interval(w, k)["rate"] for w, k in counts]
         spread[key] = seed_spread(by_seed[key])
         minutes[key] = [stages.get(k.train, {}).get("minutes") if stages.get(k.train, {}).get("done") else None for k in per_seed]
+        policy_minutes[key] = [_policy_minutes(k, stages) for k in per_seed]
         at_latency[key] = _at_latency(per_seed[0], stages, rows_of)
     return {
         "seeds": seeds,
@@ -48,7 +50,16 @@ def seed_statistics(plan: StudyPlan, seeds: int, stages: dict, rows_of: Rows) ->
         "success_pooled": pooled,
         "success_at_latency": at_latency,
         "train_minutes": minutes,
+        "policy_minutes": policy_minutes,
     }
+
+
+def _policy_minutes(keys: ComboStages, stages: dict) -> float | None:
+    """Train + export + evaluation minutes of one seed's policy (None until all three are done)."""
+    parts = [stages.get(k, {}) for k in (keys.train, keys.export, keys.eval)]
+    if not all(p.get("done") for p in parts):
+        return None
+    return round(sum(float(p.get("minutes") or 0.0) for p in parts), 2)
 
 
 def _at_latency(keys: ComboStages, stages: dict, rows_of: Rows) -> dict | None:

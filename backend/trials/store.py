@@ -139,7 +139,9 @@ def finish_trial(sessions: sessionmaker, trial_id: int, summary: dict, artifact_
             row.success = bool(summary["success"]) if decided else None
         row.true_coverage_mm = summary.get("true_coverage_mm")
         row.true_angle_deg = summary.get("true_angle_deg")
-        row.events = {k: summary.get(k) for k in ("first_contact_t_s", "ignition_t_s", "break_t_s", "end_t_s", "safety_reason")}
+        row.events = {
+            k: summary.get(k) for k in ("first_contact_t_s", "ignition_t_s", "break_t_s", "end_t_s", "safety_reason", "stroke")
+        }
         row.timing = {
             "median_ms": summary.get("median_timing_ms", {}),
             "inferences": summary.get("inferences"),

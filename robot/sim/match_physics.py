@@ -88,6 +88,16 @@ class MatchEvents:
     window_slide_m: float = 0.0
     """Distance slid on the strip inside the ignition force/speed window."""
     max_normal_force_n: float = 0.0
+    strip_contact_s: float = 0.0
+    """Time the head touched the strip; split below into why it did not heat the head."""
+    strip_light_s: float = 0.0
+    """… pressing below ``ignition_force_min_n`` (polishing)."""
+    strip_heavy_s: float = 0.0
+    """… pressing above ``ignition_force_max_n`` (digging in)."""
+    strip_slow_s: float = 0.0
+    """… force in the window but sliding slower than ``ignition_speed_min_m_per_s``."""
+    heat_fraction: float = 0.0
+    """Friction work in the window as a fraction of this match's ignition work (1 = lit)."""
     slip_rad: float = 0.0
     """Accumulated in-hand rotation from slip (signed)."""
 
@@ -231,13 +241,26 @@ class MatchPhysics:
         if normal_n > 0.05:
             if on_strip:
                 ev.strip_slide_m += speed_m_per_s * dt_s
+                self._record_strip_window(dt_s, normal_n, speed_m_per_s)
             else:
                 ev.off_strip_slide_m += speed_m_per_s * dt_s
+
+    def _record_strip_window(self, dt_s: float, normal_n: float, speed_m_per_s: float) -> None:
+        """Where the strip contact fell relative to the ignition window: the weak-strike diagnosis."""
+        ev, p = self.events, self.params
+        ev.strip_contact_s += dt_s
+        if normal_n < p.ignition_force_min_n:
+            ev.strip_light_s += dt_s
+        elif normal_n > p.ignition_force_max_n:
+            ev.strip_heavy_s += dt_s
+        elif speed_m_per_s < p.ignition_speed_min_m_per_s:
+            ev.strip_slow_s += dt_s
 
     def _heat_towards_ignition(self, t_s: float, dt_s: float, mu: float, normal_n: float, speed_m_per_s: float) -> None:
         """Friction work inside the ignition window heats the head; enough of it lights the match."""
         self.events.window_slide_m += speed_m_per_s * dt_s
         self.heat_j += mu * normal_n * speed_m_per_s * dt_s
+        self.events.heat_fraction = self.heat_j / self.ignition_work_j
         if self.heat_j >= self.ignition_work_j:
             self.lit = True
             self.events.ignition_t_s = t_s

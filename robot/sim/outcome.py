@@ -36,6 +36,8 @@ class TrialResult:
     break_t_s: float | None
     end_t_s: float
     safety_reason: str | None = None
+    stroke: dict | None = None
+    """How the head met the strip (:func:`stroke_summary`); None where nothing measured it (hardware)."""
 
     @property
     def success(self) -> bool:
@@ -50,6 +52,7 @@ class TrialResult:
             "break_t_s": self.break_t_s,
             "end_t_s": self.end_t_s,
             "safety_reason": self.safety_reason,
+            "stroke": self.stroke,
         }
 
 
@@ -76,6 +79,7 @@ def classify(events: MatchEvents, end_t_s: float, finished: bool, safety_reason:
     else:
         outcome = Outcome.WEAK_STRIKE
     return TrialResult(
+        stroke=stroke_summary(events),
         outcome=outcome,
         first_contact_t_s=events.first_contact_t_s,
         ignition_t_s=events.ignition_t_s,
@@ -83,3 +87,26 @@ def classify(events: MatchEvents, end_t_s: float, finished: bool, safety_reason:
         end_t_s=end_t_s,
         safety_reason=safety_reason,
     )
+
+
+def stroke_summary(events: MatchEvents) -> dict:
+    """The stroke in the units a researcher reads it: strip slide (mm), peak normal force (N),
+    strip-contact time (s) and the share of it below the force window (``light``), above it
+    (``heavy``) or in it but too slow (``slow``), and the heat reached (fraction of the match's
+    ignition work). A weak strike with a large ``light`` share pressed too softly; a large
+    ``slow`` share slid too slowly; neither: the stroke was too short."""
+    contact = events.strip_contact_s
+
+    def share(seconds: float) -> float | None:
+        return round(seconds / contact, 3) if contact > 0 else None
+
+    return {
+        "strip_slide_mm": round(1e3 * events.strip_slide_m, 2),
+        "window_slide_mm": round(1e3 * events.window_slide_m, 2),
+        "max_normal_force_n": round(events.max_normal_force_n, 3),
+        "strip_contact_s": round(contact, 3),
+        "light_share": share(events.strip_light_s),
+        "heavy_share": share(events.strip_heavy_s),
+        "slow_share": share(events.strip_slow_s),
+        "heat_fraction": round(events.heat_fraction, 3),
+    }
