@@ -430,3 +430,28 @@ def test_ranking_with_overlapping_seeds_is_within_noise():
     by_seed["realsense+evetac"] = [0.55, 0.58]
     (pair,) = explain_ranking(list(outcomes), success, trials, outcomes, {}, by_seed)
     assert pair["seeds_agree"] and not pair["within_noise"]
+
+
+def test_weak_strike_causes_and_stroke_profile():
+    """A weak strike is named by what most of its strip contact lacked; the profile counts them."""
+    from tactilab.backend.analysis.strokes import stroke_profile, weak_strike_cause
+
+    light = {"strip_contact_s": 1.0, "light_share": 0.7, "slow_share": 0.2, "heat_fraction": 0.1, "strip_slide_mm": 30.0}
+    slow = {"strip_contact_s": 1.0, "light_share": 0.1, "slow_share": 0.8, "heat_fraction": 0.3, "strip_slide_mm": 20.0}
+    short = {"strip_contact_s": 0.2, "light_share": 0.2, "slow_share": 0.3, "heat_fraction": 0.6, "strip_slide_mm": 10.0}
+    lit = {"strip_contact_s": 1.2, "light_share": 0.05, "slow_share": 0.6, "heat_fraction": 1.0, "strip_slide_mm": 60.0}
+    assert [weak_strike_cause(s) for s in (light, slow, short)] == ["light", "slow", "short"]
+    records = [("weak_strike", light), ("weak_strike", slow), ("weak_strike", short), ("lit", lit), ("no_contact", None)]
+    profile = stroke_profile(records)
+    assert profile["n"] == 4 and profile["weak_strikes"] == 3
+    assert profile["weak_causes"] == {"light": 1, "slow": 1, "short": 1}
+    assert profile["median_lit"]["strip_slide_mm"] == 60.0 and profile["median_weak"]["strip_slide_mm"] == 20.0
+    assert profile["median"]["heat_fraction"] == 0.45  # over the four that touched the strip
+    assert stroke_profile([]) == {
+        "n": 0,
+        "median": None,
+        "median_lit": None,
+        "median_weak": None,
+        "weak_strikes": 0,
+        "weak_causes": {"light": 0, "slow": 0, "short": 0},
+    }

@@ -112,6 +112,8 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     with sessions() as session:  # every simulated trial says how its stroke met the strip (the weak-strike diagnosis)
         strokes = [r.events.get("stroke") for r in session.query(TrialRow).filter(TrialRow.status == "complete")]
     assert strokes and all(s is not None and "heat_fraction" in s for s in strokes)
+    assert set(report["strokes"]) == {"demos", "gelsight+evetac", "realsense"}
+    assert report["strokes"]["demos"]["n"] == 3 and report["strokes"]["realsense"]["n"] == 8
     assert recorded_demo_count(sessions, "study-tiny") == 3  # what `--demos-from tiny` trains another study on
     missing = subprocess.run(
         study_cmd(data_dir, "--name", "other", "--demos-from", "nope"), env=env, capture_output=True, text=True

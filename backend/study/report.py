@@ -10,7 +10,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
 from tactilab.backend.analysis.intervals import rate_with_interval
-from tactilab.backend.storage.models import TrialRow
+from tactilab.backend.analysis.strokes import stroke_profile
+from tactilab.backend.storage.models import DatasetRow, DemoRow, DemoStatus, TrialRow
 from tactilab.backend.study.explain import explain_ranking
 from tactilab.backend.study.plan import StudyPlan
 from tactilab.backend.study.stages import ComboStages
@@ -98,6 +99,13 @@ def build_report(
             for s in plan.combinations
         },
     }
+    report["strokes"] = {
+        "demos": _demo_strokes(sessions, plan.dataset or f"study-{name}"),
+        **{
+            k: stroke_profile((r.outcome, (r.events or {}).get("stroke")) for r in rows)
+            for k, rows in combos["eval_rows"].items()
+        },
+    }
     report["responsiveness"] = _responsiveness(data_dir, sessions, combos["eval_rows"].get(full, []), with_figures)
     if with_figures:
         report["figures"] = _report_figures(plan, stages, stats, eval_records, outcomes, robustness)
@@ -171,6 +179,15 @@ def _report_figures(plan: StudyPlan, stages: dict, stats: dict, eval_records: di
             if (st := stages.get(ComboStages.of(s).pose_recovery, {})).get("similarity")
         },
     }
+
+
+def _demo_strokes(sessions: sessionmaker, dataset: str) -> dict:
+    """Stroke profile of the dataset's complete demos: the demonstrator's strokes, to hold a policy's against."""
+    with sessions() as session:
+        demos = session.scalars(
+            select(DemoRow).join(DatasetRow).where(DatasetRow.name == dataset, DemoRow.status == DemoStatus.COMPLETE.value)
+        ).all()
+        return stroke_profile((d.outcome, (d.events or {}).get("stroke")) for d in demos)
 
 
 def _outcome_counts(rows: list[TrialRow]) -> dict[str, int]:
