@@ -156,7 +156,7 @@ def add_study_commands(sub) -> None:
     )
     study.add_argument(
         "--encoder",
-        choices=["resnet18", "light"],
+        choices=["resnet18", "light", "light-keypoints"],
         default=None,
         help="image encoders of every policy: one ResNet18 per sensor or the light modality stems (default: the preset's)",
     )

@@ -103,11 +103,12 @@ def test_flow_loss_falls_and_few_steps_sample_the_demonstrated_chunk():
 
 @pytest.fixture(scope="module")
 def flow_export(tmp_path_factory):
-    """A tiny policy with the flow head and the light modality stems, exported once."""
+    """A tiny policy with the flow head and the light modality stems (with keypoint pooling on GelSight and
+    RealSense, plain on Evetac), exported once."""
     from tactilab.policy.export.onnx_export import export_policy
     from tactilab.policy.export.untrained import TINY, sim_normalizers, tiny_policy, torch_threads
 
-    preset = TINY.replace(name="tiny-light-flow", encoder="light", head="flow")
+    preset = TINY.replace(name="tiny-light-flow", encoder="light-keypoints", head="flow")
     out = tmp_path_factory.mktemp("flow") / "light-flow"
     with torch_threads(1):
         return out, export_policy(tiny_policy(preset=preset), sim_normalizers(), out, exporter="torchscript")
@@ -120,9 +121,20 @@ def test_light_stems_cost_a_fraction_of_the_resnets():
     assert light.num_parameters("denoiser") == full.num_parameters("denoiser")  # same transformer and condition
 
 
+def test_keypoint_pooling_finds_where_a_channel_fires():
+    from tactilab.policy.model.stems import KEYPOINT_STEM_SPECS, SpatialSoftmax
+
+    x = torch.zeros(2, 2, 5, 7)
+    x[0, 0, 4, 6] = x[0, 1, 0, 0] = x[1, 0, 2, 3] = 60.0  # corners and the centre; channel (1, 1) flat
+    points = SpatialSoftmax()(x).reshape(2, 2, 2)
+    assert torch.allclose(points[0], torch.tensor([[1.0, 1.0], [-1.0, -1.0]]), atol=1e-4)
+    assert torch.allclose(points[1], torch.zeros(2, 2), atol=1e-4)  # centre peak; a flat channel averages to the centre
+    assert [name for name, spec in KEYPOINT_STEM_SPECS.items() if spec.keypoints] == ["gelsight", "realsense"]
+
+
 def test_flow_export_passes_the_parity_gate_for_every_step_count(flow_export):
     export_dir, manifest = flow_export
-    assert manifest["preset"]["head"] == "flow" and manifest["preset"]["encoder"] == "light"
+    assert manifest["preset"]["head"] == "flow" and manifest["preset"]["encoder"] == "light-keypoints"
     assert manifest["sampler"]["key"] == "flow-4"
     assert manifest["samplers"] == ["flow-4", "flow-1", "flow-2", "flow-10"]
     fp32 = manifest["parity"]["fp32"]

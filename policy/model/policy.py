@@ -29,7 +29,7 @@ from tactilab.policy.model.denoiser import NoisePredictionTransformer
 from tactilab.policy.model.presets import PolicyPreset, get_preset
 from tactilab.policy.model.resnet import ResNet18
 from tactilab.policy.model.schedulers import DDIMScheduler, DDPMScheduler, make_scheduler, training_scheduler
-from tactilab.policy.model.stems import STEM_SPECS, LightStem
+from tactilab.policy.model.stems import LightStem, StemSpec, stem_spec
 
 """Image modalities, in the order their latents are concatenated."""
 SENSOR_CHANNELS = {"realsense": 3, "gelsight": 3, "evetac": 1}
@@ -53,15 +53,13 @@ class ImageEncoder(nn.Module):
     ≠ 1 is bilinear interpolation (``align_corners=False``).
     """
 
-    def __init__(self, in_channels: int, latent_dim: int, width: int, image_scale: float = 1.0, stem: str | None = None):
+    def __init__(self, in_channels: int, latent_dim: int, width: int, image_scale: float = 1.0, stem: StemSpec | None = None):
         super().__init__()
         self.image_scale = float(image_scale)
         inv = 1.0 / self.image_scale
         self.pool = int(round(inv)) if self.image_scale < 1.0 and abs(inv - round(inv)) < 1e-9 else 0
         # ``resnet``: the module's name in checkpoints, kept for the light stems too.
-        self.resnet = (
-            ResNet18(in_channels, latent_dim, width) if stem is None else LightStem(in_channels, latent_dim, STEM_SPECS[stem])
-        )
+        self.resnet = ResNet18(in_channels, latent_dim, width) if stem is None else LightStem(in_channels, latent_dim, stem)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.pool:
@@ -84,9 +82,7 @@ class DiffusionPolicy(nn.Module):
         self.sensors = canonical_sensors(sensors)
         self.encoders = nn.ModuleDict(
             {
-                s: ImageEncoder(
-                    SENSOR_CHANNELS[s], p.latent_dim, p.encoder_width, p.image_scale, s if p.encoder == "light" else None
-                )
+                s: ImageEncoder(SENSOR_CHANNELS[s], p.latent_dim, p.encoder_width, p.image_scale, stem_spec(p.encoder, s))
                 for s in self.sensors
             }
         )

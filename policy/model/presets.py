@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 
 SAMPLERS = ("ddpm", "ddim", "flow")
-ENCODERS = ("resnet18", "light")
+ENCODERS = ("resnet18", "light", "light-keypoints")
 HEAD_SAMPLERS = {"ddpm": ("ddpm", "ddim"), "flow": ("flow",)}
 """Action head → the samplers that can draw from it: the ε-prediction diffusion head samples with DDPM
 or DDIM, the flow-matching head (:mod:`.flow`) with Euler steps."""
@@ -37,7 +37,8 @@ class PolicyPreset:
     """Hyperparameters of one diffusion policy (units: steps are downsampled policy steps).
 
     Encoder: ``encoder`` "resnet18" (one ResNet18 per image modality, :mod:`.resnet`, thesis) or
-      "light" (a small stem sized for each sensor's cue, :mod:`.stems`; ``encoder_width`` unused);
+      "light" (a small stem sized for each sensor's cue, :mod:`.stems`; ``encoder_width`` unused) or
+      "light-keypoints" (the same with keypoint pooling on GelSight and RealSense);
       ``encoder_width`` base channels of the ResNet (stages ×1, ×2, ×4, ×8; thesis 64);
       ``image_scale`` resize factor applied inside the model before the encoder (bilinear;
       0.5 on the policy shapes = exact 2×2 average pooling; thesis 1.0);
