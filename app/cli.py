@@ -38,6 +38,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         database_url=args.database_url,
         operator_token=args.token,
         hardware_config=args.hardware_config,
+        stop_port=args.stop_port,
     )
     if args.no_viser:
         settings = dataclasses.replace(settings, viser=False)
@@ -56,8 +57,22 @@ def cmd_serve(args: argparse.Namespace) -> int:
         f"tactilab: operator token in {settings.data_dir / 'operator_token'} (pages on this machine use it automatically)",
         flush=True,
     )
+    app.state.announce = lambda line: print(line, flush=True)
+    # The stop channel's thread gets the GIL within this interval while the event loop is busy
+    # (Python's default is 5 ms, paid once per blocking call the thread makes).
+    sys.setswitchinterval(switch_interval_s())
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="warning", ws_ping_interval=20)
     return 0
+
+
+def switch_interval_s() -> float:
+    """``TACTILAB_SWITCH_INTERVAL_MS`` (for measuring its effect) or :data:`stop_channel.SWITCH_INTERVAL_S`."""
+    import os
+
+    from tactilab.app.stop_channel import SWITCH_INTERVAL_S
+
+    value = os.environ.get("TACTILAB_SWITCH_INTERVAL_MS")
+    return float(value) / 1e3 if value else SWITCH_INTERVAL_S
 
 
 def cmd_sim_run(args: argparse.Namespace) -> int:
@@ -195,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
     serve.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite in the data folder)")
     serve.add_argument("--token", default=None, help="operator token (default: generated into <data-dir>/operator_token)")
+    serve.add_argument(
+        "--stop-port", type=int, default=None, help="loopback port of the e-stop channel (default: --port + 1, else any free one)"
+    )
     serve.set_defaults(func=cmd_serve)
 
     sim = sub.add_parser("sim", help="the simulated work cell")

@@ -4,9 +4,12 @@ Each figure comes from a ``tactilab serve`` process of its own data folder (SQLi
 simulator, a tiny exported policy):
 
 - ``estop_p99_ms_flood``: ``connections`` connections flood ``GET /api/robot/state`` for
-  ``flood_s``; meanwhile ``estops`` e-stops, spread over the flood, each timed from its
-  send to its reply, which the server sends only once the latch is set (and reset after).
-  The flood runs in a process of its own so the timing client does not wait for it.
+  ``flood_s``; meanwhile ``estops`` e-stops through the stop channel (its own loopback port,
+  ``app/stop_channel.py``, what the dashboard's button posts to), spread over the flood, each
+  timed from its send to its reply, which the server sends only once the latch is set (and
+  reset after). ``estop_p99_ms_flood_api_port``: as many e-stops on the API port
+  (``app/stop_path.py``), alternating with the others under the same flood. The flood runs
+  in a process of its own so the timing client does not wait for it.
 - ``estop_ms_campaign_start``: e-stop 50 ms after a campaign of 18 poses × 200 trials was
   accepted; time until the latch is set and the campaign has ended (robot free, no trial
   ``running``).
@@ -48,29 +51,41 @@ def _flood_worker(port: int, connections: int, duration_s: float, out) -> None:
     out.put(flood(port, "/api/robot/state", connections, duration_s))
 
 
+def _p99(times: list[float]) -> float:
+    ordered = sorted(times)
+    return round(ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))], 2)
+
+
 def measure_flood(server: ServerProcess, connections: int = 64, flood_s: float = 10.0, estops: int = 20) -> dict:
-    """E-stop latency while ``connections`` connections flood the state read."""
+    """E-stop latency while ``connections`` connections flood the state read: ``estops`` through
+    the stop channel (what the dashboard's button uses) and as many on the API port, alternating,
+    so both paths are timed under the same flood."""
     ctx = mp.get_context("spawn")
     out = ctx.Queue()
     proc = ctx.Process(target=_flood_worker, args=(server.port, connections, flood_s, out), daemon=True)
     conn = RawConnection(server.port)
-    conn.call("GET", "/api/health")
+    _, health, _ = conn.call("GET", "/api/health")
+    channel = RawConnection(health["stop_port"])
     proc.start()
     time.sleep(min(1.0, flood_s / 5))  # the flood's connections are open and busy
-    spacing = (flood_s * 0.7) / estops
-    times = []
+    spacing = (flood_s * 0.7) / (2 * estops)
+    times: dict[str, list[float]] = {"channel": [], "api_port": []}
     for _ in range(estops):
-        times.append(timed_estop(conn, server.headers))
-        conn.call("POST", "/api/robot/reset", headers=server.headers)
-        time.sleep(spacing)
+        for path, link in (("channel", channel), ("api_port", conn)):
+            times[path].append(timed_estop(link, server.headers))
+            conn.call("POST", "/api/robot/reset", headers=server.headers)
+            time.sleep(spacing)
     reads = out.get(timeout=flood_s + 60)
     proc.join(10)
     conn.close()
-    times.sort()
+    channel.close()
+    ch, api = sorted(times["channel"]), sorted(times["api_port"])
     return {
-        "estop_p99_ms_flood": round(times[min(len(times) - 1, int(0.99 * len(times)))], 2),
-        "estop_max_ms_flood": round(times[-1], 2),
-        "estop_median_ms_flood": round(times[len(times) // 2], 2),
+        "estop_p99_ms_flood": _p99(ch),
+        "estop_max_ms_flood": round(ch[-1], 2),
+        "estop_median_ms_flood": round(ch[len(ch) // 2], 2),
+        "estop_p99_ms_flood_api_port": _p99(api),
+        "estop_median_ms_flood_api_port": round(api[len(api) // 2], 2),
         "flood_get_p99_ms": reads["p99_ms"],
         "flood_requests": reads["requests"],
         "flood_statuses": reads["statuses"],

@@ -21,6 +21,7 @@ class Accepted(_Out):
 class Health(_Out):
     status: str
     robot_backend: str
+    stop_port: int | None = Field(None, description="loopback port of the stop channel: POST /api/robot/estop there")
 
 
 class EStopState(_Out):

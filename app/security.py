@@ -91,18 +91,28 @@ def may_receive_token(request: Request) -> bool:
 
 def origin_allowed(request: Request) -> bool:
     """No ``Origin`` (not a browser), or one naming this server: its loopback address, or a trusted origin."""
-    origin = request.headers.get("origin")
+    return origin_names_server(request.headers.get("origin"), request.app.state.settings, server_port(request))
+
+
+def origin_names_server(origin: str | None, settings, port: int | None) -> bool:
+    """The rule of :func:`origin_allowed` on plain values (the stop channel has no ``Request``): ``origin``
+    absent, in ``settings.trusted_origins``, or ``http(s)://`` + a loopback name or ``settings.host`` + ``port``."""
     if origin is None:
         return True
     scheme, sep, rest = origin.partition("://")
     if not sep or scheme not in ("http", "https"):
         return False
-    settings = request.app.state.settings
     if origin.rstrip("/") in settings.trusted_origins:
         return True
-    host, port = _split_host(rest.rstrip("/"))
+    host, origin_port = _split_host(rest.rstrip("/"))
     named_host = _is_loopback_name(host) or host == settings.host.lower()
-    return named_host and port is not None and port == server_port(request)
+    return named_host and origin_port is not None and origin_port == port
+
+
+def host_names_loopback(host_header: str, port: int) -> bool:
+    """A ``Host`` header naming a loopback address with ``port`` (what the stop channel accepts: DNS rebinding)."""
+    host, host_port = _split_host(host_header)
+    return _is_loopback_name(host) and host_port == port
 
 
 def require_operator(request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:

@@ -34,7 +34,8 @@ from tactilab.app.security import load_or_create_token
 from tactilab.app.services import Services
 from tactilab.app.settings import Settings
 from tactilab.app.state_read import StateReadMiddleware
-from tactilab.app.stop_path import StopPathMiddleware
+from tactilab.app.stop_channel import StopChannel, stop_host
+from tactilab.app.stop_path import ESTOP_PATH, StopPathMiddleware
 
 ROUTERS = (
     robot,
@@ -65,8 +66,24 @@ def plotly_js_dir() -> Path:
     return Path(plotly.__file__).parent / "package_data"
 
 
+def start_stop_channel(app: FastAPI) -> StopChannel:
+    """The stop channel of ``app`` on its loopback port (:attr:`Settings.stop_port`), started."""
+    settings = app.state.settings
+    channel = StopChannel(app.state.services.runtime, app.state.operator_token, settings, settings.port, stop_host(settings.host))
+    if settings.stop_port is not None:
+        channel.start(settings.stop_port)
+    else:  # the documented default port + 1, else any free one (the bound port is announced)
+        channel.start(settings.port + 1 if 0 < settings.port < 65535 else 0, fallback_to_any=True)
+    return channel
+
+
 @asynccontextmanager
 async def lifespan(app: FastAPI):
+    # First: the e-stop is reachable while the rest starts (recovery, the idle cell).
+    app.state.stop_channel = start_stop_channel(app)
+    announce = getattr(app.state, "announce", None)
+    if announce is not None:
+        announce(f"tactilab: e-stop channel http://{app.state.stop_channel.host}:{app.state.stop_channel.port}{ESTOP_PATH}")
     app.state.services.start()
     # Everything built so far lives as long as the server: keep it out of the collector's
     # full passes, which otherwise stall requests for tens of ms under load.
@@ -76,6 +93,7 @@ async def lifespan(app: FastAPI):
         yield
     finally:
         app.state.services.close()
+        app.state.stop_channel.close()
 
 
 def create_app(settings: Settings | None = None, services: Services | None = None, realtime: bool = True) -> FastAPI:
@@ -86,9 +104,13 @@ def create_app(settings: Settings | None = None, services: Services | None = Non
     app.state.services = services or Services.build(settings, realtime=realtime)
     app.state.operator_token = load_or_create_token(settings.data_dir, settings.operator_token)
 
+    app.state.stop_channel = None
+
     @app.get("/api/health", tags=["robot"], response_model=Health)
     def health() -> dict:
-        return {"status": "ok", "robot_backend": settings.robot_backend}
+        """Liveness, the work-cell backend and the stop channel's port (``POST`` the e-stop there: ``app/stop_channel.py``)."""
+        channel = app.state.stop_channel
+        return {"status": "ok", "robot_backend": settings.robot_backend, "stop_port": channel.port if channel else None}
 
     for module in ROUTERS:
         app.include_router(module.router)

@@ -14,7 +14,8 @@ class Settings:
     Environment variables: ``TACTILAB_DATA_DIR``, ``TACTILAB_HOST``,
     ``TACTILAB_PORT``, ``TACTILAB_VISER_PORT``, ``TACTILAB_ROBOT_BACKEND``,
     ``TACTILAB_DATABASE_URL``, ``TACTILAB_OPERATOR_TOKEN``, ``TACTILAB_HARDWARE_CONFIG``,
-    ``TACTILAB_MAX_IN_FLIGHT``, ``TACTILAB_MAX_BODY_BYTES``, ``TACTILAB_TRUSTED_ORIGINS`` (comma-separated).
+    ``TACTILAB_MAX_IN_FLIGHT``, ``TACTILAB_MAX_BODY_BYTES``, ``TACTILAB_TRUSTED_ORIGINS`` (comma-separated),
+    ``TACTILAB_STOP_PORT``.
     """
 
     data_dir: Path = Path("data")
@@ -41,6 +42,9 @@ class Settings:
     """Largest request body in bytes; a larger one is answered 413 before it is parsed."""
     trusted_origins: tuple[str, ...] = ()
     """Browser origins (``http://host:port``) besides this server's own that may send mutating requests."""
+    stop_port: int | None = None
+    """Loopback port of the stop channel (``app/stop_channel.py``); None: ``port + 1``, or any free
+    port when that one is taken; 0: any free port. The bound port is printed and in ``/api/health``."""
 
     @property
     def resolved_database_url(self) -> str:
@@ -69,13 +73,14 @@ class Settings:
             "max_in_flight": os.environ.get("TACTILAB_MAX_IN_FLIGHT"),
             "max_body_bytes": os.environ.get("TACTILAB_MAX_BODY_BYTES"),
             "trusted_origins": os.environ.get("TACTILAB_TRUSTED_ORIGINS"),
+            "stop_port": os.environ.get("TACTILAB_STOP_PORT"),
         }
         values = {k: v for k, v in env.items() if v is not None}
         values.update({k: v for k, v in overrides.items() if v is not None})
         for key in ("data_dir", "hardware_config"):
             if key in values:
                 values[key] = Path(values[key])
-        for key in ("port", "viser_port", "max_in_flight", "max_body_bytes"):
+        for key in ("port", "viser_port", "max_in_flight", "max_body_bytes", "stop_port"):
             if key in values:
                 values[key] = int(values[key])
         if isinstance(values.get("trusted_origins"), str):

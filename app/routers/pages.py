@@ -28,6 +28,9 @@ def render_page(request: Request, page: str) -> str:
     view = services.live_view
     if view is not None:
         meta.append(f'<meta name="tactilab-viser-port" content="{view.port}">')
+    channel = getattr(request.app.state, "stop_channel", None)
+    if channel is not None and channel.port is not None:  # the e-stop button posts there first (common.js)
+        meta.append(f'<meta name="tactilab-stop-port" content="{channel.port}">')
     if may_receive_token(request):  # loopback client that asked for this server by its loopback address
         meta.append(f'<meta name="tactilab-token" content="{html.escape(request.app.state.operator_token)}">')
     return text.replace("<head>", "<head>\n" + "\n".join(meta), 1)

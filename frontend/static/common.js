@@ -169,6 +169,26 @@ export async function api(method, path, body, { quiet = false } = {}) {
 export const get = (path, opts) => api("GET", path, undefined, opts);
 export const post = (path, body, opts) => api("POST", path, body, opts);
 
+// The e-stop goes to the stop channel first: a thread of the server on a loopback port of its
+// own (app/stop_channel.py) that no flood of API requests can delay. When the page has no
+// stop port, or the channel cannot be reached or refuses (another machine's browser, a missing
+// token), the API route answers instead and shows its error as any call does.
+const STOP_CHANNEL_TIMEOUT_MS = 1500;
+
+export async function sendEstop() {
+  const port = meta("tactilab-stop-port");
+  if (port && token()) {
+    const ctrl = new AbortController();
+    const timer = setTimeout(() => ctrl.abort(), STOP_CHANNEL_TIMEOUT_MS);
+    try {
+      const res = await fetch(`${location.protocol}//${location.hostname}:${port}/api/robot/estop`,
+        { method: "POST", headers: { Authorization: `Bearer ${token()}` }, cache: "no-store", signal: ctrl.signal });
+      if (res.ok) return await res.json();
+    } catch { /* unreachable: the API route below */ } finally { clearTimeout(timer); }
+  }
+  return post("/api/robot/estop");
+}
+
 /** Wrap an async handler: API errors are already shown; anything else is shown too. */
 export function guard(fn) {
   return async (...args) => {
@@ -263,7 +283,7 @@ function header() {
   const estop = h("button", { type: "button", id: "estop-btn", class: "estop", title: "stop the robot now (latched)" }, "E-STOP");
   estop.addEventListener("click", guard(async () => {
     estop.classList.add("pressed");
-    try { applyActivityFromStatus(await post("/api/robot/estop")); } finally { estop.classList.remove("pressed"); }
+    try { applyActivityFromStatus(await sendEstop()); } finally { estop.classList.remove("pressed"); }
   }));
   return h("header", { class: "topbar", id: "topbar" },
     h("a", { class: "brand", href: "/live" }, "tactilab"), nav, act, jobs, h("div", { class: "spacer" }), tokenBtn,
