@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 sync_api = pytest.importorskip("playwright.sync_api")
-from web_server import WebServer, running_server  # noqa: E402
+from web_server import WebServer, free_port, running_server  # noqa: E402
 
 CHROMIUM = "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).parent / "artifacts"
@@ -173,13 +173,26 @@ def test_live_streams_all_three_sensors_and_estop_latches_and_resets(server, con
     assert page.locator("#viser-frame").count() == 0
     expect(page.locator("nav a")).to_have_count(7)  # the six pages of the issue + Study
 
+    channel = server.app.state.stop_channel
+    served = channel.served
     page.click("#estop-btn")
     expect(page.locator("#estop-state")).to_contain_text("E-STOP LATCHED")
     expect(page.locator("#topbar")).to_have_class(re.compile(r"\blatched\b"))
     expect(page.locator("#reset-btn")).to_be_visible()
     expect(page.locator('#state dd[data-field="mode"]')).to_have_text("stopped")
     assert server.services.runtime.estopped
+    assert channel.served == served + 1  # the button went to the stop channel (CORS preflight granted)
     tab.screenshot("live")
+
+    page.click("#reset-btn")
+    expect(page.locator("#reset-btn")).to_be_hidden()
+    # the stop channel unreachable: the button falls back to the API route
+    closed = free_port()  # nothing listens there (a port Chromium does not block as unsafe)
+    tab.allow(r"ERR_CONNECTION_REFUSED|Failed to fetch", rf":{closed}/api/robot/estop$")
+    page.evaluate(f"document.querySelector('meta[name=tactilab-stop-port]').setAttribute('content', '{closed}')")
+    page.click("#estop-btn")
+    expect(page.locator("#estop-state")).to_contain_text("E-STOP LATCHED")
+    assert server.services.runtime.estopped and channel.served == served + 1
 
     page.click("#reset-btn")
     expect(page.locator("#reset-btn")).to_be_hidden()

@@ -37,7 +37,10 @@ def test_serve_starts_on_loopback_and_reports_health(tmp_path):
                 assert proc.poll() is None, proc.stdout.read()
                 assert time.monotonic() < deadline, "server did not come up"
                 time.sleep(0.2)
-        assert response.json() == {"status": "ok", "robot_backend": "sim"}
+        health = response.json()
+        assert {k: health[k] for k in ("status", "robot_backend")} == {"status": "ok", "robot_backend": "sim"}
+        stop_port = health["stop_port"]  # the stop channel: port + 1 unless that was taken
+        assert stop_port and stop_port not in (port, viser_port)
         backends = httpx.get(f"http://127.0.0.1:{port}/api/robot/backends", timeout=2).json()
         assert "sim" in backends
         page = httpx.get(f"http://127.0.0.1:{port}/", timeout=5, follow_redirects=True)
@@ -50,3 +53,4 @@ def test_serve_starts_on_loopback_and_reports_health(tmp_path):
         output, _ = proc.communicate(timeout=10)
     assert f"dashboard http://127.0.0.1:{port}/live" in output
     assert f"127.0.0.1:{port}" in output
+    assert f"e-stop channel http://127.0.0.1:{stop_port}/api/robot/estop" in output
