@@ -29,8 +29,9 @@ CAPACITY_RATES = (50.0, 100.0, 150.0, 200.0, 300.0, 400.0)
 
 
 async def _load(base: str, token: str, trial_ids: list[int], rate_hz: float, duration_s: float) -> dict:
-    import httpx
     import websockets
+
+    from tactilab.app.bench_http import HttpPool
 
     headers = {"Authorization": f"Bearer {token}"}
     lat = {"get_state": [], "post_outcome": []}
@@ -49,54 +50,53 @@ async def _load(base: str, token: str, trial_ids: list[int], rate_hz: float, dur
                 except asyncio.TimeoutError:
                     continue
 
-    limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
-    async with httpx.AsyncClient(base_url=base, limits=limits, timeout=10.0) as client:
-        watchers = [asyncio.create_task(watch(s)) for s in SENSORS]
-        await asyncio.sleep(1.0)  # streams connected and flowing
-        # Open the pool's connections before timing: connection set-up is not what is measured.
-        await asyncio.gather(*(client.get("/api/robot/state") for _ in range(32)))
-        start_frames = dict(frames)
+    # A raw HTTP/1.1 client (``bench_http``): with httpx the load generator's own event loop,
+    # sharing the 2 cores with the server, stalled for hundreds of ms and timed itself.
+    client = HttpPool(int(base.rsplit(":", 1)[1]))
+    watchers = [asyncio.create_task(watch(s)) for s in SENSORS]
+    await asyncio.sleep(1.0)  # streams connected and flowing
+    # Open the pool's connections before timing: connection set-up is not what is measured.
+    await client.warm(32, "/api/robot/state")
+    start_frames = dict(frames)
 
-        async def one(k: int) -> None:
-            t0 = time.perf_counter()
-            if k % 2 == 0:
-                kind = "get_state"
-                r = await client.get("/api/robot/state")
-            else:
-                kind = "post_outcome"
-                tid = trial_ids[(k // 2) % len(trial_ids)]
-                note = f"bench-{k}"
-                r = await client.post(
-                    f"/api/trials/{tid}/outcome",
-                    json={"outcome": "success" if k % 3 else "weak_strike", "note": note},
-                    headers=headers,
-                )
-                if r.status_code == 200:
-                    acked.append((tid, r.json()["logged"]["id"], note))
-            if r.status_code == 200:
-                lat[kind].append((time.perf_counter() - t0) * 1e3)
-            elif r.status_code == 503:  # shed: answered at once, counted apart from errors
-                shed[kind] += 1
-            else:
-                errors[kind] += 1
+    async def one(k: int) -> None:
+        t0 = time.perf_counter()
+        if k % 2 == 0:
+            kind = "get_state"
+            status, _ = await client.call("GET", "/api/robot/state")
+        else:
+            kind = "post_outcome"
+            tid = trial_ids[(k // 2) % len(trial_ids)]
+            note = f"bench-{k}"
+            outcome = {"outcome": "success" if k % 3 else "weak_strike", "note": note}
+            status, body = await client.call("POST", f"/api/trials/{tid}/outcome", outcome, headers)
+            if status == 200:
+                acked.append((tid, body["logged"]["id"], note))
+        if status == 200:
+            lat[kind].append((time.perf_counter() - t0) * 1e3)
+        elif status == 503:  # shed: answered at once, counted apart from errors
+            shed[kind] += 1
+        else:
+            errors[kind] += 1
 
-        tasks = []
-        t_start = time.perf_counter()
-        n = int(rate_hz * duration_s)
-        for k in range(n):
-            delay = t_start + k / rate_hz - time.perf_counter()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            tasks.append(asyncio.create_task(one(k)))
-        await asyncio.gather(*tasks)
-        elapsed = time.perf_counter() - t_start
-        fps = {s: (frames[s] - start_frames[s]) / elapsed for s in SENSORS}
-        stop.set()
-        await asyncio.gather(*watchers, return_exceptions=True)
-        logged = set()
-        for tid in {a[0] for a in acked}:
-            r = await client.get(f"/api/trials/{tid}/outcomes")
-            logged |= {(tid, e["id"], e["note"]) for e in r.json()} if r.status_code == 200 else set()
+    tasks = []
+    t_start = time.perf_counter()
+    n = int(rate_hz * duration_s)
+    for k in range(n):
+        delay = t_start + k / rate_hz - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        tasks.append(asyncio.create_task(one(k)))
+    await asyncio.gather(*tasks)
+    elapsed = time.perf_counter() - t_start
+    fps = {s: (frames[s] - start_frames[s]) / elapsed for s in SENSORS}
+    stop.set()
+    await asyncio.gather(*watchers, return_exceptions=True)
+    logged = set()
+    for tid in {a[0] for a in acked}:
+        status, entries = await client.call("GET", f"/api/trials/{tid}/outcomes")
+        logged |= {(tid, e["id"], e["note"]) for e in entries} if status == 200 else set()
+    client.close()
     lost = sum(1 for a in acked if a not in logged)
     return {
         "lat": lat,

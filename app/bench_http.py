@@ -2,6 +2,7 @@
 steal the CPU the server is measured on (httpx costs several times more per request).
 
 :class:`RawConnection` is one blocking keep-alive connection (timed e-stops, checks);
+:class:`HttpPool` asyncio keep-alive connections opened on demand (``bench api``'s open-loop load);
 :func:`flood` runs ``connections`` asyncio connections sending one request after another.
 """
 
@@ -65,6 +66,45 @@ class RawConnection:
 
     def close(self) -> None:
         self.sock.close()
+
+
+class HttpPool:
+    """Keep-alive asyncio connections to ``127.0.0.1:port``; a request takes an idle one or opens
+    another, so an open-loop load never waits for a connection of its own making."""
+
+    def __init__(self, port: int):
+        self.port = port
+        self.host = f"127.0.0.1:{port}"
+        self._idle: list[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = []
+        self._all: list[asyncio.StreamWriter] = []
+
+    async def call(self, method: str, path: str, payload=None, headers: dict | None = None) -> tuple[int, dict | list | None]:
+        """One request; ``(status, decoded JSON body or None)``."""
+        if self._idle:
+            reader, writer = self._idle.pop()
+        else:
+            reader, writer = await asyncio.open_connection("127.0.0.1", self.port)
+            writer.get_extra_info("socket").setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._all.append(writer)
+        body = b"" if payload is None else json.dumps(payload).encode()
+        hdrs = dict(headers or {}) | ({"Content-Type": "application/json"} if payload is not None else {})
+        writer.write(request_bytes(method, path, self.host, body, hdrs))
+        head = await reader.readuntil(b"\r\n\r\n")
+        status, length, reply_headers = _parse_head(head[:-4])
+        data = await reader.readexactly(length)
+        if reply_headers.get("connection", "").lower() == "close":
+            writer.close()
+        else:
+            self._idle.append((reader, writer))
+        return status, (json.loads(data) if data else None)
+
+    async def warm(self, connections: int, path: str) -> None:
+        """Open ``connections`` connections (with one ``GET path`` each) before anything is timed."""
+        await asyncio.gather(*(self.call("GET", path) for _ in range(connections)))
+
+    def close(self) -> None:
+        for writer in self._all:
+            writer.close()
 
 
 async def _one_connection(port: int, request: bytes, until: float, latencies_ms: list, statuses: dict) -> None:
