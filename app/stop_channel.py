@@ -13,7 +13,7 @@ The thread answers one route and nothing else; everything a client can send is b
 - ``POST /api/robot/estop``: ``Host`` must name a loopback address with this port (DNS
   rebinding), ``Origin``, when a browser sends one, the dashboard's origin (403 otherwise),
   then the operator token (401). Then :meth:`CellSupervisor.latch` — robot to ``STOPPED``,
-  latch in memory, latch file renamed into place — and only then the reply: 200 with the
+  latch in memory, latch record written (one in-place write) — and only then the reply: 200 with the
   status JSON; the activity ends on a thread of its own afterwards.
 - ``OPTIONS`` (the CORS preflight of the dashboard's ``fetch``): granted to the dashboard's
   origins only.
@@ -149,6 +149,8 @@ class StopChannel:
         self._wake_r, self._wake_w = socket.socketpair()
         self._closing = False
         self._thread: threading.Thread | None = None
+        self._to_end = None
+        """The activity the last e-stop interrupted, ended once its reply is sent."""
 
     # --- lifecycle ---------------------------------------------------------------------------
     def start(self, port: int = 0, fallback_to_any: bool = False) -> int:
@@ -271,7 +273,10 @@ class StopChannel:
         conn.head_started = time.monotonic() if conn.buf else None
         close = request.headers.get("connection", "").lower() == "close"
         status, payload, headers = self.answer(request)
-        return self._send(conn, _response(status, payload, headers, close), close) and not close
+        kept = self._send(conn, _response(status, payload, headers, close), close) and not close
+        if status == 200:  # after the reply: ending a recording joins threads and writes the database
+            self.runtime.end_activity_soon(self._to_end)
+        return kept
 
     def _send(self, conn: _Conn, data: bytes, close: bool) -> bool:
         """Send a reply without blocking; a client whose buffer is full loses the connection. True if kept."""
@@ -302,11 +307,9 @@ class StopChannel:
         if not self._token_ok(request.headers.get("authorization", "")):
             detail = {"detail": "operator token required: Authorization: Bearer <token>"}
             return 401, detail, cors | {"WWW-Authenticate": "Bearer"}
-        activity = self.runtime.latch("operator e-stop")
+        self._to_end = self.runtime.latch("operator e-stop")
         self.served += 1
-        status = self.runtime.status()
-        self.runtime.end_activity_soon(activity)
-        return 200, status, cors
+        return 200, self.runtime.status(), cors
 
     def _preflight(self, origin: str | None, method: str | None) -> tuple[int, dict | None, dict[str, str]]:
         if origin is None or method != "POST" or not origin_names_server(origin, self.settings, self.api_port):

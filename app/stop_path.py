@@ -4,7 +4,7 @@ Nothing that can be slow stands between the request and the latch: no routing, n
 dependency injection, no thread-pool hop (the pool may be full of slow reads), no body
 (an e-stop carries none; whatever a client sends is never read), no database, no load
 shedding. The operator token is checked from the headers alone. The latch itself is
-:meth:`CellSupervisor.latch`: memory and one renamed file; the running activity is ended
+:meth:`CellSupervisor.latch`: memory and one small in-place write; the running activity is ended
 afterwards on a thread of its own.
 
 The route of the same path in ``routers/robot.py`` documents the call in the OpenAPI schema

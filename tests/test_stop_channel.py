@@ -161,3 +161,13 @@ def test_estop_on_the_stop_channel_survives_kill9_and_restart(tmp_path):
         assert r.json()["estop"]["latched"] is False
     finally:
         server.stop()
+
+
+def test_bench_faults_flood_times_the_stop_channel_and_the_api_port(tmp_path):
+    from tactilab.app.faults_bench import measure_flood
+
+    with ServerProcess(tmp_path / "data", "test-token") as server:
+        out = measure_flood(server, connections=8, flood_s=2.0, estops=3)
+        assert httpx.get(f"{server.base}/api/robot/state").json()["estop"]["latched"] is False  # each one reset
+    assert out["estop_p99_ms_flood"] > 0 and out["estop_p99_ms_flood_api_port"] > 0
+    assert out["flood_requests"] > 0 and set(out["flood_statuses"]) == {200}

@@ -11,7 +11,7 @@ flips the in-memory latch, persists it (:class:`~.latch.LatchFile`), and only th
 running activity to end — on a thread of its own, because ending a recording joins threads
 and writes the database, which must never hold up the caller (the server's event loop).
 The robot stays stopped until :meth:`reset`, also across a restart: a persisted latch is
-restored when the supervisor is built. Because the call only flips memory and renames one
+restored when the supervisor is built. Because the call only flips memory and rewrites one
 small file, it works while inference is stuck or a training job loads the cores.
 """
 
@@ -83,6 +83,8 @@ class CellSupervisor:
         self._activity: Activity | None = None
         self.latch_file = latch_file
         restored = latch_file.read() if latch_file is not None else None
+        if latch_file is not None:
+            latch_file.prepare()  # opened now: an e-stop then costs one write
         self._estop_reason: str | None = (
             None if restored is None else f"{restored.get('reason') or 'e-stop'} (latched before a restart)"
         )
@@ -169,7 +171,7 @@ class CellSupervisor:
 
     def latch(self, reason: str) -> Activity | None:
         """The part of the e-stop nothing may delay: robot to ``STOPPED``, latch set, latch file
-        renamed into place. Memory and one small file only; returns the activity to end."""
+        record rewritten in place. Memory and one small write only; returns the activity to end."""
         live = self._live
         if live is not None:
             live.estop(reason)  # first: the robot holds from the next tick
