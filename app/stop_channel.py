@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import errno
 import json
+import logging
 import secrets
 import selectors
 import socket
@@ -41,6 +42,8 @@ from dataclasses import dataclass, field
 
 from tactilab.app.security import host_names_loopback, origin_names_server
 from tactilab.app.stop_path import ESTOP_PATH
+
+log = logging.getLogger(__name__)
 
 MAX_HEAD_BYTES = 8 * 1024
 """Largest request line + headers in bytes (browsers send ~1 KiB)."""
@@ -60,7 +63,12 @@ thread waits at most for the GIL while the event loop runs Python code, once per
 it makes (select, recv, the latch file, send)."""
 
 _REASONS = {200: "OK", 204: "No Content", 400: "Bad Request", 401: "Unauthorized", 403: "Forbidden", 404: "Not Found"}
-_REASONS |= {405: "Method Not Allowed", 413: "Content Too Large", 431: "Request Header Fields Too Large"}
+_REASONS |= {
+    405: "Method Not Allowed",
+    413: "Content Too Large",
+    431: "Request Header Fields Too Large",
+    500: "Internal Server Error",
+}
 
 
 @dataclass
@@ -198,10 +206,15 @@ class StopChannel:
             for key, _mask in self._selector.select(timeout=1.0):
                 if key.data == "wake":
                     return
-                if key.data is None:
-                    self._accept()
-                else:
-                    self._readable(key.data)
+                try:
+                    if key.data is None:
+                        self._accept()
+                    else:
+                        self._readable(key.data)
+                except Exception:  # the thread must outlive any one request: report it, drop that connection
+                    log.exception("stop channel: request failed")
+                    if key.data is not None:
+                        self._drop(key.data.sock)
             self._sweep(time.monotonic())
 
     def _accept(self) -> None:
@@ -272,7 +285,11 @@ class StopChannel:
         del conn.buf[:total]
         conn.head_started = time.monotonic() if conn.buf else None
         close = request.headers.get("connection", "").lower() == "close"
-        status, payload, headers = self.answer(request)
+        try:
+            status, payload, headers = self.answer(request)
+        except Exception as exc:  # e.g. a driver raising in estop(): say so, keep serving
+            log.exception("stop channel: e-stop failed")
+            status, payload, headers = 500, {"detail": f"e-stop failed: {type(exc).__name__}: {exc}"}, {}
         kept = self._send(conn, _response(status, payload, headers, close), close) and not close
         if status == 200:  # after the reply: ending a recording joins threads and writes the database
             self.runtime.end_activity_soon(self._to_end)

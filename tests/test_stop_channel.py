@@ -171,3 +171,23 @@ def test_bench_faults_flood_times_the_stop_channel_and_the_api_port(tmp_path):
         assert httpx.get(f"{server.base}/api/robot/state").json()["estop"]["latched"] is False  # each one reset
     assert out["estop_p99_ms_flood"] > 0 and out["estop_p99_ms_flood_api_port"] > 0
     assert out["flood_requests"] > 0 and set(out["flood_statuses"]) == {200}
+
+
+def test_a_failing_estop_is_answered_500_and_the_channel_keeps_serving(server):
+    from tactilab.backend.views.live_sources import LiveSource
+
+    class BrokenDriver(LiveSource):
+        def state(self):
+            return None
+
+        def estop(self, reason):
+            raise RuntimeError("driver gone")
+
+    port = stop_port(server)
+    server.services.runtime.show(BrokenDriver())
+    try:
+        status, _, body = raw(port, estop_head(port, server.token))
+        assert status == 500 and b"driver gone" in body
+    finally:
+        server.services.runtime.show(None)
+    assert raw(port, estop_head(port, server.token))[0] == 200 and server.services.runtime.estopped
