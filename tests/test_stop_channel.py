@@ -188,6 +188,7 @@ def test_a_failing_estop_is_answered_500_and_the_channel_keeps_serving(server):
     try:
         status, _, body = raw(port, estop_head(port, server.token))
         assert status == 500 and b"driver gone" in body
+        assert server.services.runtime.estopped  # the driver failed, the latch holds all the same
     finally:
         server.services.runtime.show(None)
     assert raw(port, estop_head(port, server.token))[0] == 200 and server.services.runtime.estopped

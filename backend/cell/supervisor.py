@@ -173,8 +173,12 @@ class CellSupervisor:
         """The part of the e-stop nothing may delay: robot to ``STOPPED``, latch set, latch file
         record rewritten in place. Memory and one small write only; returns the activity to end."""
         live = self._live
+        driver_error: Exception | None = None
         if live is not None:
-            live.estop(reason)  # first: the robot holds from the next tick
+            try:
+                live.estop(reason)  # first: the robot holds from the next tick
+            except Exception as exc:  # a failing driver must not leave the cell unlatched: latch, then report it
+                driver_error = exc
         with self._lock:
             self._estop_reason = reason
             self.estop_count += 1
@@ -184,6 +188,9 @@ class CellSupervisor:
                 self.latch_file.write_latched(reason)
             except OSError:  # a full or read-only disk must not undo the stop; the latch holds in memory
                 pass
+        if driver_error is not None:
+            self.end_activity_soon(activity)  # the caller gets the error instead of the activity to end
+            raise driver_error
         return activity
 
     def end_activity_soon(self, activity: Activity | None) -> None:
