@@ -50,7 +50,9 @@ def test_sim_run_json_prints_outcome_and_event_times(tmp_path, fast_config):
     # The CLI is the same simulation as the library: same seed, same result.
     cell, _, _ = run_demo(DEMO_POSE, DEMO_SEED, fast_config)
     expected = cell.result().as_dict()
+    stroke = expected.pop("stroke")
     assert {key: payload[key] for key in expected} == pytest.approx(expected)
+    assert payload["stroke"] == pytest.approx(stroke) and stroke["heat_fraction"] >= 1.0  # lit: the work was reached
     assert payload["true_pose"]["coverage_mm"] == pytest.approx(cell.true_coverage_m * 1e3, abs=1e-3)
 
 
