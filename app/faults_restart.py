@@ -110,20 +110,26 @@ async def post_outcomes(server: ServerProcess, trial_ids: list[int], posts: int,
     import httpx
 
     acked: list[tuple[int, int, str]] = []
-    shed = 0
+    shed = dropped = 0
     gate = asyncio.Semaphore(concurrency)
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     async with httpx.AsyncClient(base_url=server.base, headers=server.headers, limits=limits, timeout=60.0) as client:
 
         async def one(k: int) -> None:
-            nonlocal shed
+            nonlocal shed, dropped
             tid = trial_ids[k % len(trial_ids)]
             note = f"verdict-{k}"
             async with gate:
                 while True:
-                    r = await client.post(
-                        f"/api/trials/{tid}/outcome", json={"outcome": "success" if k % 2 else "weak_strike", "note": note}
-                    )
+                    try:
+                        r = await client.post(
+                            f"/api/trials/{tid}/outcome", json={"outcome": "success" if k % 2 else "weak_strike", "note": note}
+                        )
+                    except httpx.TransportError:  # a kept-alive connection the server closed: not acknowledged, sent again
+                        dropped += 1
+                        if dropped > posts:
+                            raise
+                        continue
                     if r.status_code != 503:
                         break
                     shed += 1
@@ -142,6 +148,7 @@ async def post_outcomes(server: ServerProcess, trial_ids: list[int], posts: int,
         "outcome_posts_acknowledged": len(acked),
         "outcome_posts": posts,
         "outcome_posts_shed_and_retried": shed,
+        "outcome_posts_connection_dropped_and_retried": dropped,
         "outcome_trials": len(trial_ids),
         "effective_outcome_not_latest": wrong,
     }
