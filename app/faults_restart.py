@@ -76,25 +76,27 @@ def measure_restarts(data_dir: Path, export_dir: str, posts: int = 1000, progres
 
     say = progress or (lambda _m: None)
     server = ServerProcess(data_dir).start()
-    policy_id = register_policy(server, export_dir)
-    say("kill -9 mid-campaign")
-    cid = kill_mid_campaign(server, policy_id)
-    server.start()
-    stuck = running_rows(server)
-    states = {c["id"]: c["state"] for c in httpx.get(f"{server.base}/api/campaigns").json()}
-    say("kill -9 mid-recording")
-    kill_mid_recording(server)
-    server.start()
-    after = running_rows(server)
-    say("e-stop, kill -9, restart")
-    httpx.post(f"{server.base}/api/robot/estop", headers=server.headers).raise_for_status()
-    server.kill9()
-    server.start()
-    latched = httpx.get(f"{server.base}/api/robot/state").json()["estop"]["latched"]
-    trial_ids = [t["id"] for t in httpx.get(f"{server.base}/api/trials", params={"campaign_id": cid}).json()]
-    say(f"{posts} concurrent outcome posts on {len(trial_ids)} trials")
-    log = asyncio.run(post_outcomes(server, trial_ids, posts))
-    server.stop()
+    try:  # a scenario that raises must not leave its server running
+        policy_id = register_policy(server, export_dir)
+        say("kill -9 mid-campaign")
+        cid = kill_mid_campaign(server, policy_id)
+        server.start()
+        stuck = running_rows(server)
+        states = {c["id"]: c["state"] for c in httpx.get(f"{server.base}/api/campaigns").json()}
+        say("kill -9 mid-recording")
+        kill_mid_recording(server)
+        server.start()
+        after = running_rows(server)
+        say("e-stop, kill -9, restart")
+        httpx.post(f"{server.base}/api/robot/estop", headers=server.headers).raise_for_status()
+        server.kill9()
+        server.start()
+        latched = httpx.get(f"{server.base}/api/robot/state").json()["estop"]["latched"]
+        trial_ids = [t["id"] for t in httpx.get(f"{server.base}/api/trials", params={"campaign_id": cid}).json()]
+        say(f"{posts} concurrent outcome posts on {len(trial_ids)} trials")
+        log = asyncio.run(post_outcomes(server, trial_ids, posts))
+    finally:
+        server.stop()
     return {
         "stuck_running_after_restart": sum(stuck.values()) + sum(after.values()),
         "stuck_detail": {"after_campaign_kill": stuck, "after_recording_kill": after},
