@@ -23,6 +23,8 @@ MAX_BODY_BYTES = 1024 * 1024
 IdPath = Annotated[int, Path(ge=1, le=INT64_MAX, description="database id")]
 IdQuery = Annotated[int | None, Query(ge=1, le=INT64_MAX, description="database id")]
 NamePath = Annotated[str, Path(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")]
+SeedQuery = Annotated[int, Query(ge=0, le=MAX_SEED)]
+PcaComponentsQuery = Annotated[int, Query(ge=1, le=16)]
 
 
 def _too_large_body(limit_bytes: int) -> bytes:

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 
 from tactilab.app.errors import error_responses
-from tactilab.app.limits import INT64_MAX, MAX_SEED, IdPath
+from tactilab.app.limits import INT64_MAX, IdPath, PcaComponentsQuery, SeedQuery
 from tactilab.app.responses import PoseRecovery, Responsiveness, Results
 from tactilab.app.schemas import PoseRecoveryIn
 from tactilab.app.security import operator_only
@@ -49,8 +49,8 @@ def responsiveness(trial_id: IdPath, analysis: AnalysisDep) -> dict:
 def cached_pose_recovery(
     policy_id: IdPath,
     analysis: AnalysisDep,
-    seed: Annotated[int, Query(ge=0, le=MAX_SEED)] = 0,
-    n_pca: Annotated[int, Query(ge=1, le=16)] = 1,
+    seed: SeedQuery = 0,
+    n_pca: PcaComponentsQuery = 1,
 ) -> dict:
     """The cached similarity matrix (404 until computed with POST)."""
     return analysis.cached_pose_recovery(policy_id, seed, n_pca)
