@@ -11,49 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 from tactilab.app.api_fuzz import fuzz_live_server
-from tactilab.app.bench_server import free_port
+from tactilab.app.bench_server import ServerProcess
 from tactilab.robot.machine import cpu_model
-
-
-def _serve(data_dir: Path, port: int, token: str) -> subprocess.Popen:
-    """``tactilab serve`` on ``port``, waited for until ``/api/health`` answers (60 s at most)."""
-    import httpx
-
-    cmd = [
-        sys.executable,
-        "-m",
-        "tactilab.app.cli",
-        "serve",
-        "--port",
-        str(port),
-        "--data-dir",
-        str(data_dir),
-        "--token",
-        token,
-        "--no-viser",
-    ]
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
-    )
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=1).raise_for_status()
-            return proc
-        except httpx.HTTPError:
-            if proc.poll() is not None:
-                raise RuntimeError(f"tactilab serve exited with {proc.returncode}") from None
-            time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("tactilab serve did not come up in 60 s")
 
 
 def record_tiny_dataset(base_url: str, token: str, timeout_s: float = 120.0) -> None:
@@ -80,19 +44,10 @@ def record_tiny_dataset(base_url: str, token: str, timeout_s: float = 120.0) -> 
 
 
 def _one_pass(data_dir: Path, seed: int, max_examples: int, with_dataset: bool) -> dict:
-    port, token = free_port(), "fuzz-token"
-    base_url = f"http://127.0.0.1:{port}"
-    proc = _serve(data_dir, port, token)
-    try:
+    with ServerProcess(data_dir, token="fuzz-token") as server:
         if with_dataset:
-            record_tiny_dataset(base_url, token)
-        return fuzz_live_server(base_url, token, seed=seed, max_examples=max_examples)
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+            record_tiny_dataset(server.base, server.token)
+        return fuzz_live_server(server.base, server.token, seed=seed, max_examples=max_examples)
 
 
 def bench_fuzz(seed: int = 0, max_examples: int = 10) -> dict:
