@@ -24,7 +24,7 @@ REPORT_SUMMARY_KEYS = (
 
 def plan_from_args(args: argparse.Namespace):
     """The named study plan with the command line's changes (ValueError for a bad value)."""
-    from tactilab.backend.study.plan import STUDY_PLANS
+    from tactilab.backend.study.plan import STUDY_PLANS, collected_dataset
 
     plan = STUDY_PLANS[args.plan]
     changes = {}
@@ -37,7 +37,7 @@ def plan_from_args(args: argparse.Namespace):
     if args.preset is not None:
         changes["preset"] = args.preset
     if args.demos_from is not None:
-        changes["dataset"] = f"study-{args.demos_from}"
+        changes["dataset"] = collected_dataset(args.demos_from)
     if args.encoder is not None:
         changes["preset_overrides"] = {**plan.preset_overrides, "encoder": args.encoder}
     if args.epochs is not None:

@@ -100,9 +100,18 @@ class StudyPlan:
             "dataset": self.dataset,
         }
 
+    def dataset_of(self, study: str) -> str:
+        """The recorded dataset study ``study`` trains on: ``dataset`` if set, else its own ``study-<study>``."""
+        return self.dataset or collected_dataset(study)
+
     def train_overrides(self) -> dict:
         """The preset fields every training run of the study changes (``preset_overrides`` + ``head``)."""
         return {**self.preset_overrides, **({"head": self.head} if self.head else {})}
+
+
+def collected_dataset(study: str) -> str:
+    """The dataset the collect stage of study ``study`` records into."""
+    return f"study-{study}"
 
 
 THESIS_TRAIN_EPOCHS = 80

@@ -100,7 +100,7 @@ def build_report(
         },
     }
     report["strokes"] = {
-        "demos": _demo_strokes(sessions, plan.dataset or f"study-{name}"),
+        "demos": _demo_strokes(sessions, plan.dataset_of(name)),
         **{
             k: stroke_profile((r.outcome, (r.events or {}).get("stroke")) for r in rows)
             for k, rows in combos["eval_rows"].items()

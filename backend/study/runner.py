@@ -190,7 +190,7 @@ class _StudyRun:
     ):
         self.data_dir, self.sessions, self.plan, self.name = data_dir, sessions, plan, name
         self.state, self.progress, self.database_url = state, progress, database_url
-        self.dataset = plan.dataset or f"study-{name}"
+        self.dataset = plan.dataset_of(name)
 
     def combination(self, sensors: tuple[str, ...], seed: int) -> None:
         keys = ComboStages.of(sensors, seed)
