@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from tactilab.policy.export.untrained import torch_threads
 from tactilab.policy.model.flow import FlowMatchingScheduler, flow_timesteps
 from tactilab.policy.model.policy import DiffusionPolicy
 from tactilab.policy.model.presets import PolicyPreset, get_preset
@@ -49,9 +50,7 @@ def test_flow_preset_and_head_switch():
 
 
 def test_flow_loss_falls_and_few_steps_sample_the_demonstrated_chunk():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         torch.manual_seed(0)
         tiny = PolicyPreset(
             name="tiny-flow",
@@ -97,8 +96,6 @@ def test_flow_loss_falls_and_few_steps_sample_the_demonstrated_chunk():
         }
         # a few Euler steps land near each demo's own chunk; one step (the straight-line guess from noise) less so
         assert errors[4] < 0.3 * spread and errors[10] < 0.3 * spread and errors[1] < 0.6 * spread, (errors, float(spread))
-    finally:
-        torch.set_num_threads(old)
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +103,7 @@ def flow_export(tmp_path_factory):
     """A tiny policy with the flow head and the light modality stems (with keypoint pooling on GelSight and
     RealSense, plain on Evetac), exported once."""
     from tactilab.policy.export.onnx_export import export_policy
-    from tactilab.policy.export.untrained import TINY, sim_normalizers, tiny_policy, torch_threads
+    from tactilab.policy.export.untrained import TINY, sim_normalizers, tiny_policy
 
     preset = TINY.replace(name="tiny-light-flow", encoder="light-keypoints", head="flow")
     out = tmp_path_factory.mktemp("flow") / "light-flow"
