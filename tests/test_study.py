@@ -119,6 +119,7 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
         study_cmd(data_dir, "--name", "other", "--demos-from", "nope"), env=env, capture_output=True, text=True
     )
     assert missing.returncode == 2 and "'study-nope' has no recorded demos" in missing.stderr
+    assert not (data_dir / "studies" / "other").exists()  # refused before anything was written
     printed = subprocess.run(
         study_cmd(data_dir, "--json")[:3] + ["study", "report", "--plan", "tiny", "--data-dir", str(data_dir), "--json"],
         env=env,

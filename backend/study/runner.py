@@ -139,6 +139,8 @@ def run_study(
     """
     name = name or plan.name
     combinations = _chosen_combinations(plan, only)
+    if plan.dataset:
+        recorded_demo_count(sessions, plan.dataset)  # no demos to train on: refused before the study's folder exists
     with study_lock(Path(data_dir) / "studies" / name, name):
         return _run_stages(Path(data_dir), sessions, plan, name, combinations, progress, database_url)
 
