@@ -211,6 +211,9 @@ def log_outcome(sessions: sessionmaker, trial_id: int, outcome: str, note: str =
         session.add(entry)
         session.flush()
         # The write lock is held from the insert to the commit, so the highest id is the latest verdict.
+        # The trial was read before the lock (pysqlite begins at the first write): read it again under
+        # the lock, or a stale value equal to the latest verdict would skip the UPDATE and keep another's.
+        session.refresh(row)
         latest = session.scalars(
             select(OutcomeLogRow).where(OutcomeLogRow.trial_id == trial_id).order_by(OutcomeLogRow.id.desc()).limit(1)
         ).one()
