@@ -7,6 +7,9 @@ import dataclasses
 import json
 import sys
 
+PLAN_NAMES = ("thesis", "fast", "tiny")
+"""The keys of ``STUDY_PLANS``, spelled out so that building the parser imports no simulator."""
+
 REPORT_SUMMARY_KEYS = (
     "success_by_combo",
     "success_ci95",
@@ -130,7 +133,7 @@ def add_study_commands(sub) -> None:
         help="the sensor-combination study (collect, train, export, evaluate, analyse); 'study report' prints its results",
     )
     study.add_argument("action", nargs="?", choices=["run", "report"], default="run")
-    study.add_argument("--plan", choices=["thesis", "tiny"], default="thesis")
+    study.add_argument("--plan", choices=list(PLAN_NAMES), default="thesis")
     study.add_argument("--name", default=None, help="study name (default: the plan's); its state is <data-dir>/studies/<name>")
     study.add_argument("--workers", type=int, default=None, help="trial / collection worker processes (default 2)")
     study.add_argument("--data-dir", default=None)

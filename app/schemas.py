@@ -156,6 +156,6 @@ class PoseRecoveryIn(_Strict):
 
 
 class StudyStart(_Strict):
-    plan: Literal["thesis", "tiny"] = "thesis"
+    plan: Literal["thesis", "fast", "tiny"] = "thesis"
     name: str | None = Field(default=None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
     workers: int | None = Field(default=None, ge=1, le=32)

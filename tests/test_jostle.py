@@ -77,3 +77,29 @@ def test_jostled_plan_is_the_thesis_plan_with_pushes_and_they_are_stored_in_the_
     stored = EpisodeReader(tmp_path / "ep.zarr").attrs["jostle_pushes"]
     expected = jostle_pushes(item.jostle, SimCellConfig().plate, item.seed)
     assert [s["at_s"] for s in stored] == [p.at_s for p in expected] and out.status == "complete"
+
+
+def test_wide_touchdown_plan_is_the_jostled_plan_with_late_touchdowns_that_still_light(tmp_path):
+    from tactilab.robot.sim.demonstrator import WIDE_TOUCHDOWN
+
+    jostled, wide = plan_items("thesis-jostled"), plan_items("thesis-jostled-wide")
+    assert [(i.pose, i.seed, i.jostle) for i in wide] == [(i.pose, i.seed, i.jostle) for i in jostled]
+    assert all(i.demonstrator == WIDE_TOUCHDOWN for i in wide) and all(i.demonstrator is None for i in jostled)
+    plate = SimCellConfig().plate
+    starts = []
+    for seed in range(12):  # the touchdown along the strip over many experts: default range vs the wide one
+        cell = SimWorkCell(SimCellConfig(render_sensors=False), MatchPose(14.0, -10.0), seed)
+        for params in (Demonstrator(cell).params, WIDE_TOUCHDOWN):
+            starts.append(
+                (
+                    params is WIDE_TOUCHDOWN,
+                    float(np.dot(Demonstrator(cell, params).contact_point - plate.center_m, plate.stroke_direction)),
+                )
+            )
+    default = [a for wide_one, a in starts if not wide_one]
+    late = [a for wide_one, a in starts if wide_one]
+    assert -0.042 <= min(default) and max(default) <= -0.028  # the strip's lowest 14 mm (plate centre 0)
+    assert -0.042 <= min(late) and max(late) > -0.020  # touchdowns up to the middle of the strip
+    item = wide[1]
+    out = record_sim_demonstration(tmp_path / "ep.zarr", item.pose, item.seed, jostle=item.jostle, demonstrator=item.demonstrator)
+    assert out.status == "complete" and out.outcome == "lit"

@@ -168,7 +168,9 @@ def test_presets():
     assert (th.epochs, th.batch_size, th.lr, th.warmup_steps) == (2000, 128, 1e-4, 500)
     cpu = get_preset("cpu")
     assert cpu.inference_sampler == "ddim" and cpu.image_scale == 0.5 and cpu.d_model == 256
-    assert set(PRESETS) == {"thesis", "cpu", "cpu-flow", "cpu-light-flow"}
+    assert set(PRESETS) == {"thesis", "cpu", "cpu-flow", "cpu-light-flow", "cpu-fast"}
+    fast = get_preset("cpu-fast")
+    assert (fast.head, fast.encoder, fast.batch_size, fast.obs_horizon) == ("flow", "resnet18", 32, 2)
     assert (th.head, th.encoder, cpu.head, cpu.encoder) == ("ddpm", "resnet18", "ddpm", "resnet18")
     with pytest.raises(ValueError, match="cpu.*thesis"):
         get_preset("huge")

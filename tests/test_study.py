@@ -159,3 +159,16 @@ def test_stage_minutes_count_running_time_only(tmp_path):
     stage = json.loads(state.path.read_text())["stages"]["eval:X"]
     assert 0.5 <= stage["active_s"] <= 0.9 and stage["minutes"] == round(stage["active_s"] / 60.0, 3)
     assert stage["wall_minutes"] * 60 >= stage["active_s"] + 0.45 and stage["trials"] == 3
+
+
+def test_fast_plan_is_the_thesis_protocol_with_the_fast_recipe():
+    from tactilab.app.cli_study import PLAN_NAMES
+    from tactilab.policy.model.presets import get_preset
+
+    assert set(PLAN_NAMES) == set(STUDY_PLANS)
+    thesis, fast = STUDY_PLANS["thesis"], STUDY_PLANS["fast"]
+    same = ("collection_plan", "combinations", "eval_poses", "eval_trials_per_pose", "robustness_trials", "trial_time_limit_s")
+    assert all(getattr(fast, k) == getattr(thesis, k) for k in same)
+    assert {k: fast.train_options[k] for k in thesis.train_options} == thesis.train_options
+    assert (fast.preset, fast.seeds, fast.exporter, fast.train_epochs) == ("cpu-fast", 2, "torchscript", None)
+    assert get_preset(fast.preset).head == "flow"

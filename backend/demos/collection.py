@@ -24,6 +24,7 @@ from tactilab.backend.demos.sim_demonstration import DemoOutcome, record_sim_dem
 from tactilab.backend.storage.models import DatasetRow, DemoRow, DemoStatus
 from tactilab.robot.processes import exit_with_parent
 from tactilab.robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM, MatchPose, SimCellConfig
+from tactilab.robot.sim.demonstrator import WIDE_TOUCHDOWN, DemonstratorParams
 from tactilab.robot.sim.jostle import JostleConfig
 
 THESIS_SEED_BASE = 10_000
@@ -36,6 +37,8 @@ class PlanItem:
     seed: int
     jostle: JostleConfig | None = None
     """Pushes on the arm during the approach (DART-style), or None for undisturbed demos."""
+    demonstrator: DemonstratorParams | None = None
+    """The expert's ranges of choices; None: the defaults."""
 
 
 def thesis_counts() -> dict[tuple[float, float], int]:
@@ -80,11 +83,22 @@ def thesis_jostled_plan() -> list[PlanItem]:
     return [PlanItem(f"thesis-jostled:{i:03d}", item.pose, item.seed, JostleConfig()) for i, item in enumerate(thesis_plan())]
 
 
+def thesis_jostled_wide_plan() -> list[PlanItem]:
+    """The jostled thesis plan with the expert touching down anywhere on the strip's lower half
+    (:data:`~tactilab.robot.sim.demonstrator.WIDE_TOUCHDOWN`) instead of its lowest quarter: policies
+    that start the stroke early touch down late, and these demos show a full stroke from there."""
+    return [
+        PlanItem(f"thesis-jostled-wide:{i:03d}", item.pose, item.seed, JostleConfig(), WIDE_TOUCHDOWN)
+        for i, item in enumerate(thesis_plan())
+    ]
+
+
 PLANS: dict[str, Callable[[], list[PlanItem]]] = {
     "thesis": thesis_plan,
     "tiny": tiny_plan,
     "thesis-x4": thesis_times_plan(4),
     "thesis-jostled": thesis_jostled_plan,
+    "thesis-jostled-wide": thesis_jostled_wide_plan,
 }
 
 
@@ -96,9 +110,17 @@ def plan_items(name: str) -> list[PlanItem]:
 
 
 def _record_job(
-    path: str, coverage_mm: float, angle_deg: float, seed: int, config: SimCellConfig | None, jostle: JostleConfig | None = None
+    path: str,
+    coverage_mm: float,
+    angle_deg: float,
+    seed: int,
+    config: SimCellConfig | None,
+    jostle: JostleConfig | None = None,
+    demonstrator: DemonstratorParams | None = None,
 ) -> DemoOutcome:
-    return record_sim_demonstration(Path(path), MatchPose(coverage_mm, angle_deg), seed, config, jostle=jostle)
+    return record_sim_demonstration(
+        Path(path), MatchPose(coverage_mm, angle_deg), seed, config, jostle=jostle, demonstrator=demonstrator
+    )
 
 
 def collect(
@@ -157,6 +179,7 @@ def collect(
                     seed,
                     config,
                     item.jostle,
+                    item.demonstrator,
                 )
                 running[future] = demo_id
             completed, _ = wait(list(running), return_when=FIRST_COMPLETED)

@@ -18,7 +18,7 @@ from tactilab.policy.episodes.format import default_stream_specs
 from tactilab.policy.episodes.writer import EpisodeWriter
 from tactilab.robot.registry import build_workcell
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
-from tactilab.robot.sim.demonstrator import Demonstrator
+from tactilab.robot.sim.demonstrator import Demonstrator, DemonstratorParams
 from tactilab.robot.sim.jostle import JostleConfig, jostle_pushes
 
 STEP_BLOCK_S = 0.05
@@ -64,6 +64,7 @@ def record_sim_demonstration(
     realtime: bool = False,
     on_cell: Callable[[SimWorkCell], None] | None = None,
     jostle: JostleConfig | None = None,
+    demonstrator: DemonstratorParams | None = None,
 ) -> DemoOutcome:
     """Run the expert once in a fresh cell and store every stream into ``episode_path``.
 
@@ -72,6 +73,7 @@ def record_sim_demonstration(
     dashboard), otherwise it runs as fast as it can (collection).
     ``on_cell(cell)`` is called once the cell exists (for live views). ``jostle`` pushes the arm
     during the approach (:mod:`tactilab.robot.sim.jostle`); the pushes are stored in the episode.
+    ``demonstrator``: the expert's ranges of choices (None: :class:`DemonstratorParams` defaults).
     """
     config = config or SimCellConfig()
     started = time.perf_counter()
@@ -96,7 +98,7 @@ def record_sim_demonstration(
     writer = EpisodeWriter(episode_path, specs, attrs)
     try:
         cell.subscribe(writer.append)
-        demo = Demonstrator(cell)
+        demo = Demonstrator(cell, demonstrator or DemonstratorParams())
         while cell.time_s() < config.time_limit_s and not cell.finished:
             if stop is not None and stop.is_set():
                 break

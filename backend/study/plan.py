@@ -1,4 +1,4 @@
-"""Study plans: what the sensor-combination study of thesis chapter 6 runs, at two sizes.
+"""Study plans: what the sensor-combination study of thesis chapter 6 runs, at three sizes.
 
 The thesis plan keeps the thesis' protocol (108 demos of Table 5.1, the 84/24 split, the five
 combinations, 18 poses × 20 trials with grasp error) and departs from it in three measured places,
@@ -11,6 +11,11 @@ each the answer to a closed-loop failure of the plain recipe (0 % over 36 trials
   puts 2 mm of per-step noise on the observed EE positions, so the policy cannot steer by its own
   velocity (a stall at the standoff otherwise);
 - 80 epochs of the cpu preset instead of its 16 (the thesis trains 2000 on a GPU).
+
+The fast plan keeps the same protocol, demonstrations and evaluation and trains the ``cpu-fast``
+recipe instead (flow head, batch 32, 20 epochs: ≈ 11 min per policy instead of 55–90), two seeds
+per combination, exported with the TorchScript exporter (seconds instead of minutes). The tiny plan
+runs the same machinery in about two minutes (tests).
 """
 
 from __future__ import annotations
@@ -128,6 +133,18 @@ STUDY_PLANS: dict[str, StudyPlan] = {
         robustness_trials=20,
         train_epochs=THESIS_TRAIN_EPOCHS,
         train_options={"trim_after_contact_s": 0.5, "ee_pose_noise_m": 0.002},
+    ),
+    "fast": StudyPlan(
+        name="fast",
+        collection_plan="thesis-jostled",
+        combinations=THESIS_COMBINATIONS,
+        eval_poses=THESIS_POSES,
+        eval_trials_per_pose=20,
+        robustness_trials=20,
+        preset="cpu-fast",
+        train_options={"trim_after_contact_s": 0.5, "ee_pose_noise_m": 0.002, "eval_every_epochs": 10},
+        exporter="torchscript",
+        seeds=2,
     ),
     "tiny": StudyPlan(
         name="tiny",

@@ -278,7 +278,20 @@ CPU_FLOW = CPU.replace(name="cpu-flow", head="flow")
 CPU_LIGHT_FLOW = CPU_FLOW.replace(name="cpu-light-flow", encoder="light")
 """``cpu-flow`` with the light modality-specific stems instead of three ResNet18s."""
 
-PRESETS: dict[str, PolicyPreset] = {"thesis": THESIS, "cpu": CPU, "cpu-flow": CPU_FLOW, "cpu-light-flow": CPU_LIGHT_FLOW}
+CPU_FAST = CPU_FLOW.replace(name="cpu-fast", batch_size=32, epochs=20)
+"""The fastest recipe measured to a working policy on 2 cores: ``cpu-flow`` (the ResNet18 stems, the
+flow head, 4 Euler steps) at batch 32 for 20 epochs (≈ 2,900 optimiser steps, ≈ 11 min on the
+thesis split). Halving the batch doubles the optimiser steps per epoch for ≈ 1.3× the epoch time;
+at equal wall time this learned far more than the light stems or one observation step
+(measurements in docs/results.md, "Fast recipes")."""
+
+PRESETS: dict[str, PolicyPreset] = {
+    "thesis": THESIS,
+    "cpu": CPU,
+    "cpu-flow": CPU_FLOW,
+    "cpu-light-flow": CPU_LIGHT_FLOW,
+    "cpu-fast": CPU_FAST,
+}
 
 
 def get_preset(name: str | PolicyPreset) -> PolicyPreset:

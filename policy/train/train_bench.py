@@ -10,8 +10,9 @@ three sensors at the preset's batch size, in one process with ``num_threads`` to
 shared machine out; ``samples_per_s_mean`` is the plain ratio); ``fetch_share`` is the part
 of the time spent getting batches. ``epoch_s_thesis_train`` / ``train_min_thesis`` extrapolate to the 84-demo train
 split (``thesis_train_samples`` samples) and the preset's epochs. ``tactilab bench train`` times the
-``cpu`` preset and, interleaved in the same run, ``cpu-flow`` and ``cpu-light-flow`` (the flow
-head, then also the light modality stems): ``presets`` and ``speedup``.
+``cpu`` preset and, interleaved in the same run, ``cpu-flow``, ``cpu-light-flow`` and ``cpu-fast`` (the flow
+head, then also the light modality stems; the fast recipe's batch of 32): ``presets`` and ``speedup``
+(samples per second; ``train_min_thesis`` is the time of each preset's own epochs).
 
 Run: ``python -m tactilab.policy.train.train_bench --json``.
 """
@@ -168,7 +169,7 @@ def bench_train(
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--compare", default="cpu-flow,cpu-light-flow", help="presets timed beside --preset (comma-separated)")
+    ap.add_argument("--compare", default="cpu-flow,cpu-light-flow,cpu-fast", help="presets timed beside --preset (comma-separated)")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")

@@ -59,6 +59,13 @@ class DemonstratorParams:
     force_filter_s: float = 0.02
 
 
+WIDE_TOUCHDOWN = DemonstratorParams(start_along_m=(-0.042, -0.002))
+"""The expert touching down anywhere on the strip's lower half (the default: its lowest 14 mm), so the
+demonstrations also hold full strokes that start late on the strip. Why: policies that start the
+stroke before touching down land ~20 mm further up the strip than any default demo and, in states no
+demo shows, lift off after a third of a stroke (docs/results.md, "The weak strike")."""
+
+
 class Phase(str, enum.Enum):
     TRANSFER = "transfer"
     APPROACH = "approach"
