@@ -328,8 +328,23 @@ def test_stroke_summary_splits_the_strip_contact_by_why_it_did_not_heat():
         "heavy_share": 0.1,
         "slow_share": 0.25,
         "heat_fraction": 0.4,
+        "touchdown_mm": None,
+        "liftoff_mm": None,
     }
     assert classify(MatchEvents(), 2.0, True).stroke["light_share"] is None  # never on the strip: no shares
+
+
+def test_the_stroke_records_where_on_the_strip_it_touched_down_and_lifted_off(fast_config):
+    """The expert touches down where it aimed (up the strip from the plate centre) and strokes up from there."""
+    cell = SimWorkCell(fast_config, DEMO_POSE, DEMO_SEED)
+    expert = Demonstrator(cell)
+    aimed_m = float(np.dot(expert.contact_point - np.asarray(fast_config.plate.center_m), expert.stroke_dir))
+    cell.run(fast_config.time_limit_s, driver=expert)
+    stroke = cell.result().stroke
+    assert cell.result().outcome.value == "lit"
+    # The approach runs along the plate normal; the expert aims with its estimate of the in-hand pose.
+    assert abs(stroke["touchdown_mm"] - 1e3 * aimed_m) < 6.0
+    assert stroke["liftoff_mm"] - stroke["touchdown_mm"] > 0.5 * stroke["strip_slide_mm"] > 10.0
 
 
 def test_pressing_the_tip_into_the_plate_breaks_the_match(fast_config):

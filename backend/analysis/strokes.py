@@ -29,6 +29,8 @@ STROKE_FIELDS = (
     "slow_share",
     "heavy_share",
     "heat_fraction",
+    "touchdown_mm",
+    "liftoff_mm",
 )
 CAUSE_SHARE = 0.5
 """A cause is named when more than this share of the strip contact fell under it."""

@@ -98,6 +98,11 @@ class MatchEvents:
     """… force in the window but sliding slower than ``ignition_speed_min_m_per_s``."""
     heat_fraction: float = 0.0
     """Friction work in the window as a fraction of this match's ignition work (1 = lit)."""
+    touchdown_m: float | None = None
+    """Where the head first touched the plate, up the strip (the stroke direction) from its centre (m)."""
+    liftoff_m: float | None = None
+    """Where it touched last, on the same axis (m): with ``touchdown_m``, where on the strip the stroke ran
+    (a policy that starts the stroke in the air touches down further up than its demonstrations)."""
     slip_rad: float = 0.0
     """Accumulated in-hand rotation from slip (signed)."""
 
@@ -194,7 +199,7 @@ class MatchPhysics:
             return self._no_contact()
         on_strip = abs(across) <= 0.5 * self.plate.strip_width_m and abs(along) <= 0.5 * self.plate.strip_length_m
         force, normal, speed, mu = self._penalty_contact_force(gap, tip_velocity, on_strip)
-        self._record_contact(t_s, dt_s, normal, speed, on_strip)
+        self._record_contact(t_s, dt_s, normal, speed, on_strip, -along)
         if (
             on_strip
             and not self.lit
@@ -230,15 +235,19 @@ class MatchPhysics:
         force = (normal * nx + scale * tx, normal * ny + scale * ty, normal * nz + scale * tz)
         return force, normal, speed, mu
 
-    def _record_contact(self, t_s: float, dt_s: float, normal_n: float, speed_m_per_s: float, on_strip: bool) -> None:
-        """First-contact times, peak force and sliding distance on and off the strip."""
+    def _record_contact(
+        self, t_s: float, dt_s: float, normal_n: float, speed_m_per_s: float, on_strip: bool, up_strip_m: float
+    ) -> None:
+        """First-contact times and places, peak force and sliding distance on and off the strip."""
         ev = self.events
         if ev.first_contact_t_s is None and normal_n > 0.05:
             ev.first_contact_t_s = t_s
+            ev.touchdown_m = up_strip_m
         if on_strip and ev.first_strip_contact_t_s is None and normal_n > 0.05:
             ev.first_strip_contact_t_s = t_s
         ev.max_normal_force_n = max(ev.max_normal_force_n, normal_n)
         if normal_n > 0.05:
+            ev.liftoff_m = up_strip_m
             if on_strip:
                 ev.strip_slide_m += speed_m_per_s * dt_s
                 self._record_strip_window(dt_s, normal_n, speed_m_per_s)

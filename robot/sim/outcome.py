@@ -94,8 +94,13 @@ def stroke_summary(events: MatchEvents) -> dict:
     strip-contact time (s) and the share of it below the force window (``light``), above it
     (``heavy``) or in it but too slow (``slow``), and the heat reached (fraction of the match's
     ignition work). A weak strike with a large ``light`` share pressed too softly; a large
-    ``slow`` share slid too slowly; neither: the stroke was too short."""
+    ``slow`` share slid too slowly; neither: the stroke was too short. ``touchdown_mm`` /
+    ``liftoff_mm``: where the head first and last touched, up the strip from the plate centre
+    (None without contact)."""
     contact = events.strip_contact_s
+
+    def mm(metres: float | None) -> float | None:
+        return None if metres is None else round(1e3 * metres, 2)
 
     def share(seconds: float) -> float | None:
         return round(seconds / contact, 3) if contact > 0 else None
@@ -109,4 +114,6 @@ def stroke_summary(events: MatchEvents) -> dict:
         "heavy_share": share(events.strip_heavy_s),
         "slow_share": share(events.strip_slow_s),
         "heat_fraction": round(events.heat_fraction, 3),
+        "touchdown_mm": mm(events.touchdown_m),
+        "liftoff_mm": mm(events.liftoff_m),
     }
