@@ -63,7 +63,9 @@ WIDE_TOUCHDOWN = DemonstratorParams(start_along_m=(-0.042, -0.002))
 """The expert touching down anywhere on the strip's lower half (the default: its lowest 14 mm), so the
 demonstrations also hold full strokes that start late on the strip. Why: policies that start the
 stroke before touching down land ~20 mm further up the strip than any default demo and, in states no
-demo shows, lift off after a third of a stroke (docs/results.md, "The weak strike")."""
+demo shows, lift off after a third of a stroke. Measured: trained on these demos the same recipe lit
+9 of 90 trials instead of 35 (it hovered in front of the wider target); docs/results.md, "The weak
+strike"."""
 
 
 class Phase(str, enum.Enum):
