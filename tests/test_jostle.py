@@ -82,9 +82,11 @@ def test_jostled_plan_is_the_thesis_plan_with_pushes_and_they_are_stored_in_the_
 def test_wide_touchdown_plan_is_the_jostled_plan_with_late_touchdowns_that_still_light(tmp_path):
     from tactilab.robot.sim.demonstrator import WIDE_TOUCHDOWN
 
-    jostled, wide = plan_items("thesis-jostled"), plan_items("thesis-jostled-wide")
+    jostled, wide, long_press = (plan_items(f"thesis-jostled{v}") for v in ("", "-wide", "-long-press"))
     assert [(i.pose, i.seed, i.jostle) for i in wide] == [(i.pose, i.seed, i.jostle) for i in jostled]
+    assert [(i.pose, i.seed, i.jostle) for i in long_press] == [(i.pose, i.seed, i.jostle) for i in jostled]
     assert all(i.demonstrator == WIDE_TOUCHDOWN for i in wide) and all(i.demonstrator is None for i in jostled)
+    assert all(i.demonstrator.press_settle_s == (0.5, 0.8) for i in long_press)
     plate = SimCellConfig().plate
     starts = []
     for seed in range(12):  # the touchdown along the strip over many experts: default range vs the wide one

@@ -24,7 +24,7 @@ from tactilab.backend.demos.sim_demonstration import DemoOutcome, record_sim_dem
 from tactilab.backend.storage.models import DatasetRow, DemoRow, DemoStatus
 from tactilab.robot.processes import exit_with_parent
 from tactilab.robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM, MatchPose, SimCellConfig
-from tactilab.robot.sim.demonstrator import WIDE_TOUCHDOWN, DemonstratorParams
+from tactilab.robot.sim.demonstrator import EXPERT_VARIANTS, DemonstratorParams
 from tactilab.robot.sim.jostle import JostleConfig
 
 THESIS_SEED_BASE = 10_000
@@ -83,14 +83,19 @@ def thesis_jostled_plan() -> list[PlanItem]:
     return [PlanItem(f"thesis-jostled:{i:03d}", item.pose, item.seed, JostleConfig()) for i, item in enumerate(thesis_plan())]
 
 
-def thesis_jostled_wide_plan() -> list[PlanItem]:
-    """The jostled thesis plan with the expert touching down anywhere on the strip's lower half
-    (:data:`~tactilab.robot.sim.demonstrator.WIDE_TOUCHDOWN`) instead of its lowest quarter: policies
-    that start the stroke early touch down late, and these demos show a full stroke from there."""
-    return [
-        PlanItem(f"thesis-jostled-wide:{i:03d}", item.pose, item.seed, JostleConfig(), WIDE_TOUCHDOWN)
-        for i, item in enumerate(thesis_plan())
-    ]
+def thesis_jostled_variant_plan(variant: str) -> Callable[[], list[PlanItem]]:
+    """The jostled thesis plan with one named change of the expert's choices
+    (:data:`~tactilab.robot.sim.demonstrator.EXPERT_VARIANTS`: ``wide`` touchdowns anywhere on the
+    strip's lower half, ``long-press`` a 0.5–0.8 s press before the stroke): weak-strike experiments."""
+    params = EXPERT_VARIANTS[variant]
+
+    def plan() -> list[PlanItem]:
+        return [
+            PlanItem(f"thesis-jostled-{variant}:{i:03d}", item.pose, item.seed, JostleConfig(), params)
+            for i, item in enumerate(thesis_plan())
+        ]
+
+    return plan
 
 
 PLANS: dict[str, Callable[[], list[PlanItem]]] = {
@@ -98,7 +103,7 @@ PLANS: dict[str, Callable[[], list[PlanItem]]] = {
     "tiny": tiny_plan,
     "thesis-x4": thesis_times_plan(4),
     "thesis-jostled": thesis_jostled_plan,
-    "thesis-jostled-wide": thesis_jostled_wide_plan,
+    **{f"thesis-jostled-{variant}": thesis_jostled_variant_plan(variant) for variant in EXPERT_VARIANTS},
 }
 
 

@@ -169,7 +169,9 @@ def bench_train(
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--compare", default="cpu-flow,cpu-light-flow,cpu-fast", help="presets timed beside --preset (comma-separated)")
+    ap.add_argument(
+        "--compare", default="cpu-flow,cpu-light-flow,cpu-fast", help="presets timed beside --preset (comma-separated)"
+    )
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")

@@ -68,6 +68,16 @@ demo shows, lift off after a third of a stroke. Measured: trained on these demos
 strike"."""
 
 
+LONG_PRESS = DemonstratorParams(press_settle_s=(0.5, 0.8))
+"""The expert pressing 0.5–0.8 s before it strokes (the default: 0.25–0.4 s), so that "pressed, not yet
+moving" is a state a policy sees for several of its 10 Hz steps. Why: policies start the stroke while
+still in the air (docs/results.md, "The weak strike"); what the press teaches leaks into the states just
+before contact, and a longer press makes that "hold", not "stroke"."""
+
+EXPERT_VARIANTS: dict[str, DemonstratorParams] = {"wide": WIDE_TOUCHDOWN, "long-press": LONG_PRESS}
+"""Named changes of the expert's choices for collection plans (``thesis-jostled-<name>``)."""
+
+
 class Phase(str, enum.Enum):
     TRANSFER = "transfer"
     APPROACH = "approach"
