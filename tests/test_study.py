@@ -109,6 +109,10 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
     assert {k: sum(v.values()) for k, v in report["outcomes_by_combo"].items()} == report["trials_by_combo"]
     assert report["pose_recovery"]["gelsight+evetac"]["poses"] == 18
     assert report["targets"]["full_sensor_ge_0_6_within_20_min"] in (True, False)
+    first = "gelsight+evetac"  # the plan's first combination stands for the full sensor set
+    rates = report["success_by_seed"][first]
+    assert report["targets"]["full_sensor_seed_mean_ge_0_7_each_ge_0_6"] == (sum(rates) / 2 >= 0.7 and min(rates) >= 0.6)
+    assert report["targets"]["latency_drop_le_5_points"] == (report["success_at_latency"][first]["drop_points"] <= 5.0)
     with sessions() as session:  # every simulated trial says how its stroke met the strip (the weak-strike diagnosis)
         strokes = [r.events.get("stroke") for r in session.query(TrialRow).filter(TrialRow.status == "complete")]
     assert strokes and all(s is not None and "heat_fraction" in s for s in strokes)

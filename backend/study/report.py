@@ -43,6 +43,8 @@ def _rows_cache(sessions: sessionmaker, study: str):
 
 POLICY_MINUTES_TARGET = 20.0
 """Minutes from the built datasets to an evaluated full-sensor policy (train + export + 360 trials)."""
+LATENCY_DROP_TARGET_POINTS = 5.0
+"""A policy whose success at its own inference latency falls more than this (percentage points) is not working."""
 
 
 def _ranking(values: dict[str, float | None]) -> list[str]:
@@ -142,14 +144,23 @@ def _per_combination(plan: StudyPlan, seeds: int, stages: dict, rows_of) -> dict
 
 
 def _targets(success_by_combo: dict, full: str, stats: dict) -> dict:
+    """The study's pass/fail figures (None until what they need has run): a full-sensor policy at
+    ≥ 60 % (mean of the seeds) within 20 minutes each; the seeds' mean ≥ 70 % with every seed ≥ 60 %;
+    success at the policy's own latency within 5 points of zero latency; tactile above vision alone."""
     vision_only = success_by_combo.get("realsense")
     seed_rates, seed_minutes = stats["success_by_seed"].get(full) or [], stats["policy_minutes"].get(full) or []
+    seeds_done = bool(seed_rates) and all(r is not None for r in seed_rates)
     fast = None
-    if seed_rates and all(r is not None for r in seed_rates) and all(m is not None for m in seed_minutes):
+    if seeds_done and all(m is not None for m in seed_minutes):
         fast = sum(seed_rates) / len(seed_rates) >= 0.6 and max(seed_minutes) <= POLICY_MINUTES_TARGET
+    drop = (stats["success_at_latency"].get(full) or {}).get("drop_points")
     return {
         "full_sensor_ge_0_6_within_20_min": fast,
         "full_sensor_success_ge_0_6": (success_by_combo.get(full) or 0.0) >= 0.6 if full in success_by_combo else None,
+        "full_sensor_seed_mean_ge_0_7_each_ge_0_6": (
+            sum(seed_rates) / len(seed_rates) >= 0.7 and min(seed_rates) >= 0.6 if seeds_done else None
+        ),
+        "latency_drop_le_5_points": None if drop is None else drop <= LATENCY_DROP_TARGET_POINTS,
         "tactile_beats_vision_only": (
             all((v or 0.0) > vision_only for k, v in success_by_combo.items() if k != "realsense")
             if vision_only is not None and len(success_by_combo) > 1
