@@ -20,7 +20,7 @@ runs the same machinery in about two minutes (tests).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from tactilab.policy.model.presets import get_preset
 from tactilab.robot.sim.cell import THESIS_POSES, MatchPose
@@ -123,29 +123,31 @@ THESIS_TRAIN_EPOCHS = 80
 """Epochs per combination in the thesis study (cpu preset; 37 min for all three sensors when first measured,
 55–90 min per combination in a later study on 2 cores)."""
 
+THESIS_PLAN = StudyPlan(
+    name="thesis",
+    collection_plan="thesis-jostled",
+    combinations=THESIS_COMBINATIONS,
+    eval_poses=THESIS_POSES,
+    eval_trials_per_pose=20,
+    robustness_trials=20,
+    train_epochs=THESIS_TRAIN_EPOCHS,
+    train_options={"trim_after_contact_s": 0.5, "ee_pose_noise_m": 0.002},
+)
+
+FAST_PLAN = replace(
+    THESIS_PLAN,
+    name="fast",
+    preset="cpu-fast",
+    train_epochs=None,  # the preset's 20
+    train_options={**THESIS_PLAN.train_options, "eval_every_epochs": 10},
+    exporter="torchscript",
+    seeds=2,
+)
+"""The thesis protocol (demos, combinations, poses, trials) with the fast recipe, two seeds per combination."""
+
 STUDY_PLANS: dict[str, StudyPlan] = {
-    "thesis": StudyPlan(
-        name="thesis",
-        collection_plan="thesis-jostled",
-        combinations=THESIS_COMBINATIONS,
-        eval_poses=THESIS_POSES,
-        eval_trials_per_pose=20,
-        robustness_trials=20,
-        train_epochs=THESIS_TRAIN_EPOCHS,
-        train_options={"trim_after_contact_s": 0.5, "ee_pose_noise_m": 0.002},
-    ),
-    "fast": StudyPlan(
-        name="fast",
-        collection_plan="thesis-jostled",
-        combinations=THESIS_COMBINATIONS,
-        eval_poses=THESIS_POSES,
-        eval_trials_per_pose=20,
-        robustness_trials=20,
-        preset="cpu-fast",
-        train_options={"trim_after_contact_s": 0.5, "ee_pose_noise_m": 0.002, "eval_every_epochs": 10},
-        exporter="torchscript",
-        seeds=2,
-    ),
+    "thesis": THESIS_PLAN,
+    "fast": FAST_PLAN,
     "tiny": StudyPlan(
         name="tiny",
         collection_plan="tiny",
