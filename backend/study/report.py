@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +67,9 @@ def build_report(
     state = json.loads((folder / "study.json").read_text()) if (folder / "study.json").exists() else {"stages": {}}
     stages = state["stages"]
     seeds = max(int(state.get("plan", {}).get("seeds", 1)), plan.seeds)
+    if plan.dataset is None and state.get("plan", {}).get("dataset"):
+        # The study trained on another study's demos (--demos-from): the report need not be told again.
+        plan = replace(plan, dataset=state["plan"]["dataset"])
     rows_of = _rows_cache(sessions, name)
     combos = _per_combination(plan, seeds, stages, rows_of)
     success_by_combo, n_by_combo, outcomes = combos["success_by_combo"], combos["n_by_combo"], combos["outcomes"]
