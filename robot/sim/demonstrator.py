@@ -72,7 +72,8 @@ LONG_PRESS = DemonstratorParams(press_settle_s=(0.5, 0.8))
 """The expert pressing 0.5–0.8 s before it strokes (the default: 0.25–0.4 s), so that "pressed, not yet
 moving" is a state a policy sees for several of its 10 Hz steps. Why: policies start the stroke while
 still in the air (docs/results.md, "The weak strike"); what the press teaches leaks into the states just
-before contact, and a longer press makes that "hold", not "stroke"."""
+before contact, and a longer press makes that "hold", not "stroke". Measured: 41 of 90 lit against 35 on
+the default demos (one seed each, within the noise); the late touchdown remained."""
 
 EXPERT_VARIANTS: dict[str, DemonstratorParams] = {"wide": WIDE_TOUCHDOWN, "long-press": LONG_PRESS}
 """Named changes of the expert's choices for collection plans (``thesis-jostled-<name>``)."""
