@@ -9,7 +9,7 @@ from tactilab.backend.demos.collection import plan_items, thesis_plan
 from tactilab.backend.demos.sim_demonstration import record_sim_demonstration
 from tactilab.policy.episodes.writer import EpisodeReader
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
-from tactilab.robot.sim.demonstrator import Demonstrator, Phase
+from tactilab.robot.sim.demonstrator import Demonstrator, DemonstratorParams, Phase
 from tactilab.robot.sim.jostle import JostleConfig, jostle_pushes
 from tactilab.robot.sim.sensor_scene import PlateGeometry
 
@@ -88,18 +88,11 @@ def test_wide_touchdown_plan_is_the_jostled_plan_with_late_touchdowns_that_still
     assert all(i.demonstrator == WIDE_TOUCHDOWN for i in wide) and all(i.demonstrator is None for i in jostled)
     assert all(i.demonstrator.press_settle_s == (0.5, 0.8) for i in long_press)
     plate = SimCellConfig().plate
-    starts = []
+    default, late = [], []
     for seed in range(12):  # the touchdown along the strip over many experts: default range vs the wide one
         cell = SimWorkCell(SimCellConfig(render_sensors=False), MatchPose(14.0, -10.0), seed)
-        for params in (Demonstrator(cell).params, WIDE_TOUCHDOWN):
-            starts.append(
-                (
-                    params is WIDE_TOUCHDOWN,
-                    float(np.dot(Demonstrator(cell, params).contact_point - plate.center_m, plate.stroke_direction)),
-                )
-            )
-    default = [a for wide_one, a in starts if not wide_one]
-    late = [a for wide_one, a in starts if wide_one]
+        for params, touchdowns in ((DemonstratorParams(), default), (WIDE_TOUCHDOWN, late)):
+            touchdowns.append(float(np.dot(Demonstrator(cell, params).contact_point - plate.center_m, plate.stroke_direction)))
     assert -0.042 <= min(default) and max(default) <= -0.028  # the strip's lowest 14 mm (plate centre 0)
     assert -0.042 <= min(late) and max(late) > -0.020  # touchdowns up to the middle of the strip
     item = wide[1]

@@ -166,10 +166,13 @@ def test_stage_minutes_count_running_time_only(tmp_path):
 
 
 def test_fast_plan_is_the_thesis_protocol_with_the_fast_recipe():
+    from typing import get_args
+
     from tactilab.app.cli_study import PLAN_NAMES
+    from tactilab.app.schemas import StudyStart
     from tactilab.policy.model.presets import get_preset
 
-    assert set(PLAN_NAMES) == set(STUDY_PLANS)
+    assert set(PLAN_NAMES) == set(STUDY_PLANS) == set(get_args(StudyStart.model_fields["plan"].annotation))
     thesis, fast = STUDY_PLANS["thesis"], STUDY_PLANS["fast"]
     same = ("collection_plan", "combinations", "eval_poses", "eval_trials_per_pose", "robustness_trials", "trial_time_limit_s")
     assert all(getattr(fast, k) == getattr(thesis, k) for k in same)

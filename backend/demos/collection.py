@@ -77,10 +77,13 @@ def thesis_times_plan(repeats: int) -> Callable[[], list[PlanItem]]:
     return plan
 
 
-def thesis_jostled_plan() -> list[PlanItem]:
+def thesis_jostled_plan(prefix: str = "thesis-jostled", demonstrator: DemonstratorParams | None = None) -> list[PlanItem]:
     """The thesis plan (same poses, seeds and expert choices) with the arm pushed during each approach
-    (:mod:`tactilab.robot.sim.jostle`): demonstrations that also show how the expert gets back on track."""
-    return [PlanItem(f"thesis-jostled:{i:03d}", item.pose, item.seed, JostleConfig()) for i, item in enumerate(thesis_plan())]
+    (:mod:`tactilab.robot.sim.jostle`): demonstrations that also show how the expert gets back on track.
+    ``demonstrator``: other ranges of the expert's choices (None: the defaults), keys ``<prefix>:NNN``."""
+    return [
+        PlanItem(f"{prefix}:{i:03d}", item.pose, item.seed, JostleConfig(), demonstrator) for i, item in enumerate(thesis_plan())
+    ]
 
 
 def thesis_jostled_variant_plan(variant: str) -> Callable[[], list[PlanItem]]:
@@ -88,14 +91,7 @@ def thesis_jostled_variant_plan(variant: str) -> Callable[[], list[PlanItem]]:
     (:data:`~tactilab.robot.sim.demonstrator.EXPERT_VARIANTS`: ``wide`` touchdowns anywhere on the
     strip's lower half, ``long-press`` a 0.5–0.8 s press before the stroke): weak-strike experiments."""
     params = EXPERT_VARIANTS[variant]
-
-    def plan() -> list[PlanItem]:
-        return [
-            PlanItem(f"thesis-jostled-{variant}:{i:03d}", item.pose, item.seed, JostleConfig(), params)
-            for i, item in enumerate(thesis_plan())
-        ]
-
-    return plan
+    return lambda: thesis_jostled_plan(f"thesis-jostled-{variant}", params)
 
 
 PLANS: dict[str, Callable[[], list[PlanItem]]] = {
