@@ -98,3 +98,42 @@ def test_wide_touchdown_plan_is_the_jostled_plan_with_late_touchdowns_that_still
     item = wide[1]
     out = record_sim_demonstration(tmp_path / "ep.zarr", item.pose, item.seed, jostle=item.jostle, demonstrator=item.demonstrator)
     assert out.status == "complete" and out.outcome == "lit"
+
+
+def test_an_until_contact_push_ends_at_the_first_contact_and_one_due_after_it_is_skipped():
+    from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind, PerturbationSchedule
+
+    early = Perturbation(PerturbationKind.FORCE, duration_s=1.0, magnitude=5.0, at_s=0.5, until_contact=True)
+    late = Perturbation(PerturbationKind.FORCE, duration_s=1.0, magnitude=5.0, at_s=2.0, until_contact=True)
+    plain = Perturbation(PerturbationKind.FORCE, duration_s=1.0, magnitude=5.0, at_s=0.5)
+    schedule = PerturbationSchedule.of([early, late, plain])
+    assert len(schedule.update(0.6, in_approach=True)) == 2
+    active = schedule.update(0.7, in_approach=False)  # the tip touched the plate
+    assert [a.perturbation for a in active] == [plain]
+    assert schedule.items[0].end_t_s == pytest.approx(0.7) and not schedule.items[0].skipped
+    assert schedule.update(2.1, in_approach=False) == [] and schedule.items[1].skipped
+
+
+def test_approach_pushes_run_along_the_strip_until_the_first_contact_and_the_expert_still_lights():
+    config, plate = JostleConfig(approach_pushes=(1, 2)), SimCellConfig().plate
+    along = np.asarray(plate.stroke_direction)
+    for seed in range(50):
+        pushes = jostle_pushes(config, plate, seed)
+        default = jostle_pushes(JostleConfig(), plate, seed)
+        assert pushes[: len(default)] == default  # the default pushes are drawn first, unchanged
+        extra = pushes[len(default) :]
+        assert 1 <= len(extra) <= 2
+        for p in extra:
+            assert p.until_contact and config.approach_window_s[0] <= p.at_s <= config.approach_window_s[1]
+            assert abs(abs(np.dot(p.direction, along)) - 1.0) < 1e-9
+    with pytest.raises(ValueError, match="approach_pushes"):
+        JostleConfig(approach_pushes=(2, 1))
+    # Seed 1: an approach push is still on when the tip touches the plate.
+    cell, demo, offsets = _run_expert(1, config)
+    first_contact = cell.result().first_contact_t_s
+    log = [p for p in cell.perturbations.log() if p["start_t_s"] is not None]
+    assert cell.result().outcome.value == "lit"
+    assert all(p["end_t_s"] <= first_contact + 2e-3 for p in log)  # within a 1 kHz tick or two
+    assert any(p["end_t_s"] == pytest.approx(first_contact, abs=2e-3) for p in log)
+    approach = offsets[-200:]  # the last 0.2 s (1 kHz) before the press
+    assert np.abs(approach @ along).max() > 0.002  # pushed millimetres up or down the strip

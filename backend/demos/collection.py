@@ -77,13 +77,15 @@ def thesis_times_plan(repeats: int) -> Callable[[], list[PlanItem]]:
     return plan
 
 
-def thesis_jostled_plan(prefix: str = "thesis-jostled", demonstrator: DemonstratorParams | None = None) -> list[PlanItem]:
+def thesis_jostled_plan(
+    prefix: str = "thesis-jostled", demonstrator: DemonstratorParams | None = None, jostle: JostleConfig | None = None
+) -> list[PlanItem]:
     """The thesis plan (same poses, seeds and expert choices) with the arm pushed during each approach
     (:mod:`tactilab.robot.sim.jostle`): demonstrations that also show how the expert gets back on track.
-    ``demonstrator``: other ranges of the expert's choices (None: the defaults), keys ``<prefix>:NNN``."""
-    return [
-        PlanItem(f"{prefix}:{i:03d}", item.pose, item.seed, JostleConfig(), demonstrator) for i, item in enumerate(thesis_plan())
-    ]
+    ``demonstrator``: other ranges of the expert's choices (None: the defaults); ``jostle``: other
+    pushes (None: :class:`JostleConfig` defaults); keys ``<prefix>:NNN``."""
+    pushes = jostle or JostleConfig()
+    return [PlanItem(f"{prefix}:{i:03d}", item.pose, item.seed, pushes, demonstrator) for i, item in enumerate(thesis_plan())]
 
 
 def thesis_jostled_variant_plan(variant: str) -> Callable[[], list[PlanItem]]:
@@ -94,11 +96,17 @@ def thesis_jostled_variant_plan(variant: str) -> Callable[[], list[PlanItem]]:
     return lambda: thesis_jostled_plan(f"thesis-jostled-{variant}", params)
 
 
+APPROACH_JOSTLE = JostleConfig(approach_pushes=(1, 2))
+"""The default pushes plus one or two along the strip during the slow approach, each ending at the
+first contact (``thesis-jostled-approach``)."""
+
+
 PLANS: dict[str, Callable[[], list[PlanItem]]] = {
     "thesis": thesis_plan,
     "tiny": tiny_plan,
     "thesis-x4": thesis_times_plan(4),
     "thesis-jostled": thesis_jostled_plan,
+    "thesis-jostled-approach": lambda: thesis_jostled_plan("thesis-jostled-approach", jostle=APPROACH_JOSTLE),
     **{f"thesis-jostled-{variant}": thesis_jostled_variant_plan(variant) for variant in EXPERT_VARIANTS},
 }
 

@@ -93,7 +93,14 @@ def record_sim_demonstration(
     }
     if pushes:
         attrs["jostle_pushes"] = [
-            {"at_s": p.at_s, "duration_s": p.duration_s, "force_n": p.magnitude, "direction": list(p.direction)} for p in pushes
+            {
+                "at_s": p.at_s,
+                "duration_s": p.duration_s,
+                "force_n": p.magnitude,
+                "direction": list(p.direction),
+                "until_contact": p.until_contact,
+            }
+            for p in pushes
         ]
     writer = EpisodeWriter(episode_path, specs, attrs)
     try:

@@ -43,12 +43,24 @@ class JostleConfig:
     normal_until_s: float = 1.1
     """Before this time (the expert is still transferring and does not feel for contact) a push may
     point anywhere; after it, pushes lie in the plate plane."""
+    approach_pushes: tuple[int, int] = (0, 0)
+    """Further pushes along the strip (either way) during the slow approach, inclusive range; each
+    ends at the tip's first contact. Why: a policy that drifts a few millimetres up the strip in the
+    air sees the states of the stroke (the EE further up the strip) and strokes on in the air; the
+    default pushes are over before the approach nears the plate, so no demo shows the way back from
+    that drift (docs/results.md, "The weak strike")."""
+    approach_window_s: tuple[float, float] = (1.9, 4.5)
+    """Approach pushes start inside this window (the slow approach runs from ~1.2–1.8 s to the first
+    contact at ~2.5–4.6 s); one that would start after the first contact is skipped."""
 
     def __post_init__(self):
         lo, hi = self.pushes
         if not 0 <= lo <= hi:
             raise ValueError(f"pushes must be a range 0 <= lo <= hi, got {self.pushes}")
-        for name in ("force_n", "duration_s", "window_s"):
+        lo, hi = self.approach_pushes
+        if not 0 <= lo <= hi:
+            raise ValueError(f"approach_pushes must be a range 0 <= lo <= hi, got {self.approach_pushes}")
+        for name in ("force_n", "duration_s", "window_s", "approach_window_s"):
             a, b = getattr(self, name)
             if not 0 <= a <= b:
                 raise ValueError(f"{name} must be a range 0 <= lo <= hi, got {(a, b)}")
@@ -75,6 +87,19 @@ def jostle_pushes(config: JostleConfig, plate: PlateGeometry, seed: int) -> list
                 magnitude=float(rng.uniform(*config.force_n)),
                 at_s=start,
                 direction=tuple(float(v) for v in direction),
+            )
+        )
+    along = np.asarray(plate.stroke_direction, dtype=float)
+    for _ in range(int(rng.integers(config.approach_pushes[0], config.approach_pushes[1] + 1))):
+        sign = 1.0 if rng.random() < 0.5 else -1.0
+        pushes.append(
+            Perturbation(
+                PerturbationKind.FORCE,
+                duration_s=float(rng.uniform(*config.duration_s)),
+                magnitude=float(rng.uniform(*config.force_n)),
+                at_s=float(rng.uniform(*config.approach_window_s)),
+                direction=tuple(float(v) for v in sign * along),
+                until_contact=True,
             )
         )
     return pushes

@@ -38,6 +38,8 @@ class Perturbation:
     after_s: float = 0.0
     direction: tuple[float, float, float] | None = None
     """World direction of a force perturbation; None means the EE y axis at its start."""
+    until_contact: bool = False
+    """End early at the tip's first contact with the plate (a push that belongs to the approach only)."""
 
     def __post_init__(self):
         if (self.at_s is None) == (self.phase is None):
@@ -90,6 +92,12 @@ class PerturbationSchedule:
         for item in self.items:
             p = item.perturbation
             if item.skipped or (item.end_t_s is not None and t_s >= item.end_t_s):
+                continue
+            if p.until_contact and not in_approach:
+                if item.start_t_s is None:
+                    item.skipped = True
+                else:
+                    item.end_t_s = t_s
                 continue
             if item.start_t_s is None:
                 if p.at_s is not None:
