@@ -120,7 +120,11 @@ def add_data_commands(sub) -> None:
     collect = demo_sub.add_parser("collect", help="record a whole plan of demonstrations (simulator)")
     collect.add_argument("--dataset", required=True)
     collect.add_argument(
-        "--plan", default="thesis", help="thesis (108 demos, Table 5.1), thesis-x4 (Table 5.1 four times, new seeds) or tiny"
+        "--plan",
+        default="thesis",
+        help="thesis (108 demos, Table 5.1), thesis-jostled (pushes during each approach), its variants "
+        "thesis-jostled-restart, thesis-jostled-approach, thesis-jostled-wide and thesis-jostled-long-press, thesis-x4 (Table 5.1 "
+        "four times, new seeds) or tiny; docs/commands.md",
     )
     collect.add_argument("--resume", action="store_true", help="continue an interrupted collection")
     collect.add_argument("--workers", type=int, default=2, help="parallel simulator processes")

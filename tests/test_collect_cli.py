@@ -98,3 +98,19 @@ def test_collect_cli_rejects_bad_input_without_writing(tmp_path):
     missing = tactilab("dataset", "stats", "nope", data_dir=data_dir)
     assert missing.returncode == 2 and "no dataset named 'nope'" in missing.stderr
     assert statuses(data_dir) == []
+
+
+def test_the_plan_help_names_every_collection_plan():
+    import argparse
+
+    from tactilab.app.cli import build_parser
+    from tactilab.backend.demos.collection import PLANS
+
+    def subparser(parser: argparse.ArgumentParser, name: str) -> argparse.ArgumentParser:
+        action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        return action.choices[name]
+
+    collect = subparser(subparser(build_parser(), "demo"), "collect")
+    help_text = next(a.help for a in collect._actions if "--plan" in a.option_strings)
+    named = {word.strip(",;()") for word in help_text.split()}
+    assert set(PLANS) <= named, sorted(set(PLANS) - named)

@@ -137,3 +137,37 @@ def test_approach_pushes_run_along_the_strip_until_the_first_contact_and_the_exp
     assert any(p["end_t_s"] == pytest.approx(first_contact, abs=2e-3) for p in log)
     approach = offsets[-200:]  # the last 0.2 s (1 kHz) before the press
     assert np.abs(approach @ along).max() > 0.002  # pushed millimetres up or down the strip
+
+
+def test_restart_plan_starts_every_third_demo_up_the_strip_and_the_expert_still_lights(tmp_path):
+    from tactilab.backend.demos.collection import RESTART_SHIFT_M, _record_job
+    from tactilab.robot.sim.cell import with_home_shift
+
+    jostled, restart = plan_items("thesis-jostled"), plan_items("thesis-jostled-restart")
+    assert [(i.pose, i.seed, i.jostle) for i in restart] == [(i.pose, i.seed, i.jostle) for i in jostled]
+    shifted = [i for i in restart if i.start_shift_m is not None]
+    assert len(shifted) == 36 and all(int(i.key.split(":")[1]) % 3 == 2 for i in shifted)
+    (along_lo, along_hi), (normal_lo, normal_hi) = RESTART_SHIFT_M
+    assert all(along_lo <= a <= along_hi and normal_lo <= n <= normal_hi for a, n in (i.start_shift_m for i in shifted))
+    assert len({i.start_shift_m for i in shifted}) == 36  # one draw per demo
+    config = SimCellConfig()
+    moved = np.asarray(with_home_shift(config, 0.05, -0.02).home_position_m) - np.asarray(config.home_position_m)
+    assert moved @ np.asarray(config.plate.stroke_direction) == pytest.approx(0.05)
+    assert moved @ np.asarray(config.plate.normal) == pytest.approx(-0.02)
+    item = shifted[0]
+    out = _record_job(
+        str(tmp_path / "ep.zarr"),
+        item.pose.coverage_mm,
+        item.pose.angle_deg,
+        item.seed,
+        None,
+        item.jostle,
+        None,
+        item.start_shift_m,
+    )
+    stored = EpisodeReader(tmp_path / "ep.zarr")
+    start = stored.read("proprio", "ee_pose")[0, :3]
+    expected_home = with_home_shift(config, *item.start_shift_m).home_position_m
+    assert stored.attrs["home_position_m"] == pytest.approx(list(expected_home))
+    assert np.linalg.norm(start - np.asarray(expected_home)) < 0.005  # the arm starts there
+    assert out.status == "complete" and out.outcome == "lit"

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import sessionmaker
 
@@ -23,7 +24,7 @@ from tactilab.backend.demos.recorder import DemoRequest, create_demo_row, finish
 from tactilab.backend.demos.sim_demonstration import DemoOutcome, record_sim_demonstration
 from tactilab.backend.storage.models import DatasetRow, DemoRow, DemoStatus
 from tactilab.robot.processes import exit_with_parent
-from tactilab.robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM, MatchPose, SimCellConfig
+from tactilab.robot.sim.cell import ANGLE_CLASSES_DEG, COVERAGE_CLASSES_MM, MatchPose, SimCellConfig, with_home_shift
 from tactilab.robot.sim.demonstrator import EXPERT_VARIANTS, DemonstratorParams
 from tactilab.robot.sim.jostle import JostleConfig
 
@@ -39,6 +40,9 @@ class PlanItem:
     """Pushes on the arm during the approach (DART-style), or None for undisturbed demos."""
     demonstrator: DemonstratorParams | None = None
     """The expert's ranges of choices; None: the defaults."""
+    start_shift_m: tuple[float, float] | None = None
+    """Start the arm this far (m) up the strip and away from the plate from the cell's home
+    (:func:`~tactilab.robot.sim.cell.with_home_shift`); None: at home."""
 
 
 def thesis_counts() -> dict[tuple[float, float], int]:
@@ -96,6 +100,24 @@ def thesis_jostled_variant_plan(variant: str) -> Callable[[], list[PlanItem]]:
     return lambda: thesis_jostled_plan(f"thesis-jostled-{variant}", params)
 
 
+RESTART_SHIFT_M = ((0.04, 0.11), (-0.03, 0.0))
+"""Ranges (uniform, m) of the start shift up the strip and along the plate normal of ``thesis-jostled-restart``."""
+
+
+def thesis_jostled_restart_plan() -> list[PlanItem]:
+    """The jostled thesis plan with every third demonstration starting 4–11 cm up the strip and up to
+    3 cm closer to the plate than home (``thesis-jostled-restart``), the match unlit: where policies
+    go when they leave the approach (the lifted state that ends the trimmed demonstrations), so the
+    data shows the way from there back to the standoff and the strike."""
+    items = thesis_jostled_plan("thesis-jostled-restart")
+    for i, item in enumerate(items):
+        if i % 3 == 2:
+            rng = np.random.default_rng(np.random.SeedSequence(item.seed, spawn_key=(0x5E7,)))
+            shift = tuple(float(rng.uniform(*r)) for r in RESTART_SHIFT_M)
+            items[i] = replace(item, start_shift_m=shift)
+    return items
+
+
 APPROACH_JOSTLE = JostleConfig(approach_pushes=(1, 2))
 """The default pushes plus one or two along the strip during the slow approach, each ending at the
 first contact (``thesis-jostled-approach``)."""
@@ -106,6 +128,7 @@ PLANS: dict[str, Callable[[], list[PlanItem]]] = {
     "tiny": tiny_plan,
     "thesis-x4": thesis_times_plan(4),
     "thesis-jostled": thesis_jostled_plan,
+    "thesis-jostled-restart": thesis_jostled_restart_plan,
     "thesis-jostled-approach": lambda: thesis_jostled_plan("thesis-jostled-approach", jostle=APPROACH_JOSTLE),
     **{f"thesis-jostled-{variant}": thesis_jostled_variant_plan(variant) for variant in EXPERT_VARIANTS},
 }
@@ -126,7 +149,10 @@ def _record_job(
     config: SimCellConfig | None,
     jostle: JostleConfig | None = None,
     demonstrator: DemonstratorParams | None = None,
+    start_shift_m: tuple[float, float] | None = None,
 ) -> DemoOutcome:
+    if start_shift_m is not None:
+        config = with_home_shift(config or SimCellConfig(), *start_shift_m)
     return record_sim_demonstration(
         Path(path), MatchPose(coverage_mm, angle_deg), seed, config, jostle=jostle, demonstrator=demonstrator
     )
@@ -189,6 +215,7 @@ def collect(
                     config,
                     item.jostle,
                     item.demonstrator,
+                    item.start_shift_m,
                 )
                 running[future] = demo_id
             completed, _ = wait(list(running), return_when=FIRST_COMPLETED)

@@ -52,6 +52,7 @@ def episode_attrs(pose: MatchPose, seed: int, config: SimCellConfig) -> dict:
         "seed": seed,
         "proprio_rate_hz": config.proprio_rate_hz,
         "control_rate_hz": config.arm.control_rate_hz,
+        "home_position_m": [float(v) for v in config.home_position_m],
     }
 
 

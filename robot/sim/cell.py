@@ -11,7 +11,7 @@ the physics.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable
 
 import numpy as np
@@ -88,6 +88,15 @@ class SimCellConfig:
     """Std of the external wrench estimate noise (N), like the Panda's torque-based estimate. Assumption."""
     time_limit_s: float = 20.0
     """A trial that has not finished by then is a timeout (or no_contact)."""
+
+
+def with_home_shift(config: SimCellConfig, along_m: float, normal_m: float) -> SimCellConfig:
+    """``config`` with its start TCP position moved ``along_m`` up the strip and ``normal_m`` away from
+    the plate (metres; negative: down the strip / towards the plate); the start orientation is kept."""
+    plate = config.plate
+    home = np.asarray(config.home_position_m, dtype=float)
+    home = home + along_m * np.asarray(plate.stroke_direction) + normal_m * np.asarray(plate.normal)
+    return replace(config, home_position_m=tuple(float(v) for v in home))
 
 
 class SimWorkCell(WorkCell):

@@ -48,7 +48,9 @@ class JostleConfig:
     ends at the tip's first contact. Why: a policy that drifts a few millimetres up the strip in the
     air sees the states of the stroke (the EE further up the strip) and strokes on in the air; the
     default pushes are over before the approach nears the plate, so no demo shows the way back from
-    that drift (docs/results.md, "The weak strike")."""
+    that drift. Measured (``thesis-jostled-approach``, one cpu-fast seed): 10 of 90 lit against 35,
+    with 74 ``no_contact`` — the weak strikes went (3) but the policy went to the lifted state of the
+    demos' end without striking (docs/results.md, "The weak strike")."""
     approach_window_s: tuple[float, float] = (1.9, 4.5)
     """Approach pushes start inside this window (the slow approach runs from ~1.2–1.8 s to the first
     contact at ~2.5–4.6 s); one that would start after the first contact is skipped."""
