@@ -108,7 +108,9 @@ def thesis_jostled_restart_plan() -> list[PlanItem]:
     """The jostled thesis plan with every third demonstration starting 4–11 cm up the strip and up to
     3 cm closer to the plate than home (``thesis-jostled-restart``), the match unlit: where policies
     go when they leave the approach (the lifted state that ends the trimmed demonstrations), so the
-    data shows the way from there back to the standoff and the strike."""
+    data shows the way from there back to the standoff and the strike. Measured (one cpu-fast seed):
+    21 of 90 lit against 35 — the drift to the lifted state went, hovering at the standoff and
+    slams (24 broken) came instead (docs/results.md, "Where the policies go instead")."""
     items = thesis_jostled_plan("thesis-jostled-restart")
     for i, item in enumerate(items):
         if i % 3 == 2:
