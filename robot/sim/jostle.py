@@ -14,7 +14,8 @@ action label) stays the one it intends; the measured pose (the observation) is
 pushed off it and is pulled back by the impedance. Pushes stop before the
 earliest possible contact and have no component along the plate normal once
 the expert feels for the contact, so the expert's force-based contact
-detection and its press are untouched.
+detection and its press are untouched. Optional approach pushes (``approach_pushes``, off by
+default) act later, in the plate plane along the strip, and end at the first contact.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ class JostleConfig:
     default pushes are over before the approach nears the plate, so no demo shows the way back from
     that drift. Measured (``thesis-jostled-approach``, one cpu-fast seed): 10 of 90 lit against 35,
     with 74 ``no_contact`` — the weak strikes went (3) but the policy went to the lifted state of the
-    demos' end without striking (docs/results.md, "The weak strike")."""
+    demos' end without striking (docs/results.md, "Where the policies go instead")."""
     approach_window_s: tuple[float, float] = (1.9, 4.5)
     """Approach pushes start inside this window (the slow approach runs from ~1.2–1.8 s to the first
     contact at ~2.5–4.6 s); one that would start after the first contact is skipped."""
