@@ -417,6 +417,21 @@ def test_wilson_interval_matches_published_values():
     assert seed_spread([0.73, 0.59, None]) == {"mean": 0.66, "sd": 0.099, "min": 0.59, "max": 0.73, "seeds": 2}
 
 
+def test_tactile_beats_vision_only_only_when_the_intervals_part():
+    from tactilab.backend.analysis.intervals import rate_with_interval
+    from tactilab.backend.study.statistics import above_by_intervals
+
+    rs = rate_with_interval(100, 360)  # 27.8 %, 23.4–32.7 %
+    apart = {"realsense": rs, "realsense+gelsight": rate_with_interval(150, 360)}  # 41.7 %, 36.7–46.8 %
+    assert above_by_intervals(apart, "realsense") is True
+    # 33.3 % is above 27.8 % but its interval (28.7–38.4 %) reaches into {RS}'s: not met.
+    close = {**apart, "realsense+evetac": rate_with_interval(120, 360)}
+    assert above_by_intervals(close, "realsense") is False
+    assert above_by_intervals({"realsense": rs}, "realsense") is None
+    assert above_by_intervals({"realsense+gelsight": apart["realsense+gelsight"]}, "realsense") is None
+    assert above_by_intervals({**apart, "gelsight": rate_with_interval(0, 0)}, "realsense") is True  # not run yet
+
+
 def test_ranking_with_overlapping_seeds_is_within_noise():
     from tactilab.backend.study.explain import explain_ranking
 

@@ -16,7 +16,7 @@ from tactilab.backend.storage.models import DatasetRow, DemoRow, DemoStatus, Tri
 from tactilab.backend.study.explain import explain_ranking
 from tactilab.backend.study.plan import StudyPlan
 from tactilab.backend.study.stages import ComboStages
-from tactilab.backend.study.statistics import seed_statistics
+from tactilab.backend.study.statistics import above_by_intervals, seed_statistics
 from tactilab.backend.trials.store import load_artifact
 from tactilab.backend.views import figures, figures_analysis
 
@@ -150,8 +150,8 @@ def _per_combination(plan: StudyPlan, seeds: int, stages: dict, rows_of) -> dict
 def _targets(success_by_combo: dict, full: str, stats: dict) -> dict:
     """The study's pass/fail figures (None until what they need has run): a full-sensor policy at
     ≥ 60 % (mean of the seeds) within 20 minutes each; the seeds' mean ≥ 70 % with every seed ≥ 60 %;
-    success at the policy's own latency within 5 points of zero latency; tactile above vision alone."""
-    vision_only = success_by_combo.get("realsense")
+    success at the policy's own latency within 5 points of zero latency; every tactile combination above
+    vision alone by more than the intervals."""
     seed_rates, seed_minutes = stats["success_by_seed"].get(full) or [], stats["policy_minutes"].get(full) or []
     seeds_done = bool(seed_rates) and all(r is not None for r in seed_rates)
     fast = None
@@ -165,11 +165,7 @@ def _targets(success_by_combo: dict, full: str, stats: dict) -> dict:
             sum(seed_rates) / len(seed_rates) >= 0.7 and min(seed_rates) >= 0.6 if seeds_done else None
         ),
         "latency_drop_le_5_points": None if drop is None else drop <= LATENCY_DROP_TARGET_POINTS,
-        "tactile_beats_vision_only": (
-            all((v or 0.0) > vision_only for k, v in success_by_combo.items() if k != "realsense")
-            if vision_only is not None and len(success_by_combo) > 1
-            else None
-        ),
+        "tactile_beats_vision_only": above_by_intervals(stats["success_pooled"], "realsense"),
     }
 
 
