@@ -429,7 +429,7 @@ def test_tactile_beats_vision_only_only_when_the_intervals_part():
     assert above_by_intervals(close, "realsense") is False
     assert above_by_intervals({"realsense": rs}, "realsense") is None
     assert above_by_intervals({"realsense+gelsight": apart["realsense+gelsight"]}, "realsense") is None
-    assert above_by_intervals({**apart, "gelsight": rate_with_interval(0, 0)}, "realsense") is True  # not run yet
+    assert above_by_intervals({**apart, "gelsight": rate_with_interval(0, 0)}, "realsense") is None  # not run yet
 
 
 def test_ranking_with_overlapping_seeds_is_within_noise():

@@ -85,9 +85,9 @@ def _at_latency(keys: ComboStages, stages: dict, rows_of: Rows) -> dict | None:
 def above_by_intervals(pooled: dict, baseline: str) -> bool | None:
     """Whether every combination of ``pooled`` (key → ``{"n", "ci95"}``, :func:`seed_statistics`) other
     than ``baseline`` lies above it by more than the intervals: its Wilson 95 % lower bound over the
-    baseline's upper bound. None until the baseline and at least one other combination have trials."""
+    baseline's upper bound. None until the baseline and every other combination have trials."""
     base = pooled.get(baseline) or {}
-    others = {k: v for k, v in pooled.items() if k != baseline and v.get("n")}
-    if not base.get("n") or not others:
+    others = {k: v for k, v in pooled.items() if k != baseline}
+    if not base.get("n") or not others or not all(v.get("n") for v in others.values()):
         return None
     return all(v["ci95"][0] > base["ci95"][1] for v in others.values())
