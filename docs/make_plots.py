@@ -1,7 +1,7 @@
 """Draw the figures of docs/results.md from docs/results_data.json (or a study's own state file).
 
     pip install "matplotlib>=3.8"            # or: pip install -e ".[docs]"
-    python docs/make_plots.py                 # writes docs/results_success.png, docs/results_stage_minutes.png
+    python docs/make_plots.py                 # writes docs/results_success.png, results_recipes.png, results_stage_minutes.png
     python docs/make_plots.py --study-json data/studies/thesis/study.json   # stage minutes of that study
 
 Only matplotlib and the standard library: the figures can be redrawn without installing tactilab.
@@ -98,6 +98,45 @@ def plot_success(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def recipe_rows(data: dict) -> list[dict]:
+    """Per combination: the fast plan pooled over its seeds, the 80-epoch thesis study, the real robot."""
+    fast = {c["sensors"]: c for c in data["fast_study"]["combinations"]}
+    n_fast = data["fast_study"]["trials_per_combination"]
+    rows = success_rows(data)
+    for row, combo in zip(rows, data["study"]["combinations"]):
+        k = int(fast[combo["sensors"]]["lit"])
+        row.update(fast_k=k, fast_n=n_fast, fast_rate=k / n_fast, fast_ci=wilson_interval(k, n_fast))
+    return rows
+
+
+def plot_recipes(rows: list[dict], path: Path) -> None:
+    """Grouped bars per combination: fast recipe, 80-epoch recipe, thesis real robot; Wilson 95 % whiskers."""
+    fig, ax = plt.subplots(figsize=(8.0, 4.0), dpi=120)
+    width = 0.27
+    xs = range(len(rows))
+    series = (
+        (-width, "fast_rate", "fast_ci", "#DD8452", f"fast plan: cpu-fast, 20 epochs, 2 seeds (n = {rows[0]['fast_n']})"),
+        (0.0, "rate", "ci", "#4C72B0", f"thesis plan: cpu, 80 epochs, 1 seed (n = {rows[0]['n']})"),
+        (width, "thesis_rate", "thesis_ci", "#BBBBBB", f"thesis, real robot (n = {rows[0]['n_thesis']})"),
+    )
+    for offset, key, ci_key, colour, name in series:
+        heights = [100 * r[key] for r in rows]
+        low = [100 * (r[key] - r[ci_key][0]) for r in rows]
+        high = [100 * (r[ci_key][1] - r[key]) for r in rows]
+        ax.bar([x + offset for x in xs], heights, width, yerr=[low, high], capsize=2, color=colour, label=name)
+    for x, r in zip(xs, rows):
+        ax.annotate(f"{100 * r['fast_rate']:.0f} %", (x - width, 100 * r["fast_ci"][1] + 1.5), ha="center", fontsize=7)
+    ax.set_xticks(list(xs), [r["label"] for r in rows])
+    ax.set_ylabel("success over 18 poses (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title("Two training recipes in the simulator beside the real robot, Wilson 95 % intervals")
+    ax.legend(loc="upper right", fontsize=7, frameon=False)
+    ax.spines[["top", "right"]].set_visible(False)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def stage_minutes_from_study(study_json: Path) -> dict[str, dict[str, float]]:
     """``{combination slug: {stage kind: minutes}}`` from a study's ``study.json`` (collection under ``all``)."""
     stages = json.loads(study_json.read_text())["stages"]
@@ -156,6 +195,7 @@ def main() -> None:
     data = json.loads(args.data.read_text())
     rows = success_rows(data)
     plot_success(rows, args.out / "results_success.png")
+    plot_recipes(recipe_rows(data), args.out / "results_recipes.png")
     if args.study_json is not None:
         plot_stage_minutes_of_study(stage_minutes_from_study(args.study_json), args.out / "results_stage_minutes.png")
     else:
