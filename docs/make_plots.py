@@ -72,30 +72,40 @@ def success_rows(data: dict) -> list[dict]:
     return rows
 
 
-def plot_success(rows: list[dict], path: Path) -> None:
-    """Grouped bars: our simulated study beside the thesis' real robot, Wilson 95 % whiskers."""
-    fig, ax = plt.subplots(figsize=(7.5, 4.0), dpi=120)
-    width = 0.38
+def plot_grouped_bars(rows: list[dict], series: tuple, path: Path, title: str, width: float, annotate: str) -> None:
+    """Grouped bars with Wilson 95 % whiskers: one bar per ``(key, ci_key, colour, name)`` of ``series``
+    per row, the rate of ``annotate`` (a key of the first series) written above its bar."""
+    fig, ax = plt.subplots(figsize=(8.0, 4.0), dpi=120)
     xs = range(len(rows))
-    for offset, key, ci_key, colour, name in (
-        (-width / 2, "rate", "ci", "#4C72B0", f"tactilab simulator (n = {rows[0]['n']} each)"),
-        (width / 2, "thesis_rate", "thesis_ci", "#BBBBBB", f"thesis, real robot (n = {rows[0]['n_thesis']} each)"),
-    ):
+    first_offset = -width * (len(series) - 1) / 2
+    for index, (key, ci_key, colour, name) in enumerate(series):
+        offset = first_offset + index * width
         heights = [100 * r[key] for r in rows]
         low = [100 * (r[key] - r[ci_key][0]) for r in rows]
         high = [100 * (r[ci_key][1] - r[key]) for r in rows]
-        ax.bar([x + offset for x in xs], heights, width, yerr=[low, high], capsize=3, color=colour, label=name)
+        ax.bar([x + offset for x in xs], heights, width, yerr=[low, high], capsize=2, color=colour, label=name)
+    ci_key = series[0][1]
     for x, r in zip(xs, rows):
-        ax.annotate(f"{100 * r['rate']:.1f} %", (x - width / 2, 100 * r["ci"][1] + 1.5), ha="center", fontsize=8)
+        ax.annotate(f"{100 * r[annotate]:.1f} %", (x + first_offset, 100 * r[ci_key][1] + 1.5), ha="center", fontsize=7)
     ax.set_xticks(list(xs), [r["label"] for r in rows])
     ax.set_ylabel("success over 18 poses (%)")
     ax.set_ylim(0, 100)
-    ax.set_title("Success per sensor combination, Wilson 95 % intervals")
-    ax.legend(loc="upper right", fontsize=8, frameon=False)
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=7, frameon=False)
     ax.spines[["top", "right"]].set_visible(False)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_success(rows: list[dict], path: Path) -> None:
+    """Our simulated thesis study beside the thesis' real robot."""
+    series = (
+        ("rate", "ci", "#4C72B0", f"tactilab simulator (n = {rows[0]['n']} each)"),
+        ("thesis_rate", "thesis_ci", "#BBBBBB", f"thesis, real robot (n = {rows[0]['n_thesis']} each)"),
+    )
+    title = "Success per sensor combination, Wilson 95 % intervals"
+    plot_grouped_bars(rows, series, path, title, width=0.38, annotate="rate")
 
 
 def recipe_rows(data: dict) -> list[dict]:
@@ -110,31 +120,14 @@ def recipe_rows(data: dict) -> list[dict]:
 
 
 def plot_recipes(rows: list[dict], path: Path) -> None:
-    """Grouped bars per combination: fast recipe, 80-epoch recipe, thesis real robot; Wilson 95 % whiskers."""
-    fig, ax = plt.subplots(figsize=(8.0, 4.0), dpi=120)
-    width = 0.27
-    xs = range(len(rows))
+    """The fast recipe, the 80-epoch recipe and the thesis' real robot per combination."""
     series = (
-        (-width, "fast_rate", "fast_ci", "#DD8452", f"fast plan: cpu-fast, 20 epochs, 2 seeds (n = {rows[0]['fast_n']})"),
-        (0.0, "rate", "ci", "#4C72B0", f"thesis plan: cpu, 80 epochs, 1 seed (n = {rows[0]['n']})"),
-        (width, "thesis_rate", "thesis_ci", "#BBBBBB", f"thesis, real robot (n = {rows[0]['n_thesis']})"),
+        ("fast_rate", "fast_ci", "#DD8452", f"fast plan: cpu-fast, 20 epochs, 2 seeds (n = {rows[0]['fast_n']})"),
+        ("rate", "ci", "#4C72B0", f"thesis plan: cpu, 80 epochs, 1 seed (n = {rows[0]['n']})"),
+        ("thesis_rate", "thesis_ci", "#BBBBBB", f"thesis, real robot (n = {rows[0]['n_thesis']})"),
     )
-    for offset, key, ci_key, colour, name in series:
-        heights = [100 * r[key] for r in rows]
-        low = [100 * (r[key] - r[ci_key][0]) for r in rows]
-        high = [100 * (r[ci_key][1] - r[key]) for r in rows]
-        ax.bar([x + offset for x in xs], heights, width, yerr=[low, high], capsize=2, color=colour, label=name)
-    for x, r in zip(xs, rows):
-        ax.annotate(f"{100 * r['fast_rate']:.0f} %", (x - width, 100 * r["fast_ci"][1] + 1.5), ha="center", fontsize=7)
-    ax.set_xticks(list(xs), [r["label"] for r in rows])
-    ax.set_ylabel("success over 18 poses (%)")
-    ax.set_ylim(0, 100)
-    ax.set_title("Two training recipes in the simulator beside the real robot, Wilson 95 % intervals")
-    ax.legend(loc="upper right", fontsize=7, frameon=False)
-    ax.spines[["top", "right"]].set_visible(False)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    title = "Two training recipes in the simulator beside the real robot, Wilson 95 % intervals"
+    plot_grouped_bars(rows, series, path, title, width=0.27, annotate="fast_rate")
 
 
 def stage_minutes_from_study(study_json: Path) -> dict[str, dict[str, float]]:
