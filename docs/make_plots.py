@@ -114,7 +114,7 @@ def recipe_rows(data: dict) -> list[dict]:
     n_fast = data["fast_study"]["trials_per_combination"]
     rows = success_rows(data)
     for row, combo in zip(rows, data["study"]["combinations"]):
-        k = int(fast[combo["sensors"]]["lit"])
+        k = sum(int(lit) for lit in fast[combo["sensors"]]["lit_by_seed"])
         row.update(fast_k=k, fast_n=n_fast, fast_rate=k / n_fast, fast_ci=wilson_interval(k, n_fast))
     return rows
 
