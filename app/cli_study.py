@@ -7,6 +7,8 @@ import dataclasses
 import json
 import sys
 
+from tactilab.policy.train.args import preset_assignment
+
 PLAN_NAMES = ("thesis", "fast", "tiny")
 """The keys of ``STUDY_PLANS``, spelled out so that building the parser imports no simulator."""
 
@@ -41,8 +43,9 @@ def plan_from_args(args: argparse.Namespace):
         changes["preset"] = args.preset
     if args.demos_from is not None:
         changes["dataset"] = collected_dataset(args.demos_from)
-    if args.encoder is not None:
-        changes["preset_overrides"] = {**plan.preset_overrides, "encoder": args.encoder}
+    overrides = {**({"encoder": args.encoder} if args.encoder is not None else {}), **dict(getattr(args, "preset_set", []))}
+    if overrides:
+        changes["preset_overrides"] = {**plan.preset_overrides, **overrides}
     if args.epochs is not None:
         changes["train_epochs"] = args.epochs
     if args.eval_every is not None:
@@ -177,6 +180,15 @@ def add_study_commands(sub) -> None:
         "--preset",
         default=None,
         help="policy preset of every training run (default: the plan's, cpu); see `tactilab train --help`",
+    )
+    study.add_argument(
+        "--set",
+        dest="preset_set",
+        action="append",
+        type=preset_assignment,
+        default=[],
+        metavar="KEY=VALUE",
+        help="change one preset field of every training run (repeatable), e.g. --set noise_draws=4",
     )
     study.add_argument(
         "--demos-from",

@@ -1,7 +1,8 @@
 """Draw the figures of docs/results.md from docs/results_data.json (or a study's own state file).
 
     pip install "matplotlib>=3.8"            # or: pip install -e ".[docs]"
-    python docs/make_plots.py                 # writes docs/results_success.png, results_recipes.png, results_stage_minutes.png
+    python docs/make_plots.py                 # writes docs/results_success.png, results_recipes.png,
+                                              # results_time_to_policy.png, results_stage_minutes.png
     python docs/make_plots.py --study-json data/studies/thesis/study.json   # stage minutes of that study
 
 Only matplotlib and the standard library: the figures can be redrawn without installing tactilab.
@@ -130,6 +131,48 @@ def plot_recipes(rows: list[dict], path: Path) -> None:
     plot_grouped_bars(rows, series, path, title, width=0.27, annotate="fast_rate")
 
 
+def plot_time_to_policy(data: dict, path: Path) -> None:
+    """Full-sensor success against training minutes, one point per training run, by action head."""
+    block = data["full_sensor_recipes"]
+    fast = next(c for c in data["fast_study"]["combinations"] if c["slug"] == "RS-GS-ET")
+    fast_runs = [
+        {"label": f"flow b32 20 ep s{seed} ¹", "head": "flow", "train_minutes": minutes, "lit": lit, "trials": 360}
+        | {"slower_machine": True}
+        for seed, (lit, minutes) in enumerate(zip(fast["lit_by_seed"], fast["train_minutes"]))
+    ]
+    colours = {"flow": "#DD8452", "ddpm": "#4C72B0"}
+    fig, ax = plt.subplots(figsize=(8.0, 4.2), dpi=120)
+    for run in fast_runs + block["runs"]:
+        k, n = int(run["lit"]), int(run["trials"])
+        low, high = wilson_interval(k, n)
+        rate = k / n
+        ax.errorbar(
+            run["train_minutes"],
+            100 * rate,
+            yerr=[[100 * (rate - low)], [100 * (high - rate)]],
+            fmt="^" if run.get("slower_machine") else ("s" if run.get("data") else "o"),
+            color=colours[run["head"]],
+            mfc="white" if run.get("slower_machine") or run.get("data") else colours[run["head"]],
+            capsize=2,
+            markersize=5,
+        )
+        ax.annotate(run["label"], (run["train_minutes"], 100 * high + 1.5), ha="center", fontsize=6.5)
+    for head, colour in colours.items():
+        ax.plot([], [], "o", color=colour, label=f"{head} head")
+    ax.axhline(60, color="#999999", lw=0.8, ls="--")
+    ax.axvline(block["budget_train_minutes"], color="#999999", lw=0.8, ls=":")
+    ax.set_xlabel(f"training minutes (datasets built), {block['machine_short']}; ¹ a 1.45× slower machine")
+    ax.set_ylabel("success, 18 poses × 20 trials (%)")
+    ax.set_ylim(0, 100)
+    ax.set_xlim(0, None)
+    ax.set_title("Time to a working full-sensor policy: one point per training run, Wilson 95 %")
+    ax.legend(loc="upper left", fontsize=7, frameon=False)
+    ax.spines[["top", "right"]].set_visible(False)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def stage_minutes_from_study(study_json: Path) -> dict[str, dict[str, float]]:
     """``{combination slug: {stage kind: minutes}}`` from a study's ``study.json`` (collection under ``all``)."""
     stages = json.loads(study_json.read_text())["stages"]
@@ -189,6 +232,7 @@ def main() -> None:
     rows = success_rows(data)
     plot_success(rows, args.out / "results_success.png")
     plot_recipes(recipe_rows(data), args.out / "results_recipes.png")
+    plot_time_to_policy(data, args.out / "results_time_to_policy.png")
     if args.study_json is not None:
         plot_stage_minutes_of_study(stage_minutes_from_study(args.study_json), args.out / "results_stage_minutes.png")
     else:

@@ -374,3 +374,25 @@ def test_tiny_model_overfits_a_tiny_batch(one_thread):
     shuffled = {k: (v[perm] if k.startswith("obs.") else v) for k, v in b.items()}
     out = pol.sample(shuffled, sampler="ddim", steps=10)
     assert (out - b["action"][perm]).abs().mean() < (out - b["action"]).abs().mean()
+
+
+def test_noise_draws_average_the_head_loss_over_noisings_with_one_encoder_pass():
+    torch.manual_seed(0)
+    pol = DiffusionPolicy(get_preset("cpu").replace(noise_draws=3), ("realsense", "evetac"))
+    b = make_batch(2, pol.sensors)
+    seen = []
+    pol.encoders["evetac"].register_forward_hook(lambda _m, inp, _out: seen.append(inp[0].shape[0]))
+    loss = pol.compute_loss(b, generator=torch.Generator().manual_seed(5))
+    assert seen == [2 * 2]  # B × T_o images, once: the three noisings share the encoders' pass
+    # the same loss by hand: the condition repeated per draw, the draws taken in the same order
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        cond = pol.condition(b).repeat_interleave(3, 0)
+        x0 = b["action"].repeat_interleave(3, 0)
+        noise = torch.randn(x0.shape, generator=g)
+        t = torch.randint(0, 100, (6,), generator=g)
+        per_draw = (pol.denoiser(pol.noise_scheduler.add_noise(x0, noise, t), t, cond) - noise).pow(2).mean(dim=(1, 2))
+    assert abs(loss.item() - per_draw.mean().item()) < 1e-5
+    assert per_draw.std().item() > 0  # the draws differ: not one noising counted three times
+    with pytest.raises(ValueError, match="noise_draws"):
+        get_preset("cpu").replace(noise_draws=0)

@@ -179,3 +179,16 @@ def test_fast_plan_is_the_thesis_protocol_with_the_fast_recipe():
     assert {k: fast.train_options[k] for k in thesis.train_options} == thesis.train_options
     assert (fast.preset, fast.seeds, fast.exporter, fast.train_epochs) == ("cpu-fast", 2, "torchscript", None)
     assert get_preset(fast.preset).head == "flow"
+
+
+def test_study_set_changes_preset_fields_and_refuses_bad_ones_before_running():
+    from tactilab.app.cli import build_parser
+    from tactilab.app.cli_study import plan_from_args
+
+    parser = build_parser()
+    args = parser.parse_args(["study", "--plan", "fast", "--set", "noise_draws=4", "--encoder", "light", "--head", "ddpm"])
+    plan = plan_from_args(args)
+    assert plan.train_overrides() == {"noise_draws": 4, "encoder": "light", "head": "ddpm"}
+    for bad, message in (("noise_draws=0", "noise_draws"), ("no_such_field=1", "no_such_field")):
+        with pytest.raises(ValueError, match=message):
+            plan_from_args(parser.parse_args(["study", "--plan", "fast", "--set", bad]))

@@ -79,7 +79,8 @@ class StudyPlan:
     def __post_init__(self):
         if int(self.seeds) != self.seeds or not 1 <= self.seeds <= 16:
             raise ValueError(f"seeds must be an integer 1..16, got {self.seeds!r}")
-        get_preset(self.preset)  # unknown preset → ValueError naming the known ones
+        # unknown preset, unknown field or bad value → ValueError now, before any stage runs
+        get_preset(self.preset).replace(**self.train_overrides())
 
     def as_dict(self) -> dict:
         return {

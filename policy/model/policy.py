@@ -165,11 +165,15 @@ class DiffusionPolicy(nn.Module):
 
     def compute_loss(self, batch: Mapping[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """The head's regression MSE on ``batch["action"]`` at t ~ U{0 … T-1}, ε ~ N(0, I): ε-prediction
-        (eq. 3.29) for the diffusion head, the velocity a − ε for the flow head (:mod:`.flow`)."""
+        (eq. 3.29) for the diffusion head, the velocity a − ε for the flow head (:mod:`.flow`); averaged
+        over the preset's ``noise_draws`` noisings of each sample."""
         x0 = self._get(batch, ACTION_KEY)
         if x0.dim() != 3 or x0.shape[1:] != (self.pred_horizon, ACTION_DIM):
             raise ValueError(f"action: expected (B, {self.pred_horizon}, {ACTION_DIM}), got {tuple(x0.shape)}")
         cond = self.condition(batch)
+        draws = self.preset.noise_draws
+        if draws > 1:  # the encoders are most of a step's cost; the head sees more noisings of each chunk
+            cond, x0 = cond.repeat_interleave(draws, 0), x0.repeat_interleave(draws, 0)
         B = x0.shape[0]
         noise = self._randn(x0.shape, generator)
         dev = generator.device if generator is not None else self.device

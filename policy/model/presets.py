@@ -58,7 +58,9 @@ class PolicyPreset:
       subset of the T train steps); ``ddim_eta`` DDIM stochasticity (0 = deterministic).
     Training (read by the training loop): ``epochs``, ``batch_size``, ``lr`` (AdamW peak),
       ``warmup_steps`` (linear warm-up, then cosine annealing), ``weight_decay``,
-      ``ema_decay`` (max decay of the EMA weights), ``grad_clip_norm`` (max global L2 norm).
+      ``ema_decay`` (max decay of the EMA weights), ``grad_clip_norm`` (max global L2 norm),
+      ``noise_draws`` (t, ε) draws per sample in each step: the encoders run once per sample and the
+      head's loss is averaged over this many noisings of its chunk (1: the thesis' one draw).
     """
 
     name: str = "custom"
@@ -96,6 +98,7 @@ class PolicyPreset:
     weight_decay: float = 1e-3
     ema_decay: float = 0.9999
     grad_clip_norm: float = 1.0
+    noise_draws: int = 1
 
     def __post_init__(self):
         def pos_int(name):
@@ -117,6 +120,7 @@ class PolicyPreset:
             "inference_steps",
             "epochs",
             "batch_size",
+            "noise_draws",
         ):
             pos_int(n)
         if self.d_model % self.n_heads:
@@ -174,6 +178,9 @@ class PolicyPreset:
     def replace(self, **changes) -> "PolicyPreset":
         """A copy with some fields changed (validated again). Changing ``head`` without naming a
         sampler also switches to that head's default sampler (:data:`HEAD_DEFAULTS`)."""
+        unknown = sorted(set(changes) - {f.name for f in fields(self)})
+        if unknown:
+            raise ValueError(f"preset: unknown field(s) {unknown}")
         head = changes.get("head", self.head)
         if head != self.head and head in HEAD_DEFAULTS and "inference_sampler" not in changes:
             changes = {**HEAD_DEFAULTS[head], **changes}
