@@ -7,7 +7,7 @@ import dataclasses
 import json
 import sys
 
-from tactilab.policy.train.args import preset_assignment
+from tactilab.policy.train.args import add_preset_set_argument
 
 PLAN_NAMES = ("thesis", "fast", "tiny")
 """The keys of ``STUDY_PLANS``, spelled out so that building the parser imports no simulator."""
@@ -181,15 +181,7 @@ def add_study_commands(sub) -> None:
         default=None,
         help="policy preset of every training run (default: the plan's, cpu); see `tactilab train --help`",
     )
-    study.add_argument(
-        "--set",
-        dest="preset_set",
-        action="append",
-        type=preset_assignment,
-        default=[],
-        metavar="KEY=VALUE",
-        help="change one preset field of every training run (repeatable), e.g. --set noise_draws=4",
-    )
+    add_preset_set_argument(study, "change one preset field of every training run (repeatable), e.g. --set noise_draws=2")
     study.add_argument(
         "--demos-from",
         default=None,

@@ -132,40 +132,53 @@ def plot_recipes(rows: list[dict], path: Path) -> None:
 
 
 def plot_time_to_policy(data: dict, path: Path) -> None:
-    """Full-sensor success against training minutes, one point per training run, by action head."""
+    """Full-sensor success against training minutes: one point per training run (seed), one marker per
+    recipe, coloured by action head; hollow markers ran on the slower machine."""
     block = data["full_sensor_recipes"]
     fast = next(c for c in data["fast_study"]["combinations"] if c["slug"] == "RS-GS-ET")
     fast_runs = [
-        {"label": f"flow b32 20 ep s{seed} ¹", "head": "flow", "train_minutes": minutes, "lit": lit, "trials": 360}
-        | {"slower_machine": True}
-        for seed, (lit, minutes) in enumerate(zip(fast["lit_by_seed"], fast["train_minutes"]))
+        {
+            "recipe": "flow b32 20 ep ¹",
+            "head": "flow",
+            "train_minutes": minutes,
+            "lit": lit,
+            "trials": 360,
+            "slower_machine": True,
+        }
+        for lit, minutes in zip(fast["lit_by_seed"], fast["train_minutes"])
     ]
     colours = {"flow": "#DD8452", "ddpm": "#4C72B0"}
+    markers = iter("^oDsPvX")
+    recipe_marker: dict[str, str] = {}
     fig, ax = plt.subplots(figsize=(8.0, 4.2), dpi=120)
     for run in fast_runs + block["runs"]:
         k, n = int(run["lit"]), int(run["trials"])
         low, high = wilson_interval(k, n)
         rate = k / n
+        recipe = run["recipe"]
+        first = recipe not in recipe_marker
+        if first:
+            recipe_marker[recipe] = next(markers)
+        marker = recipe_marker[recipe]
+        colour = colours[run["head"]]
         ax.errorbar(
             run["train_minutes"],
             100 * rate,
             yerr=[[100 * (rate - low)], [100 * (high - rate)]],
-            fmt="^" if run.get("slower_machine") else ("s" if run.get("data") else "o"),
-            color=colours[run["head"]],
-            mfc="white" if run.get("slower_machine") or run.get("data") else colours[run["head"]],
+            fmt=marker,
+            color=colour,
+            mfc="white" if run.get("slower_machine") else colour,
             capsize=2,
-            markersize=5,
+            markersize=6,
+            label=recipe if first else None,
         )
-        ax.annotate(run["label"], (run["train_minutes"], 100 * high + 1.5), ha="center", fontsize=6.5)
-    for head, colour in colours.items():
-        ax.plot([], [], "o", color=colour, label=f"{head} head")
     ax.axhline(60, color="#999999", lw=0.8, ls="--")
     ax.axvline(block["budget_train_minutes"], color="#999999", lw=0.8, ls=":")
     ax.set_xlabel(f"training minutes (datasets built), {block['machine_short']}; ¹ a 1.45× slower machine")
     ax.set_ylabel("success, 18 poses × 20 trials (%)")
     ax.set_ylim(0, 100)
     ax.set_xlim(0, None)
-    ax.set_title("Time to a working full-sensor policy: one point per training run, Wilson 95 %")
+    ax.set_title("Full-sensor success against training time, one point per seed, Wilson 95 %")
     ax.legend(loc="upper left", fontsize=7, frameon=False)
     ax.spines[["top", "right"]].set_visible(False)
     fig.tight_layout()

@@ -31,6 +31,13 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+def add_preset_set_argument(parser: argparse.ArgumentParser, help_text: str) -> None:
+    """``--set KEY=VALUE`` (repeatable) → ``args.preset_set``, a list of (field, value) pairs."""
+    parser.add_argument(
+        "--set", dest="preset_set", action="append", type=preset_assignment, default=[], metavar="KEY=VALUE", help=help_text
+    )
+
+
 def preset_assignment(text: str) -> tuple[str, object]:
     """``KEY=VALUE`` → (key, JSON value, or the string itself when it is not JSON)."""
     if "=" not in text:
@@ -60,15 +67,7 @@ def _add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--preset", default=None, help="policy preset: cpu (default), cpu-flow (the cpu preset with the flow head) or thesis"
     )
-    parser.add_argument(
-        "--set",
-        dest="preset_set",
-        action="append",
-        type=preset_assignment,
-        default=[],
-        metavar="KEY=VALUE",
-        help="change one preset field for this run (repeatable), e.g. --set lr=3e-4",
-    )
+    add_preset_set_argument(parser, "change one preset field for this run (repeatable), e.g. --set lr=3e-4")
     parser.add_argument(
         "--head",
         choices=["ddpm", "flow"],
