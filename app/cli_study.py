@@ -43,7 +43,7 @@ def plan_from_args(args: argparse.Namespace):
         changes["preset"] = args.preset
     if args.demos_from is not None:
         changes["dataset"] = collected_dataset(args.demos_from)
-    overrides = {**({"encoder": args.encoder} if args.encoder is not None else {}), **dict(getattr(args, "preset_set", []))}
+    overrides = {**({"encoder": args.encoder} if args.encoder is not None else {}), **dict(args.preset_set)}
     if overrides:
         changes["preset_overrides"] = {**plan.preset_overrides, **overrides}
     if args.epochs is not None:

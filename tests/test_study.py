@@ -189,6 +189,13 @@ def test_study_set_changes_preset_fields_and_refuses_bad_ones_before_running():
     args = parser.parse_args(["study", "--plan", "fast", "--set", "noise_draws=4", "--encoder", "light", "--head", "ddpm"])
     plan = plan_from_args(args)
     assert plan.train_overrides() == {"noise_draws": 4, "encoder": "light", "head": "ddpm"}
-    for bad, message in (("noise_draws=0", "noise_draws"), ("no_such_field=1", "no_such_field")):
+    bad_values = (
+        ("noise_draws=0", "noise_draws"),
+        (f"noise_draws={2**63}", "noise_draws must be <= 64"),
+        ("lr=NaN", "lr must be finite"),
+        ("grad_clip_norm=Infinity", "grad_clip_norm must be finite"),
+        ("no_such_field=1", "unknown preset field"),
+    )
+    for bad, message in bad_values:
         with pytest.raises(ValueError, match=message):
             plan_from_args(parser.parse_args(["study", "--plan", "fast", "--set", bad]))

@@ -18,6 +18,7 @@ Two presets ship:
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 
 SAMPLERS = ("ddpm", "ddim", "flow")
@@ -25,6 +26,8 @@ ENCODERS = ("resnet18", "light", "light-keypoints")
 HEAD_SAMPLERS = {"ddpm": ("ddpm", "ddim"), "flow": ("flow",)}
 """Action head → the samplers that can draw from it: the ε-prediction diffusion head samples with DDPM
 or DDIM, the flow-matching head (:mod:`.flow`) with Euler steps."""
+MAX_NOISE_DRAWS = 64
+"""Most (t, ε) draws per sample (``noise_draws``): the denoiser's training batch is the batch times this."""
 HEAD_DEFAULTS = {
     "ddpm": {"inference_sampler": "ddim", "inference_steps": 10},
     "flow": {"inference_sampler": "flow", "inference_steps": 4},
@@ -123,6 +126,12 @@ class PolicyPreset:
             "noise_draws",
         ):
             pos_int(n)
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"{f.name} must be finite, got {value!r}")
+        if self.noise_draws > MAX_NOISE_DRAWS:
+            raise ValueError(f"noise_draws must be <= {MAX_NOISE_DRAWS} (the head's batch grows by it), got {self.noise_draws}")
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if self.d_model % 2:
@@ -167,20 +176,23 @@ class PolicyPreset:
         return asdict(self)
 
     @classmethod
+    def refuse_unknown_fields(cls, names) -> None:
+        """ValueError naming every entry of ``names`` that is not a preset field (and the known ones)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(names) - known)
+        if unknown:
+            raise ValueError(f"unknown preset field(s) {unknown}; known: {sorted(known)}")
+
+    @classmethod
     def from_dict(cls, data: dict) -> "PolicyPreset":
         """Inverse of :meth:`to_dict`; unknown keys are an error (ValueError naming them)."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"preset: unknown field(s) {unknown}; known: {sorted(known)}")
+        cls.refuse_unknown_fields(data)
         return cls(**data)
 
     def replace(self, **changes) -> "PolicyPreset":
-        """A copy with some fields changed (validated again). Changing ``head`` without naming a
-        sampler also switches to that head's default sampler (:data:`HEAD_DEFAULTS`)."""
-        unknown = sorted(set(changes) - {f.name for f in fields(self)})
-        if unknown:
-            raise ValueError(f"preset: unknown field(s) {unknown}")
+        """A copy with some fields changed (validated again; unknown fields are a ValueError). Changing
+        ``head`` without naming a sampler also switches to that head's default sampler (:data:`HEAD_DEFAULTS`)."""
+        self.refuse_unknown_fields(changes)
         head = changes.get("head", self.head)
         if head != self.head and head in HEAD_DEFAULTS and "inference_sampler" not in changes:
             changes = {**HEAD_DEFAULTS[head], **changes}

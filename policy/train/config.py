@@ -109,10 +109,7 @@ class TrainConfig:
 
         base = get_preset(self.preset)
         changes = dict(self.preset_overrides)
-        known = {f.name for f in dataclasses.fields(PolicyPreset)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise ValueError(f"unknown preset field(s) {unknown}; known: {sorted(known)}")
+        PolicyPreset.refuse_unknown_fields(changes)
         if self.epochs is not None:
             changes["epochs"] = int(self.epochs)
         if self.batch_size is not None:
