@@ -396,3 +396,38 @@ def test_noise_draws_average_the_head_loss_over_noisings_with_one_encoder_pass()
     assert per_draw.std().item() > 0  # the draws differ: not one noising counted three times
     with pytest.raises(ValueError, match="noise_draws"):
         get_preset("cpu").replace(noise_draws=0)
+
+
+def test_older_obs_no_grad_keeps_the_loss_and_trains_the_encoders_on_the_latest_step_only():
+    torch.manual_seed(0)
+    full = DiffusionPolicy(get_preset("cpu"), ("gelsight",))
+    latest = DiffusionPolicy(get_preset("cpu").replace(older_obs_no_grad=True), ("gelsight",))
+    latest.load_state_dict(full.state_dict())
+    b = make_batch(3, full.sensors)
+    seen = {"full": [], "latest": []}
+    for name, pol in (("full", full), ("latest", latest)):
+        pol.encoders["gelsight"].register_forward_hook(
+            lambda _m, inp, _out, name=name: seen[name].append((inp[0].shape[0], torch.is_grad_enabled()))
+        )
+    losses = {}
+    for name, pol in (("full", full), ("latest", latest)):
+        losses[name] = pol.compute_loss(b, generator=torch.Generator().manual_seed(3))
+        losses[name].backward()
+    assert seen["full"] == [(6, True)]  # B × T_o images with gradient
+    assert seen["latest"] == [(3, False), (3, True)]  # the older step without, the latest with
+    assert abs(losses["full"].item() - losses["latest"].item()) < 1e-5  # the same condition
+    grads = {n: dict(p.named_parameters()) for n, p in (("full", full), ("latest", latest))}
+    for key, param in grads["full"].items():
+        other = grads["latest"][key].grad
+        if key.startswith("denoiser."):  # downstream of the condition: the same gradient
+            assert torch.allclose(param.grad, other, atol=1e-5), key
+    enc_diff = sum(
+        (grads["full"][k].grad - grads["latest"][k].grad).abs().sum().item() for k in grads["full"] if k.startswith("encoders.")
+    )
+    assert enc_diff > 1e-4  # the older step's images no longer teach the encoder
+    with torch.no_grad():  # inference encodes every step in one pass as before
+        seen["latest"].clear()
+        latest.condition(b)
+    assert seen["latest"] == [(6, False)]
+    with pytest.raises(ValueError, match="older_obs_no_grad must be a bool"):
+        get_preset("cpu").replace(older_obs_no_grad=1)

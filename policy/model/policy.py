@@ -147,7 +147,12 @@ class DiffusionPolicy(nn.Module):
             if x.dim() != 5 or x.shape[1] != self.obs_horizon or x.shape[2] != SENSOR_CHANNELS[s]:
                 raise ValueError(f"obs.{s}: expected (B, {self.obs_horizon}, {SENSOR_CHANNELS[s]}, H, W), got {tuple(x.shape)}")
             B, T = x.shape[:2]
-            out[s] = self.encoders[s](x.flatten(0, 1)).reshape(B, T, -1)
+            if self.preset.older_obs_no_grad and T > 1 and torch.is_grad_enabled():
+                with torch.no_grad():  # the same latents; the backward skips the older steps' images
+                    older = self.encoders[s](x[:, :-1].flatten(0, 1)).reshape(B, T - 1, -1)
+                out[s] = torch.cat([older, self.encoders[s](x[:, -1]).unsqueeze(1)], dim=1)
+            else:
+                out[s] = self.encoders[s](x.flatten(0, 1)).reshape(B, T, -1)
         return out
 
     def condition(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:

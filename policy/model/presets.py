@@ -63,7 +63,10 @@ class PolicyPreset:
       ``warmup_steps`` (linear warm-up, then cosine annealing), ``weight_decay``,
       ``ema_decay`` (max decay of the EMA weights), ``grad_clip_norm`` (max global L2 norm),
       ``noise_draws`` (t, ε) draws per sample in each step: the encoders run once per sample and the
-      head's loss is averaged over this many noisings of its chunk (1: the thesis' one draw).
+      head's loss is averaged over this many noisings of its chunk (1: the thesis' one draw);
+      ``older_obs_no_grad`` encode the observation steps before the latest one without gradient in
+      training (their latents still condition the head, the encoders learn from the latest step only:
+      at T_o = 2 the encoders' backward runs on half the images; False: the thesis).
     """
 
     name: str = "custom"
@@ -102,6 +105,7 @@ class PolicyPreset:
     ema_decay: float = 0.9999
     grad_clip_norm: float = 1.0
     noise_draws: int = 1
+    older_obs_no_grad: bool = False
 
     def __post_init__(self):
         def pos_int(name):
@@ -128,6 +132,8 @@ class PolicyPreset:
             pos_int(n)
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.type in (bool, "bool") and not isinstance(value, bool):
+                raise ValueError(f"{f.name} must be a bool (true / false), got {value!r}")
             if isinstance(value, float) and not math.isfinite(value):
                 raise ValueError(f"{f.name} must be finite, got {value!r}")
         if self.noise_draws > MAX_NOISE_DRAWS:
