@@ -148,7 +148,7 @@ def plot_time_to_policy(data: dict, path: Path) -> None:
         for lit, minutes in zip(fast["lit_by_seed"], fast["train_minutes"])
     ]
     colours = {"flow": "#DD8452", "ddpm": "#4C72B0"}
-    markers = iter("^oDsPvX")
+    markers = iter("^oDsPvX*hp<>")
     recipe_marker: dict[str, str] = {}
     fig, ax = plt.subplots(figsize=(8.0, 4.2), dpi=120)
     for run in fast_runs + block["runs"]:
