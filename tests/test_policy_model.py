@@ -416,14 +416,12 @@ def test_older_obs_no_grad_keeps_the_loss_and_trains_the_encoders_on_the_latest_
     assert seen["full"] == [(6, True)]  # B × T_o images with gradient
     assert seen["latest"] == [(3, False), (3, True)]  # the older step without, the latest with
     assert abs(losses["full"].item() - losses["latest"].item()) < 1e-5  # the same condition
-    grads = {n: dict(p.named_parameters()) for n, p in (("full", full), ("latest", latest))}
-    for key, param in grads["full"].items():
-        other = grads["latest"][key].grad
+    full_grads = {k: p.grad for k, p in full.named_parameters()}
+    latest_grads = {k: p.grad for k, p in latest.named_parameters()}
+    for key, grad in full_grads.items():
         if key.startswith("denoiser."):  # downstream of the condition: the same gradient
-            assert torch.allclose(param.grad, other, atol=1e-5), key
-    enc_diff = sum(
-        (grads["full"][k].grad - grads["latest"][k].grad).abs().sum().item() for k in grads["full"] if k.startswith("encoders.")
-    )
+            assert torch.allclose(grad, latest_grads[key], atol=1e-5), key
+    enc_diff = sum((g - latest_grads[k]).abs().sum().item() for k, g in full_grads.items() if k.startswith("encoders."))
     assert enc_diff > 1e-4  # the older step's images no longer teach the encoder
     with torch.no_grad():  # inference encodes every step in one pass as before
         seen["latest"].clear()

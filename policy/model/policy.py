@@ -177,7 +177,7 @@ class DiffusionPolicy(nn.Module):
             raise ValueError(f"action: expected (B, {self.pred_horizon}, {ACTION_DIM}), got {tuple(x0.shape)}")
         cond = self.condition(batch)
         draws = self.preset.noise_draws
-        if draws > 1:  # the encoders are most of a step's cost; the head sees more noisings of each chunk
+        if draws > 1:  # the encoders (about half of a step) run once; the head sees more noisings of each chunk
             cond, x0 = cond.repeat_interleave(draws, 0), x0.repeat_interleave(draws, 0)
         B = x0.shape[0]
         noise = self._randn(x0.shape, generator)
