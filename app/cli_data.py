@@ -123,7 +123,7 @@ def add_data_commands(sub) -> None:
         "--plan",
         default="thesis",
         help="thesis (108 demos, Table 5.1), thesis-jostled (pushes during each approach), its variants "
-        "thesis-jostled-restart, thesis-jostled-approach, thesis-jostled-wide and thesis-jostled-long-press, thesis-x4 (Table 5.1 "
+        "thesis-jostled-restart, thesis-jostled-approach, thesis-jostled-wide, thesis-jostled-long-press and thesis-jostled-full-stroke, thesis-x4 (Table 5.1 "
         "four times, new seeds) or tiny; docs/commands.md",
     )
     collect.add_argument("--resume", action="store_true", help="continue an interrupted collection")

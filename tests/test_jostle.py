@@ -171,3 +171,28 @@ def test_restart_plan_starts_every_third_demo_up_the_strip_and_the_expert_still_
     assert stored.attrs["home_position_m"] == pytest.approx(list(expected_home))
     assert np.linalg.norm(start - np.asarray(expected_home)) < 0.005  # the arm starts there
     assert out.status == "complete" and out.outcome == "lit"
+
+
+def _expert_phases(seed: int, params: DemonstratorParams):
+    cell = SimWorkCell(SimCellConfig(render_sensors=False), MatchPose(14.0, -10.0), seed)
+    demo = Demonstrator(cell, params)
+    while not demo(cell) and cell.time_s() < cell.config.time_limit_s:
+        cell.step()
+    return cell, demo, dict(demo.phase_log)
+
+
+def test_the_full_stroke_expert_strokes_on_past_the_flame_where_the_default_one_lifts():
+    from tactilab.robot.sim.demonstrator import FULL_STROKE
+
+    items = plan_items("thesis-jostled-full-stroke")
+    assert all(i.demonstrator == FULL_STROKE and not i.demonstrator.lift_on_flame for i in items)
+    # The same expert (seed) both ways: the default one lifts a reaction time after ignition,
+    # before its planned stroke is over; the full-stroke one lifts when the stroke is done.
+    default_cell, default_demo, default_phases = _expert_phases(0, DemonstratorParams())
+    full_cell, full_demo, full_phases = _expert_phases(0, FULL_STROKE)
+    assert default_cell.result().outcome.value == "lit" == full_cell.result().outcome.value
+    ignition = default_cell.result().ignition_t_s
+    default_stroke = default_phases["lift"] - default_phases["stroke"]
+    assert default_phases["lift"] - ignition < 0.15 and default_stroke < default_demo.stroke_time - 0.05
+    assert full_phases["lift"] - full_phases["stroke"] == pytest.approx(full_demo.stroke_time, abs=0.002)
+    assert full_cell.result().ignition_t_s < full_phases["lift"] - 0.05

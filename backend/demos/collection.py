@@ -95,7 +95,8 @@ def thesis_jostled_plan(
 def thesis_jostled_variant_plan(variant: str) -> Callable[[], list[PlanItem]]:
     """The jostled thesis plan with one named change of the expert's choices
     (:data:`~tactilab.robot.sim.demonstrator.EXPERT_VARIANTS`: ``wide`` touchdowns anywhere on the
-    strip's lower half, ``long-press`` a 0.5–0.8 s press before the stroke): weak-strike experiments."""
+    strip's lower half, ``long-press`` a 0.5–0.8 s press before the stroke, ``full-stroke`` the whole
+    planned stroke even after ignition): weak-strike experiments."""
     params = EXPERT_VARIANTS[variant]
     return lambda: thesis_jostled_plan(f"thesis-jostled-{variant}", params)
 

@@ -57,6 +57,8 @@ class DemonstratorParams:
     force_gain_m_per_n_s: float = 0.008
     """Integral correction of the press depth from the felt force error."""
     force_filter_s: float = 0.02
+    lift_on_flame: bool = True
+    """Lift off as soon as the flame is seen (thesis); False: finish the planned stroke, then lift."""
 
 
 WIDE_TOUCHDOWN = DemonstratorParams(start_along_m=(-0.042, -0.002))
@@ -75,7 +77,19 @@ still in the air (docs/results.md, "The weak strike"); what the press teaches le
 before contact, and a longer press makes that "hold", not "stroke". Measured: 41 of 90 lit against 35 on
 the default demos (one seed each, within the noise); the late touchdown remained."""
 
-EXPERT_VARIANTS: dict[str, DemonstratorParams] = {"wide": WIDE_TOUCHDOWN, "long-press": LONG_PRESS}
+FULL_STROKE = DemonstratorParams(lift_on_flame=False)
+"""The expert finishing every stroke it planned (60–75 mm) before it lifts, lit or not (the default lifts
+one reaction time after ignition). Why: 30 of 40 default demos lift on the flame, 0.3–0.5 s into the
+stroke, a cue that comes one reaction time before the lift and that a 10 Hz policy cannot foresee. The
+policy learns "lift about half-way up the strip" from where it is, not from whether the match has lit,
+and its own strokes, which heat the head more slowly, end before they ignite (the ``short`` weak
+strikes). With this expert the lift is set by the stroke's progress, which the policy observes."""
+
+EXPERT_VARIANTS: dict[str, DemonstratorParams] = {
+    "wide": WIDE_TOUCHDOWN,
+    "long-press": LONG_PRESS,
+    "full-stroke": FULL_STROKE,
+}
 """Named changes of the expert's choices for collection plans (``thesis-jostled-<name>``)."""
 
 
@@ -188,7 +202,6 @@ class Demonstrator:
             if self.contact_felt_at is None and self.force_filtered > p.contact_threshold_n:
                 self.contact_felt_at = t
             if self.contact_felt_at is not None and t - self.contact_felt_at >= self.reaction_delay:
-                # Re-anchor on where the tip actually touched: the person follows the surface.
                 # Re-anchor on where the tip actually touched (the person follows the
                 # surface), starting the press depth where the approach target already
                 # is so that the hand does not jump.
@@ -206,7 +219,8 @@ class Demonstrator:
         elif self.phase is Phase.STROKE:
             along = self.stroke_length * min_jerk(elapsed / self.stroke_time)
             cell.robot.command_target(self._press_target(cell, t, along))
-            stop_now = match.broken or (match.lit and t - match.events.ignition_t_s >= self.reaction_delay)
+            flame_seen = match.lit and t - match.events.ignition_t_s >= self.reaction_delay
+            stop_now = match.broken or (flame_seen and p.lift_on_flame)
             if elapsed >= self.stroke_time or stop_now:
                 self._lift_from = cell.robot.active_target[:3]
                 self._enter(Phase.LIFT, t)
