@@ -83,7 +83,10 @@ one reaction time after ignition). Why: 30 of 40 default demos lift on the flame
 stroke, a cue that comes one reaction time before the lift and that a 10 Hz policy cannot foresee. The
 policy learns "lift about half-way up the strip" from where it is, not from whether the match has lit,
 and its own strokes, which heat the head more slowly, end before they ignite (the ``short`` weak
-strikes). With this expert the lift is set by the stroke's progress, which the policy observes."""
+strikes). With this expert the lift is set by the stroke's progress, which the policy observes.
+Measured (the 48-epoch ``cpu`` recipe, two seeds, 720 trials): 58.5 % lit against 44.9 % on the default
+demos, weak strikes 22.5 % against 31.4 %, the seeds 6 points apart instead of 25 (docs/results.md,
+"An expert that finishes its stroke")."""
 
 EXPERT_VARIANTS: dict[str, DemonstratorParams] = {
     "wide": WIDE_TOUCHDOWN,
