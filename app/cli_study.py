@@ -43,6 +43,12 @@ def plan_from_args(args: argparse.Namespace):
         changes["preset"] = args.preset
     if args.demos_from is not None:
         changes["dataset"] = collected_dataset(args.demos_from)
+    if args.collect is not None:
+        from tactilab.backend.demos.collection import PLANS
+
+        if args.collect not in PLANS:
+            raise ValueError(f"unknown collection plan {args.collect!r}; known plans: {', '.join(sorted(PLANS))}")
+        changes["collection_plan"] = args.collect
     overrides = {**({"encoder": args.encoder} if args.encoder is not None else {}), **dict(args.preset_set)}
     if overrides:
         changes["preset_overrides"] = {**plan.preset_overrides, **overrides}
@@ -187,6 +193,13 @@ def add_study_commands(sub) -> None:
         default=None,
         metavar="STUDY",
         help="train on the demonstrations another study collected (compare recipes on the same demos) instead of collecting",
+    )
+    study.add_argument(
+        "--collect",
+        default=None,
+        metavar="PLAN",
+        help="collection plan of the study's demonstrations (default: the plan's, thesis-jostled), e.g. "
+        "thesis-jostled-full-stroke; see `tactilab demo collect --help`",
     )
     study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     study.set_defaults(func=cmd_study)

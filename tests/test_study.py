@@ -199,3 +199,10 @@ def test_study_set_changes_preset_fields_and_refuses_bad_ones_before_running():
     for bad, message in bad_values:
         with pytest.raises(ValueError, match=message):
             plan_from_args(parser.parse_args(["study", "--plan", "fast", "--set", bad]))
+    collecting = plan_from_args(parser.parse_args(["study", "--plan", "fast", "--collect", "thesis-jostled-full-stroke"]))
+    assert (
+        collecting.collection_plan == "thesis-jostled-full-stroke"
+        and collecting.as_dict()["collection_plan"] == collecting.collection_plan
+    )
+    with pytest.raises(ValueError, match="unknown collection plan 'thesis-nope'; known plans: .*thesis-jostled-full-stroke"):
+        plan_from_args(parser.parse_args(["study", "--plan", "fast", "--collect", "thesis-nope"]))
