@@ -44,10 +44,6 @@ def plan_from_args(args: argparse.Namespace):
     if args.demos_from is not None:
         changes["dataset"] = collected_dataset(args.demos_from)
     if args.collect is not None:
-        from tactilab.backend.demos.collection import PLANS
-
-        if args.collect not in PLANS:
-            raise ValueError(f"unknown collection plan {args.collect!r}; known plans: {', '.join(sorted(PLANS))}")
         changes["collection_plan"] = args.collect
     overrides = {**({"encoder": args.encoder} if args.encoder is not None else {}), **dict(args.preset_set)}
     if overrides:

@@ -41,12 +41,12 @@ def test_bad_ranges_are_refused():
         JostleConfig(duration_s=(0.1, 3.0))
 
 
-def _run_expert(seed: int, jostle: JostleConfig | None):
+def _run_expert(seed: int, jostle: JostleConfig | None, params: DemonstratorParams = DemonstratorParams()):
     cfg = SimCellConfig(render_sensors=False)
     pose = MatchPose(14.0, -10.0)
     pushes = jostle_pushes(jostle, cfg.plate, seed) if jostle else []
     cell = SimWorkCell(cfg, pose, seed, perturbations=pushes)
-    demo = Demonstrator(cell)
+    demo = Demonstrator(cell, params)
     offsets = []
     while not demo(cell) and cell.time_s() < cfg.time_limit_s:
         cell.step()
@@ -173,14 +173,6 @@ def test_restart_plan_starts_every_third_demo_up_the_strip_and_the_expert_still_
     assert out.status == "complete" and out.outcome == "lit"
 
 
-def _expert_phases(seed: int, params: DemonstratorParams):
-    cell = SimWorkCell(SimCellConfig(render_sensors=False), MatchPose(14.0, -10.0), seed)
-    demo = Demonstrator(cell, params)
-    while not demo(cell) and cell.time_s() < cell.config.time_limit_s:
-        cell.step()
-    return cell, demo, dict(demo.phase_log)
-
-
 def test_the_full_stroke_expert_strokes_on_past_the_flame_where_the_default_one_lifts():
     from tactilab.robot.sim.demonstrator import FULL_STROKE
 
@@ -188,8 +180,9 @@ def test_the_full_stroke_expert_strokes_on_past_the_flame_where_the_default_one_
     assert all(i.demonstrator == FULL_STROKE and not i.demonstrator.lift_on_flame for i in items)
     # The same expert (seed) both ways: the default one lifts a reaction time after ignition,
     # before its planned stroke is over; the full-stroke one lifts when the stroke is done.
-    default_cell, default_demo, default_phases = _expert_phases(0, DemonstratorParams())
-    full_cell, full_demo, full_phases = _expert_phases(0, FULL_STROKE)
+    default_cell, default_demo, _ = _run_expert(0, None)
+    full_cell, full_demo, _ = _run_expert(0, None, FULL_STROKE)
+    default_phases, full_phases = dict(default_demo.phase_log), dict(full_demo.phase_log)
     assert default_cell.result().outcome.value == "lit" == full_cell.result().outcome.value
     ignition = default_cell.result().ignition_t_s
     default_stroke = default_phases["lift"] - default_phases["stroke"]

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+from tactilab.backend.demos.collection import PLANS as COLLECTION_PLANS
 from tactilab.policy.model.presets import get_preset
 from tactilab.robot.sim.cell import THESIS_POSES, MatchPose
 
@@ -79,6 +80,9 @@ class StudyPlan:
     def __post_init__(self):
         if int(self.seeds) != self.seeds or not 1 <= self.seeds <= 16:
             raise ValueError(f"seeds must be an integer 1..16, got {self.seeds!r}")
+        if self.collection_plan not in COLLECTION_PLANS:
+            known = ", ".join(sorted(COLLECTION_PLANS))
+            raise ValueError(f"unknown collection plan {self.collection_plan!r}; known plans: {known}")
         # unknown preset, unknown field or bad value → ValueError now, before any stage runs
         get_preset(self.preset).replace(**self.train_overrides())
 
