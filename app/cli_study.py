@@ -19,6 +19,7 @@ REPORT_SUMMARY_KEYS = (
     "success_at_latency",
     "train_minutes",
     "policy_minutes",
+    "train_machine",
     "robustness",
     "eval_trials_per_hour",
     "stage_minutes",
@@ -50,6 +51,8 @@ def plan_from_args(args: argparse.Namespace):
         changes["preset_overrides"] = {**plan.preset_overrides, **overrides}
     if args.epochs is not None:
         changes["train_epochs"] = args.epochs
+    if args.chunk_samples is not None:
+        changes["rollout_options"] = {**plan.rollout_options, "chunk_samples": args.chunk_samples}
     if args.eval_every is not None:
         changes["train_options"] = {**plan.train_options, "eval_every_epochs": args.eval_every}
     for key, value in changes.items():  # one at a time, as each replace validates the plan
@@ -196,6 +199,13 @@ def add_study_commands(sub) -> None:
         metavar="PLAN",
         help="collection plan of the study's demonstrations (default: the plan's, thesis-jostled), e.g. "
         "thesis-jostled-full-stroke; see `tactilab demo collect --help`",
+    )
+    study.add_argument(
+        "--chunk-samples",
+        type=int,
+        default=None,
+        metavar="K",
+        help="every trial's inference draws K chunks and follows their mean (default 1: one draw)",
     )
     study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     study.set_defaults(func=cmd_study)

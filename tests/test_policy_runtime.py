@@ -115,6 +115,28 @@ def test_infer_result_chunk(main_export):
         assert v.infer(rng=0).actions.shape == (8, 7)
 
 
+def test_chunk_samples_follow_the_mean_of_their_draws(main_export):
+    """``chunk_samples`` S: one batched sampler run of S draws, averaged; each draw is what a one-draw
+    policy gives for that noise (the thesis sampler with its step noise too)."""
+    out, _ = main_export
+    single, several = OnnxPolicy(out), OnnxPolicy(out, chunk_samples=3)
+    obs = _obs(np.random.default_rng(4))
+    single.observe(obs)
+    several.observe(obs)
+    z = np.random.default_rng(5).standard_normal((3, 10, 7)).astype(np.float32)
+    draws = [single.infer(noise=z[i]).actions_normalized for i in range(3)]
+    mean = several.infer(noise=z)
+    np.testing.assert_allclose(mean.actions_normalized, np.mean(draws, axis=0), atol=1e-5)
+    assert mean.actions.shape == (8, 7) and np.abs(np.std(draws, axis=0)).max() > 1e-3  # the draws differ
+    steps = np.random.default_rng(6).standard_normal((30, 3, 10, 7)).astype(np.float32)
+    draws = [single.infer(noise=z[i], step_noise=steps[:, i], sampler="ddpm-30").actions_normalized for i in range(3)]
+    mean = several.infer(noise=z, step_noise=steps, sampler="ddpm-30")
+    np.testing.assert_allclose(mean.actions_normalized, np.mean(draws, axis=0), atol=1e-5)
+    for bad in (0, 65, 2.5, True):
+        with pytest.raises(ValueError, match="chunk_samples"):
+            OnnxPolicy(out, chunk_samples=bad)
+
+
 class _Recording(Mapping):
     """An observation that records which keys were read and refuses the forbidden ones."""
 
@@ -315,3 +337,16 @@ def test_relative_position_policy_adds_the_current_position_back(main_export, tm
     a, r = absolute.infer(rng=2), relative.infer(rng=2)
     np.testing.assert_allclose(r.actions[:, :3] - a.actions[:, :3], np.broadcast_to(obs["ee_pose"][:3], (8, 3)), atol=1e-9)
     np.testing.assert_array_equal(r.actions[:, 3:], a.actions[:, 3:])
+
+
+def test_bench_of_an_export_times_every_sampler_and_the_averaged_draws(main_export):
+    from tactilab.policy.runtime.inference_bench import CHUNK_SAMPLES, bench_export
+
+    out, _ = main_export
+    result = bench_export(out, repeats=2, threads=1)
+    assert (
+        set(result["hz_by_sampler"]) == set(OnnxPolicy(out).samplers)
+        and result["hz"] == result["hz_by_sampler"][result["sampler"]]
+    )
+    assert set(result["hz_by_chunk_samples"]) == {str(k) for k in CHUNK_SAMPLES}
+    assert all(v > 0 for v in result["hz_by_chunk_samples"].values()) and result["cpu_model"]

@@ -20,6 +20,7 @@ from tactilab.backend.study.report import build_report
 from tactilab.backend.study.runner import recorded_demo_count
 from tactilab.backend.study.service import StudyService
 from tactilab.backend.study.stages import stage_keys
+from tactilab.robot.machine import cpu_model
 
 
 def study_cmd(data_dir, *extra):
@@ -99,6 +100,10 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
         assert len(report["train_minutes"][combo]) == 2 and all(m > 0 for m in report["train_minutes"][combo])
         minutes = report["policy_minutes"][combo]  # train + export + its evaluation, per seed
         assert len(minutes) == 2 and all(m >= t for m, t in zip(minutes, report["train_minutes"][combo]))
+        machines = report["train_machine"][combo]  # the figures name the machine they ran on
+        assert len(machines) == 2 and all(
+            m["cpu"] == cpu_model() and m["threads"] >= 1 and m["epoch_s_median"] > 0 for m in machines
+        )
         latency = report["success_at_latency"][combo]
         assert latency["latency_ms"] > 0 and latency["at_latency"]["n"] == latency["zero_latency"]["n"] == 4
     assert all("n=" in e["text"] for e in report["ranking"]["explanation"])
@@ -144,6 +149,7 @@ def test_tiny_study_survives_sigkill_mid_campaign_and_fills_the_report(tmp_path)
         "success_at_latency",
         "train_minutes",
         "policy_minutes",
+        "train_machine",
     } <= set(last)
 
 
@@ -206,3 +212,10 @@ def test_study_set_changes_preset_fields_and_refuses_bad_ones_before_running():
     )
     with pytest.raises(ValueError, match="unknown collection plan 'thesis-nope'; known plans: .*thesis-jostled-full-stroke"):
         plan_from_args(parser.parse_args(["study", "--plan", "fast", "--collect", "thesis-nope"]))
+    averaging = plan_from_args(parser.parse_args(["study", "--plan", "fast", "--chunk-samples", "4"]))
+    assert averaging.rollout_options == {"chunk_samples": 4} and averaging.as_dict()["rollout_options"] == {"chunk_samples": 4}
+    for bad in ("0", "65", str(2**63)):
+        with pytest.raises(ValueError, match="chunk_samples must be an integer"):
+            plan_from_args(parser.parse_args(["study", "--plan", "fast", "--chunk-samples", bad]))
+    with pytest.raises(ValueError, match="rollout_options: .*no_such_option"):
+        dataclasses.replace(STUDY_PLANS["fast"], rollout_options={"no_such_option": 1})

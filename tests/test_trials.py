@@ -203,3 +203,20 @@ def test_the_newest_arrived_chunk_supersedes_older_ones_in_flight():
     assert queue.arrived(99) is None and len(queue) == 3
     assert queue.arrived(160)[0, 0] == 2.0 and len(queue) == 1
     assert queue.arrived(200)[0, 0] == 3.0 and queue.arrived(10_000) is None
+
+
+def test_a_trial_with_several_chunk_samples_follows_their_mean(tmp_path_factory):
+    """``chunk_samples``: the trial's policy draws that many chunks per inference and the arm follows
+    their mean; a policy built for another count, or a count out of range, is refused before a trial runs."""
+    export = cached_export(tmp_path_factory.mktemp("export_k"))[0]
+    several = OnnxPolicy(export, chunk_samples=3)
+    rec = run_policy_trial(several, MatchPose(14.0, 10.0), seed=5, config=RolloutConfig(time_limit_s=0.5, chunk_samples=3))
+    assert rec.predicted.shape == (5, 8, 7)
+    single = OnnxPolicy(export)
+    one = run_policy_trial(single, MatchPose(14.0, 10.0), seed=5, config=RolloutConfig(time_limit_s=0.5))
+    assert not np.allclose(one.predicted[0], rec.predicted[0])  # the mean of three draws is not the first draw
+    with pytest.raises(ValueError, match="build it with chunk_samples"):
+        run_policy_trial(single, MatchPose(14.0, 10.0), seed=5, config=RolloutConfig(chunk_samples=3))
+    for bad in (0, 65, 1.5):
+        with pytest.raises(ValueError, match="chunk_samples"):
+            RolloutConfig(chunk_samples=bad)

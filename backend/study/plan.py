@@ -85,6 +85,12 @@ class StudyPlan:
             raise ValueError(f"unknown collection plan {self.collection_plan!r}; known plans: {known}")
         # unknown preset, unknown field or bad value → ValueError now, before any stage runs
         get_preset(self.preset).replace(**self.train_overrides())
+        from tactilab.backend.trials.rollout import RolloutConfig
+
+        try:
+            RolloutConfig(**self.rollout_options)
+        except TypeError as exc:
+            raise ValueError(f"rollout_options: {exc}") from None
 
     def as_dict(self) -> dict:
         return {

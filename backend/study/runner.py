@@ -231,7 +231,10 @@ class _StudyRun:
 
     def _train(self, sensors: tuple[str, ...], seed: int, run_dir: Path, keys: ComboStages) -> dict:
         from tactilab.backend.training.demo_source import demos_for
+        from tactilab.policy.train import runlog
+        from tactilab.policy.train.cpu_threads import usable_cores
         from tactilab.policy.train.trainer import TrainConfig, train
+        from tactilab.robot.machine import cpu_model
 
         plan = self.plan
         config = TrainConfig(
@@ -259,7 +262,12 @@ class _StudyRun:
 
         summary = train(config, report, demos=demos_for(config), resume=resume)
         final = summary.get("final") or {}
+        epoch_s = [r["epoch_s"] for r in runlog.read_metrics(run_dir) if r.get("epoch_s")]
         return {
+            # The minutes only compare on one machine in one state: the CPU and the epoch time say which.
+            "machine": cpu_model(),
+            "threads": usable_cores(),
+            "epoch_s_median": round(float(np.median(epoch_s)), 2) if epoch_s else None,
             "run_dir": str(run_dir),
             "seed": seed,
             "best_epoch": summary.get("best_epoch"),

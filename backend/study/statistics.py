@@ -28,8 +28,9 @@ def _wins(rows) -> tuple[int, int]:
 
 def seed_statistics(plan: StudyPlan, seeds: int, stages: dict, rows_of: Rows) -> dict:
     """Report keys ``seeds``, ``success_ci95``, ``success_by_seed``, ``success_seed_spread``,
-    ``success_pooled``, ``success_at_latency``, ``train_minutes`` and ``policy_minutes`` (per combination key)."""
-    ci95, by_seed, spread, pooled, at_latency, minutes, policy_minutes = {}, {}, {}, {}, {}, {}, {}
+    ``success_pooled``, ``success_at_latency``, ``train_minutes``, ``policy_minutes`` and ``train_machine``
+    (per combination key)."""
+    ci95, by_seed, spread, pooled, at_latency, minutes, policy_minutes, machine = {}, {}, {}, {}, {}, {}, {}, {}
     for sensors in plan.combinations:
         key = figures.combination_key(sensors)
         per_seed = [ComboStages.of(sensors, s) for s in range(seeds)]
@@ -41,6 +42,7 @@ def seed_statistics(plan: StudyPlan, seeds: int, stages: dict, rows_of: Rows) ->
         spread[key] = seed_spread(by_seed[key])
         minutes[key] = [stages.get(k.train, {}).get("minutes") if stages.get(k.train, {}).get("done") else None for k in per_seed]
         policy_minutes[key] = [_policy_minutes(k, stages) for k in per_seed]
+        machine[key] = [_train_machine(stages.get(k.train, {})) for k in per_seed]
         at_latency[key] = _at_latency(per_seed[0], stages, rows_of)
     return {
         "seeds": seeds,
@@ -51,7 +53,17 @@ def seed_statistics(plan: StudyPlan, seeds: int, stages: dict, rows_of: Rows) ->
         "success_at_latency": at_latency,
         "train_minutes": minutes,
         "policy_minutes": policy_minutes,
+        "train_machine": machine,
     }
+
+
+def _train_machine(stage: dict) -> dict | None:
+    """Where one seed's training ran (``cpu``, ``threads``) and how fast the machine was then
+    (``epoch_s_median``, s per epoch): None until the stage is done, or for a stage recorded before
+    the fields existed."""
+    if not stage.get("done") or "machine" not in stage:
+        return None
+    return {"cpu": stage["machine"], "threads": stage.get("threads"), "epoch_s_median": stage.get("epoch_s_median")}
 
 
 def _policy_minutes(keys: ComboStages, stages: dict) -> float | None:

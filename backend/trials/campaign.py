@@ -67,8 +67,8 @@ def _worker(
     from tactilab.backend.views.live_sources import cell_state, encode_jpeg
     from tactilab.policy.runtime.onnx_policy import OnnxPolicy
 
-    policy = OnnxPolicy(export_dir, threads=1)
     config = RolloutConfig(**rollout)
+    policy = OnnxPolicy(export_dir, threads=1, chunk_samples=config.chunk_samples)
     last_feed = [0.0]
 
     def publish(cell, _last) -> None:

@@ -62,6 +62,16 @@ class RolloutConfig:
     """Temporal ensembling (:class:`~tactilab.policy.runtime.ensemble.ChunkEnsemble`): follow the
     weighted mean of every chunk's prediction for a step, weight exp(-decay·k) oldest first, instead
     of the latest chunk alone (None, thesis Fig. 4.5)."""
+    chunk_samples: int = 1
+    """Chunks each inference draws and averages (:class:`~tactilab.policy.runtime.OnnxPolicy`'s
+    ``chunk_samples``; the trial workers build the policy with it)."""
+
+    def __post_init__(self):
+        from tactilab.policy.runtime.onnx_policy import MAX_CHUNK_SAMPLES
+
+        k = self.chunk_samples
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_CHUNK_SAMPLES:
+            raise ValueError(f"chunk_samples must be an integer in [1, {MAX_CHUNK_SAMPLES}], got {k!r}")
 
 
 def inference_rng(seed: int, config: RolloutConfig) -> Callable[[], np.random.Generator]:
@@ -354,6 +364,11 @@ def run_policy_trial(
     last_inference)`` is called every ``step_block_s``. ``realtime`` paces simulated time to
     the wall clock (the live dashboard).
     """
+    drawn = getattr(policy, "chunk_samples", 1)
+    if drawn != config.chunk_samples:
+        raise ValueError(
+            f"the rollout asks for {config.chunk_samples} chunk samples, the policy draws {drawn}: build it with chunk_samples"
+        )
     started = time.perf_counter()
     cell = SimWorkCell(cell_config, pose, seed, perturbations=perturbations, grasp_error=config.grasp_error)
     if on_cell is not None:

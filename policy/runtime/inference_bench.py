@@ -16,6 +16,8 @@ threads per session:
   head (DDIM-10, DDPM-30) and the ``cpu-flow`` preset's flow head (1, 2, 4, 10 Euler steps),
   all timed interleaved in the same run; ``hz_flow``: the flow preset's default step count;
   ``cpu_model``: the processor the absolute figures were measured on;
+- ``hz_by_chunk_samples``: the ``cpu`` preset's sampler with 1, 2 and 4 chunks drawn per inference
+  and averaged (``OnnxPolicy(chunk_samples=…)``: one batched denoiser run per step);
 - ``thesis_hz_ddpm30`` / ``thesis_hz_ddim10``: the same for the ``thesis`` preset;
 - ``thread_plan``: the intra-op threads of each session under the ``threads`` budget (the
   condition / denoiser of the small ``cpu`` model get 1, see
@@ -53,6 +55,8 @@ from tactilab.robot.machine import cpu_model
 RAW_SHAPES = {"gelsight": (120, 160, 3), "evetac": (120, 160), "realsense": (240, 320, 3)}
 """Recorded frame shapes (SPEC §2): what the runtime's observe() takes."""
 SENSORS = ("realsense", "gelsight", "evetac")
+CHUNK_SAMPLES = (1, 2, 4)
+"""Chunks drawn per inference that the bench times (the default sampler, averaged draws)."""
 HOME_POSE = np.array([0.45, 0.0, 0.56, 0.92, 0.0, 0.39, 0.0])
 
 
@@ -230,6 +234,7 @@ def _bench_cpu_presets(root: Path, observations: list, threads: int, seed: int, 
         "all_threads": runtime_step(OnnxPolicy(cpu, threads=dict.fromkeys(("encoder", "condition", "denoiser"), threads))),
         "int8": runtime_step(OnnxPolicy(cpu, threads=threads, precision="int8")),
         **{f"flow-{k}": runtime_step(OnnxPolicy(flow, threads=threads), sampler=f"flow-{k}") for k in FLOW_STEPS},
+        **{f"draws-{k}": runtime_step(OnnxPolicy(cpu, threads=threads, chunk_samples=k)) for k in CHUNK_SAMPLES[1:]},
     }
     torch_rt = {n: OnnxPolicy(cpu, threads=threads, cache_latents=False) for n in sorted({int(threads), 1})}
     for n, rt in torch_rt.items():
@@ -246,6 +251,9 @@ def _bench_cpu_presets(root: Path, observations: list, threads: int, seed: int, 
                 "flow": {f"flow-{k}": v for k, v in hz.items()},
             },
             "hz_flow": hz[flow_default["steps"]] if flow_default["steps"] in hz else None,
+            "hz_by_chunk_samples": {
+                str(k): result["hz"] if k == 1 else _r(1e3 / t[f"draws-{k}"]["ms"], 2) for k in CHUNK_SAMPLES
+            },
             "flow_sampler": flow_default["key"],
             "flow_ms_per_step": _r(t[f"flow-{FLOW_STEPS[-1]}"]["ms_per_denoise_step"]),
             "flow_parity_fp32_max_abs_diff": max(v["max_abs_diff"] for v in flow_manifest["parity"]["fp32"].values()),
@@ -331,7 +339,8 @@ def bench_export(export_dir: str | Path, repeats: int = 30, threads: int = 2, se
     probe = OnnxPolicy(export_dir, threads=threads)
     observations = random_observations(repeats + 3, sensors=probe.sensors, seed=seed)
     configs = {key: runtime_step(OnnxPolicy(export_dir, threads=threads), sampler=key) for key in probe.samplers}
-    t = interleaved(configs, observations, block=5, warmup=3)
+    draws = {k: runtime_step(OnnxPolicy(export_dir, threads=threads, chunk_samples=k)) for k in CHUNK_SAMPLES[1:]}
+    t = interleaved({**configs, **{f"draws-{k}": v for k, v in draws.items()}}, observations, block=5, warmup=3)
     default = probe.default_sampler
     return {
         "export_dir": str(export_dir),
@@ -343,9 +352,10 @@ def bench_export(export_dir: str | Path, repeats: int = 30, threads: int = 2, se
         "threads": int(threads),
         "batch": 1,
         "hz": _r(1e3 / t[default]["ms"], 2),
-        "hz_by_sampler": {k: _r(1e3 / v["ms"], 2) for k, v in t.items()},
+        "hz_by_sampler": {k: _r(1e3 / t[k]["ms"], 2) for k in configs},
+        "hz_by_chunk_samples": {str(k): _r(1e3 / t[default if k == 1 else f"draws-{k}"]["ms"], 2) for k in CHUNK_SAMPLES},
         "ms_encode": _r(t[default]["ms_encode"]),
-        "ms_per_denoise_step": {k: _r(v["ms_per_denoise_step"]) for k, v in t.items()},
+        "ms_per_denoise_step": {k: _r(t[k]["ms_per_denoise_step"]) for k in configs},
         "samples": t[default]["n"],
         "load_avg_1min": {"start": round(load_before, 2), "end": round(os.getloadavg()[0], 2)},
         "cpu_count": os.cpu_count(),

@@ -50,6 +50,9 @@ from tactilab.policy.runtime.sessions import PRECISIONS, load_manifest, resolve_
 
 __all__ = ["OnnxPolicy", "InferenceResult", "step_coefficient_row", "load_manifest"]
 
+MAX_CHUNK_SAMPLES = 64
+"""Most chunks one inference may draw (``chunk_samples``): the denoiser's batch grows by it."""
+
 
 @dataclass
 class InferenceResult:
@@ -96,7 +99,12 @@ class OnnxPolicy:
     the variant must have been exported; ``sampler``: default sampler key (the preset's);
     ``cache_latents``: encode each frame once (see the module docstring); ``batch``: the
     batch size of the condition / denoiser sessions (1: :meth:`infer`; fixed sizes let
-    onnxruntime fold the shape arithmetic), None for any batch (:meth:`sample_normalized`).
+    onnxruntime fold the shape arithmetic), None for any batch (:meth:`sample_normalized`);
+    ``chunk_samples``: chunks :meth:`infer` draws from one condition (one batched sampler run, the
+    denoiser's batch is ``batch`` × this) and averages into the chunk it returns (1: one draw, thesis).
+    Why average: the trials' weak strikes come from where a single draw puts the press, and the mean
+    of several draws estimates the demonstrations' conditional mean with less sampling noise
+    (docs/results.md, "Several draws per inference").
     """
 
     def __init__(
@@ -108,6 +116,7 @@ class OnnxPolicy:
         sampler: str | None = None,
         cache_latents: bool = True,
         batch: int | None = 1,
+        chunk_samples: int = 1,
     ):
         import onnxruntime as ort
 
@@ -132,12 +141,15 @@ class OnnxPolicy:
         self.cache_latents = bool(cache_latents)
 
         self.batch = None if batch is None else int(batch)
+        if isinstance(chunk_samples, bool) or int(chunk_samples) != chunk_samples or not 1 <= chunk_samples <= MAX_CHUNK_SAMPLES:
+            raise ValueError(f"chunk_samples must be an integer in [1, {MAX_CHUNK_SAMPLES}], got {chunk_samples!r}")
+        self.chunk_samples = int(chunk_samples)
 
         def session(name: str, part: str):
             so = session_options(self.threads[part])
             if self.batch is not None and part != "encoder":
                 # a fixed batch makes every shape static: ORT folds the shape arithmetic (~10 % per step)
-                so.add_free_dimension_override_by_name("batch", self.batch)
+                so.add_free_dimension_override_by_name("batch", self.batch * (self.chunk_samples if part == "denoiser" else 1))
             return ort.InferenceSession(str(self.export_dir / name), so, providers=self.providers)
 
         self.encoders = {s: session(files["encoders"][s], "encoder") for s in self.sensors}
@@ -355,9 +367,10 @@ class OnnxPolicy:
     ) -> InferenceResult:
         """One action chunk for the current FIFO (see the module docstring).
 
-        ``noise``: initial x (T_p, 7) (else N(0, I) from ``rng``: a Generator, a seed or
-        None); ``step_noise``: (K, T_p, 7) per-step noise of a stochastic sampler;
-        ``sampler``: an exported sampler key (default: the preset's).
+        ``noise``: initial x (T_p, 7), or (S, T_p, 7) with S = ``chunk_samples`` (else N(0, I) from
+        ``rng``: a Generator, a seed or None); ``step_noise``: (K, T_p, 7) or (K, S, T_p, 7) per-step
+        noise of a stochastic sampler; ``sampler``: an exported sampler key (default: the preset's).
+        With ``chunk_samples`` S > 1 the S draws are averaged (normalised space) into one chunk.
         """
         if not self._fifo:
             raise RuntimeError("no observation yet: call observe() first")
@@ -385,11 +398,16 @@ class OnnxPolicy:
         pose = np.stack([e.pose for e in fifo])[None]
         memory = self.condition({s: v[None] for s, v in latents.items()}, pose)
         t2 = time.perf_counter()
+        draws = self.chunk_samples
+        if draws > 1:
+            memory = np.repeat(memory, draws, axis=0)
         if noise is not None:
-            noise = np.asarray(noise, np.float32).reshape(1, self.pred_horizon, self.action_dim)
+            noise = np.asarray(noise, np.float32).reshape(draws, self.pred_horizon, self.action_dim)
         if step_noise is not None:
-            step_noise = np.asarray(step_noise, np.float32)[:, None]
+            step_noise = np.asarray(step_noise, np.float32).reshape(-1, draws, self.pred_horizon, self.action_dim)
         chunk, key, steps = self.run_sampler(memory, sampler, noise, step_noise, rng)
+        if draws > 1:
+            chunk = chunk.mean(axis=0, keepdims=True)
         t3 = time.perf_counter()
         actions = self.postprocess(chunk[0])
         t4 = time.perf_counter()
