@@ -42,7 +42,7 @@ def test_record_and_sample_example_prints_batch_shapes(tmp_path):
 
 def test_run_trial_example_runs_the_closed_loop(tmp_path):
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "examples/run_trial.py"), "--time-limit", "2"],
+        [sys.executable, str(ROOT / "examples/run_trial.py"), "--time-limit", "2", "--chunk-samples", "2"],
         capture_output=True,
         text=True,
         timeout=240,
