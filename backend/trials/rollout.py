@@ -67,11 +67,9 @@ class RolloutConfig:
     ``chunk_samples``; the trial workers build the policy with it)."""
 
     def __post_init__(self):
-        from tactilab.policy.runtime.onnx_policy import MAX_CHUNK_SAMPLES
+        from tactilab.policy.runtime.onnx_policy import checked_chunk_samples
 
-        k = self.chunk_samples
-        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_CHUNK_SAMPLES:
-            raise ValueError(f"chunk_samples must be an integer in [1, {MAX_CHUNK_SAMPLES}], got {k!r}")
+        checked_chunk_samples(self.chunk_samples)
 
 
 def inference_rng(seed: int, config: RolloutConfig) -> Callable[[], np.random.Generator]:

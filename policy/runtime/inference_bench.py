@@ -339,8 +339,8 @@ def bench_export(export_dir: str | Path, repeats: int = 30, threads: int = 2, se
     probe = OnnxPolicy(export_dir, threads=threads)
     observations = random_observations(repeats + 3, sensors=probe.sensors, seed=seed)
     configs = {key: runtime_step(OnnxPolicy(export_dir, threads=threads), sampler=key) for key in probe.samplers}
-    draws = {k: runtime_step(OnnxPolicy(export_dir, threads=threads, chunk_samples=k)) for k in CHUNK_SAMPLES[1:]}
-    t = interleaved({**configs, **{f"draws-{k}": v for k, v in draws.items()}}, observations, block=5, warmup=3)
+    draws = {f"draws-{k}": runtime_step(OnnxPolicy(export_dir, threads=threads, chunk_samples=k)) for k in CHUNK_SAMPLES[1:]}
+    t = interleaved({**configs, **draws}, observations, block=5, warmup=3)
     default = probe.default_sampler
     return {
         "export_dir": str(export_dir),

@@ -54,6 +54,13 @@ MAX_CHUNK_SAMPLES = 64
 """Most chunks one inference may draw (``chunk_samples``): the denoiser's batch grows by it."""
 
 
+def checked_chunk_samples(k) -> int:
+    """``k`` as the chunks one inference draws: an integer in [1, :data:`MAX_CHUNK_SAMPLES`] (ValueError otherwise)."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= MAX_CHUNK_SAMPLES:
+        raise ValueError(f"chunk_samples must be an integer in [1, {MAX_CHUNK_SAMPLES}], got {k!r}")
+    return int(k)
+
+
 @dataclass
 class InferenceResult:
     """One chunk.
@@ -141,9 +148,7 @@ class OnnxPolicy:
         self.cache_latents = bool(cache_latents)
 
         self.batch = None if batch is None else int(batch)
-        if isinstance(chunk_samples, bool) or int(chunk_samples) != chunk_samples or not 1 <= chunk_samples <= MAX_CHUNK_SAMPLES:
-            raise ValueError(f"chunk_samples must be an integer in [1, {MAX_CHUNK_SAMPLES}], got {chunk_samples!r}")
-        self.chunk_samples = int(chunk_samples)
+        self.chunk_samples = checked_chunk_samples(chunk_samples)
 
         def session(name: str, part: str):
             so = session_options(self.threads[part])
