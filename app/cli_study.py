@@ -51,8 +51,9 @@ def plan_from_args(args: argparse.Namespace):
         changes["preset_overrides"] = {**plan.preset_overrides, **overrides}
     if args.epochs is not None:
         changes["train_epochs"] = args.epochs
-    if args.chunk_samples is not None:
-        changes["rollout_options"] = {**plan.rollout_options, "chunk_samples": args.chunk_samples}
+    draws = {k: v for k, v in (("chunk_samples", args.chunk_samples), ("noise_scale", args.noise_scale)) if v is not None}
+    if draws:
+        changes["rollout_options"] = {**plan.rollout_options, **draws}
     if args.eval_every is not None:
         changes["train_options"] = {**plan.train_options, "eval_every_epochs": args.eval_every}
     for key, value in changes.items():  # one at a time, as each replace validates the plan
@@ -206,6 +207,14 @@ def add_study_commands(sub) -> None:
         default=None,
         metavar="K",
         help="every trial's inference draws K chunks and follows their mean (default 1: one draw)",
+    )
+    study.add_argument(
+        "--noise-scale",
+        type=float,
+        default=None,
+        metavar="S",
+        help="scale of the sampler's noise in every trial (default 1; 0: the deterministic chunk from the "
+        "noise prior's centre, at one draw's cost), 0 to 4",
     )
     study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     study.set_defaults(func=cmd_study)

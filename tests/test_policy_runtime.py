@@ -137,6 +137,40 @@ def test_chunk_samples_follow_the_mean_of_their_draws(main_export):
             OnnxPolicy(out, chunk_samples=bad)
 
 
+def test_noise_scale_scales_the_sampler_noise(main_export):
+    """``noise_scale`` s: the chunk of a draw from z is the one-draw chunk of s·z (DDIM and the stochastic
+    thesis sampler); s = 0 is the deterministic chunk from zero noise, whatever the generator."""
+    out, _ = main_export
+    unit, half, zero = OnnxPolicy(out), OnnxPolicy(out, noise_scale=0.5), OnnxPolicy(out, noise_scale=0.0)
+    obs = _obs(np.random.default_rng(8))
+    for rt in (unit, half, zero):
+        rt.observe(obs)
+    z = np.random.default_rng(9).standard_normal((10, 7)).astype(np.float32)
+    np.testing.assert_allclose(
+        half.infer(rng=11).actions_normalized, unit.infer(noise=0.5 * z_of(11)).actions_normalized, atol=1e-5
+    )
+    steps = np.random.default_rng(11).standard_normal((31, 10, 7), dtype=np.float32)  # x_T, then 30 steps
+    np.testing.assert_allclose(
+        half.infer(rng=11, sampler="ddpm-30").actions_normalized,
+        unit.infer(noise=0.5 * steps[0], step_noise=0.5 * steps[1:], sampler="ddpm-30").actions_normalized,
+        atol=1e-5,
+    )
+    at_zero = zero.infer(rng=1).actions_normalized
+    np.testing.assert_array_equal(zero.infer(rng=2).actions_normalized, at_zero)
+    np.testing.assert_allclose(unit.infer(noise=np.zeros_like(z)).actions_normalized, at_zero, atol=1e-6)
+    assert np.abs(unit.infer(noise=z).actions_normalized - at_zero).max() > 1e-3  # noise does move the chunk
+    for bad in (-0.1, 4.5, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ValueError, match="noise_scale"):
+            OnnxPolicy(out, noise_scale=bad)
+    with pytest.raises(ValueError, match="same chunk 3 times"):
+        OnnxPolicy(out, chunk_samples=3, noise_scale=0.0)
+
+
+def z_of(seed: int) -> np.ndarray:
+    """The (T_p, 7) initial noise an inference with ``rng=seed`` draws."""
+    return np.random.default_rng(seed).standard_normal((1, 10, 7), dtype=np.float32)[0]
+
+
 class _Recording(Mapping):
     """An observation that records which keys were read and refuses the forbidden ones."""
 

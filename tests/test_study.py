@@ -217,5 +217,12 @@ def test_study_set_changes_preset_fields_and_refuses_bad_ones_before_running():
     for bad in ("0", "65", str(2**63)):
         with pytest.raises(ValueError, match="chunk_samples must be an integer"):
             plan_from_args(parser.parse_args(["study", "--plan", "fast", "--chunk-samples", bad]))
+    centred = plan_from_args(parser.parse_args(["study", "--plan", "fast", "--noise-scale", "0"]))
+    assert centred.as_dict()["rollout_options"] == {"noise_scale": 0.0}
+    for bad in ("nan", "-0.5", "inf"):
+        with pytest.raises(ValueError, match="noise_scale must be a number"):
+            plan_from_args(parser.parse_args(["study", "--plan", "fast", "--noise-scale", bad]))
+    with pytest.raises(ValueError, match="same chunk"):
+        plan_from_args(parser.parse_args(["study", "--plan", "fast", "--noise-scale", "0", "--chunk-samples", "2"]))
     with pytest.raises(ValueError, match="rollout_options: .*no_such_option"):
         dataclasses.replace(STUDY_PLANS["fast"], rollout_options={"no_such_option": 1})

@@ -220,3 +220,22 @@ def test_a_trial_with_several_chunk_samples_follows_their_mean(tmp_path_factory)
     for bad in (0, 65, 1.5):
         with pytest.raises(ValueError, match="chunk_samples"):
             RolloutConfig(chunk_samples=bad)
+
+
+def test_a_trial_at_noise_scale_zero_is_deterministic(tmp_path_factory):
+    """``noise_scale`` 0: every inference of the trial is the deterministic chunk of its observation, so two
+    trials of one seed are the same; a policy built with another scale is refused before a trial runs."""
+    export = cached_export(tmp_path_factory.mktemp("export_s"))[0]
+    config = RolloutConfig(time_limit_s=0.5, noise_scale=0.0)
+    first = run_policy_trial(OnnxPolicy(export, noise_scale=0.0), MatchPose(14.0, 10.0), seed=5, config=config)
+    again = run_policy_trial(OnnxPolicy(export, noise_scale=0.0), MatchPose(14.0, 10.0), seed=5, config=config)
+    np.testing.assert_array_equal(first.predicted, again.predicted)
+    noisy = run_policy_trial(OnnxPolicy(export), MatchPose(14.0, 10.0), seed=5, config=RolloutConfig(time_limit_s=0.5))
+    assert not np.allclose(noisy.predicted[0], first.predicted[0])
+    with pytest.raises(ValueError, match="build it with noise_scale=0.0"):
+        run_policy_trial(OnnxPolicy(export), MatchPose(14.0, 10.0), seed=5, config=config)
+    for bad in (-1.0, float("nan"), 5.0):
+        with pytest.raises(ValueError, match="noise_scale"):
+            RolloutConfig(noise_scale=bad)
+    with pytest.raises(ValueError, match="same chunk"):
+        RolloutConfig(chunk_samples=2, noise_scale=0.0)

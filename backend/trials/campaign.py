@@ -68,7 +68,7 @@ def _worker(
     from tactilab.policy.runtime.onnx_policy import OnnxPolicy
 
     config = RolloutConfig(**rollout)
-    policy = OnnxPolicy(export_dir, threads=1, chunk_samples=config.chunk_samples)
+    policy = OnnxPolicy(export_dir, threads=1, chunk_samples=config.chunk_samples, noise_scale=config.noise_scale)
     last_feed = [0.0]
 
     def publish(cell, _last) -> None:

@@ -13,7 +13,14 @@ from __future__ import annotations
 import time
 from typing import Callable
 
-from tactilab.backend.trials.rollout import RolloutConfig, RolloutLog, TrialRecording, cell_observation, inference_rng
+from tactilab.backend.trials.rollout import (
+    RolloutConfig,
+    RolloutLog,
+    TrialRecording,
+    cell_observation,
+    check_policy_draws,
+    inference_rng,
+)
 from tactilab.policy.runtime.ensemble import ChunkEnsemble
 from tactilab.robot.control.interpolation import interpolate_chunk
 from tactilab.robot.interfaces import RobotMode, WorkCell
@@ -42,6 +49,7 @@ def run_policy_trial_on_cell(
     missing = [s for s in policy.sensors if s not in cell.sensors]
     if missing:
         raise ValueError(f"the policy needs sensor(s) {', '.join(missing)} that this work cell does not have")
+    check_policy_draws(policy, config)
     started = time.perf_counter()
     robot = cell.robot
     if robot.mode is not RobotMode.IMPEDANCE:

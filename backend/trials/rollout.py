@@ -65,11 +65,23 @@ class RolloutConfig:
     chunk_samples: int = 1
     """Chunks each inference draws and averages (:class:`~tactilab.policy.runtime.OnnxPolicy`'s
     ``chunk_samples``; the trial workers build the policy with it)."""
+    noise_scale: float = 1.0
+    """Scale of the sampler's Gaussian noise (``OnnxPolicy``'s ``noise_scale``; 0: the deterministic
+    chunk from the prior's centre, see :mod:`tactilab.policy.runtime.draws`)."""
 
     def __post_init__(self):
-        from tactilab.policy.runtime.onnx_policy import checked_chunk_samples
+        from tactilab.policy.runtime.draws import checked_draws
 
-        checked_chunk_samples(self.chunk_samples)
+        chunk_samples, noise_scale = checked_draws(self.chunk_samples, self.noise_scale)
+        object.__setattr__(self, "noise_scale", noise_scale)  # an int scale as the float the policy holds
+
+
+def check_policy_draws(policy, config: RolloutConfig) -> None:
+    """ValueError unless ``policy`` draws its chunks as ``config`` asks (``chunk_samples``, ``noise_scale``)."""
+    for name, default in (("chunk_samples", 1), ("noise_scale", 1.0)):
+        has, wants = getattr(policy, name, default), getattr(config, name)
+        if has != wants:
+            raise ValueError(f"the rollout asks for {name} {wants}, the policy has {has}: build it with {name}={wants}")
 
 
 def inference_rng(seed: int, config: RolloutConfig) -> Callable[[], np.random.Generator]:
@@ -362,11 +374,7 @@ def run_policy_trial(
     last_inference)`` is called every ``step_block_s``. ``realtime`` paces simulated time to
     the wall clock (the live dashboard).
     """
-    drawn = getattr(policy, "chunk_samples", 1)
-    if drawn != config.chunk_samples:
-        raise ValueError(
-            f"the rollout asks for {config.chunk_samples} chunk samples, the policy draws {drawn}: build it with chunk_samples"
-        )
+    check_policy_draws(policy, config)
     started = time.perf_counter()
     cell = SimWorkCell(cell_config, pose, seed, perturbations=perturbations, grasp_error=config.grasp_error)
     if on_cell is not None:

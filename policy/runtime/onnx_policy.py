@@ -45,20 +45,18 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from tactilab.policy.runtime.draws import MAX_CHUNK_SAMPLES, checked_chunk_samples, checked_draws
 from tactilab.policy.runtime.normalize import ImageNorm, LowDimNorm, canonicalize_quaternion, image_spec_from_dict
 from tactilab.policy.runtime.sessions import PRECISIONS, load_manifest, resolve_providers, session_options, thread_plan
 
-__all__ = ["OnnxPolicy", "InferenceResult", "step_coefficient_row", "load_manifest"]
-
-MAX_CHUNK_SAMPLES = 64
-"""Most chunks one inference may draw (``chunk_samples``): the denoiser's batch grows by it."""
-
-
-def checked_chunk_samples(k) -> int:
-    """``k`` as the chunks one inference draws: an integer in [1, :data:`MAX_CHUNK_SAMPLES`] (ValueError otherwise)."""
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= MAX_CHUNK_SAMPLES:
-        raise ValueError(f"chunk_samples must be an integer in [1, {MAX_CHUNK_SAMPLES}], got {k!r}")
-    return int(k)
+__all__ = [
+    "OnnxPolicy",
+    "InferenceResult",
+    "step_coefficient_row",
+    "load_manifest",
+    "MAX_CHUNK_SAMPLES",
+    "checked_chunk_samples",
+]
 
 
 @dataclass
@@ -111,7 +109,10 @@ class OnnxPolicy:
     denoiser's batch is ``batch`` × this) and averages into the chunk it returns (1: one draw, thesis).
     Why average: the trials' weak strikes come from where a single draw puts the press, and the mean
     of several draws estimates the demonstrations' conditional mean with less sampling noise
-    (docs/results.md, "Several draws per inference").
+    (docs/results.md, "Several draws per inference"). ``noise_scale``: the sampler starts from
+    ``noise_scale``·N(0, I) and a stochastic sampler's step noise is scaled alike (1: the trained
+    prior; 0 with a deterministic sampler — DDIM, flow — runs the ODE from the prior's centre: one
+    deterministic chunk per observation at one draw's cost; see :mod:`~tactilab.policy.runtime.draws`).
     """
 
     def __init__(
@@ -124,6 +125,7 @@ class OnnxPolicy:
         cache_latents: bool = True,
         batch: int | None = 1,
         chunk_samples: int = 1,
+        noise_scale: float = 1.0,
     ):
         import onnxruntime as ort
 
@@ -148,7 +150,7 @@ class OnnxPolicy:
         self.cache_latents = bool(cache_latents)
 
         self.batch = None if batch is None else int(batch)
-        self.chunk_samples = checked_chunk_samples(chunk_samples)
+        self.chunk_samples, self.noise_scale = checked_draws(chunk_samples, noise_scale)
 
         def session(name: str, part: str):
             so = session_options(self.threads[part])
@@ -293,13 +295,13 @@ class OnnxPolicy:
         rng: np.random.Generator | int | None = None,
     ) -> tuple[np.ndarray, str, int]:
         """Normalised chunk (B, T_p, 7) from ``memory_obs``: x from ``noise`` (B, T_p, 7) or
-        N(0, I) drawn from ``rng``; stochastic steps (DDPM, DDIM η > 0) use ``step_noise``
-        (K, B, T_p, 7) row i at step i, or draws from ``rng``."""
+        ``noise_scale``·N(0, I) drawn from ``rng``; stochastic steps (DDPM, DDIM η > 0) use
+        ``step_noise`` (K, B, T_p, 7) row i at step i, or ``noise_scale``·N(0, I) from ``rng``."""
         key, table = self.sampler_table(sampler)
         B = memory.shape[0]
         shape = (B, self.pred_horizon, self.action_dim)
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-        x = gen.standard_normal(shape, dtype=np.float32) if noise is None else np.asarray(noise, np.float32).reshape(shape)
+        x = self._draw(gen, shape) if noise is None else np.asarray(noise, np.float32).reshape(shape)
         if table["kind"] == "flow":
             return self._run_flow(memory, table, x), key, len(table["coefficients"])
         ddpm = table["kind"] == "ddpm"
@@ -315,14 +317,16 @@ class OnnxPolicy:
             else:
                 x = c["c_x0"] * x0 + c["c_eps"] * eps
             if c["sigma"] > 0.0:
-                z = (
-                    gen.standard_normal(shape, dtype=np.float32)
-                    if step_noise is None
-                    else np.asarray(step_noise[i], np.float32).reshape(shape)
-                )
+                z = self._draw(gen, shape) if step_noise is None else np.asarray(step_noise[i], np.float32).reshape(shape)
                 x = x + c["sigma"] * z
             x = x.astype(np.float32, copy=False)
         return x, key, len(table["coefficients"])
+
+    def _draw(self, gen: np.random.Generator, shape: tuple) -> np.ndarray:
+        if self.noise_scale == 0.0:
+            return np.zeros(shape, np.float32)
+        z = gen.standard_normal(shape, dtype=np.float32)
+        return z if self.noise_scale == 1.0 else (z * np.float32(self.noise_scale))
 
     def _run_flow(self, memory: np.ndarray, table: dict, x: np.ndarray) -> np.ndarray:
         """Euler steps of the flow head: x += dt · v per step, clipped after the last (``clip_sample``)."""
@@ -372,8 +376,8 @@ class OnnxPolicy:
     ) -> InferenceResult:
         """One action chunk for the current FIFO (see the module docstring).
 
-        ``noise``: initial x (T_p, 7), or (S, T_p, 7) with S = ``chunk_samples`` (else N(0, I) from
-        ``rng``: a Generator, a seed or None); ``step_noise``: (K, T_p, 7) or (K, S, T_p, 7) per-step
+        ``noise``: initial x (T_p, 7), or (S, T_p, 7) with S = ``chunk_samples`` (else
+        ``noise_scale``·N(0, I) from ``rng``: a Generator, a seed or None); ``step_noise``: (K, T_p, 7) or (K, S, T_p, 7) per-step
         noise of a stochastic sampler; ``sampler``: an exported sampler key (default: the preset's).
         With ``chunk_samples`` S > 1 the S draws are averaged (normalised space) into one chunk.
         """
