@@ -14,6 +14,7 @@ from pathlib import Path
 
 from tactilab.app.cli_data import add_data_commands
 from tactilab.app.cli_doctor import add_doctor_command
+from tactilab.app.cli_evaluate import add_evaluate_command
 from tactilab.app.cli_policy import add_policy_commands
 from tactilab.app.cli_study import add_study_commands
 from tactilab.app.cli_train import add_train_commands
@@ -229,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_train_commands(sub)
     add_policy_commands(sub)
     add_study_commands(sub)
+    add_evaluate_command(sub)
     add_doctor_command(sub)
 
     bench = sub.add_parser("bench", help="benchmarks; --json prints one JSON object on the last line")
