@@ -52,6 +52,19 @@ def test_run_trial_example_runs_the_closed_loop(tmp_path):
     assert "predicted chunks (20, 8, 7)" in proc.stdout and "evetac (20, " in proc.stdout
 
 
+def test_evaluate_ensemble_example_runs_the_protocol_three_times():
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "examples/evaluate_ensemble.py"), "--time-limit", "0.3"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    lines = proc.stdout.strip().splitlines()
+    assert [line.split(":")[0] for line in lines] == ["policy 1", "policy 2", "ensemble"]
+    assert all(" of 18 (Wilson 95 % " in line for line in lines)
+
+
 def test_api_client_example_records_runs_and_logs(tmp_path):
     proc = subprocess.run(
         [sys.executable, str(ROOT / "examples/api_client.py"), "--data-dir", str(tmp_path / "d")],
