@@ -30,9 +30,7 @@ class PolicyEnsemble:
     (``sensors``, ``f_ds_hz``, ``reset``, ``observe``, ``infer``); not thread-safe."""
 
     def __init__(self, members: Sequence[OnnxPolicy]):
-        members = list(members)
-        if not 2 <= len(members) <= MAX_MEMBERS:
-            raise ValueError(f"an ensemble holds 2 to {MAX_MEMBERS} policies, got {len(members)}")
+        members = _checked_count(list(members))
         first = members[0]
         for i, m in enumerate(members[1:], start=1):
             for name in _SAME:
@@ -42,21 +40,14 @@ class PolicyEnsemble:
                         f"member 0 ({first.export_dir}) {getattr(first, name)!r}: members must match"
                     )
         self.members = members
-        self.sensors = first.sensors
-        self.f_ds_hz = first.f_ds_hz
-        self.obs_horizon = first.obs_horizon
-        self.action_horizon = first.action_horizon
-        self.chunk_samples = first.chunk_samples
-        self.noise_scale = first.noise_scale
+        for name in _SAME:  # what the trial loops read off a policy, shared by every member
+            setattr(self, name, getattr(first, name))
         self.export_dirs = [m.export_dir for m in members]
 
     @classmethod
     def from_exports(cls, export_dirs: Sequence[str | Path], **policy_options) -> "PolicyEnsemble":
         """An ensemble of the exports in ``export_dirs``, each an :class:`OnnxPolicy` built with ``policy_options``."""
-        dirs = list(export_dirs)
-        if not 2 <= len(dirs) <= MAX_MEMBERS:
-            raise ValueError(f"an ensemble holds 2 to {MAX_MEMBERS} policies, got {len(dirs)}")
-        return cls([OnnxPolicy(d, **policy_options) for d in dirs])
+        return cls([OnnxPolicy(d, **policy_options) for d in _checked_count(list(export_dirs))])
 
     def reset(self) -> None:
         """Forget every member's observation history."""
@@ -91,6 +82,12 @@ class PolicyEnsemble:
             encoded_frames=sum(r.encoded_frames for r in results),
             extra={"member_actions": chunks},
         )
+
+
+def _checked_count(items: list) -> list:
+    if not 2 <= len(items) <= MAX_MEMBERS:
+        raise ValueError(f"an ensemble holds 2 to {MAX_MEMBERS} policies, got {len(items)}")
+    return items
 
 
 def mean_pose_chunk(chunks: np.ndarray) -> np.ndarray:
