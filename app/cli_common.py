@@ -30,3 +30,28 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-dir", default=None, help="data folder (default ./data or $TACTILAB_DATA_DIR)")
     parser.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite in the data folder)")
     parser.add_argument("--json", action="store_true", help="only the JSON line on stdout")
+
+
+def add_draw_arguments(parser: argparse.ArgumentParser, default_note: str | None = None) -> None:
+    """``--chunk-samples K`` and ``--noise-scale S``: how every trial's inference draws its chunk.
+
+    ``default_note`` None: defaults 1 and 1.0; otherwise both default to None (keep what the caller
+    already has, e.g. a study plan's rollout options) and the note is added to each help text."""
+    keep = default_note is not None
+    parser.add_argument(
+        "--chunk-samples",
+        type=int,
+        default=None if keep else 1,
+        metavar="K",
+        help="every inference draws K chunks and follows their mean (1–64; default "
+        + (default_note if keep else "1: one draw")
+        + ")",
+    )
+    parser.add_argument(
+        "--noise-scale",
+        type=float,
+        default=None if keep else 1.0,
+        metavar="S",
+        help="scale of the sampler's noise, 0 to 4 (0: the deterministic chunk from the noise prior's centre, "
+        "at one draw's cost; default " + (default_note if keep else "1") + ")",
+    )

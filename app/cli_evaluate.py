@@ -12,6 +12,8 @@ import argparse
 import json
 import sys
 
+from tactilab.app.cli_common import add_draw_arguments
+
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Exit 0 after the trials ran, 2 with a one-line reason for bad input (before any trial runs)."""
@@ -72,10 +74,7 @@ def add_evaluate_command(sub) -> None:
     )
     evaluate.add_argument("policy", nargs="+", help="export folder(s) (tactilab export output); several: an ensemble")
     evaluate.add_argument("--trials-per-pose", type=int, default=20, metavar="N", help="trials per pose (default 20)")
-    evaluate.add_argument(
-        "--chunk-samples", type=int, default=1, metavar="K", help="chunks each policy draws and averages per inference"
-    )
-    evaluate.add_argument("--noise-scale", type=float, default=1.0, metavar="S", help="scale of the sampler noise (0–4)")
+    add_draw_arguments(evaluate)
     evaluate.add_argument("--latency-ms", type=float, default=0.0, help="simulated inference latency (default 0)")
     evaluate.add_argument("--time-limit", type=float, default=14.0, help="simulated seconds per trial at most (default 14)")
     evaluate.add_argument("--no-grasp-error", action="store_true", help="no random in-hand pose error")

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import sys
 
+from tactilab.app.cli_common import add_draw_arguments
 from tactilab.policy.train.args import add_preset_set_argument
 
 PLAN_NAMES = ("thesis", "fast", "tiny")
@@ -201,20 +202,6 @@ def add_study_commands(sub) -> None:
         help="collection plan of the study's demonstrations (default: the plan's, thesis-jostled), e.g. "
         "thesis-jostled-full-stroke; see `tactilab demo collect --help`",
     )
-    study.add_argument(
-        "--chunk-samples",
-        type=int,
-        default=None,
-        metavar="K",
-        help="every trial's inference draws K chunks and follows their mean (default 1: one draw)",
-    )
-    study.add_argument(
-        "--noise-scale",
-        type=float,
-        default=None,
-        metavar="S",
-        help="scale of the sampler's noise in every trial (default 1; 0: the deterministic chunk from the "
-        "noise prior's centre, at one draw's cost), 0 to 4",
-    )
+    add_draw_arguments(study, default_note="the plan's")
     study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     study.set_defaults(func=cmd_study)
