@@ -17,7 +17,7 @@ from tactilab.app.cli_common import add_draw_arguments
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Exit 0 after the trials ran, 2 with a one-line reason for bad input (before any trial runs)."""
-    from tactilab.backend.trials.protocol_eval import check_evaluation, evaluate_exports
+    from tactilab.backend.trials.protocol_eval import check_evaluation, run_evaluation
     from tactilab.backend.trials.rollout import RolloutConfig
 
     try:
@@ -28,17 +28,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             grasp_error=not args.no_grasp_error,
             time_limit_s=_bounded("--time-limit", args.time_limit, 0.1, 60.0),
         )
-        check_evaluation(args.policy, args.trials_per_pose, args.workers)
+        dirs = check_evaluation(args.policy, args.trials_per_pose, args.workers, rollout)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    step = max(1, (18 * args.trials_per_pose) // 20)
 
     def progress(done: int, total: int) -> None:
-        if not args.json and (done % step == 0 or done == total):
+        if not args.json and (done % max(1, total // 20) == 0 or done == total):
             print(f"  trials {done}/{total}", file=sys.stderr, flush=True)
 
-    result = evaluate_exports(args.policy, args.trials_per_pose, rollout, args.workers, on_progress=progress)
+    result = run_evaluation(dirs, args.trials_per_pose, rollout, args.workers, on_progress=progress)
     if args.json:
         print(json.dumps(result))
         return 0

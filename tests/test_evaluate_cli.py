@@ -60,3 +60,10 @@ def test_evaluate_refuses_bad_input_before_any_trial(two_exports, capsys, extra,
 def test_evaluate_refuses_a_folder_that_is_not_an_export(tmp_path, capsys):
     assert main(["evaluate", str(tmp_path)]) == 2
     assert "not a policy export folder" in capsys.readouterr().err
+
+
+def test_evaluate_refuses_ensemble_members_that_differ(two_exports, tmp_path, capsys):
+    """Members are built in the parent first, so a mismatch exits 2 instead of failing in every worker."""
+    other = str(cached_export(tmp_path, sensors=("realsense", "gelsight"))[0])
+    assert main(["evaluate", two_exports[0], other]) == 2
+    assert "member 1" in capsys.readouterr().err

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tactilab.backend.trials.rollout import RolloutConfig
+from tactilab.backend.trials.rollout import RolloutConfig, trial_policy
 from tactilab.robot.sim.cell import MatchPose
 from tactilab.robot.sim.perturbation import Perturbation, PerturbationKind, Phase
 
@@ -65,10 +65,9 @@ def _worker(
     from tactilab.backend.trials.rollout import run_policy_trial
     from tactilab.backend.trials.store import save_artifact
     from tactilab.backend.views.live_sources import cell_state, encode_jpeg
-    from tactilab.policy.runtime.onnx_policy import OnnxPolicy
 
     config = RolloutConfig(**rollout)
-    policy = OnnxPolicy(export_dir, threads=1, chunk_samples=config.chunk_samples, noise_scale=config.noise_scale)
+    policy = trial_policy([export_dir], config)
     last_feed = [0.0]
 
     def publish(cell, _last) -> None:

@@ -21,7 +21,8 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Iterable
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -72,16 +73,37 @@ class RolloutConfig:
     def __post_init__(self):
         from tactilab.policy.runtime.draws import checked_draws
 
-        chunk_samples, noise_scale = checked_draws(self.chunk_samples, self.noise_scale)
+        _, noise_scale = checked_draws(self.chunk_samples, self.noise_scale)
         object.__setattr__(self, "noise_scale", noise_scale)  # an int scale as the float the policy holds
+
+    def draw_options(self) -> dict:
+        """The policy options of how each inference draws its chunk (``OnnxPolicy(**…)``)."""
+        return {name: getattr(self, name) for name in DRAW_OPTIONS}
+
+
+DRAW_OPTIONS = ("chunk_samples", "noise_scale")
+"""The :class:`RolloutConfig` fields a trial's policy must be built with."""
 
 
 def check_policy_draws(policy, config: RolloutConfig) -> None:
     """ValueError unless ``policy`` draws its chunks as ``config`` asks (``chunk_samples``, ``noise_scale``)."""
-    for name, default in (("chunk_samples", 1), ("noise_scale", 1.0)):
-        has, wants = getattr(policy, name, default), getattr(config, name)
+    for name, wants in config.draw_options().items():
+        has = getattr(policy, name, getattr(RolloutConfig, name))  # a policy without the option draws as the default
         if has != wants:
             raise ValueError(f"the rollout asks for {name} {wants}, the policy has {has}: build it with {name}={wants}")
+
+
+def trial_policy(export_dirs: Sequence[str | Path], config: RolloutConfig, threads: int = 1):
+    """The policy trial workers run: one export as an :class:`~tactilab.policy.runtime.OnnxPolicy`, several
+    as one :class:`~tactilab.policy.runtime.policy_ensemble.PolicyEnsemble`, drawing as ``config`` asks.
+    ValueError for a folder that is not an export or members that differ."""
+    from tactilab.policy.runtime.onnx_policy import OnnxPolicy
+    from tactilab.policy.runtime.policy_ensemble import PolicyEnsemble
+
+    dirs = list(export_dirs)
+    if len(dirs) == 1:
+        return OnnxPolicy(dirs[0], threads=threads, **config.draw_options())
+    return PolicyEnsemble.from_exports(dirs, threads=threads, **config.draw_options())
 
 
 def inference_rng(seed: int, config: RolloutConfig) -> Callable[[], np.random.Generator]:
