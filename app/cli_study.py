@@ -55,6 +55,9 @@ def plan_from_args(args: argparse.Namespace):
     draws = {k: v for k, v in (("chunk_samples", args.chunk_samples), ("noise_scale", args.noise_scale)) if v is not None}
     if draws:
         changes["rollout_options"] = {**plan.rollout_options, **draws}
+    for field in ("screen_candidates", "screen_epochs"):
+        if getattr(args, field) is not None:
+            changes[field] = getattr(args, field)
     if args.eval_every is not None:
         changes["train_options"] = {**plan.train_options, "eval_every_epochs": args.eval_every}
     for key, value in changes.items():  # one at a time, as each replace validates the plan
@@ -203,5 +206,24 @@ def add_study_commands(sub) -> None:
         "thesis-jostled-full-stroke; see `tactilab demo collect --help`",
     )
     add_draw_arguments(study, default_note="the plan's")
+    _add_screen_arguments(study)
     study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     study.set_defaults(func=cmd_study)
+
+
+def _add_screen_arguments(study) -> None:
+    study.add_argument(
+        "--screen-candidates",
+        type=int,
+        default=None,
+        metavar="N",
+        help="try N training seeds per policy for --screen-epochs epochs of the full schedule and train on only "
+        "the one with the lowest held-out action error (1..8; default 1: no screen; costs (N-1) x the screen epochs)",
+    )
+    study.add_argument(
+        "--screen-epochs",
+        type=int,
+        default=None,
+        metavar="E",
+        help="epoch at which the screen compares its candidates (default 12; below the training epochs)",
+    )

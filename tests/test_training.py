@@ -277,6 +277,26 @@ def test_resume_after_sigkill_gives_the_uninterrupted_losses(tiny_data, uninterr
         assert torch.allclose(latest["ema"]["module"][name], tensor, rtol=1e-5, atol=1e-7), name
 
 
+def test_a_run_paused_at_an_epoch_resumes_into_the_uninterrupted_run(tiny_data, uninterrupted, tmp_path):
+    """``until_epoch`` (the study's seed screen) stops after that epoch with the full run's schedule."""
+    reference_dir, _, _ = uninterrupted
+    config = tiny_config(tiny_data, tmp_path / "paused")
+    paused = train(config, demos=demos_for(config), until_epoch=2)
+    assert paused["state"] == "paused" and paused["epochs"] == 2 and paused["steps"] == 2 * 7
+    status = runlog.read_status(config.run_dir)
+    assert status["state"] == "paused" and status["progress"] == pytest.approx(2 / EPOCHS)
+    again = train(config, demos=demos_for(config), resume=True, until_epoch=2)  # already there: nothing more runs
+    assert again["state"] == "paused" and again["steps"] == 2 * 7
+    final = train(config, demos=demos_for(config), resume=True)
+    assert final["state"] == "finished" and final["epochs"] == EPOCHS
+    reference = runlog.read_metrics(reference_dir)
+    for got, want in zip(runlog.read_metrics(config.run_dir), reference, strict=True):
+        for key in ("train_loss", "test_action_err_mm", "lr"):
+            assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-9), (got["epoch"], key)
+    with pytest.raises(ValueError, match="until_epoch"):
+        train(config, demos=demos_for(config), resume=True, until_epoch=0)
+
+
 def test_two_gloo_processes_through_torchrun(tiny_data, tmp_path):
     run_dir = tmp_path / "ddp"
     cmd = [

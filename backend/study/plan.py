@@ -26,6 +26,9 @@ from tactilab.backend.demos.collection import PLANS as COLLECTION_PLANS
 from tactilab.policy.model.presets import get_preset
 from tactilab.robot.sim.cell import THESIS_POSES, MatchPose
 
+MAX_SCREEN_CANDIDATES = 8
+"""Most candidate training seeds per study seed (each costs ``screen_epochs`` of training)."""
+
 THESIS_COMBINATIONS = (
     ("realsense", "gelsight", "evetac"),
     ("realsense", "gelsight"),
@@ -76,10 +79,23 @@ class StudyPlan:
     dataset: str | None = None
     """Train on this recorded dataset (e.g. ``study-<other study>``: compare recipes on the same
     demonstrations) instead of collecting ``study-<name>``; None: collect."""
+    screen_candidates: int = 1
+    """Training seeds tried for each study seed (1: no screen). Each candidate trains ``screen_epochs``
+    of the full schedule; the one with the lowest held-out action score (mm + deg, the score that
+    keeps ``best.pt``) goes on to the end, the others stop there (:mod:`.screen`)."""
+    screen_epochs: int = 12
+    """Epoch of the screen (< the run's epochs when ``screen_candidates`` > 1)."""
 
     def __post_init__(self):
         if int(self.seeds) != self.seeds or not 1 <= self.seeds <= 16:
             raise ValueError(f"seeds must be an integer 1..16, got {self.seeds!r}")
+        if int(self.screen_candidates) != self.screen_candidates or not 1 <= self.screen_candidates <= MAX_SCREEN_CANDIDATES:
+            raise ValueError(f"screen_candidates must be an integer 1..{MAX_SCREEN_CANDIDATES}, got {self.screen_candidates!r}")
+        if int(self.screen_epochs) != self.screen_epochs or self.screen_epochs < 1:
+            raise ValueError(f"screen_epochs must be an integer >= 1, got {self.screen_epochs!r}")
+        epochs = self.train_epochs or get_preset(self.preset).epochs
+        if self.screen_candidates > 1 and self.train_max_steps is None and self.screen_epochs >= epochs:
+            raise ValueError(f"screen_epochs ({self.screen_epochs}) must be below the training epochs ({epochs})")
         if self.collection_plan not in COLLECTION_PLANS:
             known = ", ".join(sorted(COLLECTION_PLANS))
             raise ValueError(f"unknown collection plan {self.collection_plan!r}; known plans: {known}")
@@ -114,6 +130,8 @@ class StudyPlan:
             "latency_eval": self.latency_eval,
             "exporter": self.exporter,
             "dataset": self.dataset,
+            "screen_candidates": self.screen_candidates,
+            "screen_epochs": self.screen_epochs,
         }
 
     def dataset_of(self, study: str) -> str:

@@ -1,4 +1,4 @@
-"""Run a study end to end, resumably: collect → train → export → evaluate → robustness → analyses.
+"""Run a study end to end, resumably: collect → (screen →) train → export → evaluate → robustness → analyses.
 
 State lives in ``<data>/studies/<name>/study.json`` (each stage: ``done``, start / end times,
 outputs) and in the database (demos, policies, trials keyed by ``plan_key``). A rerun
@@ -13,7 +13,6 @@ import json
 import threading
 import time
 from contextlib import contextmanager
-from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -24,14 +23,10 @@ from sqlalchemy.orm import sessionmaker
 from tactilab.backend.storage.models import TrialRow
 from tactilab.backend.study.lock import study_lock
 from tactilab.backend.study.plan import StudyPlan
+from tactilab.backend.study.screen import candidate_run_dir, candidate_seed, choose_candidate, screen_row
 from tactilab.backend.study.stages import ComboStages, combo_slug
+from tactilab.backend.study.study_trials import Progress, mark_interrupted, run_trials
 from tactilab.backend.training.policies import register_policy
-from tactilab.backend.trials import store
-from tactilab.backend.trials.campaign import CampaignWorkers
-from tactilab.backend.trials.rollout import RolloutConfig
-from tactilab.robot.sim.cell import MatchPose
-
-Progress = Callable[[str, dict], None]
 
 
 class StudyState:
@@ -159,7 +154,7 @@ def _run_stages(
     state.data["plan"]["seeds"] = max(int(state.data["plan"].get("seeds", 1)), plan.seeds)
     state.save()
     study = _StudyRun(data_dir, sessions, plan, name, state, progress, database_url)
-    _mark_interrupted(sessions, name)
+    mark_interrupted(sessions, name)
 
     def collect_stage(_st):
         from tactilab.backend.demos.collection import collect
@@ -196,8 +191,11 @@ class _StudyRun:
 
     def combination(self, sensors: tuple[str, ...], seed: int) -> None:
         keys = ComboStages.of(sensors, seed)
-        run_dir = self.state.folder / "runs" / keys.tag
-        _stage(self.state, keys.train, self.progress, lambda _st: self._train(sensors, seed, run_dir, keys))
+        run_dir, train_seed = self.state.folder / "runs" / keys.tag, seed
+        if self.plan.screen_candidates > 1:
+            screened = _stage(self.state, keys.screen, self.progress, lambda _st: self._screen(sensors, seed, run_dir, keys))
+            run_dir, train_seed = Path(screened["chosen_run_dir"]), int(screened["chosen_seed"])
+        _stage(self.state, keys.train, self.progress, lambda _st: self._train(sensors, train_seed, run_dir, keys))
         exported = _stage(self.state, keys.export, self.progress, lambda _st: self._export(run_dir, keys))
         policy_id, export_dir = exported["policy_id"], exported["export_dir"]
         plan = self.plan
@@ -229,7 +227,29 @@ class _StudyRun:
         if plan.pose_recovery:
             _stage(self.state, keys.pose_recovery, self.progress, lambda _st: _pose_recovery(export_dir))
 
-    def _train(self, sensors: tuple[str, ...], seed: int, run_dir: Path, keys: ComboStages) -> dict:
+    def _screen(self, sensors: tuple[str, ...], seed: int, run_dir: Path, keys: ComboStages) -> dict:
+        """Train each candidate seed to the screen epoch; the lowest held-out score goes on (:mod:`.screen`)."""
+        plan, candidates = self.plan, []
+        for j in range(plan.screen_candidates):
+            cand_seed, cand_dir = candidate_seed(seed, j), candidate_run_dir(run_dir, j)
+            self._train(sensors, cand_seed, cand_dir, keys, until_epoch=plan.screen_epochs, stage=keys.screen)
+            row = screen_row(cand_dir, plan.screen_epochs)
+            candidates.append(
+                {"candidate": j, "seed": cand_seed, "run_dir": str(cand_dir), "epoch": row.get("epoch")}
+                | {k: row.get(f"test_action_{k}") for k in ("score", "err_mm", "err_deg")}
+            )
+        chosen = choose_candidate(candidates)
+        return {"candidates": candidates, "chosen_seed": chosen["seed"], "chosen_run_dir": chosen["run_dir"]}
+
+    def _train(
+        self,
+        sensors: tuple[str, ...],
+        seed: int,
+        run_dir: Path,
+        keys: ComboStages,
+        until_epoch: int | None = None,
+        stage: str | None = None,
+    ) -> dict:
         from tactilab.backend.training.demo_source import demos_for
         from tactilab.policy.train import runlog
         from tactilab.policy.train.cpu_threads import usable_cores
@@ -257,10 +277,14 @@ class _StudyRun:
             if self.progress and event.get("kind") == "epoch":
                 self.progress(
                     "epoch",
-                    {"stage": keys.train, **{k: event.get(k) for k in ("epoch", "epochs", "train_loss", "test_action_err_mm")}},
+                    {
+                        "stage": stage or keys.train,
+                        "seed": seed,
+                        **{k: event.get(k) for k in ("epoch", "epochs", "train_loss", "test_action_err_mm")},
+                    },
                 )
 
-        summary = train(config, report, demos=demos_for(config), resume=resume)
+        summary = train(config, report, demos=demos_for(config), resume=resume, until_epoch=until_epoch)
         final = summary.get("final") or {}
         epoch_s = [r["epoch_s"] for r in runlog.read_metrics(run_dir) if r.get("epoch_s")]
         return {
@@ -276,6 +300,7 @@ class _StudyRun:
             "train_wall_s": summary.get("wall_s"),
             "test_action_err_mm": final.get("test_action_err_mm"),
             "test_action_err_deg": final.get("test_action_err_deg"),
+            "test_action_score": final.get("test_action_score"),
         }
 
     def _export(self, run_dir: Path, keys: ComboStages) -> dict:
@@ -287,7 +312,7 @@ class _StudyRun:
         return {"policy_id": info.id, "export_dir": str(out)}
 
     def _trials(self, stage: str, policy_id: int, export_dir: str, jobs, latency_s: float = 0.0) -> dict:
-        out = _run_trials(
+        out = run_trials(
             self.data_dir,
             self.sessions,
             self.plan,
@@ -344,77 +369,3 @@ def _chosen_combinations(plan: StudyPlan, only: tuple[str, ...] | None) -> tuple
     if unknown:
         raise ValueError(f"plan {plan.name!r} has no combination {', '.join(unknown)}; it has {', '.join(slugs)}")
     return tuple(c for slug, c in slugs.items() if slug in only)
-
-
-def _plan_key(study: str, stage: str, index: int) -> str:
-    return f"study:{study}:{stage}:{index:05d}"
-
-
-def _mark_interrupted(sessions: sessionmaker, study: str) -> None:
-    with sessions() as session, session.begin():
-        for row in session.scalars(
-            select(TrialRow).where(TrialRow.plan_key.like(f"study:{study}:%"), TrialRow.status == "running")
-        ):
-            row.status = "failed"
-            row.operator_note = "interrupted (the study process died)"
-
-
-def _run_trials(
-    data_dir: Path,
-    sessions: sessionmaker,
-    plan: StudyPlan,
-    study: str,
-    stage: str,
-    policy_id: int,
-    export_dir: str,
-    jobs: list[tuple[MatchPose, int, str | None]],
-    progress: Progress | None,
-    latency_s: float = 0.0,
-) -> dict:
-    """Run the trials of ``stage`` that have no finished row (with ``latency_s`` of simulated
-    inference latency); returns counts and the rate."""
-    prefix = f"study:{study}:{stage}:"
-    with sessions() as session:
-        finished = set(
-            session.scalars(select(TrialRow.plan_key).where(TrialRow.plan_key.like(prefix + "%"), TrialRow.status == "complete"))
-        )
-    todo = [(i, job) for i, job in enumerate(jobs) if _plan_key(study, stage, i) not in finished]
-    started = time.perf_counter()
-    if todo:
-        rollout = replace(
-            RolloutConfig(), time_limit_s=plan.trial_time_limit_s, **{**plan.rollout_options, "latency_s": latency_s}
-        )
-        workers = CampaignWorkers(export_dir, data_dir, min(plan.workers, len(todo)), rollout, live_feed=False)
-        try:
-            for i, (pose, seed, kind) in todo:
-                tid = store.create_trial(
-                    sessions,
-                    policy_id,
-                    pose.coverage_mm,
-                    pose.angle_deg,
-                    seed,
-                    perturbation_kind=kind,
-                    plan_key=_plan_key(study, stage, i),
-                )
-                workers.submit(tid, pose.coverage_mm, pose.angle_deg, seed, kind)
-            done = [0]
-
-            def counted(_state: str, _row) -> None:
-                done[0] += 1
-                if progress:
-                    progress("trial", {"stage": stage, "done": done[0], "total": len(todo)})
-
-            workers.record_results(sessions, on_result=counted)
-        finally:
-            workers.close()
-    wall = time.perf_counter() - started
-    with sessions() as session:
-        rows = session.scalars(select(TrialRow).where(TrialRow.plan_key.like(prefix + "%"), TrialRow.status == "complete")).all()
-        n, wins = len(rows), sum(bool(r.success) for r in rows)
-    return {
-        "trials": n,
-        "successes": wins,
-        "success_rate": wins / n if n else None,
-        "ran_now": len(todo),
-        "trials_per_hour": round(len(todo) / wall * 3600.0, 1) if todo and wall > 0 else None,
-    }

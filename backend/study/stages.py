@@ -39,6 +39,11 @@ class ComboStages:
         return self.slug if self.seed == 0 else f"{self.slug}~s{self.seed}"
 
     @property
+    def screen(self) -> str:
+        """The candidate training seeds' first epochs, before ``train`` goes on with the best one."""
+        return f"screen:{self.tag}"
+
+    @property
     def train(self) -> str:
         return f"train:{self.tag}"
 
@@ -64,7 +69,7 @@ class ComboStages:
 
     def in_order(self, plan: StudyPlan) -> list[str]:
         """This combination's (and seed's) stages in the order ``_run_stages`` works through them."""
-        keys = [self.train, self.export, self.eval]
+        keys = ([self.screen] if plan.screen_candidates > 1 else []) + [self.train, self.export, self.eval]
         if self.seed:
             return keys
         keys += [self.eval_latency] if plan.latency_eval else []

@@ -40,7 +40,7 @@ def seed_statistics(plan: StudyPlan, seeds: int, stages: dict, rows_of: Rows) ->
         ci95[key] = pooled[key]["ci95"]
         by_seed[key] = [rate_with_interval(w, k)["rate"] for w, k in counts]
         spread[key] = seed_spread(by_seed[key])
-        minutes[key] = [stages.get(k.train, {}).get("minutes") if stages.get(k.train, {}).get("done") else None for k in per_seed]
+        minutes[key] = [_train_minutes(k, stages) for k in per_seed]
         policy_minutes[key] = [_policy_minutes(k, stages) for k in per_seed]
         machine[key] = [_train_machine(stages.get(k.train, {})) for k in per_seed]
         at_latency[key] = _at_latency(per_seed[0], stages, rows_of)
@@ -66,12 +66,27 @@ def _train_machine(stage: dict) -> dict | None:
     return {"cpu": stage["machine"], "threads": stage.get("threads"), "epoch_s_median": stage.get("epoch_s_median")}
 
 
-def _policy_minutes(keys: ComboStages, stages: dict) -> float | None:
-    """Train + export + evaluation minutes of one seed's policy (None until all three are done)."""
-    parts = [stages.get(k, {}) for k in (keys.train, keys.export, keys.eval)]
+def _minutes(stage_keys: list[str], stages: dict) -> float | None:
+    """The stages' running minutes summed (None until all are done)."""
+    parts = [stages.get(k, {}) for k in stage_keys]
     if not all(p.get("done") for p in parts):
         return None
     return round(sum(float(p.get("minutes") or 0.0) for p in parts), 2)
+
+
+def _screen_keys(keys: ComboStages, stages: dict) -> list[str]:
+    """The seed's screen stage when it has one: its candidates' epochs count as the policy's training."""
+    return [keys.screen] if keys.screen in stages else []
+
+
+def _train_minutes(keys: ComboStages, stages: dict) -> float | None:
+    """Screen (if any) + train minutes of one seed's policy."""
+    return _minutes(_screen_keys(keys, stages) + [keys.train], stages)
+
+
+def _policy_minutes(keys: ComboStages, stages: dict) -> float | None:
+    """Screen (if any) + train + export + evaluation minutes of one seed's policy (None until all are done)."""
+    return _minutes(_screen_keys(keys, stages) + [keys.train, keys.export, keys.eval], stages)
 
 
 def _at_latency(keys: ComboStages, stages: dict, rows_of: Rows) -> dict | None:

@@ -37,7 +37,8 @@ def counted(n: int, noun: str) -> str:
     return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
-STATES = ("starting", "running", "finished", "failed", "cancelled")
+STATES = ("starting", "running", "paused", "finished", "failed", "cancelled")
+"""``paused``: stopped at the epoch the caller asked for (``train(until_epoch=…)``), resumable with the same schedule."""
 METRICS_FILE = "metrics.jsonl"
 STATUS_FILE = "status.json"
 CANCEL_FILE = "CANCEL"

@@ -77,6 +77,7 @@ def train(
     resume: bool = False,
     should_stop: Callable[[], bool] | None = None,
     dist: DistContext | None = None,
+    until_epoch: int | None = None,
 ) -> dict:
     """Run (or, ``resume=True``, continue) the training of ``config``; returns a summary dict.
 
@@ -88,7 +89,12 @@ def train(
     :class:`TrainingCancelled`. ``demos``: what the dataset holds (the backend's
     ``demos_for(config)``). Errors: KeyError (no demos), ValueError (bad configuration,
     existing run without ``resume``).
+    ``until_epoch``: end this call after that epoch (evaluated there) and leave the run ``paused``; the
+    LR schedule still spans the whole run, so resuming it later gives the run that never paused
+    (a study screens candidate seeds this way). None: train to the end.
     """
+    if until_epoch is not None and (isinstance(until_epoch, bool) or int(until_epoch) != until_epoch or until_epoch < 1):
+        raise ValueError(f"until_epoch must be an integer >= 1, got {until_epoch!r}")
     dist = dist or DistContext()
     preset = config.resolved_preset()
     device = resolve_device(config.device, dist)
@@ -100,10 +106,10 @@ def train(
     else:
         threads = cpu_threads(config.num_threads or max(1, usable_cores() // max(dist.local_world_size, 1)))
     with threads:
-        return _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist, demos)
+        return _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist, demos, until_epoch)
 
 
-def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist, demos) -> dict:
+def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist, demos, until_epoch) -> dict:
     run_dir = Path(config.run_dir) if config.run_dir is not None else None
     if run_dir is None:
         if resume:
@@ -123,7 +129,7 @@ def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dis
         runlog.write_status(run_dir, "starting", 0.0, "building datasets")
     started = time.perf_counter()
     try:
-        return _train(config, preset, device, run_dir, progress, resume, should_stop, dist, started, demos)
+        return _train(config, preset, device, run_dir, progress, resume, should_stop, dist, started, demos, until_epoch)
     except TrainingCancelled as exc:
         if dist.is_main:
             _final_status(run_dir, "cancelled", str(exc) or "cancelled")
@@ -138,9 +144,9 @@ def _train_in_run_dir(config, preset, device, progress, resume, should_stop, dis
         raise
 
 
-def _train(config, preset, device, run_dir, progress, resume, should_stop, dist, started, demos) -> dict:
+def _train(config, preset, device, run_dir, progress, resume, should_stop, dist, started, demos, until_epoch) -> dict:
     emit = progress if (progress is not None and dist.is_main) else (lambda event: None)
-    run = TrainingRun(config, preset, device, run_dir, dist, demos, emit)
+    run = TrainingRun(config, preset, device, run_dir, dist, demos, emit, pause_epoch=until_epoch)
     resumed = run.resume(resume)
     run.write_config()
     first = (
@@ -149,7 +155,7 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
         else f"epoch {run.start_epoch}/{run.n_epochs} done"
     )
     run.status("running", f"{first}, step {run.global_step}/{run.total_steps}", run.start_epoch)
-    for epoch in range(run.start_epoch, run.n_epochs):
+    for epoch in range(run.start_epoch, min(run.n_epochs, until_epoch or run.n_epochs)):
         if run.global_step >= run.total_steps:
             break
         row = run.one_epoch(epoch, should_stop)

@@ -32,9 +32,20 @@ def _round(v, nd: int = 6):
 class TrainingRun:
     """The state of one run between its steps (see the module docstring)."""
 
-    def __init__(self, config, preset, device: torch.device, run_dir: Path, dist, demos, emit: Callable[[dict], None]):
+    def __init__(
+        self,
+        config,
+        preset,
+        device: torch.device,
+        run_dir: Path,
+        dist,
+        demos,
+        emit: Callable[[dict], None],
+        pause_epoch: int | None = None,
+    ):
         self.config, self.preset, self.device, self.run_dir, self.dist = config, preset, device, run_dir, dist
         self.emit = emit
+        self.pause_epoch = pause_epoch
         self.use_cuda = device.type == "cuda"
         self._build_data(demos)
         self._build_model()
@@ -283,7 +294,8 @@ class TrainingRun:
         the metrics row and the status."""
         config = self.config
         last_epoch = epoch + 1 == self.n_epochs or self.global_step >= self.total_steps
-        evaluated = (epoch + 1) % config.eval_every_epochs == 0 or last_epoch
+        # The pause epoch is evaluated too: a screen compares candidates there.
+        evaluated = (epoch + 1) % config.eval_every_epochs == 0 or last_epoch or epoch + 1 == self.pause_epoch
         t_eval = time.perf_counter()
         metrics = self._evaluate() if evaluated else finalize(dict.fromkeys(SUM_KEYS, 0.0))
         row.update({k: _round(v) for k, v in metrics.items()})
@@ -358,7 +370,7 @@ class TrainingRun:
 
     # --- the end -------------------------------------------------------------------------
     def summary(self, wall_s: float, resumed: bool) -> dict:
-        """The run's summary (and the ``finished`` status on rank 0)."""
+        """The run's summary (and the ``finished`` or ``paused`` status on rank 0; ``state`` says which)."""
         config, dist, run_dir = self.config, self.dist, self.run_dir
         rows = runlog.read_metrics(run_dir) if dist.is_main else []
         final_epoch = rows[-1]["epoch"] if rows else (self.last_row or {}).get("epoch", self.start_epoch)
@@ -388,13 +400,15 @@ class TrainingRun:
             "rank_samples": self.rank_samples,
             "param_checksum": float(sum(p.detach().double().abs().sum() for p in self.policy.parameters())),
         }
+        paused = final_epoch < self.n_epochs and self.global_step < self.total_steps
+        summary["state"] = "paused" if paused else "finished"
         if dist.is_main:
             runlog.write_status(
                 run_dir,
-                "finished",
-                1.0,
-                f"finished: {runlog.counted(final_epoch, 'epoch')}, {runlog.counted(self.global_step, 'step')}, "
-                f"best epoch {self.best['epoch']}",
+                summary["state"],
+                final_epoch / self.n_epochs if paused else 1.0,
+                f"{summary['state']}: {runlog.counted(final_epoch, 'epoch')}, {runlog.counted(self.global_step, 'step')}, "
+                f"best epoch {self.best['epoch']}" + ("; resume continues the same schedule" if paused else ""),
                 epoch=final_epoch,
                 epochs=self.n_epochs,
                 step=self.global_step,
