@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from tactilab.app.cli_data import add_data_commands
+from tactilab.app.cli_distill import add_distill_command
 from tactilab.app.cli_doctor import add_doctor_command
 from tactilab.app.cli_evaluate import add_evaluate_command
 from tactilab.app.cli_policy import add_policy_commands
@@ -231,6 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_policy_commands(sub)
     add_study_commands(sub)
     add_evaluate_command(sub)
+    add_distill_command(sub)
     add_doctor_command(sub)
 
     bench = sub.add_parser("bench", help="benchmarks; --json prints one JSON object on the last line")

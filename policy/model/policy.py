@@ -211,8 +211,20 @@ class DiffusionPolicy(nn.Module):
         (default: drawn from ``generator``). DDPM also draws its per-step noise from
         ``generator``. Runs in whatever train/eval mode the module is in — call ``eval()``.
         """
+        return self.sample_from_condition(self.condition(batch), generator, sampler, steps, initial_noise)
+
+    @torch.no_grad()
+    def sample_from_condition(
+        self,
+        cond: torch.Tensor,
+        generator: torch.Generator | None = None,
+        sampler: str | None = None,
+        steps: int | None = None,
+        initial_noise: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """:meth:`sample` from a computed :meth:`condition` (B, T_o, cond_dim): the encoders skipped."""
         sched = self.make_sampler(sampler, steps)
-        memory = self.denoiser.encode_condition(self.condition(batch))
+        memory = self.denoiser.encode_condition(cond)
         B = memory.shape[0]
         shape = (B, self.pred_horizon, ACTION_DIM)
         if initial_noise is not None:
