@@ -13,6 +13,7 @@ from tactilab.backend.study.plan import STUDY_PLANS
 from tactilab.backend.study.report import build_report
 from tactilab.backend.study.runner import run_study
 from tactilab.backend.study.screen import candidate_run_dir, candidate_seed, choose_candidate, screen_row
+from tactilab.backend.study.service import StudyService
 from tactilab.backend.study.stages import stage_keys
 from tactilab.policy.train import runlog
 
@@ -95,6 +96,8 @@ def test_tiny_study_screens_two_seeds_and_trains_on_the_better(tmp_path):
     assert screen_row(best["run_dir"], 1)["test_action_score"] == best["score"]
     assert stages["train:RS"]["seed"] == best["seed"] and stages["train:RS"]["epochs"] == 2
     assert stages["export:RS"]["export_dir"].startswith(best["run_dir"])
+    page = list(StudyService(data_dir).get("scr")["stages"])  # the Study page's order: the screen first
+    assert page.index("screen:RS") < page.index("train:RS") < page.index("eval:RS")
     report = build_report(data_dir, sessions, plan, "scr", with_figures=False)
     assert report["trials_by_combo"] == {"realsense": 2}
     minutes = report["train_minutes"]["realsense"][0]

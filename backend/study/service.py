@@ -76,7 +76,7 @@ class StudyService:
             raise NotFound(f"no study {name!r}")
         state = json.loads(state_path.read_text()) if state_path.exists() else {"stages": {}, "plan": {}}
         proc = self._procs.get(name)
-        plan = STUDY_PLANS.get(state.get("plan", {}).get("name"))
+        plan = _plan_as_run(state.get("plan", {}))
         order = {k: i for i, k in enumerate(stage_keys(plan))} if plan else {}
         stages = dict(sorted(state["stages"].items(), key=lambda kv: order.get(kv[0], len(order))))
         pending = [k for k, v in stages.items() if not v.get("done")]
@@ -106,3 +106,18 @@ class StudyService:
     def list(self) -> list[dict]:
         root = self.data_dir / "studies"
         return [self.get(p.name) for p in sorted(root.iterdir()) if p.is_dir() and is_safe_name(p.name)] if root.is_dir() else []
+
+
+def _plan_as_run(recorded: dict):
+    """The named plan with the seeds, epochs and seed screen the study recorded (a run from the command
+    line may have changed them), so the page orders every stage it ran; None for an unknown plan."""
+    import dataclasses
+
+    plan = STUDY_PLANS.get(recorded.get("name"))
+    if plan is None:
+        return None
+    changes = {k: recorded[k] for k in ("seeds", "train_epochs", "screen_candidates", "screen_epochs") if k in recorded}
+    try:
+        return dataclasses.replace(plan, **changes)
+    except (TypeError, ValueError):
+        return plan
