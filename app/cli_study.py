@@ -103,7 +103,7 @@ def _progress_printer(args, name: str):
             print(f"[study {name}] {info['stage']}: {info['state']}{extra}", file=sys.stderr, flush=True)
         elif kind == "epoch":
             print(
-                f"  {info['stage']} epoch {info['epoch']}/{info['epochs']} loss {info['train_loss']} "
+                f"  {info['stage']} (seed {info.get('seed')}) epoch {info['epoch']}/{info['epochs']} loss {info['train_loss']} "
                 f"test {info['test_action_err_mm']} mm",
                 file=sys.stderr,
                 flush=True,
