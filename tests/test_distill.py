@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from test_training import TINY
 
 from tactilab.backend.demos.collection import collect
 from tactilab.backend.storage.db import default_database_url, init_db
@@ -19,20 +20,6 @@ from tactilab.policy.runtime.onnx_policy import OnnxPolicy
 from tactilab.policy.train.checkpoint import load_policy
 from tactilab.policy.train.distill import DistillConfig, distill, student_of
 from tactilab.policy.train.trainer import TrainConfig, train
-
-TINY = {
-    "encoder_width": 4,
-    "image_scale": 0.25,
-    "latent_dim": 16,
-    "n_layers": 1,
-    "d_model": 32,
-    "n_heads": 2,
-    "ffn_mult": 2,
-    "train_timesteps": 20,
-    "inference_steps": 4,
-    "warmup_steps": 2,
-    "lr": 1e-3,
-}
 
 
 @pytest.fixture(scope="module")
