@@ -4,14 +4,13 @@ exported through the parity gate and run by the ONNX runtime with several draws.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
 from test_training import TINY
 
+from tactilab.app.cli import main as cli_main
 from tactilab.backend.demos.collection import collect
 from tactilab.backend.storage.db import default_database_url, init_db
 from tactilab.backend.training.demo_source import demos_for
@@ -80,8 +79,7 @@ def test_distilled_student_follows_the_teacher_exports_and_runs_with_four_draws(
     assert one.sampler == "flow-1" and one.steps == 1 and np.isfinite(one.actions).all()
 
 
-def test_distill_cli_refuses_bad_input_before_any_work(teacher, tmp_path):
-    base = [sys.executable, "-m", "tactilab.app.cli", "distill"]
+def test_distill_cli_refuses_bad_input_before_any_work(teacher, tmp_path, capsys):
     cases = [
         ([str(tmp_path / "missing"), "--out", str(tmp_path / "a")], "No such file"),
         ([str(teacher.run_dir), "--out", str(tmp_path / "b"), "--passes", "0"], "passes"),
@@ -89,6 +87,7 @@ def test_distill_cli_refuses_bad_input_before_any_work(teacher, tmp_path):
         ([str(teacher.run_dir), "--out", str(teacher.run_dir)], "already holds"),
     ]
     for args, reason in cases:
-        res = subprocess.run(base + args, capture_output=True, text=True, timeout=120)
-        assert res.returncode == 2 and reason in res.stderr, (args, res.stderr[-500:])
-        assert res.stdout.strip() == "" or json.loads(res.stdout.strip().splitlines()[-1]) is None
+        assert cli_main(["distill", *args]) == 2, args
+        out = capsys.readouterr()
+        assert reason in out.err and out.out == "", (args, out.err[-500:])
+        assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()  # nothing written
