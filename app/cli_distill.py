@@ -17,9 +17,8 @@ def cmd_distill(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from tactilab.backend.training.demo_source import demos_for
-    from tactilab.policy.train.checkpoint import load_checkpoint
     from tactilab.policy.train.config import TrainConfig
-    from tactilab.policy.train.distill import DistillConfig, distill
+    from tactilab.policy.train.distill import DistillConfig, distill, load_teacher
 
     try:
         config = DistillConfig(
@@ -33,10 +32,8 @@ def cmd_distill(args: argparse.Namespace) -> int:
             seed=args.seed,
             num_threads=args.threads,
         )
-        path = Path(args.teacher)
-        ckpt = load_checkpoint(path / "best.pt" if path.is_dir() else path)
-        if (ckpt.get("preset") or {}).get("head", "ddpm") != "ddpm":
-            raise ValueError("the teacher must have the diffusion head (a flow-head policy has no DDIM sampler to distil)")
+        teacher = load_teacher(args.teacher)
+        ckpt = teacher[2]
         if (Path(args.out) / "best.pt").exists():
             raise ValueError(f"{args.out} already holds a best.pt; choose another --out")
         train_config = TrainConfig.from_dict(ckpt["train_config"])
@@ -56,7 +53,7 @@ def cmd_distill(args: argparse.Namespace) -> int:
         elif event["kind"] == "epoch" and (event["epoch"] % 5 == 0 or event["epoch"] == event["epochs"]):
             print(f"  student epoch {event['epoch']}/{event['epochs']} loss {event['loss']}", file=sys.stderr, flush=True)
 
-    summary = distill(config, demos, progress)
+    summary = distill(config, demos, progress, teacher=teacher)
     if not args.json:
         print(
             f"student {summary['student']}: {summary['student_vs_teacher_mm']} mm from the teacher's chunks on "

@@ -93,14 +93,14 @@ class StudyPlan:
             raise ValueError(f"screen_candidates must be an integer 1..{MAX_SCREEN_CANDIDATES}, got {self.screen_candidates!r}")
         if int(self.screen_epochs) != self.screen_epochs or self.screen_epochs < 1:
             raise ValueError(f"screen_epochs must be an integer >= 1, got {self.screen_epochs!r}")
-        epochs = self.train_epochs or get_preset(self.preset).epochs
-        if self.screen_candidates > 1 and self.train_max_steps is None and self.screen_epochs >= epochs:
-            raise ValueError(f"screen_epochs ({self.screen_epochs}) must be below the training epochs ({epochs})")
         if self.collection_plan not in COLLECTION_PLANS:
             known = ", ".join(sorted(COLLECTION_PLANS))
             raise ValueError(f"unknown collection plan {self.collection_plan!r}; known plans: {known}")
         # unknown preset, unknown field or bad value → ValueError now, before any stage runs
-        get_preset(self.preset).replace(**self.train_overrides())
+        preset = get_preset(self.preset).replace(**self.train_overrides())
+        epochs = self.train_epochs or preset.epochs
+        if self.screen_candidates > 1 and self.train_max_steps is None and self.screen_epochs >= epochs:
+            raise ValueError(f"screen_epochs ({self.screen_epochs}) must be below the training epochs ({epochs})")
         from tactilab.backend.trials.rollout import RolloutConfig
 
         try:

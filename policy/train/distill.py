@@ -119,22 +119,32 @@ def _student_chunk(student, z: torch.Tensor, cond: torch.Tensor) -> torch.Tensor
     return z + student.denoiser(z, torch.zeros(z.shape[0], dtype=torch.long), cond)
 
 
-def distill(config: DistillConfig, demos: Sequence, progress: Callable[[dict], None] | None = None) -> dict:
+def load_teacher(path) -> tuple:
+    """``(policy, normalizers, checkpoint)`` of a run folder or ``best.pt`` (:func:`load_policy`);
+    ValueError for a policy without the diffusion head (a flow head has no DDIM sampler to distil)."""
+    teacher, normalizers, ckpt = load_policy(path)
+    if teacher.preset.head != "ddpm":
+        raise ValueError(f"the teacher must have the diffusion head (ddpm/ddim sampler), not {teacher.preset.head!r}")
+    return teacher, normalizers, ckpt
+
+
+def distill(
+    config: DistillConfig, demos: Sequence, progress: Callable[[dict], None] | None = None, teacher: tuple | None = None
+) -> dict:
     """Distil ``config.teacher`` into a one-step student; returns a summary (see the module docstring).
 
     ``demos``: the teacher dataset's recorded demos (the backend's ``demos_for``). ``progress(event)``:
     ``{"kind": "pairs", "pass", "passes"}`` and ``{"kind": "epoch", "epoch", "epochs", "loss"}``.
+    ``teacher``: :func:`load_teacher` of ``config.teacher`` when the caller has it already (None: loaded here).
     ValueError: a teacher that is not a diffusion-head policy.
     """
     with cpu_threads(config.num_threads or usable_cores()):
-        return _distill(config, demos, progress or (lambda event: None))
+        return _distill(config, demos, progress or (lambda event: None), teacher or load_teacher(config.teacher))
 
 
-def _distill(config: DistillConfig, demos: Sequence, emit: Callable[[dict], None]) -> dict:
+def _distill(config: DistillConfig, demos: Sequence, emit: Callable[[dict], None], loaded: tuple) -> dict:
     started = time.perf_counter()
-    teacher, normalizers, ckpt = load_policy(config.teacher)
-    if teacher.preset.head != "ddpm":
-        raise ValueError(f"the teacher must have the diffusion head (ddpm/ddim sampler), not {teacher.preset.head!r}")
+    teacher, normalizers, ckpt = loaded
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     train_config = TrainConfig.from_dict(ckpt["train_config"])

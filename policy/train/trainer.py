@@ -155,7 +155,7 @@ def _train(config, preset, device, run_dir, progress, resume, should_stop, dist,
         else f"epoch {run.start_epoch}/{run.n_epochs} done"
     )
     run.status("running", f"{first}, step {run.global_step}/{run.total_steps}", run.start_epoch)
-    for epoch in range(run.start_epoch, min(run.n_epochs, until_epoch or run.n_epochs)):
+    for epoch in range(run.start_epoch, min(run.n_epochs, run.pause_epoch or run.n_epochs)):
         if run.global_step >= run.total_steps:
             break
         row = run.one_epoch(epoch, should_stop)
