@@ -55,3 +55,16 @@ def add_draw_arguments(parser: argparse.ArgumentParser, default_note: str | None
         help="scale of the sampler's noise, 0 to 4 (0: the deterministic chunk from the noise prior's centre, "
         "at one draw's cost; default " + (default_note if keep else "1") + ")",
     )
+
+
+def add_precision_argument(parser: argparse.ArgumentParser, default_note: str | None = None) -> None:
+    """``--precision {fp32,int8}``: which of an export's models every trial runs (``RolloutConfig.precision``).
+
+    ``default_note`` None: default "fp32"; otherwise None (keep the caller's) with the note in the help."""
+    parser.add_argument(
+        "--precision",
+        choices=("fp32", "int8"),
+        default=None if default_note is not None else "fp32",
+        help="which exported models run: fp32, or int8 (the dynamically quantised condition and denoiser of "
+        "`tactilab export --int8`; the encoders stay fp32); default " + (default_note or "fp32"),
+    )

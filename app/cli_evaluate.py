@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 
-from tactilab.app.cli_common import add_draw_arguments
+from tactilab.app.cli_common import add_draw_arguments, add_precision_argument
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -24,6 +24,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         rollout = RolloutConfig(
             chunk_samples=args.chunk_samples,
             noise_scale=args.noise_scale,
+            precision=args.precision,
             latency_s=_bounded("--latency-ms", args.latency_ms, 0.0, 1000.0) / 1e3,
             grasp_error=not args.no_grasp_error,
             time_limit_s=_bounded("--time-limit", args.time_limit, 0.1, 60.0),
@@ -49,7 +50,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     )
     print("outcomes: " + ", ".join(f"{k} {v}" for k, v in result["outcomes"].items()))
     print(
-        f"draws {result['chunk_samples']}, noise scale {result['noise_scale']}, latency {1e3 * result['latency_s']:.0f} ms; "
+        f"draws {result['chunk_samples']}, {result['precision']}, noise scale {result['noise_scale']}, latency {1e3 * result['latency_s']:.0f} ms; "
         f"median inference {result['median_inference_ms']} ms; {result['wall_min']} min on {result['workers']} "
         f"workers ({result['cpu_model']})"
     )
@@ -74,6 +75,7 @@ def add_evaluate_command(sub) -> None:
     evaluate.add_argument("policy", nargs="+", help="export folder(s) (tactilab export output); several: an ensemble")
     evaluate.add_argument("--trials-per-pose", type=int, default=20, metavar="N", help="trials per pose (default 20)")
     add_draw_arguments(evaluate)
+    add_precision_argument(evaluate)
     evaluate.add_argument("--latency-ms", type=float, default=0.0, help="simulated inference latency (default 0)")
     evaluate.add_argument("--time-limit", type=float, default=14.0, help="simulated seconds per trial at most (default 14)")
     evaluate.add_argument("--no-grasp-error", action="store_true", help="no random in-hand pose error")

@@ -7,7 +7,7 @@ import dataclasses
 import json
 import sys
 
-from tactilab.app.cli_common import add_draw_arguments
+from tactilab.app.cli_common import add_draw_arguments, add_precision_argument
 from tactilab.policy.train.args import add_preset_set_argument
 
 PLAN_NAMES = ("thesis", "fast", "tiny")
@@ -52,7 +52,11 @@ def plan_from_args(args: argparse.Namespace):
         changes["preset_overrides"] = {**plan.preset_overrides, **overrides}
     if args.epochs is not None:
         changes["train_epochs"] = args.epochs
-    draws = {k: v for k, v in (("chunk_samples", args.chunk_samples), ("noise_scale", args.noise_scale)) if v is not None}
+    draws = {
+        k: v
+        for k, v in (("chunk_samples", args.chunk_samples), ("noise_scale", args.noise_scale), ("precision", args.precision))
+        if v is not None
+    }
     if draws:
         changes["rollout_options"] = {**plan.rollout_options, **draws}
     for field in ("screen_candidates", "screen_epochs"):
@@ -206,6 +210,7 @@ def add_study_commands(sub) -> None:
         "thesis-jostled-full-stroke; see `tactilab demo collect --help`",
     )
     add_draw_arguments(study, default_note="the plan's")
+    add_precision_argument(study, default_note="the plan's (int8: the policies are exported with their int8 models too)")
     _add_screen_arguments(study)
     study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
     study.set_defaults(func=cmd_study)

@@ -50,6 +50,7 @@ def test_evaluate_runs_the_protocol_on_an_ensemble(two_exports):
         (["--latency-ms", "-5"], "--latency-ms must be within"),
         (["--chunk-samples", "2", "--noise-scale", "0"], "same chunk"),
         (["--workers", "99"], "workers must be an integer"),
+        (["--precision", "int8"], "no int8 models exported"),
     ],
 )
 def test_evaluate_refuses_bad_input_before_any_trial(two_exports, capsys, extra, message):
@@ -67,3 +68,12 @@ def test_evaluate_refuses_ensemble_members_that_differ(two_exports, tmp_path, ca
     other = str(cached_export(tmp_path, sensors=("realsense", "gelsight"))[0])
     assert main(["evaluate", two_exports[0], other]) == 2
     assert "member 1" in capsys.readouterr().err
+
+
+def test_evaluate_runs_the_int8_models(tmp_path, capsys):
+    """``--precision int8`` builds every worker's policy on the quantised condition and denoiser."""
+    export = str(cached_export(tmp_path, int8=True)[0])
+    args = ["evaluate", export, "--precision", "int8", "--trials-per-pose", "1", "--time-limit", "0.3", "--workers", "1"]
+    assert main([*args, "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["precision"] == "int8" and result["trials"] == 18 and sum(result["outcomes"].values()) == 18

@@ -261,7 +261,7 @@ def test_cached_inference_path_equals_forward(causal, dropout):
     with torch.no_grad():
         full = net(x, t, cond)
         mem = net.encode_condition(cond)
-        assert mem.shape == (5, 3, 2, 2, 64)
+        assert mem.shape == (5, 3, 2, 4, 2, 16)
         torch.testing.assert_close(net.denoise_step(x, t, mem), full, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(net.denoise_step(x, t, mem, time_kv=net.time_kv(t)), full, rtol=1e-5, atol=1e-5)
         # the observation part does not depend on the step: one memory serves every step

@@ -224,5 +224,9 @@ def test_study_set_changes_preset_fields_and_refuses_bad_ones_before_running():
             plan_from_args(parser.parse_args(["study", "--plan", "fast", "--noise-scale", bad]))
     with pytest.raises(ValueError, match="same chunk"):
         plan_from_args(parser.parse_args(["study", "--plan", "fast", "--noise-scale", "0", "--chunk-samples", "2"]))
+    quantised = plan_from_args(parser.parse_args(["study", "--plan", "fast", "--precision", "int8", "--chunk-samples", "4"]))
+    assert quantised.as_dict()["rollout_options"] == {"chunk_samples": 4, "precision": "int8"}
+    with pytest.raises(ValueError, match="precision must be one of"):
+        dataclasses.replace(STUDY_PLANS["fast"], rollout_options={"precision": "bf16"})
     with pytest.raises(ValueError, match="rollout_options: .*no_such_option"):
         dataclasses.replace(STUDY_PLANS["fast"], rollout_options={"no_such_option": 1})

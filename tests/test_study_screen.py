@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 
@@ -52,6 +53,7 @@ def test_screen_options_are_checked_before_anything_runs():
         epochs=48,
         chunk_samples=None,
         noise_scale=None,
+        precision=None,
         screen_candidates=2,
         screen_epochs=None,
         eval_every=12,
@@ -77,6 +79,7 @@ def test_tiny_study_screens_two_seeds_and_trains_on_the_better(tmp_path):
         preset_overrides={"n_layers": 1, "d_model": 64, "encoder_width": 4, "latent_dim": 16},
         screen_candidates=2,
         screen_epochs=1,
+        rollout_options={"precision": "int8"},  # the quantised export path rides along
     )
     state = run_study(data_dir, sessions, plan, "scr")
     stages = state["stages"]
@@ -96,6 +99,8 @@ def test_tiny_study_screens_two_seeds_and_trains_on_the_better(tmp_path):
     assert screen_row(best["run_dir"], 1)["test_action_score"] == best["score"]
     assert stages["train:RS"]["seed"] == best["seed"] and stages["train:RS"]["epochs"] == 2
     assert stages["export:RS"]["export_dir"].startswith(best["run_dir"])
+    manifest = json.loads((Path(stages["export:RS"]["export_dir"]) / "manifest.json").read_text())
+    assert set(manifest["files"]) == {"fp32", "int8"} and manifest["parity"]["int8"]
     page = list(StudyService(data_dir).get("scr")["stages"])  # the Study page's order: the screen first
     assert page.index("screen:RS") < page.index("train:RS") < page.index("eval:RS")
     report = build_report(data_dir, sessions, plan, "scr", with_figures=False)

@@ -239,3 +239,7 @@ def test_a_trial_at_noise_scale_zero_is_deterministic(tmp_path_factory):
             RolloutConfig(noise_scale=bad)
     with pytest.raises(ValueError, match="same chunk"):
         RolloutConfig(chunk_samples=2, noise_scale=0.0)
+    with pytest.raises(ValueError, match="precision must be one of"):
+        RolloutConfig(precision="bf16")
+    with pytest.raises(ValueError, match="build it with precision=int8"):
+        run_policy_trial(OnnxPolicy(export), MatchPose(14.0, 10.0), seed=5, config=RolloutConfig(precision="int8"))

@@ -307,7 +307,8 @@ class _StudyRun:
         from tactilab.policy.export import export_policy
 
         out = run_dir / "onnx"
-        export_policy(run_dir / "best.pt", out_dir=out, exporter=self.plan.exporter)
+        int8 = self.plan.rollout_options.get("precision") == "int8"  # the trials run the quantised models
+        export_policy(run_dir / "best.pt", out_dir=out, exporter=self.plan.exporter, int8=int8)
         info = register_policy(self.sessions, out, name=f"study-{self.name}-{keys.tag}", run_dir=run_dir, dataset=self.dataset)
         return {"policy_id": info.id, "export_dir": str(out)}
 

@@ -18,7 +18,7 @@ from tactilab.backend.trials.rollout import (
     RolloutLog,
     TrialRecording,
     cell_observation,
-    check_policy_draws,
+    check_policy_options,
     inference_rng,
 )
 from tactilab.policy.runtime.ensemble import ChunkEnsemble
@@ -49,7 +49,7 @@ def run_policy_trial_on_cell(
     missing = [s for s in policy.sensors if s not in cell.sensors]
     if missing:
         raise ValueError(f"the policy needs sensor(s) {', '.join(missing)} that this work cell does not have")
-    check_policy_draws(policy, config)
+    check_policy_options(policy, config)
     started = time.perf_counter()
     robot = cell.robot
     if robot.mode is not RobotMode.IMPEDANCE:

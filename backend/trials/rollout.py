@@ -69,25 +69,32 @@ class RolloutConfig:
     noise_scale: float = 1.0
     """Scale of the sampler's Gaussian noise (``OnnxPolicy``'s ``noise_scale``; 0: the deterministic
     chunk from the prior's centre, see :mod:`tactilab.policy.runtime.draws`)."""
+    precision: str = "fp32"
+    """Which of the export's models the policy runs (``OnnxPolicy``'s ``precision``): "fp32", or
+    "int8" (the dynamically quantised condition and denoiser of ``tactilab export --int8``)."""
 
     def __post_init__(self):
         from tactilab.policy.runtime.draws import checked_draws
+        from tactilab.policy.runtime.sessions import PRECISIONS
 
         _, noise_scale = checked_draws(self.chunk_samples, self.noise_scale)
         object.__setattr__(self, "noise_scale", noise_scale)  # an int scale as the float the policy holds
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
-    def draw_options(self) -> dict:
-        """The policy options of how each inference draws its chunk (``OnnxPolicy(**…)``)."""
-        return {name: getattr(self, name) for name in DRAW_OPTIONS}
+    def policy_options(self) -> dict:
+        """The options a trial's policy is built with (``OnnxPolicy(**…)``): how each inference
+        draws its chunk and which precision of the export runs."""
+        return {name: getattr(self, name) for name in POLICY_OPTIONS}
 
 
-DRAW_OPTIONS = ("chunk_samples", "noise_scale")
+POLICY_OPTIONS = ("chunk_samples", "noise_scale", "precision")
 """The :class:`RolloutConfig` fields a trial's policy must be built with."""
 
 
-def check_policy_draws(policy, config: RolloutConfig) -> None:
-    """ValueError unless ``policy`` draws its chunks as ``config`` asks (``chunk_samples``, ``noise_scale``)."""
-    for name, wants in config.draw_options().items():
+def check_policy_options(policy, config: RolloutConfig) -> None:
+    """ValueError unless ``policy`` was built as ``config`` asks (``chunk_samples``, ``noise_scale``, ``precision``)."""
+    for name, wants in config.policy_options().items():
         has = getattr(policy, name, getattr(RolloutConfig, name))  # a policy without the option draws as the default
         if has != wants:
             raise ValueError(f"the rollout asks for {name} {wants}, the policy has {has}: build it with {name}={wants}")
@@ -102,8 +109,8 @@ def trial_policy(export_dirs: Sequence[str | Path], config: RolloutConfig, threa
 
     dirs = list(export_dirs)
     if len(dirs) == 1:
-        return OnnxPolicy(dirs[0], threads=threads, **config.draw_options())
-    return PolicyEnsemble.from_exports(dirs, threads=threads, **config.draw_options())
+        return OnnxPolicy(dirs[0], threads=threads, **config.policy_options())
+    return PolicyEnsemble.from_exports(dirs, threads=threads, **config.policy_options())
 
 
 def inference_rng(seed: int, config: RolloutConfig) -> Callable[[], np.random.Generator]:
@@ -396,7 +403,7 @@ def run_policy_trial(
     last_inference)`` is called every ``step_block_s``. ``realtime`` paces simulated time to
     the wall clock (the live dashboard).
     """
-    check_policy_draws(policy, config)
+    check_policy_options(policy, config)
     started = time.perf_counter()
     cell = SimWorkCell(cell_config, pose, seed, perturbations=perturbations, grasp_error=config.grasp_error)
     if on_cell is not None:

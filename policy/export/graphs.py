@@ -56,7 +56,7 @@ class DenoiserGraph(nn.Module):
         super().__init__()
         self.denoiser = denoiser
         with torch.no_grad():
-            table = denoiser.time_kv(torch.arange(int(train_timesteps)))  # (T, L, 2, 1, d)
+            table = denoiser.time_kv(torch.arange(int(train_timesteps)))  # (T, L, 2, H, 1, d_head)
         self.register_buffer("time_kv_table", table.detach().clone(), persistent=False)
 
     def forward(self, noisy_actions, timestep, memory_obs):

@@ -4,7 +4,7 @@
 
     encoder_<sensor>.onnx   image (N, C, H, W) normalised float32 → latent (N, latent_dim)
     condition.onnx          latent_<sensor> (B, T_o, latent_dim) …, ee_pose (B, T_o, 7)
-                            → memory_obs (B, n_layers, 2, T_o, d_model): the cross-attention
+                            → memory_obs (B, n_layers, 2, n_heads, T_o, d_head): the cross-attention
                             keys / values of the observation tokens (once per inference)
     denoiser.onnx           noisy_actions (B, T_p, 7), timestep (B,) int64, memory_obs
                             → noise_pred (B, T_p, 7): one reverse step; the time token's
@@ -424,7 +424,7 @@ def _manifest(policy, specs: dict, files: dict, sampler_list, source: dict, f_ds
             "condition": {
                 "inputs": {**{s: f"latent_{s}" for s in policy.sensors}, "ee_pose": COND_POSE},
                 "output": COND_OUT,
-                "output_shape": ["B", p.n_layers, 2, To, p.d_model],
+                "output_shape": ["B", p.n_layers, 2, p.n_heads, To, p.d_model // p.n_heads],
             },
             "denoiser": {
                 "inputs": {"noisy": DEN_NOISY, "timestep": DEN_T, "memory": DEN_MEM},

@@ -18,8 +18,9 @@ Cached inference path. The condition encoder is a per-token MLP, so the T_o obse
 tokens do not depend on the diffusion step. Cross-attention reads the memory only through
 its keys K = c W_k + b_k and values V = c W_v + b_v, so per inference
 :meth:`encode_condition` computes once, for every decoder layer, K and V of the T_o
-observation tokens and returns them packed as ``memory_obs`` with shape
-``(B, n_layers, 2, T_o, d_model)`` (index 0 = keys, 1 = values). :meth:`denoise_step` then
+observation tokens, already split into heads, and returns them packed as ``memory_obs`` with
+shape ``(B, n_layers, 2, n_heads, T_o, d_head)`` (index 0 = keys, 1 = values; the head split
+done here is work a step no longer does). :meth:`denoise_step` then
 recomputes per step only what depends on the step: the time token c_0 (time MLP +
 condition MLP) and its K, V in each layer (:meth:`time_kv`), the action tokens and the
 decoder. The time token depends on the step alone, never on the observation, so
@@ -166,36 +167,46 @@ class NoisePredictionTransformer(nn.Module):
         return (w[:d], b[:d]), (w[d : 2 * d], b[d : 2 * d]), (w[2 * d :], b[2 * d :])
 
     def encode_condition(self, cond: torch.Tensor) -> torch.Tensor:
-        """(B, T_o, cond_dim) → ``memory_obs`` (B, n_layers, 2, T_o, d): per decoder layer the
-        cross-attention keys (index 0) and values (1) of the observation tokens. Once per inference."""
+        """(B, T_o, cond_dim) → ``memory_obs`` (B, n_layers, 2, n_heads, T_o, d_head): per decoder layer
+        the cross-attention keys (index 0) and values (1) of the observation tokens, split into heads.
+        Once per inference."""
         if cond.shape[1:] != (self.obs_horizon, self.cond_dim):
             raise ValueError(f"cond: expected (B, {self.obs_horizon}, {self.cond_dim}), got {tuple(cond.shape)}")
-        obs = self.obs_tokens(cond)
+        return self._memory_kv(self.obs_tokens(cond))
+
+    def _memory_kv(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, n, d) memory tokens → (B, n_layers, 2, n_heads, n, d_head): every layer's keys and values."""
         kv = []
         for layer in self.decoder.layers:
             _, (wk, bk), (wv, bv) = self._kv_weights(layer)
-            kv.append(torch.stack([F.linear(obs, wk, bk), F.linear(obs, wv, bv)], dim=1))
+            kv.append(torch.stack([self._heads(F.linear(tokens, wk, bk)), self._heads(F.linear(tokens, wv, bv))], dim=1))
         return torch.stack(kv, dim=1)
 
+    # The batch stays -1 in the reshapes below and the causal mask is the stored buffer (not
+    # ``is_causal``): an exported step graph then holds constant shapes and one constant mask instead
+    # of per-layer Shape / Gather / Concat and Trilu / Where nodes, which at the cpu preset's size
+    # cost about as much as the step's matrix products (onnxruntime runs each node in turn).
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
-        b, n, _ = x.shape
-        return x.reshape(b, n, self.n_heads, self.d_model // self.n_heads).transpose(1, 2)
+        return x.reshape(-1, x.shape[1], self.n_heads, self.d_model // self.n_heads).transpose(1, 2)
 
     def _merge(self, x: torch.Tensor) -> torch.Tensor:
-        b, _, n, _ = x.shape
-        return x.transpose(1, 2).reshape(b, n, self.d_model)
+        return x.transpose(1, 2).reshape(-1, x.shape[2], self.d_model)
+
+    def _attend(self, q, k, v, mask: torch.Tensor | None, dropout_p: float) -> torch.Tensor:
+        """softmax(q kᵀ / √d_head + mask) v, written out: ``scaled_dot_product_attention`` exports with
+        its scale and key transpose computed from the runtime shapes (six extra nodes per block)."""
+        scores = torch.matmul(q, k.transpose(-2, -1)) * (1.0 / math.sqrt(self.d_model // self.n_heads))
+        if mask is not None:
+            scores = scores + mask
+        weights = F.dropout(torch.softmax(scores, dim=-1), p=dropout_p, training=self.training)
+        return torch.matmul(weights, v)
 
     def time_kv(self, timesteps: torch.Tensor) -> torch.Tensor:
-        """(B,) steps → (B, n_layers, 2, 1, d): per decoder layer the cross-attention key (0)
-        and value (1) of the time token c_0. Depends on the step only (not on the observation),
+        """(B,) steps → (B, n_layers, 2, n_heads, 1, d_head): per decoder layer the cross-attention
+        key (0) and value (1) of the time token c_0, split into heads. Depends on the step only (not on the observation),
         so a sampler may compute it for all its steps in one batched call."""
         t = torch.as_tensor(timesteps, device=self.cond_pos.device).reshape(-1)
-        c0 = self.time_token(t)
-        kv = []
-        for layer in self.decoder.layers:
-            _, (wk, bk), (wv, bv) = self._kv_weights(layer)
-            kv.append(torch.stack([F.linear(c0, wk, bk), F.linear(c0, wv, bv)], dim=1))
-        return torch.stack(kv, dim=1)
+        return self._memory_kv(self.time_token(t))
 
     def denoise_step(
         self,
@@ -207,36 +218,31 @@ class NoisePredictionTransformer(nn.Module):
         """Predicted noise (B, T_p, 7) from the cached ``memory_obs`` of :meth:`encode_condition`;
         equals :meth:`forward` on the same condition.
 
-        ``time_kv``: optional precomputed :meth:`time_kv` of ``timesteps`` (B, n_layers, 2, 1, d);
+        ``time_kv``: optional precomputed :meth:`time_kv` of ``timesteps`` (B or 1, n_layers, 2, n_heads, 1, d_head);
         given, the step's time path (time MLP, condition MLP, its K/V) is skipped too.
         """
         self._check(noisy_actions)
         B = noisy_actions.shape[0]
-        if memory_obs.shape[1:] != (self.n_layers, 2, self.obs_horizon, self.d_model):
-            raise ValueError(
-                f"memory_obs: expected (B, {self.n_layers}, 2, {self.obs_horizon}, {self.d_model}), got {tuple(memory_obs.shape)}"
-            )
+        layout = (self.n_layers, 2, self.n_heads, self.obs_horizon, self.d_model // self.n_heads)
+        if memory_obs.shape[1:] != layout:
+            raise ValueError(f"memory_obs: expected (B, {', '.join(map(str, layout))}), got {tuple(memory_obs.shape)}")
         if time_kv is None:
             time_kv = self.time_kv(self._steps(timesteps, B, noisy_actions.device))
-        # keys / values of [time token ; observation tokens] for every layer: (B, L, 2, 1 + T_o, d)
-        kv = torch.cat([time_kv.expand(B, -1, -1, -1, -1), memory_obs], dim=3)
+        # keys / values of [time token ; observation tokens] for every layer: (B, L, 2, H, 1 + T_o, d_head)
+        kv = torch.cat([time_kv.expand(B, -1, -1, -1, -1, -1), memory_obs], dim=4)
         h = self.action_tokens(noisy_actions)
+        mask = self.causal_mask if self.causal_attn else None
         for i, layer in enumerate(self.decoder.layers):
             # self-attention block (pre-norm): TransformerDecoderLayer._sa_block written out
             sa = layer.self_attn
-            p_att = sa.dropout if self.training else 0.0
             q, k, v = F.linear(layer.norm1(h), sa.in_proj_weight, sa.in_proj_bias).chunk(3, dim=-1)
-            att = F.scaled_dot_product_attention(
-                self._heads(q), self._heads(k), self._heads(v), dropout_p=p_att, is_causal=self.causal_attn
-            )
+            att = self._attend(self._heads(q), self._heads(k), self._heads(v), mask, sa.dropout)
             h = h + layer.dropout1(sa.out_proj(self._merge(att)))
             # cross-attention block on the cached keys / values (_mha_block written out)
             mha = layer.multihead_attn
             (wq, bq), _, _ = self._kv_weights(layer)
             q = self._heads(F.linear(layer.norm2(h), wq, bq))
-            att = F.scaled_dot_product_attention(
-                q, self._heads(kv[:, i, 0]), self._heads(kv[:, i, 1]), dropout_p=mha.dropout if self.training else 0.0
-            )
+            att = self._attend(q, kv[:, i, 0], kv[:, i, 1], None, mha.dropout)
             h = h + layer.dropout2(mha.out_proj(self._merge(att)))
             # feed-forward block (_ff_block)
             y = layer.norm3(h)

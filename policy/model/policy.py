@@ -234,7 +234,7 @@ class DiffusionPolicy(nn.Module):
         else:
             x = self._randn(shape, generator)
         steps_t = torch.tensor(sched.timesteps, dtype=torch.long, device=self.device)
-        time_kv = self.denoiser.time_kv(steps_t)  # (K, L, 2, 1, d): the step-only part, batched once
+        time_kv = self.denoiser.time_kv(steps_t)  # (K, L, 2, H, 1, d_head): the step-only part, batched once
         for i, t in enumerate(sched.timesteps):
             eps = self.denoiser.denoise_step(x, steps_t[i].expand(B), memory, time_kv=time_kv[i : i + 1])
             x = sched.step(eps, t, x, generator=generator)

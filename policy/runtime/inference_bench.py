@@ -330,8 +330,10 @@ def _bench_thesis(root: Path, observations: list, threads: int, seed: int, expor
 
 
 def bench_export(export_dir: str | Path, repeats: int = 30, threads: int = 2, seed: int = 0) -> dict:
-    """Hz at batch 1 of an existing export (e.g. a trained policy) for every sampler it has,
-    observation in → chunk out, timed interleaved; needs no torch."""
+    """Hz at batch 1 of an existing export (e.g. a trained policy) for every sampler it has and
+    1, 2, 4 averaged draws (``hz_by_chunk_samples``), observation in → chunk out, timed interleaved;
+    an export with int8 models (``tactilab export --int8``) adds ``hz_int8_by_chunk_samples``,
+    ``ms_per_denoise_step_int8`` and ``parity_int8_max_abs_diff``. Needs no torch."""
     from tactilab.policy.runtime.onnx_policy import OnnxPolicy
 
     started = time.perf_counter()
@@ -340,8 +342,21 @@ def bench_export(export_dir: str | Path, repeats: int = 30, threads: int = 2, se
     observations = random_observations(repeats + 3, sensors=probe.sensors, seed=seed)
     configs = {key: runtime_step(OnnxPolicy(export_dir, threads=threads), sampler=key) for key in probe.samplers}
     draws = {f"draws-{k}": runtime_step(OnnxPolicy(export_dir, threads=threads, chunk_samples=k)) for k in CHUNK_SAMPLES[1:]}
+    int8 = "int8" in probe.manifest["files"]
+    if int8:  # the quantised condition + denoiser of `tactilab export --int8`, its own sampler
+        for k in CHUNK_SAMPLES:
+            draws[f"int8-{k}"] = runtime_step(OnnxPolicy(export_dir, threads=threads, chunk_samples=k, precision="int8"))
     t = interleaved({**configs, **draws}, observations, block=5, warmup=3)
     default = probe.default_sampler
+    int8_figures = (
+        {
+            "hz_int8_by_chunk_samples": {str(k): _r(1e3 / t[f"int8-{k}"]["ms"], 2) for k in CHUNK_SAMPLES},
+            "ms_per_denoise_step_int8": _r(t["int8-1"]["ms_per_denoise_step"]),
+            "parity_int8_max_abs_diff": max(v["max_abs_diff"] for v in probe.manifest["parity"]["int8"].values()),
+        }
+        if int8
+        else {}
+    )
     return {
         "export_dir": str(export_dir),
         "preset": probe.manifest["preset"]["name"],
@@ -356,6 +371,7 @@ def bench_export(export_dir: str | Path, repeats: int = 30, threads: int = 2, se
         "hz_by_chunk_samples": {str(k): _r(1e3 / t[default if k == 1 else f"draws-{k}"]["ms"], 2) for k in CHUNK_SAMPLES},
         "ms_encode": _r(t[default]["ms_encode"]),
         "ms_per_denoise_step": {k: _r(t[k]["ms_per_denoise_step"]) for k in configs},
+        **int8_figures,
         "samples": t[default]["n"],
         "load_avg_1min": {"start": round(load_before, 2), "end": round(os.getloadavg()[0], 2)},
         "cpu_count": os.cpu_count(),

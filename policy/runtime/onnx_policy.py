@@ -4,7 +4,7 @@ An export folder (:func:`tactilab.policy.export.export_policy`) holds one ONNX g
 image modality (``encoder_<sensor>.onnx``: normalised (N, C, H, W) → (N, latent)), the
 condition graph (``condition.onnx``: the T_o latents of every modality + the normalised
 EE poses → the cached cross-attention keys / values of the observation tokens,
-``memory_obs`` (B, L, 2, T_o, d)), the per-step denoiser (``denoiser.onnx``: noisy
+``memory_obs`` (B, L, 2, H, T_o, d_head)), the per-step denoiser (``denoiser.onnx``: noisy
 actions, train step, ``memory_obs`` → predicted noise; the time token's keys / values
 are a table inside it), ``normalizers.json``, ``scheduler.json`` (the step coefficients
 of every exported sampler) and ``manifest.json``.
