@@ -70,9 +70,9 @@ def test_evaluate_refuses_ensemble_members_that_differ(two_exports, tmp_path, ca
     assert "member 1" in capsys.readouterr().err
 
 
-def test_evaluate_runs_the_int8_models(tmp_path, capsys):
+def test_evaluate_runs_the_int8_models(main_export, capsys):
     """``--precision int8`` builds every worker's policy on the quantised condition and denoiser."""
-    export = str(cached_export(tmp_path, int8=True)[0])
+    export = str(main_export[0])
     args = ["evaluate", export, "--precision", "int8", "--trials-per-pose", "1", "--time-limit", "0.3", "--workers", "1"]
     assert main([*args, "--json"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

@@ -69,6 +69,18 @@ def test_manifest_contents(main_export):
             assert (out / name).is_file(), name
     assert m["files"]["fp16"]["denoiser"] == "denoiser.fp16.onnx"
     assert m["files"]["int8"]["encoders"] == m["files"]["fp32"]["encoders"]  # encoders stay fp32 in int8
+    import onnx
+
+    from tactilab.policy.export.graphs import int8_excluded_nodes
+
+    for part in ("condition", "denoiser"):  # the first and last products stay fp32, the others are quantised
+        fp32 = onnx.load(str(out / m["files"]["fp32"][part]))
+        kept = int8_excluded_nodes(fp32)
+        products = [n.name for n in fp32.graph.node if n.op_type == "MatMul"]
+        assert len(kept) == 2 and kept[0] in products and {products[0], products[-1]} == set(kept)
+        quantised = onnx.load(str(out / m["files"]["int8"][part]))
+        plain = {n.name for n in quantised.graph.node if n.op_type == "MatMul"}
+        assert set(kept) <= plain and any(n.op_type == "MatMulInteger" for n in quantised.graph.node)
     # normalisation stats round-trip
     from tactilab.policy.data.normalize import Normalizers
 

@@ -384,3 +384,6 @@ def test_bench_of_an_export_times_every_sampler_and_the_averaged_draws(main_expo
     )
     assert set(result["hz_by_chunk_samples"]) == {str(k) for k in CHUNK_SAMPLES}
     assert all(v > 0 for v in result["hz_by_chunk_samples"].values()) and result["cpu_model"]
+    # the export has int8 models (conftest), so their rates are timed in the same run
+    assert set(result["hz_int8_by_chunk_samples"]) == {str(k) for k in CHUNK_SAMPLES}
+    assert all(v > 0 for v in result["hz_int8_by_chunk_samples"].values()) and result["parity_int8_max_abs_diff"] > 0

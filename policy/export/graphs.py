@@ -136,8 +136,27 @@ def to_fp16(src: Path, dst: Path) -> None:
     onnx.save(model, str(dst))
 
 
+def int8_excluded_nodes(model) -> list[str]:
+    """The first and the last matrix product of ``model`` (an onnx ModelProto), left in fp32 by :func:`to_int8`.
+
+    Dynamic quantisation gives every product's input one scale per tensor. The first product of the
+    denoiser reads the seven numbers of the noisy action chunk and the first of the condition graph the
+    latents beside the seven pose numbers; the last product of the denoiser writes the predicted noise.
+    Quantised, they moved a trained policy's chunks systematically (0.2–0.6 mm per axis) and its
+    closed-loop success by up to 25 points either way (docs/results.md, "int8 denoiser"); they are
+    the two smallest products of the graph, so keeping them fp32 costs next to nothing."""
+    products = [n.name for n in model.graph.node if n.op_type in ("MatMul", "Gemm")]
+    return sorted({products[0], products[-1]}) if products else []
+
+
 def to_int8(src: Path, dst: Path) -> None:
+    """Dynamic int8 quantisation (int8 weights, per-tensor activations) of the MatMul / Gemm nodes of
+    ``src`` except :func:`int8_excluded_nodes`, written to ``dst``."""
+    import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
+    excluded = int8_excluded_nodes(onnx.load(str(src), load_external_data=False))
     with quiet(root_logger=True):
-        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"])
+        quantize_dynamic(
+            str(src), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["MatMul", "Gemm"], nodes_to_exclude=excluded
+        )

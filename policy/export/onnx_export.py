@@ -14,8 +14,9 @@
                             (for GPU execution providers; the CPU provider is no faster)
     *.int8.onnx             with ``int8=True``: dynamic int8 quantisation (onnxruntime) of
                             the MatMul / Gemm weights of the condition and denoiser graphs
-                            (the encoders stay fp32: ConvInteger is slower than fp32 Conv
-                            on the CPU provider)
+                            but each graph's first and last product (``graphs.int8_excluded_nodes``;
+                            the encoders stay fp32: ConvInteger is slower than fp32 Conv
+                            on the CPU provider). Not the fp32 policy: evaluate it closed loop.
     normalizers.json        ``Normalizers.to_dict()`` of the policy's train split
     scheduler.json          β, α, ᾱ tables and, for every exported sampler, its timesteps
                             and step coefficients (``step_coefficients`` of

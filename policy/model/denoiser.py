@@ -184,8 +184,8 @@ class NoisePredictionTransformer(nn.Module):
 
     # The batch stays -1 in the reshapes below and the causal mask is the stored buffer (not
     # ``is_causal``): an exported step graph then holds constant shapes and one constant mask instead
-    # of per-layer Shape / Gather / Concat and Trilu / Where nodes, which at the cpu preset's size
-    # cost about as much as the step's matrix products (onnxruntime runs each node in turn).
+    # of per-layer Shape / Gather / Concat and Trilu / Where nodes that run at every step (307 → 179
+    # nodes for the cpu preset, a few percent of its step time; docs/results.md, "int8 denoiser").
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
         return x.reshape(-1, x.shape[1], self.n_heads, self.d_model // self.n_heads).transpose(1, 2)
 

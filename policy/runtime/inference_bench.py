@@ -16,7 +16,7 @@ threads per session:
   head (DDIM-10, DDPM-30) and the ``cpu-flow`` preset's flow head (1, 2, 4, 10 Euler steps),
   all timed interleaved in the same run; ``hz_flow``: the flow preset's default step count;
   ``cpu_model``: the processor the absolute figures were measured on;
-- ``hz_by_chunk_samples``: the ``cpu`` preset's sampler with 1, 2 and 4 chunks drawn per inference
+- ``hz_by_chunk_samples``: the ``cpu`` preset's sampler with 1, 2, 3 and 4 chunks drawn per inference
   and averaged (``OnnxPolicy(chunk_samples=…)``: one batched denoiser run per step);
 - ``thesis_hz_ddpm30`` / ``thesis_hz_ddim10``: the same for the ``thesis`` preset;
 - ``thread_plan``: the intra-op threads of each session under the ``threads`` budget (the
@@ -55,7 +55,7 @@ from tactilab.robot.machine import cpu_model
 RAW_SHAPES = {"gelsight": (120, 160, 3), "evetac": (120, 160), "realsense": (240, 320, 3)}
 """Recorded frame shapes (SPEC §2): what the runtime's observe() takes."""
 SENSORS = ("realsense", "gelsight", "evetac")
-CHUNK_SAMPLES = (1, 2, 4)
+CHUNK_SAMPLES = (1, 2, 3, 4)
 """Chunks drawn per inference that the bench times (the default sampler, averaged draws)."""
 HOME_POSE = np.array([0.45, 0.0, 0.56, 0.92, 0.0, 0.39, 0.0])
 
@@ -331,7 +331,7 @@ def _bench_thesis(root: Path, observations: list, threads: int, seed: int, expor
 
 def bench_export(export_dir: str | Path, repeats: int = 30, threads: int = 2, seed: int = 0) -> dict:
     """Hz at batch 1 of an existing export (e.g. a trained policy) for every sampler it has and
-    1, 2, 4 averaged draws (``hz_by_chunk_samples``), observation in → chunk out, timed interleaved;
+    1, 2, 3, 4 averaged draws (``hz_by_chunk_samples``), observation in → chunk out, timed interleaved;
     an export with int8 models (``tactilab export --int8``) adds ``hz_int8_by_chunk_samples``,
     ``ms_per_denoise_step_int8`` and ``parity_int8_max_abs_diff``. Needs no torch."""
     from tactilab.policy.runtime.onnx_policy import OnnxPolicy
