@@ -108,3 +108,24 @@ def test_tiny_study_screens_two_seeds_and_trains_on_the_better(tmp_path):
     minutes = report["train_minutes"]["realsense"][0]
     assert minutes == pytest.approx(screen["minutes"] + stages["train:RS"]["minutes"], abs=0.011)
     assert json.loads(json.dumps(report, default=str))["plan"]["screen_candidates"] == 2
+
+
+def test_a_study_resumed_with_int8_trials_adds_the_int8_models_to_its_export(tmp_path):
+    """The export stage ran without int8 models; resumed with ``precision`` int8, the same folder gets them."""
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    sessions = init_db(default_database_url(data_dir))
+    plan = dataclasses.replace(
+        STUDY_PLANS["tiny"],
+        combinations=(("realsense",),),
+        eval_poses=STUDY_PLANS["tiny"].eval_poses[:1],
+        eval_trials_per_pose=1,
+        perturbations=(),
+        pose_recovery=False,
+        latency_eval=False,
+        preset_overrides={"n_layers": 1, "d_model": 64, "encoder_width": 4, "latent_dim": 16},
+    )
+    export_dir = Path(run_study(data_dir, sessions, plan, "q8")["stages"]["export:RS"]["export_dir"])
+    assert set(json.loads((export_dir / "manifest.json").read_text())["files"]) == {"fp32"}
+    run_study(data_dir, sessions, dataclasses.replace(plan, rollout_options={"precision": "int8"}), "q8")
+    assert set(json.loads((export_dir / "manifest.json").read_text())["files"]) == {"fp32", "int8"}

@@ -198,6 +198,7 @@ class _StudyRun:
         _stage(self.state, keys.train, self.progress, lambda _st: self._train(sensors, train_seed, run_dir, keys))
         exported = _stage(self.state, keys.export, self.progress, lambda _st: self._export(run_dir, keys))
         policy_id, export_dir = exported["policy_id"], exported["export_dir"]
+        self._add_int8_models(run_dir, export_dir)
         plan = self.plan
         jobs = [(p, 1000 * k + i, None) for k in range(plan.eval_trials_per_pose) for i, p in enumerate(plan.eval_poses)]
         evaluated = _stage(self.state, keys.eval, self.progress, lambda _st: self._trials(keys.eval, policy_id, export_dir, jobs))
@@ -303,14 +304,25 @@ class _StudyRun:
             "test_action_score": final.get("test_action_score"),
         }
 
+    def _int8_trials(self) -> bool:
+        return self.plan.rollout_options.get("precision") == "int8"
+
     def _export(self, run_dir: Path, keys: ComboStages) -> dict:
         from tactilab.policy.export import export_policy
 
         out = run_dir / "onnx"
-        int8 = self.plan.rollout_options.get("precision") == "int8"  # the trials run the quantised models
-        export_policy(run_dir / "best.pt", out_dir=out, exporter=self.plan.exporter, int8=int8)
+        export_policy(run_dir / "best.pt", out_dir=out, exporter=self.plan.exporter, int8=self._int8_trials())
         info = register_policy(self.sessions, out, name=f"study-{self.name}-{keys.tag}", run_dir=run_dir, dataset=self.dataset)
         return {"policy_id": info.id, "export_dir": str(out)}
+
+    def _add_int8_models(self, run_dir: Path, export_dir: str) -> None:
+        """Re-export with the int8 models when the trials ask for them and the export (made before the
+        study was resumed with ``--precision int8``) lacks them; same weights, same folder."""
+        from tactilab.policy.export import export_policy
+        from tactilab.policy.runtime.sessions import load_manifest
+
+        if self._int8_trials() and "int8" not in load_manifest(export_dir)["files"]:
+            export_policy(run_dir / "best.pt", out_dir=export_dir, exporter=self.plan.exporter, int8=True)
 
     def _trials(self, stage: str, policy_id: int, export_dir: str, jobs, latency_s: float = 0.0) -> dict:
         out = run_trials(
