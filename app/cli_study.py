@@ -52,13 +52,13 @@ def plan_from_args(args: argparse.Namespace):
         changes["preset_overrides"] = {**plan.preset_overrides, **overrides}
     if args.epochs is not None:
         changes["train_epochs"] = args.epochs
-    draws = {
+    policy_options = {
         k: v
         for k, v in (("chunk_samples", args.chunk_samples), ("noise_scale", args.noise_scale), ("precision", args.precision))
         if v is not None
     }
-    if draws:
-        changes["rollout_options"] = {**plan.rollout_options, **draws}
+    if policy_options:
+        changes["rollout_options"] = {**plan.rollout_options, **policy_options}
     for field in ("screen_candidates", "screen_epochs"):
         if getattr(args, field) is not None:
             changes[field] = getattr(args, field)

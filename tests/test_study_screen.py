@@ -62,21 +62,28 @@ def test_screen_options_are_checked_before_anything_runs():
     assert (plan.screen_candidates, plan.screen_epochs, plan.train_epochs) == (2, 12, 48)
 
 
+def _camera_only_tiny_plan(**changes):
+    """The tiny plan cut to the wrist camera, one pose, no robustness / latency / pose-recovery stages."""
+    return dataclasses.replace(
+        STUDY_PLANS["tiny"],
+        combinations=(("realsense",),),
+        eval_poses=STUDY_PLANS["tiny"].eval_poses[:1],
+        perturbations=(),
+        pose_recovery=False,
+        latency_eval=False,
+        preset_overrides={"n_layers": 1, "d_model": 64, "encoder_width": 4, "latent_dim": 16},
+        **changes,
+    )
+
+
 def test_tiny_study_screens_two_seeds_and_trains_on_the_better(tmp_path):
     data_dir = tmp_path / "data"
     data_dir.mkdir()
     sessions = init_db(default_database_url(data_dir))
-    plan = dataclasses.replace(
-        STUDY_PLANS["tiny"],
-        combinations=(("realsense",),),
-        eval_poses=STUDY_PLANS["tiny"].eval_poses[:1],
+    plan = _camera_only_tiny_plan(
         eval_trials_per_pose=2,
-        perturbations=(),
-        pose_recovery=False,
-        latency_eval=False,
         train_max_steps=None,
         train_epochs=2,
-        preset_overrides={"n_layers": 1, "d_model": 64, "encoder_width": 4, "latent_dim": 16},
         screen_candidates=2,
         screen_epochs=1,
         rollout_options={"precision": "int8"},  # the quantised export path rides along
@@ -115,16 +122,7 @@ def test_a_study_resumed_with_int8_trials_adds_the_int8_models_to_its_export(tmp
     data_dir = tmp_path / "data"
     data_dir.mkdir()
     sessions = init_db(default_database_url(data_dir))
-    plan = dataclasses.replace(
-        STUDY_PLANS["tiny"],
-        combinations=(("realsense",),),
-        eval_poses=STUDY_PLANS["tiny"].eval_poses[:1],
-        eval_trials_per_pose=1,
-        perturbations=(),
-        pose_recovery=False,
-        latency_eval=False,
-        preset_overrides={"n_layers": 1, "d_model": 64, "encoder_width": 4, "latent_dim": 16},
-    )
+    plan = _camera_only_tiny_plan(eval_trials_per_pose=1)
     export_dir = Path(run_study(data_dir, sessions, plan, "q8")["stages"]["export:RS"]["export_dir"])
     assert set(json.loads((export_dir / "manifest.json").read_text())["files"]) == {"fp32"}
     run_study(data_dir, sessions, dataclasses.replace(plan, rollout_options={"precision": "int8"}), "q8")

@@ -307,22 +307,24 @@ class _StudyRun:
     def _int8_trials(self) -> bool:
         return self.plan.rollout_options.get("precision") == "int8"
 
-    def _export(self, run_dir: Path, keys: ComboStages) -> dict:
+    def _write_export(self, run_dir: Path, out: Path) -> None:
         from tactilab.policy.export import export_policy
 
-        out = run_dir / "onnx"
         export_policy(run_dir / "best.pt", out_dir=out, exporter=self.plan.exporter, int8=self._int8_trials())
+
+    def _export(self, run_dir: Path, keys: ComboStages) -> dict:
+        out = run_dir / "onnx"
+        self._write_export(run_dir, out)
         info = register_policy(self.sessions, out, name=f"study-{self.name}-{keys.tag}", run_dir=run_dir, dataset=self.dataset)
         return {"policy_id": info.id, "export_dir": str(out)}
 
     def _add_int8_models(self, run_dir: Path, export_dir: str) -> None:
         """Re-export with the int8 models when the trials ask for them and the export (made before the
         study was resumed with ``--precision int8``) lacks them; same weights, same folder."""
-        from tactilab.policy.export import export_policy
         from tactilab.policy.runtime.sessions import load_manifest
 
         if self._int8_trials() and "int8" not in load_manifest(export_dir)["files"]:
-            export_policy(run_dir / "best.pt", out_dir=export_dir, exporter=self.plan.exporter, int8=True)
+            self._write_export(run_dir, Path(export_dir))
 
     def _trials(self, stage: str, policy_id: int, export_dir: str, jobs, latency_s: float = 0.0) -> dict:
         out = run_trials(

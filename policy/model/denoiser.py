@@ -83,6 +83,7 @@ class NoisePredictionTransformer(nn.Module):
         self.cond_dim, self.action_dim = int(cond_dim), int(action_dim)
         self.obs_horizon, self.pred_horizon = int(obs_horizon), int(pred_horizon)
         self.d_model, self.n_layers, self.n_heads = int(d_model), int(n_layers), int(n_heads)
+        self.d_head = self.d_model // self.n_heads
         self.causal_attn = bool(causal_attn)
         d = self.d_model
 
@@ -187,7 +188,7 @@ class NoisePredictionTransformer(nn.Module):
     # of per-layer Shape / Gather / Concat and Trilu / Where nodes that run at every step (307 → 179
     # nodes for the cpu preset, a few percent of its step time; docs/results.md, "int8 denoiser").
     def _heads(self, x: torch.Tensor) -> torch.Tensor:
-        return x.reshape(-1, x.shape[1], self.n_heads, self.d_model // self.n_heads).transpose(1, 2)
+        return x.reshape(-1, x.shape[1], self.n_heads, self.d_head).transpose(1, 2)
 
     def _merge(self, x: torch.Tensor) -> torch.Tensor:
         return x.transpose(1, 2).reshape(-1, x.shape[2], self.d_model)
@@ -195,7 +196,7 @@ class NoisePredictionTransformer(nn.Module):
     def _attend(self, q, k, v, mask: torch.Tensor | None, dropout_p: float) -> torch.Tensor:
         """softmax(q kᵀ / √d_head + mask) v, written out: ``scaled_dot_product_attention`` exports with
         its scale and key transpose computed from the runtime shapes (six extra nodes per block)."""
-        scores = torch.matmul(q, k.transpose(-2, -1)) * (1.0 / math.sqrt(self.d_model // self.n_heads))
+        scores = torch.matmul(q, k.transpose(-2, -1)) * (1.0 / math.sqrt(self.d_head))
         if mask is not None:
             scores = scores + mask
         weights = F.dropout(torch.softmax(scores, dim=-1), p=dropout_p, training=self.training)
@@ -223,7 +224,7 @@ class NoisePredictionTransformer(nn.Module):
         """
         self._check(noisy_actions)
         B = noisy_actions.shape[0]
-        layout = (self.n_layers, 2, self.n_heads, self.obs_horizon, self.d_model // self.n_heads)
+        layout = (self.n_layers, 2, self.n_heads, self.obs_horizon, self.d_head)
         if memory_obs.shape[1:] != layout:
             raise ValueError(f"memory_obs: expected (B, {', '.join(map(str, layout))}), got {tuple(memory_obs.shape)}")
         if time_kv is None:
