@@ -62,6 +62,8 @@ def plan_from_args(args: argparse.Namespace):
     for field in ("screen_candidates", "screen_epochs"):
         if getattr(args, field) is not None:
             changes[field] = getattr(args, field)
+    if args.no_latency_eval:
+        changes["latency_eval"] = False
     if args.eval_every is not None:
         changes["train_options"] = {**plan.train_options, "eval_every_epochs": args.eval_every}
     for key, value in changes.items():  # one at a time, as each replace validates the plan
@@ -208,6 +210,12 @@ def add_study_commands(sub) -> None:
         metavar="PLAN",
         help="collection plan of the study's demonstrations (default: the plan's, thesis-jostled), e.g. "
         "thesis-jostled-full-stroke; see `tactilab demo collect --help`",
+    )
+    study.add_argument(
+        "--no-latency-eval",
+        action="store_true",
+        help="skip the second evaluation of seed 0 at the policy's own measured inference latency "
+        "(halves the trials; the report then has no success_at_latency for it)",
     )
     add_draw_arguments(study, default_note="the plan's")
     add_precision_argument(study, default_note="the plan's (int8: the policies are exported with their int8 models too)")

@@ -228,5 +228,8 @@ def test_study_set_changes_preset_fields_and_refuses_bad_ones_before_running():
     assert quantised.as_dict()["rollout_options"] == {"chunk_samples": 4, "precision": "int8"}
     with pytest.raises(ValueError, match="precision must be one of"):
         dataclasses.replace(STUDY_PLANS["fast"], rollout_options={"precision": "bf16"})
+    assert STUDY_PLANS["fast"].latency_eval
+    no_latency = plan_from_args(parser.parse_args(["study", "--plan", "fast", "--no-latency-eval"]))
+    assert no_latency.latency_eval is False and no_latency.as_dict()["latency_eval"] is False
     with pytest.raises(ValueError, match="rollout_options: .*no_such_option"):
         dataclasses.replace(STUDY_PLANS["fast"], rollout_options={"no_such_option": 1})

@@ -57,9 +57,11 @@ def test_screen_options_are_checked_before_anything_runs():
         screen_candidates=2,
         screen_epochs=None,
         eval_every=12,
+        no_latency_eval=True,
     )
     plan = plan_from_args(args)
     assert (plan.screen_candidates, plan.screen_epochs, plan.train_epochs) == (2, 12, 48)
+    assert plan.latency_eval is False
 
 
 def _camera_only_tiny_plan(**changes):
