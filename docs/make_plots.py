@@ -117,18 +117,30 @@ def recipe_rows(data: dict) -> list[dict]:
     for row, combo in zip(rows, data["study"]["combinations"]):
         k = sum(int(lit) for lit in fast[combo["sensors"]]["lit_by_seed"])
         row.update(fast_k=k, fast_n=n_fast, fast_rate=k / n_fast, fast_ci=wilson_interval(k, n_fast))
+    full = data.get("full_stroke_study")
+    if full is not None:
+        by_sensors = {c["sensors"]: c for c in full["combinations"]}
+        n_full = full["trials_per_combination"]
+        for row, combo in zip(rows, data["study"]["combinations"]):
+            k = sum(int(lit) for lit in by_sensors[combo["sensors"]]["lit_by_seed"])
+            row.update(full_k=k, full_n=n_full, full_rate=k / n_full, full_ci=wilson_interval(k, n_full))
     return rows
 
 
 def plot_recipes(rows: list[dict], path: Path) -> None:
-    """The fast recipe, the 80-epoch recipe and the thesis' real robot per combination."""
+    """The fast recipe, the 80-epoch recipe, the full-stroke recipe where measured, and the thesis' real
+    robot per combination."""
     series = (
         ("fast_rate", "fast_ci", "#DD8452", f"fast plan: cpu-fast, 20 epochs, 2 seeds (n = {rows[0]['fast_n']})"),
         ("rate", "ci", "#4C72B0", f"thesis plan: cpu, 80 epochs, 1 seed (n = {rows[0]['n']})"),
         ("thesis_rate", "thesis_ci", "#BBBBBB", f"thesis, real robot (n = {rows[0]['n_thesis']})"),
     )
-    title = "Two training recipes in the simulator beside the real robot, Wilson 95 % intervals"
-    plot_grouped_bars(rows, series, path, title, width=0.27, annotate="fast_rate")
+    width, title = 0.27, "Two training recipes in the simulator beside the real robot, Wilson 95 % intervals"
+    if "full_rate" in rows[0]:
+        label = f"full-stroke demos, cpu, 48 epochs, 4 draws, 1 seed (n = {rows[0]['full_n']})"
+        series = (("full_rate", "full_ci", "#55A868", label), *series)
+        width, title = 0.21, "Three training recipes in the simulator beside the real robot, Wilson 95 % intervals"
+    plot_grouped_bars(rows, series, path, title, width=width, annotate=series[0][0])
 
 
 def plot_time_to_policy(data: dict, path: Path) -> None:
