@@ -60,6 +60,7 @@ def success_rows(data: dict) -> list[dict]:
         k_thesis = thesis["success"][combo["sensors"]] * n_thesis
         rows.append(
             {
+                "sensors": combo["sensors"],
                 "label": LABELS[combo["sensors"]],
                 "k": k,
                 "n": n,
@@ -110,21 +111,23 @@ def plot_success(rows: list[dict], path: Path) -> None:
 
 
 def recipe_rows(data: dict) -> list[dict]:
-    """Per combination: the fast plan pooled over its seeds, the 80-epoch thesis study, the real robot."""
-    fast = {c["sensors"]: c for c in data["fast_study"]["combinations"]}
-    n_fast = data["fast_study"]["trials_per_combination"]
+    """Per combination: the fast plan pooled over its seeds, the full-stroke study where measured, the
+    80-epoch thesis study, the real robot."""
     rows = success_rows(data)
-    for row, combo in zip(rows, data["study"]["combinations"]):
-        k = sum(int(lit) for lit in fast[combo["sensors"]]["lit_by_seed"])
-        row.update(fast_k=k, fast_n=n_fast, fast_rate=k / n_fast, fast_ci=wilson_interval(k, n_fast))
-    full = data.get("full_stroke_study")
-    if full is not None:
-        by_sensors = {c["sensors"]: c for c in full["combinations"]}
-        n_full = full["trials_per_combination"]
-        for row, combo in zip(rows, data["study"]["combinations"]):
-            k = sum(int(lit) for lit in by_sensors[combo["sensors"]]["lit_by_seed"])
-            row.update(full_k=k, full_n=n_full, full_rate=k / n_full, full_ci=wilson_interval(k, n_full))
+    add_pooled_over_seeds(rows, data["fast_study"], "fast")
+    if "full_stroke_study" in data:
+        add_pooled_over_seeds(rows, data["full_stroke_study"], "full")
     return rows
+
+
+def add_pooled_over_seeds(rows: list[dict], study: dict, prefix: str) -> None:
+    """Adds ``<prefix>_k``, ``_n``, ``_rate`` and ``_ci`` to each row of :func:`success_rows`: the
+    trials ``study`` lit per combination, summed over its seeds (``lit_by_seed``)."""
+    by_sensors = {c["sensors"]: c for c in study["combinations"]}
+    n = study["trials_per_combination"]
+    for row in rows:
+        k = sum(int(lit) for lit in by_sensors[row["sensors"]]["lit_by_seed"])
+        row.update({f"{prefix}_k": k, f"{prefix}_n": n, f"{prefix}_rate": k / n, f"{prefix}_ci": wilson_interval(k, n)})
 
 
 def plot_recipes(rows: list[dict], path: Path) -> None:
