@@ -14,6 +14,9 @@ EVENT_DTYPE = np.dtype([("t", "<f8"), ("x", "<u2"), ("y", "<u2"), ("p", "i1")])
 
 NO_EVENT, POSITIVE, NEGATIVE = 127, 255, 0
 
+MAX_WINDOW_FRAMES = 50
+"""Most frames merged into one observation (0.5 s at 100 Hz): longer would blur a contact onset into the press."""
+
 
 def accumulate_window(events: np.ndarray, height_px: int, width_px: int) -> np.ndarray:
     """The frame (uint8 ``height_px`` x ``width_px``) of one window's ``events`` (fields x, y, p).
@@ -33,3 +36,20 @@ def accumulate_window(events: np.ndarray, height_px: int, width_px: int) -> np.n
     latest = len(pixel) - 1 - first
     frame[unique_pixel] = np.where(events["p"][latest] > 0, POSITIVE, NEGATIVE)
     return frame.reshape(height_px, width_px)
+
+
+def merge_frames(frames: np.ndarray) -> np.ndarray:
+    """One frame (H, W) uint8 from consecutive frames (N, H, W), oldest first: per pixel the newest
+    frame that has an event there wins, as if the N windows had been accumulated as one.
+
+    Why: the policy observes at f_ds (10 Hz) while the Evetac delivers 100 frames/s; the latest
+    10 ms frame alone shows a tenth of what the sensor saw since the last observation, and a contact
+    onset that falls between two observations is lost.
+    """
+    frames = np.asarray(frames)
+    if frames.ndim != 3 or frames.dtype != np.uint8 or frames.shape[0] < 1:
+        raise ValueError(f"frames: expected (N >= 1, H, W) uint8 Evetac frames, got {frames.shape} {frames.dtype}")
+    merged = frames[0].copy()
+    for frame in frames[1:]:
+        np.copyto(merged, frame, where=frame != NO_EVENT)
+    return merged

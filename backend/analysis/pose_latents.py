@@ -27,11 +27,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
 from tactilab.policy.analysis.pose_recovery import PoseRecovery, pose_label, pose_recovery
+from tactilab.robot.frame_window import observation_sources
 from tactilab.robot.sim.cell import THESIS_POSES, MatchPose, SimCellConfig, SimWorkCell
 
 DEFAULT_SETTLE_S = 0.3
@@ -86,24 +87,27 @@ def hold_and_capture(
     seed: int = 0,
     settle_s: float = DEFAULT_SETTLE_S,
     cell_config: SimCellConfig | None = None,
+    frame_windows: Mapping[str, int] | None = None,
 ) -> tuple[dict, dict[str, float]]:
     """Build the cell for ``pose`` (no grasp error), hold the robot at home for ``settle_s``
     s of simulated time, and return ``(observation, frame times)``: the observation is
     ``{sensor: latest raw frame, "ee_pose": (7,)}`` as :meth:`OnnxPolicy.observe` takes it,
-    the frame times are sensor → capture time (s)."""
+    the frame times are sensor → capture time (s). ``frame_windows``: the policy's frames per
+    observation (its Evetac window; default the latest frame)."""
     cell = SimWorkCell(cell_config, pose=pose, seed=seed, grasp_error=False)
     if not cell.sensors:
         raise ValueError("cell_config.render_sensors is False: the cell renders no frames to encode")
     missing = [s for s in sensors if s not in cell.sensors]
     if missing:
         raise KeyError(f"the simulated cell has no sensor(s) {missing} (has {sorted(cell.sensors)})")
+    sources = observation_sources(cell, frame_windows or {})
     try:
         for _ in range(int(round(settle_s / cell.dt_s))):
             cell.step()
         obs: dict = {}
         times: dict[str, float] = {}
         for s in sensors:
-            frame = cell.sensors[s].latest()
+            frame = sources[s].latest()
             obs[s] = frame.data
             times[s] = float(frame.t_s)
         obs["ee_pose"] = cell.robot.ee_pose()
@@ -146,7 +150,7 @@ def collect_pose_latents(
     frame_t: dict[str, list[float]] = {s: [] for s in sensors}
     try:
         for i, pose in enumerate(poses):
-            obs, times = hold_and_capture(pose, sensors, seed, settle_s, cell_config)
+            obs, times = hold_and_capture(pose, sensors, seed, settle_s, cell_config, getattr(policy, "frame_windows", None))
             # observe() is the inference preprocessing (crop / resize / eq. 4.6); the first
             # call fills the FIFO with this one observation, whose last slot is the frame.
             policy.reset()

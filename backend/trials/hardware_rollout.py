@@ -23,6 +23,7 @@ from tactilab.backend.trials.rollout import (
 )
 from tactilab.policy.runtime.ensemble import ChunkEnsemble
 from tactilab.robot.control.interpolation import interpolate_chunk
+from tactilab.robot.frame_window import close_sources, observation_sources
 from tactilab.robot.interfaces import RobotMode, WorkCell
 from tactilab.robot.sim.cell import MatchPose
 from tactilab.robot.sim.outcome import Outcome, TrialResult
@@ -66,32 +67,36 @@ def run_policy_trial_on_cell(
     next_t = t0
     step = 0
     ensemble = ChunkEnsemble(config.ensemble_decay) if config.ensemble_decay is not None else None
-    while True:
-        if stop is not None and stop():
-            # The operator ending the trial is its normal end; an e-stop (robot stopped) cuts it short.
-            stopped_early = robot.mode is RobotMode.STOPPED
-            break
-        report = robot.safety_report()
-        if report.get("stopped"):
-            reason = report.get("stop_reason") or "robot stopped"
-            result = TrialResult(Outcome.SAFETY_STOP, None, None, None, cell.time_s() - t0, reason)
-            break
-        now = cell.time_s()
-        if now - t0 >= config.time_limit_s:
-            break
-        ee_pose = robot.state().ee_pose
-        obs = cell_observation(cell, sensors, ee_pose)
-        log.executed_at(now - t0, ee_pose)
-        if obs is not None:
-            policy.observe(obs)
-            if step % config.replan_steps == 0:
-                last = _infer_and_command(policy, cell, noise(), ensemble, step, now, t0, control_rate_hz, log)
-            step += 1
-        if on_progress is not None:
-            on_progress(cell, last)
-        # A late step (slow inference) shifts the cadence rather than bunching the next steps together.
-        next_t = max(next_t + period_s, cell.time_s())
-        time.sleep(max(0.0, next_t - cell.time_s()))
+    sources = observation_sources(cell, getattr(policy, "frame_windows", {}))
+    try:
+        while True:
+            if stop is not None and stop():
+                # The operator ending the trial is its normal end; an e-stop (robot stopped) cuts it short.
+                stopped_early = robot.mode is RobotMode.STOPPED
+                break
+            report = robot.safety_report()
+            if report.get("stopped"):
+                reason = report.get("stop_reason") or "robot stopped"
+                result = TrialResult(Outcome.SAFETY_STOP, None, None, None, cell.time_s() - t0, reason)
+                break
+            now = cell.time_s()
+            if now - t0 >= config.time_limit_s:
+                break
+            ee_pose = robot.state().ee_pose
+            obs = cell_observation(cell, sensors, ee_pose, sources)
+            log.executed_at(now - t0, ee_pose)
+            if obs is not None:
+                policy.observe(obs)
+                if step % config.replan_steps == 0:
+                    last = _infer_and_command(policy, cell, noise(), ensemble, step, now, t0, control_rate_hz, log)
+                step += 1
+            if on_progress is not None:
+                on_progress(cell, last)
+            # A late step (slow inference) shifts the cadence rather than bunching the next steps together.
+            next_t = max(next_t + period_s, cell.time_s())
+            time.sleep(max(0.0, next_t - cell.time_s()))
+    finally:
+        close_sources(sources)  # the cell outlives the trial: leave no subscriber behind
     if robot.mode is RobotMode.IMPEDANCE:
         robot.command_target(robot.state().ee_pose)  # hold here: drops what the last chunk still had queued
     return log.recording(

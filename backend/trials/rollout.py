@@ -22,12 +22,13 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from tactilab.policy.runtime.ensemble import ChunkEnsemble
 from tactilab.robot.control.interpolation import interpolate_chunk
+from tactilab.robot.frame_window import close_sources, observation_sources
 from tactilab.robot.interfaces import WorkCell
 from tactilab.robot.sim.cell import MatchPose, SimCellConfig, SimWorkCell
 from tactilab.robot.sim.outcome import TrialResult
@@ -250,12 +251,17 @@ class RolloutLog:
         )
 
 
-def cell_observation(cell: WorkCell, sensors: Iterable[str], ee_pose: np.ndarray | None = None) -> dict | None:
+def cell_observation(
+    cell: WorkCell, sensors: Iterable[str], ee_pose: np.ndarray | None = None, sources: Mapping | None = None
+) -> dict | None:
     """Latest frame of each sensor + the EE pose (7,) (``ee_pose``, default the robot's measured
-    one); None until every sensor has a frame. Any work cell: simulated or real."""
+    one); None until every sensor has a frame. Any work cell: simulated or real. ``sources``:
+    sensor → what to read the frame from (default the cell's sensors; a policy's
+    :func:`~tactilab.robot.frame_window.observation_sources` merge the Evetac window)."""
+    sources = cell.sensors if sources is None else sources
     obs: dict = {}
     for s in sensors:
-        frame = cell.sensors[s].latest()
+        frame = sources[s].latest()
         if frame is None:
             return None
         obs[s] = frame.data
@@ -321,6 +327,7 @@ class _PolicyDriver:
         self.ensemble = ChunkEnsemble(config.ensemble_decay) if config.ensemble_decay is not None else None
         self.in_flight = ChunksInFlight()
         self.last = None
+        self.sources = observation_sources(cell, getattr(policy, "frame_windows", {}))
 
     def on_tick(self) -> None:
         """On an f_ds tick observe and maybe infer; then command the newest chunk that has arrived."""
@@ -336,7 +343,7 @@ class _PolicyDriver:
         cell = self.cell
         ee_pose = cell.robot.ee_pose()
         self.log.executed_at(cell.time_s(), ee_pose)
-        obs = cell_observation(cell, self.policy.sensors, ee_pose)
+        obs = cell_observation(cell, self.policy.sensors, ee_pose, self.sources)
         if obs is None:
             return
         self.policy.observe(obs)
@@ -434,6 +441,7 @@ def run_policy_trial(
 
     if not stopped_early and stop is not None and stop():  # the e-stop reached the robot before the check above
         stopped_early = True
+    close_sources(driver.sources)
     return log.recording(
         cell.result(),
         cell.true_coverage_m * 1e3,

@@ -18,6 +18,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from tactilab.robot.evetac_frames import MAX_WINDOW_FRAMES
+
+
+MERGEABLE_MODALITIES = ("evetac",)
+"""Modalities whose frames can be merged into one (events; an RGB image has no "no change" value)."""
+
 
 @dataclass(frozen=True)
 class ImageSpec:
@@ -27,7 +33,9 @@ class ImageSpec:
     ``roi_hw``: (height, width) px of a crop of the recorded frame taken before the
     resize, centred on the frame centre shifted by ``roi_offset`` (dy, dx) px; None: whole
     frame. ``interpolation``: OpenCV flag of the resize (INTER_AREA: area averaging, the
-    right one for downscaling).
+    right one for downscaling). ``window_frames``: consecutive recorded frames merged into one
+    observation before the resize (Evetac only: :func:`~tactilab.robot.evetac_frames.merge_frames`,
+    newest event per pixel; 1: the latest frame alone, as before this field existed).
     """
 
     modality: str
@@ -36,6 +44,15 @@ class ImageSpec:
     roi_hw: tuple[int, int] | None = None
     roi_offset: tuple[int, int] = (0, 0)
     interpolation: int = cv2.INTER_AREA
+    window_frames: int = 1
+
+    def __post_init__(self):
+        if isinstance(self.window_frames, bool) or int(self.window_frames) != self.window_frames:
+            raise ValueError(f"window_frames must be an integer, got {self.window_frames!r}")
+        if not 1 <= self.window_frames <= MAX_WINDOW_FRAMES:
+            raise ValueError(f"window_frames must be 1..{MAX_WINDOW_FRAMES}, got {self.window_frames}")
+        if self.window_frames > 1 and self.modality not in MERGEABLE_MODALITIES:
+            raise ValueError(f"window_frames > 1 is defined for {MERGEABLE_MODALITIES} only, not {self.modality!r}")
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -50,6 +67,7 @@ class ImageSpec:
             "roi_hw": None if self.roi_hw is None else [int(v) for v in self.roi_hw],
             "roi_offset": [int(v) for v in self.roi_offset],
             "interpolation": int(self.interpolation),
+            "window_frames": int(self.window_frames),
             "shape": list(self.shape),
         }
 

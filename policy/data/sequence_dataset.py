@@ -217,7 +217,7 @@ class SequenceDataset(Dataset):
             obs_low.append(ee)
             act_low.append(act)
             for m in cfg.sensors:
-                raw = self._read_at(src, m, "frames", al.indices[m])
+                raw = self._read_frames(src, m, al.indices[m])
                 frames[m].append(torch.from_numpy(preprocess_frames(raw, cfg.image_specs[m])))
             obs_rows.append(offset + _edge_index(length, 1 - cfg.obs_horizon, cfg.obs_horizon))
             act_rows.append(offset + _edge_index(length, 1 - cfg.obs_horizon, cfg.pred_horizon))
@@ -303,6 +303,20 @@ class SequenceDataset(Dataset):
         self._episode = torch.from_numpy(rows.episode).long()
         self._step = torch.from_numpy(rows.step).long()
         self.episode_lengths = [len(t) for t in self.tick_times_s]
+
+    def _read_frames(self, src, sensor: str, idx: np.ndarray) -> np.ndarray:
+        """The recorded frames one sensor's observations see at the tick indices ``idx``: the frame
+        at each, or the merge of the ``window_frames`` frames ending at it (fewer at the start)."""
+        window = self.config.image_specs[sensor].window_frames
+        if window == 1:
+            return self._read_at(src, sensor, "frames", idx)
+        from tactilab.robot.evetac_frames import merge_frames
+
+        # (L, window) indices, oldest first, clipped at the first frame
+        rows = np.maximum(np.asarray(idx)[:, None] - np.arange(window - 1, -1, -1)[None, :], 0)
+        flat = self._read_at(src, sensor, "frames", rows.reshape(-1))
+        frames = flat.reshape(rows.shape[0], window, *flat.shape[1:])
+        return np.stack([merge_frames(f) for f in frames])  # a repeated first frame merges to itself
 
     @staticmethod
     def _read_at(src, stream: str, field: str, idx: np.ndarray) -> np.ndarray:

@@ -21,6 +21,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields, replace
 
+from tactilab.robot.evetac_frames import MAX_WINDOW_FRAMES
+
 SAMPLERS = ("ddpm", "ddim", "flow")
 ENCODERS = ("resnet18", "light", "light-keypoints")
 HEAD_SAMPLERS = {"ddpm": ("ddpm", "ddim"), "flow": ("flow",)}
@@ -52,6 +54,9 @@ class PolicyPreset:
       feed-forward and embeddings), ``causal_attn`` causal self-attention mask on the action
       tokens.
     Horizons (Table 5.2): ``obs_horizon`` T_o, ``pred_horizon`` T_p, ``action_horizon`` T_a.
+    Observation: ``evetac_window_frames`` Evetac frames (10 ms each) merged into one observation
+      step, newest event per pixel (1: the latest frame alone; 10 at f_ds 10 Hz: every event since
+      the previous step, the accumulation of thesis Fig. 3.3).
     Action head: ``head`` "ddpm" (ε-prediction diffusion, thesis) or "flow" (flow matching,
       :mod:`.flow`: velocity prediction on the same T-step time grid, Euler sampling).
     Diffusion (:mod:`.schedulers`): ``train_timesteps`` T; ``beta_start``/``beta_end`` the
@@ -86,6 +91,8 @@ class PolicyPreset:
     obs_horizon: int = 2
     pred_horizon: int = 10
     action_horizon: int = 8
+    # observation
+    evetac_window_frames: int = 1
     # action head
     head: str = "ddpm"
     # diffusion
@@ -128,6 +135,7 @@ class PolicyPreset:
             "epochs",
             "batch_size",
             "noise_draws",
+            "evetac_window_frames",
         ):
             pos_int(n)
         for f in fields(self):
@@ -138,6 +146,8 @@ class PolicyPreset:
                 raise ValueError(f"{f.name} must be finite, got {value!r}")
         if self.noise_draws > MAX_NOISE_DRAWS:
             raise ValueError(f"noise_draws must be <= {MAX_NOISE_DRAWS} (the head's batch grows by it), got {self.noise_draws}")
+        if self.evetac_window_frames > MAX_WINDOW_FRAMES:
+            raise ValueError(f"evetac_window_frames must be <= {MAX_WINDOW_FRAMES}, got {self.evetac_window_frames}")
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if self.d_model % 2:

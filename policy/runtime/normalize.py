@@ -63,4 +63,5 @@ def image_spec_from_dict(modality: str, d: Mapping):
         roi_hw=None if d.get("roi_hw") is None else tuple(int(v) for v in d["roi_hw"]),
         roi_offset=tuple(int(v) for v in d.get("roi_offset", (0, 0))),
         interpolation=interpolation_flag(d["interpolation"]),
+        window_frames=int(d.get("window_frames", 1)),  # exports before the field: the latest frame
     )

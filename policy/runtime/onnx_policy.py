@@ -177,6 +177,9 @@ class OnnxPolicy:
         self._action_norm = LowDimNorm(norms["lowdim"]["action"])
         self.quat_reference = norms.get("quat_reference")
         self.image_specs = {s: image_spec_from_dict(s, m["image_specs"][s]) for s in self.sensors}
+        self.frame_windows = {s: spec.window_frames for s, spec in self.image_specs.items()}
+        """Sensor → recorded frames merged into one observation (the trial loops observe through
+        :func:`~tactilab.robot.frame_window.observation_sources` with these)."""
 
         sched = json.loads((self.export_dir / m["scheduler"]).read_text())
         self.clip_sample = bool(sched["clip_sample"])

@@ -77,6 +77,8 @@ def image_specs_for(config: TrainConfig) -> dict:
             raise ValueError(f"realsense_roi must be (height, width) or (height, width, dy, dx) px, got {roi!r}")
         offset = values[2:] if len(values) == 4 else (0, 0)
         specs["realsense"] = dataclasses.replace(specs["realsense"], roi_hw=values[:2], roi_offset=offset)
+    window = config.resolved_preset().evetac_window_frames
+    specs["evetac"] = dataclasses.replace(specs["evetac"], window_frames=window)
     return specs
 
 
