@@ -36,7 +36,8 @@ class AsyncPolicyRunner:
     running). ``robot``: a :class:`tactilab.robot.interfaces.Robot` (``state()``,
     ``command_trajectory``). ``f_ds_hz``: inference rate (default: the policy's f_ds).
     ``sources``: where observations come from — a mapping ``sensor → Sensor`` (anything with
-    ``latest()`` returning a frame with ``.data``, e.g. ``SimWorkCell.sensors``; the EE pose
+    ``latest()`` returning a frame with ``.data``, e.g. ``SimWorkCell.sensors``, or for a policy
+    with an Evetac window ``observation_sources(cell, policy.frame_windows)``; the EE pose
     comes from ``robot.state()``), or a callable returning the observation dict itself
     (``None`` while not ready). ``clock``: seconds (default ``time.monotonic``).
     ``control_rate_hz``: rate of the trajectory points. ``rng``: numpy Generator / seed of
