@@ -98,3 +98,18 @@ def test_a_cells_window_merges_its_latest_frames():
         assert sources["evetac"].latest().index == window.index  # closed: it no longer follows the cell
     finally:
         cell.close()
+
+
+def test_a_run_trained_before_the_window_resumes_with_the_latest_frame(tmp_path):
+    import json
+
+    from tactilab.policy.train.config import TrainConfig, resume_config
+
+    config = TrainConfig(dataset="lab", data_dir=tmp_path)
+    preset = config.resolved_preset().to_dict()
+    old = {k: v for k, v in preset.items() if k != "evetac_window_frames"}
+    for name, saved, expected in (("old", old, 1), ("new", preset, preset["evetac_window_frames"])):
+        run = tmp_path / name
+        run.mkdir()
+        (run / "config.json").write_text(json.dumps({"train_config": config.to_dict(), "preset": saved}))
+        assert resume_config(run).resolved_preset().evetac_window_frames == expected

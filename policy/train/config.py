@@ -145,6 +145,9 @@ def resume_config(run_dir: str | Path, **overrides) -> TrainConfig:
     d.setdefault("trim_after_contact_s", None)
     d.setdefault("realsense_roi", None)
     d.setdefault("ee_pose_noise_m", 0.0)
+    saved_preset = payload.get("preset") or {}
+    if "evetac_window_frames" not in saved_preset:  # trained before the window: the latest frame alone
+        d["preset_overrides"] = {"evetac_window_frames": 1, **(d.get("preset_overrides") or {})}
     d.update({k: v for k, v in overrides.items() if v is not None})
     d["run_dir"] = str(run_dir)
     return TrainConfig.from_dict(d)
