@@ -246,22 +246,25 @@ def test_a_trial_at_noise_scale_zero_is_deterministic(tmp_path_factory):
 
 
 def test_a_policy_with_an_evetac_window_observes_the_merged_frames(tmp_path_factory):
-    """The same weights with ``window_frames`` 10 in the manifest: the trial hands the policy the merge
-    of the last ten Evetac frames (its Evetac latents change), the other sensors' frames as before."""
+    """The same weights with ``window_frames`` 1 and 10 in the manifest: the trial hands the second the
+    merge of the last ten Evetac frames (its Evetac latents change), the other sensors' frames as the first."""
     import json
     import shutil
 
     export = cached_export(tmp_path_factory.mktemp("export_w"))[0]
-    windowed = tmp_path_factory.mktemp("export_w10") / "onnx"
-    shutil.copytree(export, windowed)
-    manifest = json.loads((windowed / "manifest.json").read_text())
-    manifest["image_specs"]["evetac"]["window_frames"] = 10
-    (windowed / "manifest.json").write_text(json.dumps(manifest))
+    policies = {}
+    for window in (1, 10):
+        copy = tmp_path_factory.mktemp(f"export_w{window}") / "onnx"
+        shutil.copytree(export, copy)
+        manifest = json.loads((copy / "manifest.json").read_text())
+        manifest["image_specs"]["evetac"]["window_frames"] = window
+        (copy / "manifest.json").write_text(json.dumps(manifest))
+        policies[window] = OnnxPolicy(copy, noise_scale=0.0)
+    assert policies[10].frame_windows == {"realsense": 1, "gelsight": 1, "evetac": 10}
+    assert policies[1].frame_windows["evetac"] == 1
     config = RolloutConfig(time_limit_s=0.5, noise_scale=0.0)
-    latest, merged = OnnxPolicy(export, noise_scale=0.0), OnnxPolicy(windowed, noise_scale=0.0)
-    assert latest.frame_windows["evetac"] == 1 and merged.frame_windows == {"realsense": 1, "gelsight": 1, "evetac": 10}
-    a = run_policy_trial(latest, MatchPose(14.0, 10.0), seed=5, config=config)
-    b = run_policy_trial(merged, MatchPose(14.0, 10.0), seed=5, config=config)
+    a = run_policy_trial(policies[1], MatchPose(14.0, 10.0), seed=5, config=config)
+    b = run_policy_trial(policies[10], MatchPose(14.0, 10.0), seed=5, config=config)
     # Step 0's observations are the same, so is its chunk and the arm's path to step 1; there the
     # Evetac window holds ten frames (from step 2 on the two arms move apart).
     np.testing.assert_array_equal(a.latents["gelsight"][:2], b.latents["gelsight"][:2])
