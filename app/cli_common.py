@@ -33,7 +33,7 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_draw_arguments(parser: argparse.ArgumentParser, default_note: str | None = None) -> None:
-    """``--chunk-samples K`` and ``--noise-scale S``: how every trial's inference draws its chunk.
+    """``--chunk-samples K``, ``--noise-scale S``, ``--draw-threads N``: how every trial's inference draws its chunk.
 
     ``default_note`` None: defaults 1 and 1.0; otherwise both default to None (keep what the caller
     already has, e.g. a study plan's rollout options) and the note is added to each help text."""
@@ -54,6 +54,16 @@ def add_draw_arguments(parser: argparse.ArgumentParser, default_note: str | None
         metavar="S",
         help="scale of the sampler's noise, 0 to 4 (0: the deterministic chunk from the noise prior's centre, "
         "at one draw's cost; default " + (default_note if keep else "1") + ")",
+    )
+    parser.add_argument(
+        "--draw-threads",
+        type=int,
+        default=None if keep else 1,
+        metavar="N",
+        help="sample the K draws in N groups at once, each on its own thread (1–8; fp32: the same chunks, faster "
+        "where cores are free; int8: each group quantises its own activations; default "
+        + (default_note if keep else "1: one batched run")
+        + ")",
     )
 
 

@@ -25,6 +25,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             chunk_samples=args.chunk_samples,
             noise_scale=args.noise_scale,
             precision=args.precision,
+            draw_threads=args.draw_threads,
             latency_s=_bounded("--latency-ms", args.latency_ms, 0.0, 1000.0) / 1e3,
             grasp_error=not args.no_grasp_error,
             time_limit_s=_bounded("--time-limit", args.time_limit, 0.1, 60.0),

@@ -54,7 +54,12 @@ def plan_from_args(args: argparse.Namespace):
         changes["train_epochs"] = args.epochs
     policy_options = {
         k: v
-        for k, v in (("chunk_samples", args.chunk_samples), ("noise_scale", args.noise_scale), ("precision", args.precision))
+        for k, v in (
+            ("chunk_samples", args.chunk_samples),
+            ("noise_scale", args.noise_scale),
+            ("precision", args.precision),
+            ("draw_threads", args.draw_threads),
+        )
         if v is not None
     }
     if policy_options:

@@ -387,3 +387,6 @@ def test_bench_of_an_export_times_every_sampler_and_the_averaged_draws(main_expo
     # the export has int8 models (conftest), so their rates are timed in the same run
     assert set(result["hz_int8_by_chunk_samples"]) == {str(k) for k in CHUNK_SAMPLES}
     assert all(v > 0 for v in result["hz_int8_by_chunk_samples"].values()) and result["parity_int8_max_abs_diff"] > 0
+    # the same draws in groups at once (threads=1 here: one group, still the option's own sessions)
+    for key in ("hz_by_chunk_samples_draw_threads_1", "hz_int8_by_chunk_samples_draw_threads_1"):
+        assert set(result[key]) == {str(k) for k in CHUNK_SAMPLES[1:]} and all(v > 0 for v in result[key].values())

@@ -121,6 +121,7 @@ def run_evaluation(
         "chunk_samples": rollout.chunk_samples,
         "noise_scale": rollout.noise_scale,
         "precision": rollout.precision,
+        "draw_threads": rollout.draw_threads,
         "latency_s": rollout.latency_s,
         "grasp_error": rollout.grasp_error,
         "median_inference_ms": round(statistics.median(timings), 3) if timings else None,

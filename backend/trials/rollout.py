@@ -73,13 +73,19 @@ class RolloutConfig:
     precision: str = "fp32"
     """Which of the export's models the policy runs (``OnnxPolicy``'s ``precision``): "fp32", or
     "int8" (the dynamically quantised condition and denoiser of ``tactilab export --int8``)."""
+    draw_threads: int = 1
+    """Threads the ``chunk_samples`` draws of an inference are sampled on in groups (``OnnxPolicy``'s
+    ``draw_threads``): a speed option for fp32 (the same chunks); with int8 each group quantises its
+    own activations, so the chunks differ from one batched run and the option is part of the policy."""
 
     def __post_init__(self):
         from tactilab.policy.runtime.draws import checked_draws
+        from tactilab.policy.runtime.parallel_draws import checked_draw_threads
         from tactilab.policy.runtime.sessions import PRECISIONS
 
         _, noise_scale = checked_draws(self.chunk_samples, self.noise_scale)
         object.__setattr__(self, "noise_scale", noise_scale)  # an int scale as the float the policy holds
+        checked_draw_threads(self.draw_threads)
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
@@ -89,12 +95,12 @@ class RolloutConfig:
         return {name: getattr(self, name) for name in POLICY_OPTIONS}
 
 
-POLICY_OPTIONS = ("chunk_samples", "noise_scale", "precision")
+POLICY_OPTIONS = ("chunk_samples", "noise_scale", "precision", "draw_threads")
 """The :class:`RolloutConfig` fields a trial's policy must be built with."""
 
 
 def check_policy_options(policy, config: RolloutConfig) -> None:
-    """ValueError unless ``policy`` was built as ``config`` asks (``chunk_samples``, ``noise_scale``, ``precision``)."""
+    """ValueError unless ``policy`` was built as ``config`` asks (:data:`POLICY_OPTIONS`)."""
     for name, wants in config.policy_options().items():
         has = getattr(policy, name, getattr(RolloutConfig, name))  # a policy without the option draws as the default
         if has != wants:

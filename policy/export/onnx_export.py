@@ -56,7 +56,7 @@ from tactilab.policy.export.graphs import CONDITIONS, DenoiserGraph, EncoderGrap
 from tactilab.policy.export.parity import PARITY_BATCH, PARITY_TOLERANCE, ParityCheck, policy_shape
 from tactilab.policy.model.presets import HEAD_SAMPLERS
 from tactilab.policy.runtime.manifest_format import format_fields
-from tactilab.policy.runtime.onnx_policy import step_coefficient_row
+from tactilab.policy.runtime.samplers import step_coefficient_row
 from tactilab.policy.runtime.sessions import MANIFEST_FILE, MANIFEST_FORMAT
 
 EXTRA_SAMPLERS = {"ddpm": (("ddpm", 30), ("ddim", 10)), "flow": (("flow", 1), ("flow", 2), ("flow", 4), ("flow", 10))}

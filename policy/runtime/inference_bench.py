@@ -18,6 +18,8 @@ threads per session:
   ``cpu_model``: the processor the absolute figures were measured on;
 - ``hz_by_chunk_samples``: the ``cpu`` preset's sampler with 1, 2, 3 and 4 chunks drawn per inference
   and averaged (``OnnxPolicy(chunk_samples=…)``: one batched denoiser run per step);
+  ``hz_by_chunk_samples_draw_threads_N`` / ``hz_int8_by_chunk_samples_draw_threads_N``: the same draws
+  sampled in N = ``threads`` groups at once (``OnnxPolicy(draw_threads=N)``, fp32 and int8);
 - ``thesis_hz_ddpm30`` / ``thesis_hz_ddim10``: the same for the ``thesis`` preset;
 - ``thread_plan``: the intra-op threads of each session under the ``threads`` budget (the
   condition / denoiser of the small ``cpu`` model get 1, see
@@ -178,6 +180,31 @@ def _r(v: float, nd: int = 3) -> float:
 
 
 FLOW_STEPS = (1, 2, 4, 10)
+
+
+def _parallel_draw_steps(export_dir: Path, threads: int, int8: bool) -> dict[str, Callable]:
+    """Timed steps of 2, 3 and 4 draws sampled in ``threads`` groups at once (fp32, and int8 if exported)."""
+    from tactilab.policy.runtime.onnx_policy import OnnxPolicy
+
+    steps = {}
+    for precision in ("fp32", "int8") if int8 else ("fp32",):
+        for k in CHUNK_SAMPLES[1:]:
+            rt = OnnxPolicy(export_dir, threads=threads, chunk_samples=k, precision=precision, draw_threads=threads)
+            steps[f"par-{precision}-{k}"] = runtime_step(rt)
+    return steps
+
+
+def _parallel_draw_figures(t: dict, threads: int, int8: bool) -> dict:
+    out = {
+        f"hz_by_chunk_samples_draw_threads_{threads}": {str(k): _r(1e3 / t[f"par-fp32-{k}"]["ms"], 2) for k in CHUNK_SAMPLES[1:]}
+    }
+    if int8:
+        out[f"hz_int8_by_chunk_samples_draw_threads_{threads}"] = {
+            str(k): _r(1e3 / t[f"par-int8-{k}"]["ms"], 2) for k in CHUNK_SAMPLES[1:]
+        }
+    return out
+
+
 """Euler step counts of the flow head timed by the bench (all exported by default)."""
 
 
@@ -235,6 +262,7 @@ def _bench_cpu_presets(root: Path, observations: list, threads: int, seed: int, 
         "int8": runtime_step(OnnxPolicy(cpu, threads=threads, precision="int8")),
         **{f"flow-{k}": runtime_step(OnnxPolicy(flow, threads=threads), sampler=f"flow-{k}") for k in FLOW_STEPS},
         **{f"draws-{k}": runtime_step(OnnxPolicy(cpu, threads=threads, chunk_samples=k)) for k in CHUNK_SAMPLES[1:]},
+        **_parallel_draw_steps(cpu, threads, int8=True),
     }
     torch_rt = {n: OnnxPolicy(cpu, threads=threads, cache_latents=False) for n in sorted({int(threads), 1})}
     for n, rt in torch_rt.items():
@@ -254,6 +282,7 @@ def _bench_cpu_presets(root: Path, observations: list, threads: int, seed: int, 
             "hz_by_chunk_samples": {
                 str(k): result["hz"] if k == 1 else _r(1e3 / t[f"draws-{k}"]["ms"], 2) for k in CHUNK_SAMPLES
             },
+            **_parallel_draw_figures(t, threads, int8=True),
             "flow_sampler": flow_default["key"],
             "flow_ms_per_step": _r(t[f"flow-{FLOW_STEPS[-1]}"]["ms_per_denoise_step"]),
             "flow_parity_fp32_max_abs_diff": max(v["max_abs_diff"] for v in flow_manifest["parity"]["fp32"].values()),
@@ -331,8 +360,9 @@ def _bench_thesis(root: Path, observations: list, threads: int, seed: int, expor
 
 def bench_export(export_dir: str | Path, repeats: int = 30, threads: int = 2, seed: int = 0) -> dict:
     """Hz at batch 1 of an existing export (e.g. a trained policy) for every sampler it has and
-    1, 2, 3, 4 averaged draws (``hz_by_chunk_samples``), observation in → chunk out, timed interleaved;
-    an export with int8 models (``tactilab export --int8``) adds ``hz_int8_by_chunk_samples``,
+    1, 2, 3, 4 averaged draws (``hz_by_chunk_samples``; sampled in ``threads`` groups at once:
+    ``hz_by_chunk_samples_draw_threads_N``), observation in → chunk out, timed interleaved;
+    an export with int8 models (``tactilab export --int8``) adds ``hz_int8_by_chunk_samples`` (and ``…_draw_threads_N``),
     ``ms_per_denoise_step_int8`` and ``parity_int8_max_abs_diff``. Needs no torch."""
     from tactilab.policy.runtime.onnx_policy import OnnxPolicy
 
@@ -346,6 +376,7 @@ def bench_export(export_dir: str | Path, repeats: int = 30, threads: int = 2, se
     if int8:  # the quantised condition + denoiser of `tactilab export --int8`, its own sampler
         for k in CHUNK_SAMPLES:
             draws[f"int8-{k}"] = runtime_step(OnnxPolicy(export_dir, threads=threads, chunk_samples=k, precision="int8"))
+    draws.update(_parallel_draw_steps(Path(export_dir), threads, int8))
     t = interleaved({**configs, **draws}, observations, block=5, warmup=3)
     default = probe.default_sampler
     int8_figures = (
@@ -369,6 +400,7 @@ def bench_export(export_dir: str | Path, repeats: int = 30, threads: int = 2, se
         "hz": _r(1e3 / t[default]["ms"], 2),
         "hz_by_sampler": {k: _r(1e3 / t[k]["ms"], 2) for k in configs},
         "hz_by_chunk_samples": {str(k): _r(1e3 / t[default if k == 1 else f"draws-{k}"]["ms"], 2) for k in CHUNK_SAMPLES},
+        **_parallel_draw_figures(t, threads, int8),
         "ms_encode": _r(t[default]["ms_encode"]),
         "ms_per_denoise_step": {k: _r(t[k]["ms_per_denoise_step"]) for k in configs},
         **int8_figures,

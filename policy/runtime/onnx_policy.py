@@ -36,7 +36,6 @@ to 1 so that onnxruntime folds the shape arithmetic.
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -47,6 +46,8 @@ import numpy as np
 
 from tactilab.policy.runtime.draws import MAX_CHUNK_SAMPLES, checked_chunk_samples, checked_draws
 from tactilab.policy.runtime.normalize import ImageNorm, LowDimNorm, canonicalize_quaternion, image_spec_from_dict
+from tactilab.policy.runtime.parallel_draws import DrawGroups, checked_draw_threads, predraw_step_noise
+from tactilab.policy.runtime.samplers import sample_chunk, step_coefficient_row
 from tactilab.policy.runtime.sessions import PRECISIONS, load_manifest, resolve_providers, session_options, thread_plan
 
 __all__ = [
@@ -113,6 +114,9 @@ class OnnxPolicy:
     ``noise_scale``·N(0, I) and a stochastic sampler's step noise is scaled alike (1: the trained
     prior; 0 with a deterministic sampler — DDIM, flow — runs the ODE from the prior's centre: one
     deterministic chunk per observation at one draw's cost; see :mod:`~tactilab.policy.runtime.draws`).
+    ``draw_threads``: with ``chunk_samples`` > 1, sample the draws in this many groups at once, each on
+    its own denoiser session and thread (:mod:`~tactilab.policy.runtime.parallel_draws`; 1: one
+    batched run). The same chunk to float rounding; faster where cores are free for it.
     """
 
     def __init__(
@@ -126,6 +130,7 @@ class OnnxPolicy:
         batch: int | None = 1,
         chunk_samples: int = 1,
         noise_scale: float = 1.0,
+        draw_threads: int = 1,
     ):
         import onnxruntime as ort
 
@@ -151,17 +156,24 @@ class OnnxPolicy:
 
         self.batch = None if batch is None else int(batch)
         self.chunk_samples, self.noise_scale = checked_draws(chunk_samples, noise_scale)
+        self.draw_threads = checked_draw_threads(draw_threads)
 
-        def session(name: str, part: str):
+        def session(name: str, part: str, draws: int | None = None):
             so = session_options(self.threads[part])
             if self.batch is not None and part != "encoder":
                 # a fixed batch makes every shape static: ORT folds the shape arithmetic (~10 % per step)
-                so.add_free_dimension_override_by_name("batch", self.batch * (self.chunk_samples if part == "denoiser" else 1))
+                rows = self.chunk_samples if draws is None else draws
+                so.add_free_dimension_override_by_name("batch", self.batch * (rows if part == "denoiser" else 1))
             return ort.InferenceSession(str(self.export_dir / name), so, providers=self.providers)
 
         self.encoders = {s: session(files["encoders"][s], "encoder") for s in self.sensors}
         self.condition_session = session(files["condition"], "condition")
         self.denoiser_session = session(files["denoiser"], "denoiser")
+        self._draw_groups = (
+            DrawGroups(lambda rows: session(files["denoiser"], "denoiser", rows), self.chunk_samples, self.draw_threads)
+            if self.draw_threads > 1 and self.chunk_samples > 1 and self.batch is not None
+            else None
+        )
         self.providers = list(self.denoiser_session.get_providers())  # what onnxruntime actually uses
         io = m["io"]
         self._enc_in = io["encoder"]["input"]
@@ -266,15 +278,15 @@ class OnnxPolicy:
         feeds[self._cond_inputs["ee_pose"]] = np.ascontiguousarray(ee_pose, np.float32)
         return self.condition_session.run([self._cond_out], feeds)[0]
 
-    def denoise(self, noisy: np.ndarray, timestep: int, memory: np.ndarray) -> np.ndarray:
-        """One ε prediction (B, T_p, 7) at train step ``timestep``."""
+    def denoise(self, noisy: np.ndarray, timestep: int, memory: np.ndarray, session=None) -> np.ndarray:
+        """One ε prediction (B, T_p, 7) at train step ``timestep`` (on ``session``, default the policy's denoiser)."""
         B = noisy.shape[0]
         feeds = {
             self._den_in["noisy"]: noisy,
             self._den_in["timestep"]: np.full((B,), int(timestep), dtype=np.int64),
             self._den_in["memory"]: memory,
         }
-        return self.denoiser_session.run([self._den_out], feeds)[0]
+        return (session or self.denoiser_session).run([self._den_out], feeds)[0]
 
     def sampler_table(self, sampler: str | tuple | None = None) -> tuple[str, dict]:
         """``(key, table)`` of an exported sampler: None (default), "ddim-10", ("ddpm", 30)."""
@@ -296,46 +308,28 @@ class OnnxPolicy:
         noise: np.ndarray | None = None,
         step_noise: np.ndarray | None = None,
         rng: np.random.Generator | int | None = None,
+        session=None,
     ) -> tuple[np.ndarray, str, int]:
         """Normalised chunk (B, T_p, 7) from ``memory_obs``: x from ``noise`` (B, T_p, 7) or
         ``noise_scale``·N(0, I) drawn from ``rng``; stochastic steps (DDPM, DDIM η > 0) use
-        ``step_noise`` (K, B, T_p, 7) row i at step i, or ``noise_scale``·N(0, I) from ``rng``."""
+        ``step_noise`` (K, B, T_p, 7) row i at step i, or ``noise_scale``·N(0, I) from ``rng``;
+        ``session``: the denoiser session to run (default the policy's)."""
         key, table = self.sampler_table(sampler)
-        B = memory.shape[0]
-        shape = (B, self.pred_horizon, self.action_dim)
+        shape = (memory.shape[0], self.pred_horizon, self.action_dim)
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         x = self._draw(gen, shape) if noise is None else np.asarray(noise, np.float32).reshape(shape)
-        if table["kind"] == "flow":
-            return self._run_flow(memory, table, x), key, len(table["coefficients"])
-        ddpm = table["kind"] == "ddpm"
-        clip = self.clip_sample
-        for i, c in enumerate(table["coefficients"]):
-            eps = self.denoise(x, c["t"], memory)
-            sa, s1a = c["sqrt_ab_t"], c["sqrt_one_minus_ab_t"]
-            x0 = (x - s1a * eps) / sa
-            if clip:
-                np.clip(x0, -1.0, 1.0, out=x0)
-            if ddpm:
-                x = c["c_x0"] * x0 + c["c_xt"] * x
-            else:
-                x = c["c_x0"] * x0 + c["c_eps"] * eps
-            if c["sigma"] > 0.0:
-                z = self._draw(gen, shape) if step_noise is None else np.asarray(step_noise[i], np.float32).reshape(shape)
-                x = x + c["sigma"] * z
-            x = x.astype(np.float32, copy=False)
-        return x, key, len(table["coefficients"])
+
+        def noise_of_step(i: int) -> np.ndarray:
+            return self._draw(gen, shape) if step_noise is None else np.asarray(step_noise[i], np.float32).reshape(shape)
+
+        chunk = sample_chunk(lambda xt, t: self.denoise(xt, t, memory, session), table, x, self.clip_sample, noise_of_step)
+        return chunk, key, len(table["coefficients"])
 
     def _draw(self, gen: np.random.Generator, shape: tuple) -> np.ndarray:
         if self.noise_scale == 0.0:
             return np.zeros(shape, np.float32)
         z = gen.standard_normal(shape, dtype=np.float32)
         return z if self.noise_scale == 1.0 else (z * np.float32(self.noise_scale))
-
-    def _run_flow(self, memory: np.ndarray, table: dict, x: np.ndarray) -> np.ndarray:
-        """Euler steps of the flow head: x += dt · v per step, clipped after the last (``clip_sample``)."""
-        for c in table["coefficients"]:
-            x = (x + c["dt"] * self.denoise(x, c["t"], memory)).astype(np.float32, copy=False)
-        return np.clip(x, -1.0, 1.0) if self.clip_sample else x
 
     def sample_normalized(
         self,
@@ -417,7 +411,10 @@ class OnnxPolicy:
             noise = np.asarray(noise, np.float32).reshape(draws, self.pred_horizon, self.action_dim)
         if step_noise is not None:
             step_noise = np.asarray(step_noise, np.float32).reshape(-1, draws, self.pred_horizon, self.action_dim)
-        chunk, key, steps = self.run_sampler(memory, sampler, noise, step_noise, rng)
+        if self._draw_groups is not None:
+            chunk, key, steps = self._run_parallel_draws(memory, sampler, noise, step_noise, rng)
+        else:
+            chunk, key, steps = self.run_sampler(memory, sampler, noise, step_noise, rng)
         if draws > 1:
             chunk = chunk.mean(axis=0, keepdims=True)
         t3 = time.perf_counter()
@@ -433,19 +430,31 @@ class OnnxPolicy:
         }
         return InferenceResult(actions, chunk[0], latents, timing, key, steps, encoded)
 
+    def _run_parallel_draws(self, memory, sampler, noise, step_noise, rng) -> tuple[np.ndarray, str, int]:
+        """:meth:`run_sampler` over the draw groups at once, the noise drawn up front as the batched run draws it."""
+        key, table = self.sampler_table(sampler)
+        coeffs = table["coefficients"]
+        shape = (memory.shape[0], self.pred_horizon, self.action_dim)
+        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        sigmas = [float(c.get("sigma", 0.0)) for c in coeffs]
+        if noise is None:
+            noise = self._draw(gen, shape)
+        if step_noise is None:
+            step_noise = predraw_step_noise(lambda sh: self._draw(gen, sh), shape, sigmas)
+
+        def run_group(session, rows: slice) -> np.ndarray:
+            part_steps = None if step_noise is None else step_noise[:, rows]
+            return self.run_sampler(memory[rows], key, noise[rows], part_steps, session=session)[0]
+
+        return self._draw_groups.run(run_group), key, len(coeffs)
+
+    def close(self) -> None:
+        """Stop the parallel draws' worker threads (nothing else holds resources beyond the sessions)."""
+        if self._draw_groups is not None:
+            self._draw_groups.close()
+
     def __repr__(self) -> str:  # pragma: no cover - cosmetic
         return (
             f"OnnxPolicy({str(self.export_dir)!r}, sensors={self.sensors}, preset={self.manifest['preset']['name']!r}, "
             f"sampler={self.default_sampler!r}, precision={self.precision!r}, providers={self.providers})"
         )
-
-
-def step_coefficient_row(t: int, prev_t: int, coeffs: Mapping[str, float]) -> dict:
-    """A scheduler.json row (used by the exporter): the step's scalars plus, for a diffusion
-    sampler, √ᾱ_t and √(1−ᾱ_t) (a flow step has ``dt`` and ``last`` only)."""
-    row = {"t": int(t), "prev_t": int(prev_t)}
-    if "ab_t" in coeffs:
-        ab = float(coeffs["ab_t"])
-        row.update(sqrt_ab_t=math.sqrt(ab), sqrt_one_minus_ab_t=math.sqrt(1.0 - ab))
-    row.update({k: float(v) for k, v in coeffs.items()})
-    return row

@@ -21,7 +21,17 @@ from tactilab.policy.runtime.onnx_policy import InferenceResult, OnnxPolicy
 MAX_MEMBERS = 8
 """Most exports one ensemble holds (each is a full inference per step)."""
 
-_SAME = ("sensors", "f_ds_hz", "frame_windows", "obs_horizon", "action_horizon", "chunk_samples", "noise_scale", "precision")
+_SAME = (
+    "sensors",
+    "f_ds_hz",
+    "frame_windows",
+    "obs_horizon",
+    "action_horizon",
+    "chunk_samples",
+    "noise_scale",
+    "precision",
+    "draw_threads",
+)
 
 
 class PolicyEnsemble:
