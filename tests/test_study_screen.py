@@ -54,6 +54,7 @@ def test_screen_options_are_checked_before_anything_runs():
         chunk_samples=None,
         noise_scale=None,
         precision=None,
+        draw_threads=None,
         screen_candidates=2,
         screen_epochs=None,
         eval_every=12,

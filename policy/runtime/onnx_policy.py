@@ -132,8 +132,6 @@ class OnnxPolicy:
         noise_scale: float = 1.0,
         draw_threads: int = 1,
     ):
-        import onnxruntime as ort
-
         self.export_dir = Path(export_dir)
         self.manifest = m = load_manifest(self.export_dir)
         if precision not in PRECISIONS:
@@ -158,23 +156,7 @@ class OnnxPolicy:
         self.chunk_samples, self.noise_scale = checked_draws(chunk_samples, noise_scale)
         self.draw_threads = checked_draw_threads(draw_threads)
 
-        def session(name: str, part: str, draws: int | None = None):
-            so = session_options(self.threads[part])
-            if self.batch is not None and part != "encoder":
-                # a fixed batch makes every shape static: ORT folds the shape arithmetic (~10 % per step)
-                rows = self.chunk_samples if draws is None else draws
-                so.add_free_dimension_override_by_name("batch", self.batch * (rows if part == "denoiser" else 1))
-            return ort.InferenceSession(str(self.export_dir / name), so, providers=self.providers)
-
-        self.encoders = {s: session(files["encoders"][s], "encoder") for s in self.sensors}
-        self.condition_session = session(files["condition"], "condition")
-        self.denoiser_session = session(files["denoiser"], "denoiser")
-        self._draw_groups = (
-            DrawGroups(lambda rows: session(files["denoiser"], "denoiser", rows), self.chunk_samples, self.draw_threads)
-            if self.draw_threads > 1 and self.chunk_samples > 1 and self.batch is not None
-            else None
-        )
-        self.providers = list(self.denoiser_session.get_providers())  # what onnxruntime actually uses
+        self._open_sessions(files)
         io = m["io"]
         self._enc_in = io["encoder"]["input"]
         self._enc_out = io["encoder"]["output"]
@@ -206,6 +188,29 @@ class OnnxPolicy:
         self._fifo: deque[_Entry] = deque(maxlen=self.obs_horizon)
         self._last_observe_ms = 0.0
         self.encoder_calls = 0
+
+    def _open_sessions(self, files: Mapping) -> None:
+        """The encoder, condition and denoiser sessions of ``files`` (one precision's models), and the
+        parallel draws' denoisers when ``draw_threads`` > 1."""
+        import onnxruntime as ort
+
+        def session(name: str, part: str, draws: int | None = None):
+            so = session_options(self.threads[part])
+            if self.batch is not None and part != "encoder":
+                # a fixed batch makes every shape static: ORT folds the shape arithmetic (~10 % per step)
+                rows = self.chunk_samples if draws is None else draws
+                so.add_free_dimension_override_by_name("batch", self.batch * (rows if part == "denoiser" else 1))
+            return ort.InferenceSession(str(self.export_dir / name), so, providers=self.providers)
+
+        self.encoders = {s: session(files["encoders"][s], "encoder") for s in self.sensors}
+        self.condition_session = session(files["condition"], "condition")
+        self.denoiser_session = session(files["denoiser"], "denoiser")
+        self._draw_groups = (
+            DrawGroups(lambda rows: session(files["denoiser"], "denoiser", rows), self.chunk_samples, self.draw_threads)
+            if self.draw_threads > 1 and self.chunk_samples > 1 and self.batch is not None
+            else None
+        )
+        self.providers = list(self.denoiser_session.get_providers())  # what onnxruntime actually uses
 
     # --- observation FIFO ---------------------------------------------------------
     def reset(self) -> None:
