@@ -32,39 +32,43 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="only the JSON line on stdout")
 
 
+_DRAW_OPTIONS = (
+    # flag, type, metavar, default, help before the default, the default's own words
+    ("--chunk-samples", int, "K", 1, "every inference draws K chunks and follows their mean (1–64", "1: one draw"),
+    (
+        "--noise-scale",
+        float,
+        "S",
+        1.0,
+        "scale of the sampler's noise, 0 to 4 (0: the deterministic chunk from the noise prior's centre, at one draw's cost",
+        "1",
+    ),
+    (
+        "--draw-threads",
+        int,
+        "N",
+        1,
+        "sample the K draws in N groups at once, each on its own thread (1–8; fp32: the same chunks, faster where "
+        "cores are free; int8: each group quantises its own activations",
+        "1: one batched run",
+    ),
+)
+
+
 def add_draw_arguments(parser: argparse.ArgumentParser, default_note: str | None = None) -> None:
     """``--chunk-samples K``, ``--noise-scale S``, ``--draw-threads N``: how every trial's inference draws its chunk.
 
-    ``default_note`` None: defaults 1 and 1.0; otherwise both default to None (keep what the caller
+    ``default_note`` None: defaults 1, 1.0 and 1; otherwise all default to None (keep what the caller
     already has, e.g. a study plan's rollout options) and the note is added to each help text."""
     keep = default_note is not None
-    parser.add_argument(
-        "--chunk-samples",
-        type=int,
-        default=None if keep else 1,
-        metavar="K",
-        help="every inference draws K chunks and follows their mean (1–64; default "
-        + (default_note if keep else "1: one draw")
-        + ")",
-    )
-    parser.add_argument(
-        "--noise-scale",
-        type=float,
-        default=None if keep else 1.0,
-        metavar="S",
-        help="scale of the sampler's noise, 0 to 4 (0: the deterministic chunk from the noise prior's centre, "
-        "at one draw's cost; default " + (default_note if keep else "1") + ")",
-    )
-    parser.add_argument(
-        "--draw-threads",
-        type=int,
-        default=None if keep else 1,
-        metavar="N",
-        help="sample the K draws in N groups at once, each on its own thread (1–8; fp32: the same chunks, faster "
-        "where cores are free; int8: each group quantises its own activations; default "
-        + (default_note if keep else "1: one batched run")
-        + ")",
-    )
+    for flag, kind, metavar, default, text, default_words in _DRAW_OPTIONS:
+        parser.add_argument(
+            flag,
+            type=kind,
+            default=None if keep else default,
+            metavar=metavar,
+            help=f"{text}; default {default_note if keep else default_words})",
+        )
 
 
 def add_precision_argument(parser: argparse.ArgumentParser, default_note: str | None = None) -> None:
