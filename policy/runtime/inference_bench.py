@@ -180,6 +180,7 @@ def _r(v: float, nd: int = 3) -> float:
 
 
 FLOW_STEPS = (1, 2, 4, 10)
+"""Euler step counts of the flow head timed by the bench (all exported by default)."""
 
 
 def _parallel_draw_steps(export_dir: Path, threads: int, int8: bool) -> dict[str, Callable]:
@@ -195,6 +196,7 @@ def _parallel_draw_steps(export_dir: Path, threads: int, int8: bool) -> dict[str
 
 
 def _parallel_draw_figures(t: dict, threads: int, int8: bool) -> dict:
+    """``hz_by_chunk_samples_draw_threads_N`` (and the int8 one) from the timings of :func:`_parallel_draw_steps`."""
     out = {
         f"hz_by_chunk_samples_draw_threads_{threads}": {str(k): _r(1e3 / t[f"par-fp32-{k}"]["ms"], 2) for k in CHUNK_SAMPLES[1:]}
     }
@@ -203,9 +205,6 @@ def _parallel_draw_figures(t: dict, threads: int, int8: bool) -> dict:
             str(k): _r(1e3 / t[f"par-int8-{k}"]["ms"], 2) for k in CHUNK_SAMPLES[1:]
         }
     return out
-
-
-"""Euler step counts of the flow head timed by the bench (all exported by default)."""
 
 
 def bench_inference(

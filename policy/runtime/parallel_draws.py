@@ -7,7 +7,7 @@ step wakes the second thread: the int8 ``cpu`` denoiser at K = 4 took 9.8 ms per
 intra-op threads against 9.2 ms with one). Splitting the draws into N groups, each sampled on its
 own session in its own thread, parallelises at the level of a whole sampler run instead: one
 hand-off per inference, not per op (the same denoiser, K = 4 in two groups of 2: 5.8 ms; measured
-on a 2-core AMD EPYC, docs/results.md "Parallel draws").
+on a 2-core AMD EPYC, docs/results.md "Faster draws: a narrower denoiser, and the draws in parallel").
 
 The noise of every draw is drawn up front in the order the batched sampler draws it (initial x,
 then each stochastic step's noise), so both paths see the same random numbers; the chunks agree to
@@ -58,9 +58,6 @@ class DrawGroups:
         self._pool = (
             ThreadPoolExecutor(len(self.ranges) - 1, thread_name_prefix="tactilab-draws") if len(self.ranges) > 1 else None
         )
-
-    def __len__(self) -> int:
-        return len(self.ranges)
 
     def run(self, run_group: Callable[[object, slice], np.ndarray]) -> np.ndarray:
         """``run_group(session, rows)`` for every group at once; their chunks stacked in row order."""
