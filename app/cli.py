@@ -157,7 +157,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.what == "train":
         from tactilab.policy.train.train_bench import bench_train
 
-        result = bench_train(preset="cpu", compare=("cpu-flow", "cpu-light-flow", "cpu-fast"))
+        result = bench_train(preset="cpu", compare=("cpu-flow", "cpu-light-flow", "cpu-fast"), kernels=("onednn",))
     elif args.what == "api":
         from tactilab.app.api_bench import bench_api
 

@@ -69,8 +69,11 @@ def plan_from_args(args: argparse.Namespace):
             changes[field] = getattr(args, field)
     if args.no_latency_eval:
         changes["latency_eval"] = False
-    if args.eval_every is not None:
-        changes["train_options"] = {**plan.train_options, "eval_every_epochs": args.eval_every}
+    train_options = {
+        k: v for k, v in (("eval_every_epochs", args.eval_every), ("cpu_kernels", args.cpu_kernels)) if v is not None
+    }
+    if train_options:
+        changes["train_options"] = {**plan.train_options, **train_options}
     for key, value in changes.items():  # one at a time, as each replace validates the plan
         plan = dataclasses.replace(plan, **{key: value})
     return plan
@@ -196,6 +199,12 @@ def add_study_commands(sub) -> None:
         default=None,
         metavar="N",
         help="evaluate sampled actions every N training epochs (default 1; the last epoch always)",
+    )
+    study.add_argument(
+        "--cpu-kernels",
+        choices=["default", "onednn"],
+        default=None,
+        help="CPU kernels of every training step (see `tactilab train --help`; default torch's)",
     )
     study.add_argument(
         "--preset",

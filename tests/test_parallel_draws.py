@@ -65,6 +65,12 @@ def test_parallel_draws_give_the_batched_chunk(main_export, sampler):
         batched.infer(noise=z[0], step_noise=z[1:], sampler="ddpm-30").actions_normalized,
         atol=1e-5,
     )
+    assert parallel._denoiser_session is None  # infer() ran the groups' sessions only
+    latents = parallel.infer(rng=0).latents
+    pose = np.stack([e.pose for e in parallel._fifo])[None]
+    memory = np.repeat(parallel.condition({s: v[None] for s, v in latents.items()}, pose), 3, axis=0)
+    lazily = parallel.run_sampler(memory, sampler, rng=5)[0]  # opens the full-batch session now
+    np.testing.assert_allclose(lazily, batched.run_sampler(memory, sampler, rng=5)[0], atol=1e-5)
     parallel.close()
 
 

@@ -190,6 +190,8 @@ def test_metrics_status_and_checkpoint_are_written_every_epoch(uninterrupted):
     assert runlog.read_status(run_dir)["state"] == "finished"
     cfg = json.loads((run_dir / "config.json").read_text())
     assert cfg["preset"]["d_model"] == 32 and cfg["train_config"]["dataset"] == "tiny"
+    # what the products computed in, measured by the run itself (fp32 on torch's default kernels)
+    assert cfg["cpu_kernels"]["mode"] == "default" and 0 <= cfg["cpu_kernels"]["matmul_probe_rel_err"] < 1e-5
     assert json.loads((run_dir / "normalizers.json").read_text())["lowdim"]["action"]["kind"] == "minmax"
 
 
@@ -385,13 +387,24 @@ def test_bench_train_reports_samples_per_s():
     tiny = get_preset("cpu").replace(**TINY, batch_size=8)
     light = tiny.replace(name="tiny-light-flow", encoder="light", head="flow")
     r = bench_train(
-        tiny, steps=2, warmup_steps=1, sensors=("evetac",), n_episodes=1, episode_s=2.0, num_threads=1, compare=(light,)
+        tiny,
+        steps=2,
+        warmup_steps=1,
+        sensors=("evetac",),
+        n_episodes=1,
+        episode_s=2.0,
+        num_threads=1,
+        compare=(light,),
+        kernels=("onednn",),
     )
     assert r["samples_per_s"] > 0 and r["batch_size"] == 8 and r["sensors"] == ["evetac"]
     assert 0.0 <= r["fetch_share"] <= 1.0 and r["steps"] == 2
     other = r["presets"]["tiny-light-flow"]  # timed in the same run, interleaved
     assert other["head"] == "flow" and other["encoder"] == "light" and other["steps"] == 2
     assert r["speedup"]["tiny-light-flow"] == round(other["samples_per_s"] / r["samples_per_s"], 2)
+    onednn = r["kernels"]["onednn"]  # the same preset on the other kernels, interleaved too
+    assert onednn["preset"] == r["preset"] and onednn["cpu_kernels"] == "onednn" and r["cpu_kernels"] == "default"
+    assert r["speedup_kernels"]["onednn"] == round(onednn["samples_per_s"] / r["samples_per_s"], 2)
 
 
 def test_cpu_threads_turns_onednn_off_on_one_thread_and_restores_both():

@@ -20,7 +20,7 @@ runs the same machinery in about two minutes (tests).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 from tactilab.backend.demos.collection import PLANS as COLLECTION_PLANS
 from tactilab.policy.model.presets import get_preset
@@ -102,6 +102,13 @@ class StudyPlan:
         if self.screen_candidates > 1 and self.train_max_steps is None and self.screen_epochs >= epochs:
             raise ValueError(f"screen_epochs ({self.screen_epochs}) must be below the training epochs ({epochs})")
         from tactilab.backend.trials.rollout import RolloutConfig
+        from tactilab.policy.train.config import TrainConfig
+        from tactilab.policy.train.cpu_kernels import check_cpu_kernels
+
+        unknown = sorted(set(self.train_options) - {f.name for f in fields(TrainConfig)})
+        if unknown:
+            raise ValueError(f"train_options: unknown TrainConfig field(s) {unknown}")
+        check_cpu_kernels(self.train_options.get("cpu_kernels", "default"))
 
         try:
             RolloutConfig(**self.rollout_options)

@@ -204,13 +204,23 @@ class OnnxPolicy:
 
         self.encoders = {s: session(files["encoders"][s], "encoder") for s in self.sensors}
         self.condition_session = session(files["condition"], "condition")
-        self.denoiser_session = session(files["denoiser"], "denoiser")
         self._draw_groups = (
             DrawGroups(lambda rows: session(files["denoiser"], "denoiser", rows), self.chunk_samples, self.draw_threads)
             if self.draw_threads > 1 and self.chunk_samples > 1 and self.batch is not None
             else None
         )
-        self.providers = list(self.denoiser_session.get_providers())  # what onnxruntime actually uses
+        self._open_denoiser = lambda: session(files["denoiser"], "denoiser")
+        # with the draws in groups, infer() runs only the groups' sessions: the full-batch one waits for a caller
+        self._denoiser_session = self._open_denoiser() if self._draw_groups is None else None
+        self.providers = list(self.condition_session.get_providers())  # what onnxruntime actually uses
+
+    @property
+    def denoiser_session(self):
+        """The denoiser at the full draw batch (:meth:`run_sampler`'s default session), opened on first use
+        when the draws run in groups."""
+        if self._denoiser_session is None:
+            self._denoiser_session = self._open_denoiser()
+        return self._denoiser_session
 
     # --- observation FIFO ---------------------------------------------------------
     def reset(self) -> None:
@@ -319,9 +329,7 @@ class OnnxPolicy:
         ``noise_scale``·N(0, I) drawn from ``rng``; stochastic steps (DDPM, DDIM η > 0) use
         ``step_noise`` (K, B, T_p, 7) row i at step i, or ``noise_scale``·N(0, I) from ``rng``;
         ``session``: the denoiser session to run (default the policy's)."""
-        key, table = self.sampler_table(sampler)
-        shape = (memory.shape[0], self.pred_horizon, self.action_dim)
-        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        key, table, shape, gen = self._sampling_setup(memory, sampler, rng)
         x = self._draw(gen, shape) if noise is None else np.asarray(noise, np.float32).reshape(shape)
 
         def noise_of_step(i: int) -> np.ndarray:
@@ -329,6 +337,14 @@ class OnnxPolicy:
 
         chunk = sample_chunk(lambda xt, t: self.denoise(xt, t, memory, session), table, x, self.clip_sample, noise_of_step)
         return chunk, key, len(table["coefficients"])
+
+    def _sampling_setup(self, memory: np.ndarray, sampler, rng) -> tuple[str, dict, tuple, np.random.Generator]:
+        """What every sampler run starts from: the sampler's key and table, the chunk shape of ``memory``'s
+        batch, and the noise generator of ``rng`` (a Generator, a seed or None)."""
+        key, table = self.sampler_table(sampler)
+        shape = (memory.shape[0], self.pred_horizon, self.action_dim)
+        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        return key, table, shape, gen
 
     def _draw(self, gen: np.random.Generator, shape: tuple) -> np.ndarray:
         if self.noise_scale == 0.0:
@@ -437,10 +453,8 @@ class OnnxPolicy:
 
     def _run_parallel_draws(self, memory, sampler, noise, step_noise, rng) -> tuple[np.ndarray, str, int]:
         """:meth:`run_sampler` over the draw groups at once, the noise drawn up front as the batched run draws it."""
-        key, table = self.sampler_table(sampler)
+        key, table, shape, gen = self._sampling_setup(memory, sampler, rng)
         coeffs = table["coefficients"]
-        shape = (memory.shape[0], self.pred_horizon, self.action_dim)
-        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         sigmas = [float(c.get("sigma", 0.0)) for c in coeffs]
         if noise is None:
             noise = self._draw(gen, shape)

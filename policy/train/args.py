@@ -137,6 +137,13 @@ def _add_runtime_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--threads", type=positive_int, default=None, help="torch CPU threads (default: usable cores / local processes)"
     )
+    parser.add_argument(
+        "--cpu-kernels",
+        choices=["default", "onednn"],
+        default=None,
+        help="CPU kernels of the training step: torch's default, or oneDNN matrix products and plain attention "
+        "(1.2x faster steps on the lab's AMD EPYC; the run's config.json records the product's measured precision)",
+    )
     parser.add_argument("--data-dir", default=None, help="data folder (default ./data or $TACTILAB_DATA_DIR)")
     parser.add_argument("--database-url", default=None, help="SQLAlchemy URL (default SQLite in the data folder)")
     parser.add_argument("--json", action="store_true", help="only the JSON line on stdout")
@@ -165,6 +172,7 @@ def config_from_args(args: argparse.Namespace):
         "device": args.device,
         "num_workers": args.num_workers,
         "num_threads": args.threads,
+        "cpu_kernels": args.cpu_kernels,
     }
     if args.resume:
         for name in (

@@ -54,6 +54,9 @@ class TrainConfig:
     device: str = "auto"
     num_workers: int = 0
     num_threads: int | None = None
+    cpu_kernels: str = "default"
+    """CPU kernels of the training step: ``"default"`` (torch's) or ``"onednn"`` (fp32 matrix products
+    through oneDNN, attention in its plain form; :mod:`~tactilab.policy.train.cpu_kernels`)."""
     action_field: str = "target_pose"
     relative_actions: bool = False
     """Action positions relative to the current EE position (see ``SequenceConfig.relative_position``)."""
@@ -89,6 +92,9 @@ class TrainConfig:
             raise ValueError(f"eval_every_epochs must be an integer >= 1, got {self.eval_every_epochs!r}")
         if self.num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        from tactilab.policy.train.cpu_kernels import check_cpu_kernels
+
+        check_cpu_kernels(self.cpu_kernels)
         if self.split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
         from tactilab.policy.data.sequence_dataset import ACTION_FIELDS

@@ -12,7 +12,8 @@ of the time spent getting batches. ``epoch_s_thesis_train`` / ``train_min_thesis
 split (``thesis_train_samples`` samples) and the preset's epochs. ``tactilab bench train`` times the
 ``cpu`` preset and, interleaved in the same run, ``cpu-flow``, ``cpu-light-flow`` and ``cpu-fast`` (the flow
 head, then also the light modality stems; the fast recipe's batch of 32): ``presets`` and ``speedup``
-(samples per second; ``train_min_thesis`` is the time of each preset's own epochs).
+(samples per second; ``train_min_thesis`` is the time of each preset's own epochs), and ``cpu`` on
+oneDNN's kernels (``TrainConfig.cpu_kernels`` "onednn"): ``kernels`` and ``speedup_kernels``.
 
 Run: ``python -m tactilab.policy.train.train_bench --json``.
 """
@@ -41,7 +42,9 @@ def _endless(loader):
 class _PresetBench:
     """One preset's training step on the synthetic dataset, ready to be timed."""
 
-    def __init__(self, preset, sensors, batch_size, n_episodes: int, episode_s: float, device: str, seed: int):
+    def __init__(
+        self, preset, sensors, batch_size, n_episodes: int, episode_s: float, device: str, seed: int, kernels: str = "default"
+    ):
         from tactilab.policy.data.loader_bench import _LazyEpisodes
         from tactilab.policy.data.sequence_dataset import SequenceConfig, SequenceDataset, make_loader
         from tactilab.policy.model.policy import DiffusionPolicy
@@ -71,28 +74,31 @@ class _PresetBench:
         loader = make_loader(self.ds, batch_size=self.bs, shuffle=True, seed=seed, drop_last=True)
         self._batches = _endless(loader)
         self.bf16 = self.dev.type == "cuda"
+        self.kernels = kernels if self.dev.type == "cpu" else "default"
         self.step_s: list[float] = []
         self.fetch_s = 0.0
 
     def step(self, timed: bool = True) -> None:
         """One full training step (fetch, loss, backward, clip, AdamW, LR, EMA); recorded when ``timed``."""
+        from tactilab.policy.train.cpu_kernels import cpu_kernels
         from tactilab.policy.train.steps import train_step
 
         ts = time.perf_counter()
         batch = {k: v.to(self.dev) for k, v in next(self._batches).items()}
         fetch = time.perf_counter() - ts
-        train_step(
-            self.loss_module,
-            batch,
-            self.gen,
-            self.opt,
-            self.sched,
-            self.ema,
-            self.policy,
-            self.params,
-            self.preset.grad_clip_norm,
-            self.bf16,
-        )
+        with cpu_kernels(self.kernels):
+            train_step(
+                self.loss_module,
+                batch,
+                self.gen,
+                self.opt,
+                self.sched,
+                self.ema,
+                self.policy,
+                self.params,
+                self.preset.grad_clip_norm,
+                self.bf16,
+            )
         if self.bf16:
             torch.cuda.synchronize()
         if timed:
@@ -112,6 +118,7 @@ class _PresetBench:
             "preset": p.name,
             "head": p.head,
             "encoder": p.encoder,
+            "cpu_kernels": self.kernels,
             "sensors": list(self.sensors),
             "batch_size": self.bs,
             "steps": steps,
@@ -141,6 +148,7 @@ def bench_train(
     seed: int = 0,
     compare: tuple = (),
     block: int = 2,
+    kernels: tuple[str, ...] = (),
 ) -> dict:
     """Training samples per second of ``preset`` (a name or a ``PolicyPreset``; see the module docstring).
 
@@ -152,6 +160,7 @@ def bench_train(
 
     with cpu_threads(num_threads):
         benches = [_PresetBench(p, sensors, batch_size, n_episodes, episode_s, device, seed) for p in (preset, *compare)]
+        benches += [_PresetBench(preset, sensors, batch_size, n_episodes, episode_s, device, seed, mode) for mode in kernels]
         for b in benches:
             for _ in range(warmup_steps):
                 b.step(timed=False)
@@ -160,6 +169,10 @@ def bench_train(
                 for _ in range(min(block, steps - start)):
                     b.step()
         base, *others = [b.figures(num_threads) for b in benches]
+    by_kernels, others = others[len(compare) :], others[: len(compare)]
+    if by_kernels:
+        base["kernels"] = {f["cpu_kernels"]: f for f in by_kernels}
+        base["speedup_kernels"] = {f["cpu_kernels"]: round(f["samples_per_s"] / base["samples_per_s"], 2) for f in by_kernels}
     if others:
         base["presets"] = {get_preset(p).name: f for p, f in zip(compare, others)}
         base["speedup"] = {f["preset"]: round(f["samples_per_s"] / base["samples_per_s"], 2) for f in others}
@@ -172,13 +185,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--compare", default="cpu-flow,cpu-light-flow,cpu-fast", help="presets timed beside --preset (comma-separated)"
     )
+    ap.add_argument("--kernels", default="onednn", help="CPU kernel modes of --preset timed beside it (comma-separated)")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     a = ap.parse_args(argv)
     r = bench_train(
-        a.preset, steps=a.steps, num_threads=a.threads, device=a.device, compare=tuple(x for x in a.compare.split(",") if x)
+        a.preset,
+        steps=a.steps,
+        num_threads=a.threads,
+        device=a.device,
+        compare=tuple(x for x in a.compare.split(",") if x),
+        kernels=tuple(x for x in a.kernels.split(",") if x),
     )
     if not a.json:
         print(

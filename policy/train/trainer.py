@@ -45,6 +45,7 @@ import torch
 from tactilab.policy.data.recorded import RecordedDemo
 from tactilab.policy.train import runlog
 from tactilab.policy.train.config import TrainConfig
+from tactilab.policy.train.cpu_kernels import cpu_kernels
 from tactilab.policy.train.cpu_threads import cpu_threads, usable_cores
 from tactilab.policy.train.distributed import DistContext, derive_seed, gather
 from tactilab.policy.train.steps import TrainingCancelled, image_specs_for, open_datasets, resolve_device, train_step
@@ -105,7 +106,8 @@ def train(
         threads = nullcontext()
     else:
         threads = cpu_threads(config.num_threads or max(1, usable_cores() // max(dist.local_world_size, 1)))
-    with threads:
+    kernels = cpu_kernels(config.cpu_kernels if device.type == "cpu" else "default")
+    with threads, kernels:
         return _train_in_run_dir(config, preset, device, progress, resume, should_stop, dist, demos, until_epoch)
 
 

@@ -165,6 +165,8 @@ class TrainingRun:
 
     # --- bookkeeping ---------------------------------------------------------------------
     def write_config(self) -> None:
+        from tactilab.policy.train.cpu_kernels import matmul_probe_rel_err
+
         """``config.json`` + ``normalizers.json`` of the run, and the ``start`` event."""
         config, dist = self.config, self.dist
         payload = {
@@ -185,6 +187,9 @@ class TrainingRun:
             "world_size": dist.world_size,
             "device": str(self.device),
             "autocast": "bf16" if self.use_cuda else None,
+            "cpu_kernels": None
+            if self.use_cuda
+            else {"mode": config.cpu_kernels, "matmul_probe_rel_err": matmul_probe_rel_err()},
             "notes": self.notes,
             "parameters": sum(p.numel() for p in self.policy.parameters()),
         }
