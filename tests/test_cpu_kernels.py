@@ -8,21 +8,10 @@ import dataclasses
 
 import pytest
 import torch
+from helpers.tiny_preset import TINY_NETWORK
 
 from tactilab.policy.train.cpu_kernels import CPU_KERNELS, cpu_kernels, matmul_probe_rel_err
 from tactilab.policy.train.cpu_threads import cpu_threads
-
-TINY = {
-    "encoder_width": 4,
-    "image_scale": 0.25,
-    "latent_dim": 16,
-    "n_layers": 1,
-    "d_model": 32,
-    "n_heads": 2,
-    "ffn_mult": 2,
-    "train_timesteps": 20,
-    "inference_steps": 4,
-}
 
 
 def _settings() -> tuple:
@@ -41,7 +30,7 @@ def test_onednn_kernels_give_the_default_loss_and_gradients_and_restore_the_sett
     from tactilab.policy.model.presets import get_preset
     from tactilab.policy.train.train_bench import _PresetBench
 
-    tiny = get_preset("cpu").replace(**TINY)
+    tiny = get_preset("cpu").replace(**TINY_NETWORK)
     before = _settings()
     with cpu_threads(2):
         bench = _PresetBench(tiny, ("realsense", "evetac"), 8, 1, 2.0, "cpu", 0)

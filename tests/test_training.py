@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers.tiny_preset import TINY_NETWORK
 
 from tactilab.app.cli_train import main as cli_train_main
 from tactilab.backend.demos.collection import collect
@@ -38,19 +39,7 @@ from tactilab.policy.train.evaluation import (
 from tactilab.policy.train.optim import EMA, cosine_with_warmup
 from tactilab.policy.train.trainer import TrainConfig, derive_seed, open_datasets, train
 
-TINY = {
-    "encoder_width": 4,
-    "image_scale": 0.25,
-    "latent_dim": 16,
-    "n_layers": 1,
-    "d_model": 32,
-    "n_heads": 2,
-    "ffn_mult": 2,
-    "train_timesteps": 20,
-    "inference_steps": 4,
-    "warmup_steps": 2,
-    "lr": 1e-3,
-}
+TINY = {**TINY_NETWORK, "warmup_steps": 2, "lr": 1e-3}
 EPOCHS = 5
 BATCH = 32
 EVAL_SAMPLES = 48

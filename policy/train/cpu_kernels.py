@@ -10,6 +10,8 @@ round the inputs to bfloat16 where the CPU has a fast path for it (AMX); on the 
 computes in fp32 (:func:`matmul_probe_rel_err` below 1e-6, against 4e-3 for a true bfloat16 product).
 So every run records that probe (``config.json``), and a machine where the products would be
 rounded says so.
+On one thread oneDNN is off altogether (:func:`~.cpu_threads.cpu_threads`), and ``"onednn"`` changes
+only the attention.
 """
 
 from __future__ import annotations
