@@ -181,6 +181,35 @@ def add_study_commands(sub) -> None:
         help="train and evaluate each combination with N seeds (1..16; default: the plan's, 1); "
         "the report pools them and gives each seed's rate",
     )
+    _add_training_arguments(study)
+    study.add_argument(
+        "--demos-from",
+        default=None,
+        metavar="STUDY",
+        help="train on the demonstrations another study collected (compare recipes on the same demos) instead of collecting",
+    )
+    study.add_argument(
+        "--collect",
+        default=None,
+        metavar="PLAN",
+        help="collection plan of the study's demonstrations (default: the plan's, thesis-jostled), e.g. "
+        "thesis-jostled-full-stroke; see `tactilab demo collect --help`",
+    )
+    study.add_argument(
+        "--no-latency-eval",
+        action="store_true",
+        help="skip the second evaluation of seed 0 at the policy's own measured inference latency "
+        "(halves the trials; the report then has no success_at_latency for it)",
+    )
+    add_draw_arguments(study, default_note="the plan's")
+    add_precision_argument(study, default_note="the plan's (int8: the policies are exported with their int8 models too)")
+    _add_screen_arguments(study)
+    study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
+    study.set_defaults(func=cmd_study)
+
+
+def _add_training_arguments(study) -> None:
+    """What every training run of the study changes: head, encoder, epochs, evaluation, kernels, preset."""
     study.add_argument(
         "--head", choices=["ddpm", "flow"], default=None, help="action head of every policy (default: the preset's)"
     )
@@ -212,30 +241,6 @@ def add_study_commands(sub) -> None:
         help="policy preset of every training run (default: the plan's, cpu); see `tactilab train --help`",
     )
     add_preset_set_argument(study, "change one preset field of every training run (repeatable), e.g. --set noise_draws=2")
-    study.add_argument(
-        "--demos-from",
-        default=None,
-        metavar="STUDY",
-        help="train on the demonstrations another study collected (compare recipes on the same demos) instead of collecting",
-    )
-    study.add_argument(
-        "--collect",
-        default=None,
-        metavar="PLAN",
-        help="collection plan of the study's demonstrations (default: the plan's, thesis-jostled), e.g. "
-        "thesis-jostled-full-stroke; see `tactilab demo collect --help`",
-    )
-    study.add_argument(
-        "--no-latency-eval",
-        action="store_true",
-        help="skip the second evaluation of seed 0 at the policy's own measured inference latency "
-        "(halves the trials; the report then has no success_at_latency for it)",
-    )
-    add_draw_arguments(study, default_note="the plan's")
-    add_precision_argument(study, default_note="the plan's (int8: the policies are exported with their int8 models too)")
-    _add_screen_arguments(study)
-    study.add_argument("--json", action="store_true", help="only the JSON line on stdout")
-    study.set_defaults(func=cmd_study)
 
 
 def _add_screen_arguments(study) -> None:
