@@ -3,7 +3,6 @@ give the loss and gradients of torch's default kernels, the settings are restore
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import pytest
@@ -70,20 +69,9 @@ def test_bad_cpu_kernels_are_refused_before_anything_runs():
         dataclasses.replace(STUDY_PLANS["fast"], train_options={"cpu_kernels": "fast"})
     with pytest.raises(ValueError, match=r"unknown TrainConfig field\(s\) \['colour'\]"):
         dataclasses.replace(STUDY_PLANS["fast"], train_options={"colour": 3})
-    args = argparse.Namespace(
-        plan="fast",
-        **{
-            k: None
-            for k in (
-                "workers seeds head preset demos_from collect encoder epochs chunk_samples noise_scale precision "
-                "draw_threads screen_candidates screen_epochs"
-            ).split()
-        },
-        preset_set=[],
-        no_latency_eval=False,
-        eval_every=12,
-        cpu_kernels="onednn",
-    )
+    from tactilab.app.cli import build_parser
+
+    args = build_parser().parse_args("study --plan fast --eval-every 12 --cpu-kernels onednn".split())
     plan = plan_from_args(args)
     assert plan.train_options["cpu_kernels"] == "onednn" and plan.train_options["eval_every_epochs"] == 12
     assert plan.train_options["trim_after_contact_s"] == STUDY_PLANS["fast"].train_options["trim_after_contact_s"]

@@ -38,27 +38,10 @@ def test_screen_options_are_checked_before_anything_runs():
             dataclasses.replace(tiny, **bad)
     with pytest.raises(ValueError, match="below the training epochs"):
         dataclasses.replace(tiny, train_max_steps=None, train_epochs=12, screen_candidates=2, screen_epochs=12)
-    from argparse import Namespace
+    from tactilab.app.cli import build_parser
 
-    args = Namespace(
-        plan="fast",
-        workers=None,
-        seeds=None,
-        head=None,
-        preset="cpu",
-        demos_from=None,
-        collect=None,
-        encoder=None,
-        preset_set=[],
-        epochs=48,
-        chunk_samples=None,
-        noise_scale=None,
-        precision=None,
-        draw_threads=None,
-        screen_candidates=2,
-        screen_epochs=None,
-        eval_every=12,
-        no_latency_eval=True,
+    args = build_parser().parse_args(
+        "study --plan fast --preset cpu --epochs 48 --screen-candidates 2 --eval-every 12 --no-latency-eval".split()
     )
     plan = plan_from_args(args)
     assert (plan.screen_candidates, plan.screen_epochs, plan.train_epochs) == (2, 12, 48)
