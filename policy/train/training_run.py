@@ -165,9 +165,9 @@ class TrainingRun:
 
     # --- bookkeeping ---------------------------------------------------------------------
     def write_config(self) -> None:
+        """``config.json`` + ``normalizers.json`` of the run, and the ``start`` event."""
         from tactilab.policy.train.cpu_kernels import matmul_probe_rel_err
 
-        """``config.json`` + ``normalizers.json`` of the run, and the ``start`` event."""
         config, dist = self.config, self.dist
         payload = {
             "train_config": config.to_dict(),
