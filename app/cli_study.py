@@ -9,6 +9,7 @@ import sys
 
 from tactilab.app.cli_common import add_draw_arguments, add_precision_argument
 from tactilab.policy.train.args import add_preset_set_argument
+from tactilab.policy.train.cpu_kernels import CPU_KERNELS
 
 PLAN_NAMES = ("thesis", "fast", "tiny")
 """The keys of ``STUDY_PLANS``, spelled out so that building the parser imports no simulator."""
@@ -231,7 +232,7 @@ def _add_training_arguments(study) -> None:
     )
     study.add_argument(
         "--cpu-kernels",
-        choices=["default", "onednn"],
+        choices=list(CPU_KERNELS),
         default=None,
         help="CPU kernels of every training step (see `tactilab train --help`; default torch's)",
     )

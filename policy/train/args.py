@@ -10,6 +10,8 @@ import argparse
 import json
 import os
 
+from tactilab.policy.train.cpu_kernels import CPU_KERNELS
+
 
 def positive_int(text: str) -> int:
     try:
@@ -139,7 +141,7 @@ def _add_runtime_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--cpu-kernels",
-        choices=["default", "onednn"],
+        choices=list(CPU_KERNELS),
         default=None,
         help="CPU kernels of the training step: torch's default, or oneDNN matrix products and plain attention "
         "(1.2x faster steps on the lab's AMD EPYC; the run's config.json records the product's measured precision)",

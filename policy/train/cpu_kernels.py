@@ -16,11 +16,10 @@ only the attention.
 
 from __future__ import annotations
 
-from contextlib import ExitStack, contextmanager
+from contextlib import contextmanager
 from typing import Iterator
 
-import torch
-
+# torch is imported where it is used: the command-line parsers read CPU_KERNELS without it
 CPU_KERNELS = ("default", "onednn")
 """``TrainConfig.cpu_kernels`` values (see the module docstring)."""
 
@@ -43,12 +42,12 @@ def cpu_kernels(mode: str) -> Iterator[str]:
     if mode == "default":
         yield mode
         return
+    import torch
     from torch.nn.attention import SDPBackend, sdpa_kernel
 
     matmul = torch.backends.mkldnn.matmul
     old_precision = matmul.fp32_precision
-    with ExitStack() as stack:
-        stack.enter_context(sdpa_kernel(SDPBackend.MATH))
+    with sdpa_kernel(SDPBackend.MATH):
         matmul.fp32_precision = "bf16"
         try:
             yield mode
@@ -63,6 +62,8 @@ def matmul_probe_rel_err(size: int = 256, seed: int = 0) -> float:
     exact product: below 1e-6 when the product ran in fp32, ≈ 4e-3 when its inputs were rounded to
     bfloat16 (both measured here).
     """
+    import torch
+
     gen = torch.Generator().manual_seed(seed)
     a = torch.randn(size, size, generator=gen)
     b = torch.randn(size, size, generator=gen)

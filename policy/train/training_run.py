@@ -19,6 +19,7 @@ from torch import nn
 
 from tactilab.policy.train import runlog
 from tactilab.policy.train.checkpoint import FORMAT, atomic_torch_save, capture_rng, load_checkpoint, restore_rng, seed_everything
+from tactilab.policy.train.cpu_kernels import matmul_probe_rel_err
 from tactilab.policy.train.distributed import EpochShardSampler, all_reduce_sums, barrier, broadcast_flag, derive_seed, gather
 from tactilab.policy.train.evaluation import SUM_KEYS, eval_indices, evaluate_sums, executed_steps, finalize
 from tactilab.policy.train.optim import EMA, cosine_with_warmup, effective_warmup, param_groups
@@ -166,8 +167,6 @@ class TrainingRun:
     # --- bookkeeping ---------------------------------------------------------------------
     def write_config(self) -> None:
         """``config.json`` + ``normalizers.json`` of the run, and the ``start`` event."""
-        from tactilab.policy.train.cpu_kernels import matmul_probe_rel_err
-
         config, dist = self.config, self.dist
         payload = {
             "train_config": config.to_dict(),
