@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 from sqlalchemy import create_engine, event, inspect, text
 from sqlalchemy.engine import Engine
@@ -105,9 +107,33 @@ def init_db(url: str, background_checkpoint: bool = False) -> sessionmaker[Sessi
     """Create the tables if needed, add columns newer versions introduced, return a session factory
     (``background_checkpoint``: see :func:`make_engine`; the server uses it)."""
     engine = make_engine(url, background_checkpoint)
-    _create_tables(engine)
-    _add_missing_columns(engine)
+    with _schema_lock(engine):
+        _create_tables(engine)
+        _add_missing_columns(engine)
     return sessionmaker(engine, expire_on_commit=False)
+
+
+@contextmanager
+def _schema_lock(engine: Engine) -> Iterator[None]:
+    """Hold an exclusive lock on ``<database>.schema-lock`` while the schema is created or upgraded.
+
+    Processes opening one fresh SQLite file at once (a collection's workers, the server, a CLI)
+    otherwise race: the first connection's switch to WAL and the read-then-write of
+    ``create_all`` make SQLite answer "database is locked" at once, without waiting out its busy
+    timeout. Other databases (and in-memory SQLite) need no lock.
+    """
+    database = engine.url.database if engine.url.get_backend_name() == "sqlite" else None
+    if not database or database == ":memory:":
+        yield
+        return
+    import fcntl
+
+    with open(database + ".schema-lock", "a") as lock_file:
+        fcntl.flock(lock_file, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock_file, fcntl.LOCK_UN)
 
 
 def _create_tables(engine: Engine, attempts: int = 5) -> None:
