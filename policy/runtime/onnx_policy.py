@@ -40,7 +40,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -330,21 +330,31 @@ class OnnxPolicy:
         ``step_noise`` (K, B, T_p, 7) row i at step i, or ``noise_scale``·N(0, I) from ``rng``;
         ``session``: the denoiser session to run (default the policy's)."""
         key, table, shape, gen = self._sampling_setup(memory, sampler, rng)
-        x = self._draw(gen, shape) if noise is None else np.asarray(noise, np.float32).reshape(shape)
+        x = self._draw(gen(), shape) if noise is None else np.asarray(noise, np.float32).reshape(shape)
 
         def noise_of_step(i: int) -> np.ndarray:
-            return self._draw(gen, shape) if step_noise is None else np.asarray(step_noise[i], np.float32).reshape(shape)
+            return self._draw(gen(), shape) if step_noise is None else np.asarray(step_noise[i], np.float32).reshape(shape)
 
         chunk = sample_chunk(lambda xt, t: self.denoise(xt, t, memory, session), table, x, self.clip_sample, noise_of_step)
         return chunk, key, len(table["coefficients"])
 
-    def _sampling_setup(self, memory: np.ndarray, sampler, rng) -> tuple[str, dict, tuple, np.random.Generator]:
+    def _sampling_setup(self, memory: np.ndarray, sampler, rng) -> tuple[str, dict, tuple, Callable[[], np.random.Generator]]:
         """What every sampler run starts from: the sampler's key and table, the chunk shape of ``memory``'s
-        batch, and the noise generator of ``rng`` (a Generator, a seed or None)."""
+        batch, and a getter of the noise generator of ``rng`` (a Generator, a seed or None).
+
+        The generator is built on first use: a run whose noise is given (each group of parallel draws)
+        needs none, and seeding one from the OS (``rng=None``) costs 0.14 ms here, a tenth of a
+        denoiser step."""
         key, table = self.sampler_table(sampler)
         shape = (memory.shape[0], self.pred_horizon, self.action_dim)
-        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-        return key, table, shape, gen
+        made: list[np.random.Generator] = [rng] if isinstance(rng, np.random.Generator) else []
+
+        def generator() -> np.random.Generator:
+            if not made:
+                made.append(np.random.default_rng(rng))
+            return made[0]
+
+        return key, table, shape, generator
 
     def _draw(self, gen: np.random.Generator, shape: tuple) -> np.ndarray:
         if self.noise_scale == 0.0:
@@ -457,9 +467,9 @@ class OnnxPolicy:
         coeffs = table["coefficients"]
         sigmas = [float(c.get("sigma", 0.0)) for c in coeffs]
         if noise is None:
-            noise = self._draw(gen, shape)
+            noise = self._draw(gen(), shape)
         if step_noise is None:
-            step_noise = predraw_step_noise(lambda sh: self._draw(gen, sh), shape, sigmas)
+            step_noise = predraw_step_noise(lambda sh: self._draw(gen(), sh), shape, sigmas)
 
         def run_group(session, rows: slice) -> np.ndarray:
             part_steps = None if step_noise is None else step_noise[:, rows]
