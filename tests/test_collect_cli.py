@@ -26,8 +26,11 @@ def tactilab(*args: str, data_dir) -> subprocess.CompletedProcess:
 
 def statuses(data_dir) -> list[tuple[str | None, str]]:
     sessions = init_db(default_database_url(data_dir))
-    with sessions() as session:
-        return [(row.plan_key, row.status) for row in session.scalars(select(DemoRow).order_by(DemoRow.id))]
+    try:
+        with sessions() as session:
+            return [(row.plan_key, row.status) for row in session.scalars(select(DemoRow).order_by(DemoRow.id))]
+    finally:  # polled every 50 ms: no engine's connections left open for the garbage collector
+        sessions.kw["bind"].dispose()
 
 
 def test_killed_collection_resumes_without_duplicates(tmp_path):

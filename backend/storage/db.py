@@ -128,7 +128,12 @@ def _schema_lock(engine: Engine) -> Iterator[None]:
         return
     import fcntl
 
-    with open(database + ".schema-lock", "a") as lock_file:
+    try:
+        lock_file = open(database + ".schema-lock", "a")
+    except OSError:  # no folder, or a read-only one: SQLite's own error is the one to show
+        yield
+        return
+    with lock_file:
         fcntl.flock(lock_file, fcntl.LOCK_EX)
         try:
             yield
