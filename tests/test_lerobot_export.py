@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -410,3 +411,18 @@ def test_cli_exports_with_a_json_line_and_refuses_occupied_or_unknown(recorded, 
     assert unknown.returncode == 2 and "'nope'" in unknown.stderr
     assert not (tmp_path / "unknown_out").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cli_out", "occupied"]
+
+
+def test_encoding_leaves_the_callers_scheduling_alone(tmp_path):
+    # SVT-AV1 switches the thread opening an encoder to SCHED_FIFO 99 where it may (root): this suite's
+    # main thread, and every browser and job it started afterwards, then starved the two cores.
+    from tactilab.backend.export.lerobot_options import VIDEO_CODECS
+    from tactilab.backend.export.lerobot_video import VideoTrack
+
+    before = (os.sched_getscheduler(0), os.sched_getparam(0))
+    for name in ("av1", "h264"):
+        track = VideoTrack(tmp_path / name, "observation.images.wrist", 10, VIDEO_CODECS[name], (64, 48), 1000, 100.0)
+        track.add_episode(np.zeros((3, 48, 64, 3), np.uint8))
+        track.close()
+        assert (tmp_path / name / track.files[0]).stat().st_size > 0
+        assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before, name

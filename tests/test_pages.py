@@ -8,6 +8,7 @@ page logged no JavaScript error.
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import time
@@ -37,6 +38,9 @@ def server(tmp_path_factory) -> WebServer:
 
 @pytest.fixture(scope="module")
 def browser():
+    # A real-time test process would hand SCHED_FIFO to Chromium, whose busy renderers then starve
+    # the server and its jobs on two cores (what SVT-AV1 once did to this suite; test_lerobot_export).
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER, "the test process runs under a real-time scheduling policy"
     with sync_api.sync_playwright() as p:
         b = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu", "--disable-background-networking"])
         yield b

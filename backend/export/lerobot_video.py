@@ -7,9 +7,11 @@ presentation time ``from_timestamp + j / fps`` of its file, a new file once one 
 
 from __future__ import annotations
 
+import contextlib
 import fractions
 import os
 from pathlib import Path
+from typing import Iterator
 
 import av
 import numpy as np
@@ -17,6 +19,22 @@ import numpy as np
 from tactilab.backend.export.lerobot_options import VideoCodec
 
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+
+
+@contextlib.contextmanager
+def caller_scheduling_kept() -> Iterator[None]:
+    """Give the calling thread its scheduling policy back after the block.
+
+    SVT-AV1 switches the thread that opens an encoder to SCHED_FIFO priority 99 when it may (as root,
+    measured with PyAV's bundled build): that thread, and every process it starts later (a browser, a
+    training job), would then starve whatever else runs on the cores.
+    """
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
+            os.sched_setscheduler(0, policy, param)
 
 
 class VideoTrack:
@@ -45,11 +63,12 @@ class VideoTrack:
         if self._container is None:
             self._open_file()
         start = self._frames_in_file
-        for frame in frames:
-            video_frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
-            video_frame.pts = self._frames_in_file
-            self._mux(self._stream.encode(video_frame))
-            self._frames_in_file += 1
+        with caller_scheduling_kept():  # the encoder opens at its first frame
+            for frame in frames:
+                video_frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+                video_frame.pts = self._frames_in_file
+                self._mux(self._stream.encode(video_frame))
+                self._frames_in_file += 1
         prefix = f"videos/{self.key}"
         return {
             f"{prefix}/chunk_index": self.chunk_index,
@@ -82,8 +101,9 @@ class VideoTrack:
             self._container.mux(packet)
 
     def _close_file(self) -> None:
-        self._mux(self._stream.encode())
-        self._container.close()
+        with caller_scheduling_kept():
+            self._mux(self._stream.encode())
+            self._container.close()
         self._container = self._stream = None
 
 
