@@ -35,6 +35,7 @@ to 1 so that onnxruntime folds the shape arithmetic.
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections import deque
@@ -347,13 +348,7 @@ class OnnxPolicy:
         denoiser step."""
         key, table = self.sampler_table(sampler)
         shape = (memory.shape[0], self.pred_horizon, self.action_dim)
-        made: list[np.random.Generator] = [rng] if isinstance(rng, np.random.Generator) else []
-
-        def generator() -> np.random.Generator:
-            if not made:
-                made.append(np.random.default_rng(rng))
-            return made[0]
-
+        generator = functools.cache(lambda: rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng))
         return key, table, shape, generator
 
     def _draw(self, gen: np.random.Generator, shape: tuple) -> np.ndarray:
